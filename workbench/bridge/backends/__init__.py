@@ -1,0 +1,1 @@
+"""Backends behind one interface (base.py): ``sim`` (sim.py) and ``franka`` (franka.py)."""

@@ -1,0 +1,201 @@
+"""The ``franka`` backend: a real Franka arm (or franky-sim) through franky.
+
+Each timed segment is sent as one franky ``JointWaypointMotion`` whose waypoints are the plan's
+samples every ``WAYPOINT_PERIOD_S`` with their planned velocities and ``minimum_time``, so
+franky's own retiming (within Franka's limits) follows the plan's path and pace; the last
+waypoint is at rest. The gripper is driven with franky's ``Gripper`` (move, grasp). A
+ControlException (a reflex), a lost connection or a failed grasp latches a fault that
+``recover`` clears with franky's automatic error recovery.
+
+franky is imported lazily so that the rest of the bridge works without it.
+
+Must not import the server or zmq.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from ..planner import GripperAction
+from ..timing import TimedSegment
+from .base import ArmState, Backend, BackendFault, MotionStopped
+
+WAYPOINT_PERIOD_S = 0.1
+"""Spacing of the waypoints handed to franky [s]."""
+
+SETTLE_TOLERANCE_RAD = 1e-3
+SETTLE_TIMEOUT_S = 1.0
+STATE_PERIOD_S = 0.005
+
+DEFAULT_TORQUE_THRESHOLDS_NM = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
+DEFAULT_FORCE_THRESHOLDS_N = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
+
+
+def _import_franky():
+    try:
+        import franky
+    except ImportError:
+        raise RuntimeError(
+            "the franka backend needs franky: pip install franky-control"
+        ) from None
+    return franky
+
+
+class FrankaBackend(Backend):
+    name = "franka"
+
+    def __init__(
+        self,
+        robot_ip: str,
+        robot_model: str = "panda",
+        realtime: bool = True,
+        torque_thresholds_nm: tuple[float, ...] = DEFAULT_TORQUE_THRESHOLDS_NM,
+        force_thresholds_n: tuple[float, ...] = DEFAULT_FORCE_THRESHOLDS_N,
+        gripper: bool = True,
+    ):
+        super().__init__(robot_model)
+        franky = self._franky = _import_franky()
+        config = franky.RealtimeConfig.Enforce if realtime else franky.RealtimeConfig.Ignore
+        self.robot = franky.Robot(robot_ip, realtime_config=config)
+        self.robot.recover_from_errors()
+        self.robot.set_collision_behavior(list(torque_thresholds_nm), list(force_thresholds_n))
+        self.gripper = franky.Gripper(robot_ip) if gripper else None
+        self._state_lock = threading.Lock()
+        self._q = np.array(self.robot.current_joint_positions, dtype=float)
+        self._dq = np.zeros(7)
+        self._width = float(self.gripper.width) if self.gripper is not None else 0.0
+        self._closed = threading.Event()
+        self._poller = threading.Thread(target=self._poll, name="franka-state", daemon=True)
+        self._poller.start()
+
+    # --- state --------------------------------------------------------------------------
+
+    def _poll(self) -> None:
+        while not self._closed.is_set():
+            try:
+                js = self.robot.current_joint_state
+                q, dq = np.array(js.position, dtype=float), np.array(js.velocity, dtype=float)
+                with self._state_lock:
+                    self._q, self._dq = q, dq
+            except Exception as exc:  # franky raises its own exception types
+                self._fault = f"lost the robot's state: {type(exc).__name__}: {exc}"
+            time.sleep(STATE_PERIOD_S)
+
+    def arm_state(self) -> ArmState:
+        with self._state_lock:
+            return ArmState(self._q.copy(), self._dq.copy(), self._width, self.fault)
+
+    def close(self) -> None:
+        super().close()
+        self._closed.set()
+        self._poller.join(timeout=1.0)
+
+    # --- motions ------------------------------------------------------------------------
+
+    def _halt(self) -> None:
+        try:
+            self.robot.stop()
+        except Exception as exc:
+            self._fault = f"stop failed: {type(exc).__name__}: {exc}"
+        if self.gripper is not None:
+            try:
+                self.gripper.stop_async()
+            except Exception:
+                pass  # a gripper that is not moving may refuse a stop; the arm is what matters
+
+    def _motion(self, segment: TimedSegment):
+        franky = self._franky
+        stride = max(1, round(WAYPOINT_PERIOD_S / segment.dt))
+        idx = list(range(stride, len(segment.q) - 1, stride)) + [len(segment.q) - 1]
+        waypoints, prev = [], 0
+        for i in idx:
+            at_rest = i == len(segment.q) - 1
+            state = (
+                franky.JointState(segment.q[i].tolist())
+                if at_rest
+                else franky.JointState(segment.q[i].tolist(), segment.dq[i].tolist())
+            )
+            ms = int(round((i - prev) * segment.dt * 1000))
+            waypoints.append(franky.JointWaypoint(state, minimum_time=franky.Duration(ms)))
+            prev = i
+        return franky.JointWaypointMotion(waypoints)
+
+    def _run_segment(self, segment: TimedSegment, report: Callable[[float], None]) -> None:
+        if len(segment.q) < 2:
+            return
+        try:
+            self.robot.move(self._motion(segment), asynchronous=True)
+        except Exception as exc:
+            raise BackendFault(f"franky refused the motion: {type(exc).__name__}: {exc}")
+        t0 = time.monotonic()
+        while True:
+            try:
+                running = self.robot.join_motion(timeout=0.005) is False
+            except Exception as exc:
+                if self._stop_requested.is_set():
+                    raise MotionStopped() from None
+                raise BackendFault(f"{type(exc).__name__}: {exc}") from None
+            if self._stop_requested.is_set():
+                self._halt()
+                self._join_quietly()
+                raise MotionStopped()
+            report(min(1.0, (time.monotonic() - t0) / max(segment.duration_s, 1e-3)))
+            if not running:
+                break
+        self._settle(segment.q[-1])
+        report(1.0)
+
+    def _join_quietly(self) -> None:
+        try:
+            self.robot.join_motion(timeout=1.0)
+        except Exception:
+            pass  # franky reports the preemption we asked for as a ControlException
+
+    def _settle(self, q_target: np.ndarray) -> None:
+        """Wait until the arm has come to rest at the segment's end (the controller lags)."""
+        deadline = time.monotonic() + SETTLE_TIMEOUT_S
+        while time.monotonic() < deadline and not self._stop_requested.is_set():
+            with self._state_lock:
+                error = np.max(np.abs(self._q - q_target))
+            if error < SETTLE_TOLERANCE_RAD:
+                return
+            time.sleep(STATE_PERIOD_S)
+
+    def _run_gripper(self, action: GripperAction) -> None:
+        if self.gripper is None:
+            raise BackendFault("this bridge was started without a gripper")
+        width = self.gripper.max_width if action.action == "open" else action.width_m
+        try:
+            if action.action == "grasp":
+                future = self.gripper.grasp_async(
+                    width, action.speed_mps, action.force_n, epsilon_inner=0.005,
+                    epsilon_outer=0.08,
+                )
+            else:
+                future = self.gripper.move_async(width, action.speed_mps)
+            while not future.wait(0.01):
+                if self._stop_requested.is_set():
+                    raise MotionStopped()
+            ok = future.get()
+            self._width = float(self.gripper.width)
+        except MotionStopped:
+            raise
+        except Exception as exc:
+            raise BackendFault(f"gripper {action.action}: {type(exc).__name__}: {exc}") from None
+        if not ok:
+            raise BackendFault(
+                f"gripper {action.action} to {width:.4f} m did not succeed "
+                f"(width now {self._width:.4f} m)"
+            )
+
+    def _recover(self) -> None:
+        try:
+            ok = self.robot.recover_from_errors()
+        except Exception as exc:
+            raise BackendFault(f"recovery failed: {type(exc).__name__}: {exc}") from None
+        if not ok:
+            raise BackendFault("franky's automatic error recovery did not succeed")

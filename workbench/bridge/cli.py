@@ -1,0 +1,133 @@
+"""``dlo bridge``: run the bridge process.
+
+The workbench's CLI wires :func:`add_arguments` and :func:`run` into its ``bridge`` subcommand;
+``python -m workbench.bridge`` runs the same thing alone. On start it prints one line,
+``dlo bridge: ready ...``, naming both endpoints, and then serves until SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import sys
+import threading
+
+from .server import TOKEN_ENV, ServerConfig, is_loopback
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=("sim", "franka"), default="sim",
+                        help="sim: kinematic arm in real time (default); franka: a real arm "
+                        "through franky")
+    parser.add_argument("--robot-ip", default=None,
+                        help="the arm's FCI address (franka backend)")
+    parser.add_argument("--robot-model", choices=("panda", "fr3"), default=None,
+                        help="kinematic model (default: panda; fr3 with --franky-sim)")
+    parser.add_argument("--franky-sim", action="store_true",
+                        help="franka backend against an embedded franky-sim FR3 on loopback")
+    parser.add_argument("--bind", default="127.0.0.1",
+                        help="address to bind; beyond loopback a token is required")
+    parser.add_argument("--port", type=int, default=ServerConfig.port,
+                        help="command (REQ/REP) port; 0 picks a free one")
+    parser.add_argument("--state-port", type=int, default=ServerConfig.state_port,
+                        help="state (PUB) port; 0 picks a free one")
+    parser.add_argument("--token", default=None,
+                        help=f"shared secret every request must carry (default: ${TOKEN_ENV})")
+    parser.add_argument("--heartbeat-timeout", type=float,
+                        default=ServerConfig.heartbeat_timeout_s,
+                        help="stop a motion after this long without a request [s]")
+    parser.add_argument("--state-rate", type=float, default=ServerConfig.state_rate_hz,
+                        help="state publish rate [Hz]")
+    parser.add_argument("--speed-scale", type=float, default=None,
+                        help="default fraction of Franka's joint limits plans use (0, 1]")
+    parser.add_argument("--workspace", type=float, nargs=6, default=None,
+                        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                        help="box every TCP target must lie in, robot base frame [m]")
+    parser.add_argument("--no-realtime", action="store_true",
+                        help="franka backend: do not require a realtime kernel")
+
+
+def run(args: argparse.Namespace) -> int:
+    # Heavy imports here, so that `dlo --help` stays fast.
+    from .kinematics import Kinematics, robot_spec
+    from .planner import Planner, PlannerConfig
+    from .server import BridgeServer
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
+    if not is_loopback(args.bind) and not token:
+        print(f"dlo bridge: binding to {args.bind} needs a token (--token or ${TOKEN_ENV})",
+              file=sys.stderr)
+        return 2
+    if args.backend == "franka" and not (args.robot_ip or args.franky_sim):
+        print("dlo bridge: the franka backend needs --robot-ip (or --franky-sim)",
+              file=sys.stderr)
+        return 2
+    if args.speed_scale is not None and not 0.0 < args.speed_scale <= 1.0:
+        print(f"dlo bridge: --speed-scale {args.speed_scale} is outside (0, 1]", file=sys.stderr)
+        return 2
+
+    model = args.robot_model or ("fr3" if args.franky_sim else "panda")
+    kin = Kinematics(robot_spec(model))
+    planner_kwargs = {}
+    if args.speed_scale is not None:
+        planner_kwargs["speed_scale"] = args.speed_scale
+    if args.workspace is not None:
+        planner_kwargs["workspace_min_m"] = tuple(args.workspace[:3])
+        planner_kwargs["workspace_max_m"] = tuple(args.workspace[3:])
+    planner = Planner(kin, PlannerConfig(**planner_kwargs))
+
+    with contextlib.ExitStack() as stack:
+        if args.backend == "sim":
+            from .backends.sim import SimBackend
+
+            backend = SimBackend(kin.limits, robot_model=model)
+        else:
+            from .backends.franka import FrankaBackend
+
+            robot_ip = args.robot_ip
+            realtime = not args.no_realtime
+            if args.franky_sim:
+                robot_ip = stack.enter_context(_franky_sim())
+                realtime = False
+            backend = FrankaBackend(robot_ip, robot_model=model, realtime=realtime)
+        config = ServerConfig(
+            bind=args.bind,
+            port=args.port,
+            state_port=args.state_port,
+            token=token,
+            heartbeat_timeout_s=args.heartbeat_timeout,
+            state_rate_hz=args.state_rate,
+        )
+        try:
+            server = BridgeServer(backend, kin, planner, config)
+        except Exception as exc:  # a taken port, a bad address
+            backend.close()
+            print(f"dlo bridge: cannot start: {exc}", file=sys.stderr)
+            return 2
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: server.shutdown())
+        print(
+            f"dlo bridge: ready on {server.endpoint} (state {server.state_endpoint}), "
+            f"backend {backend.name}, robot {model}",
+            flush=True,
+        )
+        server.serve_forever()
+    return 0
+
+
+@contextlib.contextmanager
+def _franky_sim():
+    """An embedded franky-sim FR3 server; yields the hostname to connect franky to."""
+    from franky_sim import SimulationServer
+    from franky_sim.mujoco_simulator import MujocoSimulator
+
+    with MujocoSimulator(enable_visualization=False) as sim:
+        robot = sim.add_robot()
+        with SimulationServer(sim) as server:
+            server.run_async()
+            yield robot.hostname

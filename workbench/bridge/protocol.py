@@ -1,0 +1,322 @@
+"""The bridge's wire protocol: message schemas, validation and error codes.
+
+Every request is one JSON object carrying a ``cmd``; every reply is one JSON object with ``ok``
+and, when ``ok`` is false, an ``error`` object ``{"code": ..., "message": ...}``. PROTOCOL.md
+beside this file documents each message; this module is the executable form of that document,
+and the two must change together (a test compares them).
+
+Validation is strict: unknown commands, unknown fields, missing fields, wrong types, NaN or
+infinite numbers and requests larger than ``MAX_REQUEST_BYTES`` are all refused before anything
+else happens, so a refused request never changes the bridge's state.
+
+This module must not import the kinematics, the backends or zmq: it is pure data handling, and
+the client imports it too.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any, Mapping
+
+PROTOCOL_VERSION = 1
+"""Bumped on any incompatible change of a message; ``hello`` reports it."""
+
+MAX_REQUEST_BYTES = 64 * 1024
+"""Largest request accepted [bytes]; a plan request is about 1 KiB."""
+
+MAX_STRING_CHARS = 256
+"""Longest string field accepted (tokens, ids, names) [characters]."""
+
+
+class ErrorCode(str, Enum):
+    """Machine-readable error codes of the ``error.code`` field (see PROTOCOL.md)."""
+
+    MALFORMED = "malformed"
+    TOO_LARGE = "too_large"
+    UNKNOWN_COMMAND = "unknown_command"
+    INVALID_REQUEST = "invalid_request"
+    NOT_FINITE = "not_finite"
+    VERSION_MISMATCH = "version_mismatch"
+    UNAUTHORIZED = "unauthorized"
+    OUT_OF_WORKSPACE = "out_of_workspace"
+    OUT_OF_LIMITS = "out_of_limits"
+    UNREACHABLE = "unreachable"
+    COLLISION = "collision"
+    BUSY = "busy"
+    NO_SUCH_PLAN = "no_such_plan"
+    STALE_PLAN = "stale_plan"
+    ESTOPPED = "estopped"
+    FAULT = "fault"
+    HEARTBEAT_LOST = "heartbeat_lost"
+    BACKEND_ERROR = "backend_error"
+    INTERNAL = "internal"
+
+
+class ProtocolError(Exception):
+    """A request the bridge refuses; becomes an ``ok: false`` reply with ``code``."""
+
+    def __init__(self, code: ErrorCode, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+    def to_error(self) -> dict[str, str]:
+        return {"code": self.code.value, "message": self.message}
+
+
+# --- a small schema language ----------------------------------------------------------------
+# Hand-written rather than JSON Schema: the bridge needs finite-number checks, exact vector
+# lengths and error messages that name the offending field, and nothing else.
+
+
+@dataclass(frozen=True)
+class Number:
+    """A finite JSON number (bool excluded), optionally bounded, returned as float."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+
+    def check(self, value: Any, path: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected a number")
+        x = float(value)
+        if not math.isfinite(x):
+            raise ProtocolError(ErrorCode.NOT_FINITE, f"{path}: {value!r} is not finite")
+        if x < self.lo or x > self.hi or (self.lo_open and x == self.lo):
+            lo_bracket = "(" if self.lo_open else "["
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST,
+                f"{path}: {x:g} is outside {lo_bracket}{self.lo:g}, {self.hi:g}]",
+            )
+        return x
+
+
+@dataclass(frozen=True)
+class Integer:
+    lo: int = 0
+    hi: int = 2**53
+
+    def check(self, value: Any, path: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an integer")
+        if not self.lo <= value <= self.hi:
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST, f"{path}: {value} is outside [{self.lo}, {self.hi}]"
+            )
+        return value
+
+
+@dataclass(frozen=True)
+class String:
+    choices: tuple[str, ...] = ()
+    max_chars: int = MAX_STRING_CHARS
+
+    def check(self, value: Any, path: str) -> str:
+        if not isinstance(value, str):
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected a string")
+        if len(value) > self.max_chars:
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST, f"{path}: longer than {self.max_chars} characters"
+            )
+        if self.choices and value not in self.choices:
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST, f"{path}: {value!r} is not one of {list(self.choices)}"
+            )
+        return value
+
+
+@dataclass(frozen=True)
+class Vector:
+    """A JSON array of exactly ``n`` finite numbers, returned as a tuple of floats."""
+
+    n: int
+    item: Number = Number()
+
+    def check(self, value: Any, path: str) -> tuple[float, ...]:
+        if not isinstance(value, list):
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an array of {self.n}")
+        if len(value) != self.n:
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST, f"{path}: expected {self.n} numbers, got {len(value)}"
+            )
+        return tuple(self.item.check(v, f"{path}[{i}]") for i, v in enumerate(value))
+
+
+@dataclass(frozen=True)
+class Matrix:
+    """A JSON array of ``rows`` arrays of ``cols`` finite numbers (row-major)."""
+
+    rows: int
+    cols: int
+
+    def check(self, value: Any, path: str) -> tuple[tuple[float, ...], ...]:
+        if not isinstance(value, list) or len(value) != self.rows:
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST, f"{path}: expected {self.rows} rows of {self.cols}"
+            )
+        row = Vector(self.cols)
+        return tuple(row.check(r, f"{path}[{i}]") for i, r in enumerate(value))
+
+
+@dataclass(frozen=True)
+class Obj:
+    """A JSON object with known fields; ``optional`` fields may be absent, no others present."""
+
+    required: Mapping[str, Any]
+    optional: Mapping[str, Any] = None  # type: ignore[assignment]
+
+    def check(self, value: Any, path: str) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an object")
+        optional = self.optional or {}
+        unknown = sorted(set(value) - set(self.required) - set(optional))
+        if unknown:
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: unknown field(s) {unknown}")
+        out: dict[str, Any] = {}
+        for name, spec in self.required.items():
+            if name not in value:
+                raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: missing field {name!r}")
+            out[name] = spec.check(value[name], f"{path}.{name}")
+        for name, spec in optional.items():
+            if name in value:
+                out[name] = spec.check(value[name], f"{path}.{name}")
+        return out
+
+
+# --- the messages ---------------------------------------------------------------------------
+
+SIM_POSITION = Vector(3)
+"""(x, y, z) in the simulator's frame [m]."""
+
+SIM_POSE = Vector(4)
+"""(x, y, z, pitch) in the simulator's frame [m, m, m, rad]; pitch is about world +y."""
+
+PRIMITIVE = Obj(
+    required={
+        "grasp": SIM_POSITION,
+        "lift_height_m": Number(0.0, 0.5),
+        "start": SIM_POSE,
+        "end": SIM_POSE,
+    },
+    optional={"T_base_sim": Matrix(4, 4)},
+)
+
+RING = Obj(
+    required={
+        "center": SIM_POSITION,
+        "axis_angle_rad": Number(-math.pi, math.pi),
+        "inner_radius_m": Number(0.0, 0.04, lo_open=True),
+    },
+    optional={
+        "outer_radius_m": Number(0.0, 0.2, lo_open=True),
+        "depth_m": Number(0.0, 0.2, lo_open=True),
+    },
+)
+
+SPEED_SCALE = Number(0.0, 1.0, lo_open=True)
+
+# Fields every request may carry besides its own.
+ENVELOPE = {
+    "v": Integer(0, 1000),
+    "id": String(max_chars=64),
+    "token": String(),
+}
+
+COMMANDS: dict[str, Obj] = {
+    "hello": Obj({}),
+    "status": Obj({}),
+    "heartbeat": Obj({}),
+    "plan": Obj(
+        {"primitive": PRIMITIVE},
+        {"ring": RING, "speed_scale": SPEED_SCALE, "sample_dt": Number(0.001, 0.1)},
+    ),
+    "plan_joints": Obj(
+        {"q": Vector(7)}, {"speed_scale": SPEED_SCALE, "sample_dt": Number(0.001, 0.1)}
+    ),
+    "execute": Obj({"plan_id": String(max_chars=64)}),
+    "stop": Obj({}),
+    "recover": Obj({}),
+    "gripper": Obj(
+        {"action": String(("open", "move", "grasp"))},
+        {
+            "width_m": Number(0.0, 0.08),
+            "speed_mps": Number(0.0, 0.1, lo_open=True),
+            "force_n": Number(0.0, 70.0),
+        },
+    ),
+    "home": Obj({}, {"speed_scale": SPEED_SCALE}),
+}
+"""Command name -> schema of its fields (besides ``cmd`` and the envelope)."""
+
+
+@dataclass(frozen=True)
+class Request:
+    cmd: str
+    args: dict[str, Any]
+    id: str | None
+    token: str | None
+
+
+def _refuse_constant(name: str) -> float:
+    # json accepts NaN and Infinity literals by default; the protocol does not.
+    raise ProtocolError(ErrorCode.NOT_FINITE, f"{name} is not a valid number in this protocol")
+
+
+def parse_request(raw: bytes) -> Request:
+    """Decode and validate one request; raises ProtocolError with the reason."""
+    if len(raw) > MAX_REQUEST_BYTES:
+        raise ProtocolError(
+            ErrorCode.TOO_LARGE, f"request is {len(raw)} bytes; the limit is {MAX_REQUEST_BYTES}"
+        )
+    try:
+        message = json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
+    except ProtocolError:
+        raise
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ProtocolError(ErrorCode.MALFORMED, f"not a UTF-8 JSON document: {exc}") from None
+    if not isinstance(message, dict):
+        raise ProtocolError(ErrorCode.MALFORMED, "a request must be a JSON object")
+    cmd = message.get("cmd")
+    if not isinstance(cmd, str):
+        raise ProtocolError(ErrorCode.INVALID_REQUEST, "missing string field 'cmd'")
+    schema = COMMANDS.get(cmd)
+    if schema is None:
+        raise ProtocolError(
+            ErrorCode.UNKNOWN_COMMAND,
+            f"unknown command {cmd[:40]!r}; known: {sorted(COMMANDS)}",
+        )
+    envelope = Obj({}, ENVELOPE).check(
+        {k: v for k, v in message.items() if k in ENVELOPE}, "request"
+    )
+    if "v" in envelope and envelope["v"] != PROTOCOL_VERSION:
+        raise ProtocolError(
+            ErrorCode.VERSION_MISMATCH,
+            f"client speaks protocol {envelope['v']}, this bridge speaks {PROTOCOL_VERSION}",
+        )
+    body = {k: v for k, v in message.items() if k != "cmd" and k not in ENVELOPE}
+    args = schema.check(body, cmd)
+    return Request(cmd=cmd, args=args, id=envelope.get("id"), token=envelope.get("token"))
+
+
+def reply_ok(request_id: str | None = None, **fields: Any) -> dict[str, Any]:
+    reply: dict[str, Any] = {"ok": True, "v": PROTOCOL_VERSION}
+    if request_id is not None:
+        reply["id"] = request_id
+    reply.update(fields)
+    return reply
+
+
+def reply_error(error: ProtocolError, request_id: str | None = None) -> dict[str, Any]:
+    reply: dict[str, Any] = {"ok": False, "v": PROTOCOL_VERSION, "error": error.to_error()}
+    if request_id is not None:
+        reply["id"] = request_id
+    return reply
+
+
+def encode(message: Mapping[str, Any]) -> bytes:
+    """Serialise a reply or state message; refuses NaN so a peer never has to."""
+    return json.dumps(message, allow_nan=False, separators=(",", ":")).encode("utf-8")
