@@ -51,7 +51,6 @@ class ErrorCode(str, Enum):
     ESTOPPED = "estopped"
     FAULT = "fault"
     HEARTBEAT_LOST = "heartbeat_lost"
-    BACKEND_ERROR = "backend_error"
     INTERNAL = "internal"
 
 

@@ -1,0 +1,166 @@
+"""Planning: primitives become checked trajectories within Franka's limits, or are refused."""
+
+import numpy as np
+import pytest
+
+from workbench.bridge.frames import Ring, as_transform, sim_pose_of_tcp
+from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
+from workbench.bridge.planner import GripperAction, Planner, PlannerConfig, Primitive, preview
+from workbench.bridge.protocol import ErrorCode, ProtocolError
+from workbench.bridge.timing import finite_difference_derivatives, time_segment
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return Kinematics(robot_spec("panda"))
+
+
+@pytest.fixture(scope="module")
+def planner(kin):
+    return Planner(kin)
+
+
+def random_primitive(rng) -> Primitive:
+    """A primitive in the region the insertion task uses (the ring 0.4-0.7 m from the base)."""
+    start = (rng.uniform(-0.08, 0.08), 0.0, rng.uniform(0.08, 0.25), rng.uniform(-0.3, 0.4))
+    end = (
+        start[0] + rng.uniform(0.05, 0.2),
+        0.0,
+        start[2] + rng.uniform(-0.05, 0.05),
+        start[3] + rng.uniform(-0.2, 0.2),
+    )
+    grasp = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), 0.005])
+    return Primitive(grasp, rng.uniform(0.08, 0.2), start, end, None)
+
+
+def assert_within_limits(segment, limits, kin):
+    q = segment.q
+    assert np.all(q >= kin.limits.q_min) and np.all(q <= kin.limits.q_max), segment.name
+    v, a, j = finite_difference_derivatives(q, segment.dt)
+    assert np.all(np.abs(v) <= limits.v_max), f"{segment.name}: velocity"
+    assert np.all(np.abs(a) <= limits.a_max), f"{segment.name}: acceleration"
+    assert np.all(np.abs(j) <= limits.j_max), f"{segment.name}: jerk"
+    # Rest to rest: the first and last sampled velocities are (nearly) zero.
+    assert np.max(np.abs(v[0])) < 1e-3 and np.max(np.abs(v[-1])) < 1e-3, segment.name
+    np.testing.assert_allclose(segment.dq[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(segment.dq[-1], 0.0, atol=1e-12)
+
+
+def test_every_planned_primitive_respects_the_joint_limits(kin, planner):
+    rng = np.random.default_rng(7)
+    limits = kin.limits.scaled(planner.config.speed_scale)
+    n_segments = 0
+    for _ in range(20):
+        prim = random_primitive(rng)
+        plan = planner.plan_primitive(prim, READY_Q)
+        for segment in plan.segments:
+            assert_within_limits(segment, limits, kin)
+            n_segments += 1
+        # The plan ends at the requested end pose.
+        reached = sim_pose_of_tcp(plan.baseMsim.inverse() * kin.fk(plan.q_end))
+        np.testing.assert_allclose(reached, prim.end, atol=1e-4)
+        # Segments join without jumps, and the gripper grasps after the descent.
+        for a, b in zip(plan.segments, plan.segments[1:]):
+            np.testing.assert_allclose(a.q[-1], b.q[0], atol=1e-12)
+        names = [s.name if not isinstance(s, GripperAction) else s.action for s in plan.steps]
+        assert names == ["open", "approach", "descend", "grasp", "lift", "transfer", "insert"]
+    assert n_segments == 100
+
+
+def test_full_speed_joint_plans_respect_the_unscaled_limits(kin, planner):
+    rng = np.random.default_rng(3)
+    done = 0
+    for _ in range(30):
+        target = np.clip(READY_Q + rng.uniform(-0.7, 0.7, 7), kin.limits.q_min + 0.02,
+                         kin.limits.q_max - 0.02)
+        try:
+            plan = planner.plan_joints(target, READY_Q, speed_scale=1.0)
+        except ProtocolError as exc:
+            assert exc.code in (ErrorCode.COLLISION, ErrorCode.OUT_OF_WORKSPACE)
+            continue
+        assert_within_limits(plan.segments[0], kin.limits, kin)
+        done += 1
+    assert done >= 20
+
+
+def test_timing_uses_the_limits_it_is_given(kin):
+    """At least one of velocity, acceleration or jerk is near its limit: the time is short."""
+    qs = np.vstack([READY_Q, READY_Q + 0.5])
+    seg = time_segment("t", qs, kin.limits)
+    v, a, j = finite_difference_derivatives(seg.q, seg.dt)
+    ratio = max(
+        np.max(np.abs(v) / kin.limits.v_max),
+        np.max(np.abs(a) / kin.limits.a_max),
+        np.max(np.abs(j) / kin.limits.j_max),
+    )
+    assert 0.85 < ratio <= 1.0
+
+
+def test_plan_preview_is_plain_data(kin, planner):
+    plan = planner.plan_primitive(random_primitive(np.random.default_rng(1)), READY_Q)
+    out = preview(plan, kin, 0.02, 0.5)
+    assert out["plan_id"] == plan.id
+    assert len(out["trajectory"]["t"]) == len(out["trajectory"]["q"]) == len(
+        out["trajectory"]["tcp_sim"]
+    )
+    assert np.all(np.diff(out["trajectory"]["t"]) >= 0)
+    assert out["duration_s"] == pytest.approx(plan.duration_s + 2 * 0.5)
+
+
+def refusal(fn, *args, **kwargs) -> ProtocolError:
+    with pytest.raises(ProtocolError) as info:
+        fn(*args, **kwargs)
+    return info.value
+
+
+def test_out_of_workspace_targets_are_refused(planner):
+    prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.1, 0.0),
+                     (0.7, 0.0, 0.1, 0.0), None)
+    assert refusal(planner.plan_primitive, prim, READY_Q).code == ErrorCode.OUT_OF_WORKSPACE
+    below = Primitive(np.array([0.0, 0.0, -0.1]), 0.1, (0.0, 0.0, 0.1, 0.0),
+                      (0.1, 0.0, 0.1, 0.0), None)
+    assert refusal(planner.plan_primitive, below, READY_Q).code == ErrorCode.OUT_OF_WORKSPACE
+
+
+def test_out_of_limit_joint_targets_are_refused(kin, planner):
+    target = READY_Q.copy()
+    target[3] = kin.limits.q_max[3] + 0.01
+    assert refusal(planner.plan_joints, target, READY_Q).code == ErrorCode.OUT_OF_LIMITS
+    outside = READY_Q.copy()
+    outside[0] = 3.2
+    assert refusal(planner.plan_joints, READY_Q, outside).code == ErrorCode.OUT_OF_LIMITS
+
+
+def test_unreachable_targets_are_refused(kin):
+    roomy = Planner(kin, PlannerConfig(workspace_min_m=(-2, -2, -2), workspace_max_m=(2, 2, 2)))
+    far = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.3, 0.0),
+                    (0.7, 0.0, 0.3, 0.0), None)
+    assert refusal(roomy.plan_primitive, far, READY_Q).code == ErrorCode.UNREACHABLE
+
+
+def test_colliding_plans_are_refused(planner):
+    prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.15, (-0.1, 0.0, 0.15, 0.0),
+                     (0.05, 0.0, 0.15, 0.0), None)
+    planner.plan_primitive(prim, READY_Q)  # free without a ring
+    ring_on_path = Ring(np.array([-0.02, 0.0, 0.15]), 0.0, 0.015)
+    err = refusal(planner.plan_primitive, prim, READY_Q, ring_on_path)
+    assert err.code == ErrorCode.COLLISION and "ring" in err.message
+
+
+
+def test_self_colliding_joint_targets_are_refused(kin):
+    roomy = Planner(kin, PlannerConfig(workspace_min_m=(-2, -2, -2), workspace_max_m=(2, 2, 2)))
+    folded = np.array([0.0, 0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
+    err = refusal(roomy.plan_joints, folded, READY_Q)
+    assert err.code == ErrorCode.COLLISION and "link" in err.message
+
+
+def test_T_base_sim_moves_the_whole_primitive(kin, planner):
+    prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (-0.1, 0.0, 0.15, 0.1),
+                     (0.0, 0.0, 0.15, 0.1), None)
+    T = np.eye(4)
+    T[:3, 3] = (0.5, 0.1, 0.0)
+    shifted = Primitive(prim.grasp, prim.lift_height_m, prim.start, prim.end, T)
+    plan = planner.plan_primitive(shifted, READY_Q)
+    np.testing.assert_allclose(kin.fk(plan.q_end).translation, [0.5, 0.1, 0.15], atol=1e-4)
+    assert plan.baseMsim.isApprox(as_transform(T))
