@@ -14,6 +14,7 @@ Must not import the planner, the server or the backends.
 from __future__ import annotations
 
 import importlib.metadata
+import math
 import pathlib
 from dataclasses import dataclass, field
 
@@ -251,10 +252,8 @@ class Kinematics:
             pin.framesForwardKinematics(model, data, q)
             dMf = oMdes.actInv(data.oMf[self.tcp_id])  # current TCP seen from the target
             err = pin.log6(dMf).vector
-            if (
-                np.linalg.norm(err[:3]) < tol_position_m
-                and np.linalg.norm(err[3:]) < tol_rotation_rad
-            ):
+            e_lin, e_ang = err[:3], err[3:]
+            if e_lin @ e_lin < tol_position_m**2 and e_ang @ e_ang < tol_rotation_rad**2:
                 return IKResult(q, True, float(np.linalg.norm(dMf.translation)),
                                 float(np.linalg.norm(err[3:])), it)
             if it == max_iterations:
@@ -265,7 +264,7 @@ class Kinematics:
             # big first steps stay well-conditioned near singularities.
             lam = damping + 1e-3 * float(err @ err)
             dq = -J.T @ np.linalg.solve(J @ J.T + lam * eye6, err)
-            step = np.linalg.norm(dq)
+            step = math.sqrt(dq @ dq)
             if step > 0.5:
                 dq *= 0.5 / step
             q = np.clip(pin.integrate(model, q, dq), lo, hi)

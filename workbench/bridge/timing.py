@@ -28,7 +28,7 @@ from scipy.interpolate import CubicSpline
 
 from .kinematics import JointLimits
 
-GRID_POINTS = 4001
+GRID_POINTS = 2001
 """Points of the tau grid on which the limits are evaluated."""
 
 SAFETY = 0.95
