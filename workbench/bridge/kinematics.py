@@ -159,10 +159,10 @@ class Kinematics:
 
     def __init__(self, spec: RobotSpec):
         self.spec = spec
-        full_model, collision_model, _ = pin.buildModelsFromUrdf(
+        full_model, collision_model = pin.buildModelsFromUrdf(
             str(spec.urdf),
             package_dirs=[str(p) for p in spec.package_dirs],
-            geometry_types=[pin.GeometryType.COLLISION, pin.GeometryType.VISUAL],
+            geometry_types=pin.GeometryType.COLLISION,
         )
         lock_ids = [full_model.getJointId(n) for n in spec.finger_joints]
         q_ref = pin.neutral(full_model)

@@ -167,7 +167,10 @@ class BridgeServer:
             self._authorize(request.token)
             with self._lock:
                 self._last_request = time.monotonic()
-                return reply_ok(request_id, **getattr(self, f"_cmd_{request.cmd}")(request.args))
+                fields = getattr(self, f"_cmd_{request.cmd}")(request.args)
+                # A slow request (planning) must not count as the client's silence.
+                self._last_request = time.monotonic()
+                return reply_ok(request_id, **fields)
         except ProtocolError as exc:
             return reply_error(exc, request_id)
         except Exception as exc:  # a bug must not kill the bridge; the client still hears

@@ -97,10 +97,18 @@ class FrankaBackend(Backend):
     # --- motions ------------------------------------------------------------------------
 
     def _halt(self) -> None:
+        # A JointStopMotion preempts the running joint motion and decelerates within Franka's
+        # limits (franky's ruckig at full dynamics); robot.stop() would cut the motion
+        # generator off at speed. It is the fallback if franky refuses the stop motion.
         try:
-            self.robot.stop()
-        except Exception as exc:
-            self._fault = f"stop failed: {type(exc).__name__}: {exc}"
+            self.robot.move(
+                self._franky.JointStopMotion(relative_dynamics_factor=1.0), asynchronous=True
+            )
+        except Exception:
+            try:
+                self.robot.stop()
+            except Exception as exc:
+                self._fault = f"stop failed: {type(exc).__name__}: {exc}"
         if self.gripper is not None:
             try:
                 self.gripper.stop_async()
