@@ -73,7 +73,7 @@ def test_a_primitive_is_planned_executed_and_reaches_the_plans_end(client):
     np.testing.assert_allclose(client.status().q, READY_Q, atol=1e-2)
     plan = client.plan(**REFERENCE_PRIMITIVE, speed_scale=0.5)
     final = client.wait_motion(client.execute(plan.plan_id), timeout_s=60)
-    assert final.motion["state"] == "succeeded", final.motion
+    assert final.motion["state"] == "succeeded", (final.motion, final.last_error)
     error = np.max(np.abs(final.q - plan.q_end))
     print(f"franky-sim primitive: reached the plan's end within {error:.1e} rad")
     assert error < 1e-2

@@ -253,7 +253,9 @@ class BridgeClient:
             if motion["id"] == motion_id and motion["state"] != "running":
                 return state
             if time.monotonic() > deadline:
-                raise TimeoutError(f"motion {motion_id} still {motion['state']} after {timeout_s} s")
+                raise TimeoutError(
+                    f"motion {motion_id} still {motion['state']} after {timeout_s} s"
+                )
             time.sleep(poll_s)
 
     @contextlib.contextmanager

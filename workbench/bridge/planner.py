@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Union
 
 import numpy as np
@@ -97,8 +97,6 @@ class Plan:
     q_start: np.ndarray
     q_end: np.ndarray
     baseMsim: pin.SE3
-    waypoints: dict[str, np.ndarray] = field(default_factory=dict)
-    """Segment name -> joint waypoints, shape (M, 7) [rad] (what the franka backend sends)."""
     planning_time_s: float = 0.0
 
     @property
@@ -194,7 +192,6 @@ class Planner:
             ("insert", targets["end"]),
         ]
         steps: list[Step] = [open_gripper]
-        waypoints: dict[str, np.ndarray] = {}
         q, oM = q0, self.kin.fk(q0)
         checker = self._checker(baseMsim, ring)
         limits = self.kin.limits.scaled(self._speed(speed_scale))
@@ -202,12 +199,11 @@ class Planner:
             qs = self._cartesian_waypoints(name, q, oM, oMtarget)
             segment = time_segment(name, qs, limits, cfg.dt)
             self._check_segment(segment, checker)
-            waypoints[name] = qs
             steps.append(segment)
             if name == "descend":
                 steps.append(grasp)
             q, oM = qs[-1], oMtarget
-        return Plan(self._next_id(), "primitive", steps, q0, q, baseMsim, waypoints)
+        return Plan(self._next_id(), "primitive", steps, q0, q, baseMsim)
 
     def plan_joints(
         self,
@@ -231,15 +227,7 @@ class Planner:
         limits = self.kin.limits.scaled(self._speed(speed_scale))
         segment = time_segment("joints", np.vstack([q0, q_target]), limits, self.config.dt)
         self._check_segment(segment, self._checker(baseMsim, ring))
-        return Plan(
-            self._next_id(),
-            "joints",
-            [segment],
-            q0,
-            q_target.copy(),
-            baseMsim,
-            {"joints": np.vstack([q0, q_target])},
-        )
+        return Plan(self._next_id(), "joints", [segment], q0, q_target.copy(), baseMsim)
 
     # --- steps --------------------------------------------------------------------------
 
@@ -286,7 +274,9 @@ class Planner:
         delta = pin.log6(oMstart.actInv(oMend))  # body twist carrying start onto end
         distance = float(np.linalg.norm(oMend.translation - oMstart.translation))
         angle = float(np.linalg.norm(delta.angular))
-        n = max(1, math.ceil(distance / cfg.cartesian_step_m), math.ceil(angle / cfg.angular_step_rad))
+        n = max(
+            1, math.ceil(distance / cfg.cartesian_step_m), math.ceil(angle / cfg.angular_step_rad)
+        )
         qs = [q_start]
         q = q_start
         dp = oMend.translation - oMstart.translation

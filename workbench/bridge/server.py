@@ -8,7 +8,7 @@ Safety is enforced here whatever the client asks (issue 5): every request is val
 must carry the token.
 
 Threads: the caller's thread serves requests; one thread publishes state at
-``state_rate_hz``; one watchdog thread checks the heartbeat every millisecond. The backend runs
+``state_rate_hz``; one watchdog thread checks the heartbeat every 2 ms. The backend runs
 motions on its own thread.
 """
 
@@ -393,7 +393,7 @@ class BridgeServer:
                         "the arm was stopped",
                     }
                 log.warning("heartbeat lost; motion stopped")
-            time.sleep(0.001)
+            time.sleep(0.002)
 
 
 def _quaternion_xyzw(R: np.ndarray) -> list[float]:

@@ -12,9 +12,8 @@ Must not import the server or zmq.
 from __future__ import annotations
 
 import threading
-import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -45,8 +44,6 @@ class MotionStatus:
     progress: float = 0.0
     """Fraction of the motion's segment time elapsed, in [0, 1]."""
     error: str | None = None
-    started_at: float = 0.0
-    ended_at: float = 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -69,7 +66,6 @@ class ArmState:
     """Joint velocities, shape (7,) [rad/s]."""
     gripper_width_m: float
     fault: str | None = None
-    extra: dict = field(default_factory=dict)
 
 
 class Backend(ABC):
@@ -142,7 +138,6 @@ class Backend(ABC):
                 plan_id=plan_id,
                 state="running",
                 n_steps=len(steps),
-                started_at=time.monotonic(),
             )
             status = self._status
             self._thread = threading.Thread(
@@ -210,6 +205,5 @@ class Backend(ABC):
         with self._lock:
             status.state = final
             status.error = error
-            status.ended_at = time.monotonic()
             if final == "succeeded":
                 status.progress = 1.0

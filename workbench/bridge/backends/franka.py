@@ -138,7 +138,9 @@ class FrankaBackend(Backend):
         try:
             self.robot.move(self._motion(segment), asynchronous=True)
         except Exception as exc:
-            raise BackendFault(f"franky refused the motion: {type(exc).__name__}: {exc}")
+            raise BackendFault(
+                f"franky refused the motion: {type(exc).__name__}: {exc}"
+            ) from None
         t0 = time.monotonic()
         while True:
             try:

@@ -110,8 +110,10 @@ class SimBackend(Backend):
             now = time.monotonic()
             with self._state_lock:
                 step = action.speed_mps * (now - last)
-                self._width += float(np.clip(target - self._width, -step, step))
-                reached = abs(self._width - target) < 1e-6
+                reached = abs(target - self._width) <= step
+                self._width = target if reached else self._width + step * np.sign(
+                    target - self._width
+                )
             last = now
             if reached:
                 return
