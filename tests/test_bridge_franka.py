@@ -14,11 +14,14 @@ from franky_sim.mujoco_simulator import MujocoSimulator  # noqa: E402
 
 from workbench.bridge.backends.franka import FrankaBackend  # noqa: E402
 from workbench.bridge.bench import REFERENCE_PRIMITIVE  # noqa: E402
-from workbench.bridge.client import BridgeError  # noqa: E402
+from workbench.bridge.client import BridgeClient, BridgeError  # noqa: E402
 from workbench.bridge.kinematics import READY_Q  # noqa: E402
-from workbench.bridge.local import LocalBridge  # noqa: E402
+from workbench.bridge.local import LocalBridge, spawn_bridge  # noqa: E402
+from workbench.bridge.server import ServerConfig  # noqa: E402
 
 pytestmark = [pytest.mark.robot, pytest.mark.slow]
+
+HEARTBEAT_TIMEOUT_S = 0.25
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,11 @@ def franky_sim_server():
 def bridge(franky_sim_server):
     _, hostname = franky_sim_server
     backend = FrankaBackend(hostname, robot_model="fr3", realtime=False)
-    with LocalBridge(backend=backend, robot_model="fr3") as b:
+    # franky-sim's 1 kHz Python loop shares this process's GIL with the bridge and the client,
+    # which on a loaded machine can delay a poll past 0.1 s; the heartbeat bar itself is
+    # tested with the default timeout on the sim backend.
+    config = ServerConfig(port=0, state_port=0, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+    with LocalBridge(backend=backend, robot_model="fr3", server_config=config) as b:
         yield b
 
 
@@ -128,9 +135,8 @@ def test_heartbeat_loss_stops_the_real_arm_backend(bridge, client):
     assert state.motion["state"] == "stopped"
     assert state.last_error["code"] == "heartbeat_lost"
     # franky-sim's MuJoCo arm lags its command by ~0.07 rad at 0.7 rad/s and rings down
-    # slowly; the 200 ms bar is met by the sim backend (test_bridge_server.py), and here the
-    # bound is on the simulated arm as measured.
-    assert speed > 0.3 and latency < 0.5
+    # slowly: about 0.3 s from the stop to rest, measured, on top of the timeout.
+    assert speed > 0.3 and latency < HEARTBEAT_TIMEOUT_S + 0.4
 
 
 def test_estop_halts_the_arm_and_latches(bridge, client):
@@ -149,3 +155,19 @@ def test_estop_halts_the_arm_and_latches(bridge, client):
     final = client.wait_motion(client.execute(client.plan_joints(q0).plan_id), timeout_s=30)
     assert final.motion["state"] == "succeeded"
     assert np.max(np.abs(final.q - q0)) < 1e-2
+
+
+def test_cli_runs_the_franka_backend_against_an_embedded_franky_sim():
+    process = spawn_bridge(["--backend", "franka", "--franky-sim", "--port", "0",
+                            "--state-port", "0", "--heartbeat-timeout", str(HEARTBEAT_TIMEOUT_S)])
+    try:
+        with BridgeClient(process.endpoint, timeout_s=5.0) as client:
+            hello = client.hello()
+            assert hello["backend"] == "franka" and hello["robot_model"] == "fr3"
+            target = client.status().q + 0.1
+            plan = client.plan_joints(target, speed_scale=0.5)
+            final = client.wait_motion(client.execute(plan.plan_id), timeout_s=30)
+            assert final.motion["state"] == "succeeded"
+            assert np.max(np.abs(final.q - target)) < 1e-2
+    finally:
+        assert process.stop() == 0

@@ -1,5 +1,6 @@
 """The bridge server over ZeroMQ on loopback: commands, safety rules, state, the CLI."""
 
+import json
 import os
 import subprocess
 import sys
@@ -8,7 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from workbench.bridge.bench import REFERENCE_PRIMITIVE, run_bench
+from workbench.bridge.bench import REFERENCE_PRIMITIVE
+from workbench.bridge.bench import main as bench_main
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeUnavailable
 from workbench.bridge.kinematics import READY_Q
 from workbench.bridge.local import LocalBridge, spawn_bridge
@@ -210,8 +212,9 @@ def test_a_crashed_bridge_loses_no_command_silently():
 
 
 @pytest.mark.slow
-def test_bench_meets_the_issue_bars():
-    result = run_bench(n_plans=15, n_status=200)
+def test_bench_json_meets_the_issue_bars(capsys):
+    assert bench_main(["--json", "--plans", "15", "--status", "200"]) == 0
+    result = json.loads(capsys.readouterr().out)
     print(result)
     assert result["plan_median_ms"] < 50.0
     assert result["status_rtt_median_ms"] < 5.0

@@ -31,7 +31,7 @@ from .collision import CollisionChecker
 from .frames import Ring, as_transform, sim_pose_of_tcp, tcp_in_sim
 from .kinematics import Kinematics
 from .protocol import ErrorCode, ProtocolError
-from .timing import TimedSegment, finite_difference_derivatives, time_segment
+from .timing import TimedSegment, time_segment
 
 
 @dataclass(frozen=True)
@@ -322,14 +322,6 @@ class Planner:
                 ErrorCode.COLLISION,
                 f"{segment.name}: collision between {', '.join(map(str, contacts))}",
             )
-        if len(q) >= 4:
-            v, a, j = finite_difference_derivatives(q, segment.dt)
-            for label, x, bound in (("velocity", v, lim.v_max), ("acceleration", a, lim.a_max),
-                                    ("jerk", j, lim.j_max)):
-                if np.any(np.abs(x) > bound):
-                    raise ProtocolError(
-                        ErrorCode.INTERNAL, f"{segment.name}: timed {label} exceeds the limit"
-                    )
 
     def _collision_samples(self, q: np.ndarray) -> np.ndarray:
         """Indices of samples spaced by at most ``collision_step_rad`` of joint motion."""

@@ -378,21 +378,16 @@ class BridgeServer:
         stopped_motion = 0
         while not self._shutdown.is_set():
             motion = self.backend.status().id
-            if (
-                self.backend.busy
-                and motion != stopped_motion
-                and time.monotonic() - self._last_request > timeout
-            ):
+            silence = time.monotonic() - self._last_request
+            if self.backend.busy and motion != stopped_motion and silence > timeout:
                 self.backend.stop()
                 stopped_motion = motion
-                with self._lock:
-                    silence = time.monotonic() - self._last_request
-                    self._last_error = {
-                        "code": ErrorCode.HEARTBEAT_LOST.value,
-                        "message": f"no request for {silence * 1000:.0f} ms during a motion; "
-                        "the arm was stopped",
-                    }
-                log.warning("heartbeat lost; motion stopped")
+                self._last_error = {
+                    "code": ErrorCode.HEARTBEAT_LOST.value,
+                    "message": f"no request for {silence * 1000:.0f} ms during a motion; "
+                    "the arm was stopped",
+                }
+                log.warning("heartbeat lost after %.0f ms; motion stopped", silence * 1000)
             time.sleep(0.002)
 
 

@@ -10,7 +10,8 @@ traversed with the quintic time scaling s = sigma(t / T), sigma(tau) = 10 tau^3 
 
 and for duration T the velocity, acceleration and jerk are exactly v1/T, a1/T^2 and j1/T^3.
 So the shortest T meeting every limit is the largest of max|v1|/v_max, sqrt(max|a1|/a_max) and
-cbrt(max|j1|/j_max) over the joints, evaluated on a fine grid, divided by a safety factor.
+cbrt(max|j1|/j_max) over the joints, evaluated on a grid, divided by a safety factor; the
+sampled result is then verified by finite differences and stretched if the grid missed a peak.
 
 Ruckig's free version cannot do intermediate waypoints offline and toppra violates the jerk
 limit at the start (RECIPES.md), which is why this is done by hand.
@@ -28,7 +29,7 @@ from scipy.interpolate import CubicSpline
 
 from .kinematics import JointLimits
 
-GRID_POINTS = 2001
+GRID_POINTS = 1001
 """Points of the tau grid on which the limits are evaluated."""
 
 SAFETY = 0.95
@@ -91,15 +92,32 @@ def time_segment(
         math.sqrt(float(np.max(np.abs(a1).max(axis=0) / (SAFETY * limits.a_max)))),
         math.cbrt(float(np.max(np.abs(j1).max(axis=0) / (SAFETY * limits.j_max)))),
     )
-    # Round up to whole samples: a longer duration only lowers every derivative.
-    n = max(2, math.ceil(duration / dt - 1e-9))
-    duration = n * dt
-    tau = np.arange(n + 1) / n
-    s, s1, _, _ = _sigma_derivatives(tau)
-    q = path(s)
-    dq = path(s, 1) * (s1 / duration)[:, None]
-    q[0], q[-1] = waypoints[0], waypoints[-1]
-    return TimedSegment(name, dt, q, dq)
+    while True:
+        # Round up to whole samples: a longer duration only lowers every derivative.
+        n = max(2, math.ceil(duration / dt - 1e-9))
+        duration = n * dt
+        tau = np.arange(n + 1) / n
+        s, s1, _, _ = _sigma_derivatives(tau)
+        q = path(s)
+        dq = path(s, 1) * (s1 / duration)[:, None]
+        q[0], q[-1] = waypoints[0], waypoints[-1]
+        # The grid can miss a narrow peak: verify the samples themselves and stretch if needed.
+        excess = _limit_excess(q, dt, limits)
+        if excess <= 1.0:
+            return TimedSegment(name, dt, q, dq)
+        duration *= 1.02 * excess
+
+
+def _limit_excess(q: np.ndarray, dt: float, limits: JointLimits) -> float:
+    """Factor by which the duration must grow for the samples to meet every limit (<= 1: ok)."""
+    if len(q) < 4:
+        return 0.0
+    v, a, j = finite_difference_derivatives(q, dt)
+    return max(
+        float(np.max(np.abs(v).max(axis=0) / limits.v_max)),
+        math.sqrt(float(np.max(np.abs(a).max(axis=0) / limits.a_max))),
+        math.cbrt(float(np.max(np.abs(j).max(axis=0) / limits.j_max))),
+    )
 
 
 def finite_difference_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
