@@ -1,6 +1,7 @@
 """Kinematics, frames and collision model of the bridge (no sockets, no backends)."""
 
 import math
+import threading
 
 import numpy as np
 import pinocchio as pin
@@ -69,6 +70,17 @@ def test_ik_small_tcp_step_gives_small_joint_step(panda):
     result = panda.ik(oMdes, READY_Q)
     assert result.success
     assert np.max(np.abs(result.q - READY_Q)) < 0.05
+
+
+def test_each_thread_gets_its_own_pinocchio_data(panda):
+    """The server publishes FK of the arm on one thread while it plans on another; a shared
+    Data would let one overwrite the other's frame placements between two calls."""
+    seen = []
+    thread = threading.Thread(target=lambda: seen.append(panda.data))
+    thread.start()
+    thread.join()
+    assert panda.data is panda.data
+    assert seen[0] is not panda.data
 
 
 def test_sim_pose_contract():

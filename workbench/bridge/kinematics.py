@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import pathlib
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -173,16 +174,26 @@ class Kinematics:
         )
         if self.model.nq != N_JOINTS:
             raise ValueError(f"{spec.name}: expected {N_JOINTS} arm joints, got {self.model.nq}")
-        self.data = self.model.createData()
+        self._per_thread = threading.local()
         self.tcp_id = self.model.getFrameId(spec.tcp_frame)
         if self.tcp_id >= self.model.nframes:
             raise ValueError(f"{spec.name}: no frame {spec.tcp_frame!r} in {spec.urdf}")
         self.limits = spec.limits
 
+    @property
+    def data(self) -> pin.Data:
+        """This thread's Pinocchio data: the server computes FK for the state messages on one
+        thread while it plans on another, and a shared Data would mix the two."""
+        data = getattr(self._per_thread, "data", None)
+        if data is None:
+            data = self._per_thread.data = self.model.createData()
+        return data
+
     def fk(self, q: np.ndarray) -> pin.SE3:
         """TCP placement in the robot base frame, ``oMtcp``."""
-        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
-        return self.data.oMf[self.tcp_id].copy()
+        data = self.data
+        pin.framesForwardKinematics(self.model, data, np.asarray(q, dtype=float))
+        return data.oMf[self.tcp_id].copy()
 
     def within_limits(self, q: np.ndarray, margin: float = 0.0) -> bool:
         q = np.asarray(q)

@@ -345,7 +345,6 @@ class BridgeServer:
             self._failure_reported = status.id
             self._last_error = {"code": ErrorCode.FAULT.value, "message": status.error}
         quat = _quaternion_xyzw(oMtcp.rotation)
-        self._seq += 1
         return {
             "v": PROTOCOL_VERSION,
             "type": "state",
@@ -365,6 +364,7 @@ class BridgeServer:
         period = 1.0 / self.config.state_rate_hz
         next_t = time.monotonic()
         while not self._shutdown.is_set():
+            self._seq += 1  # only published messages count, so a gap means a loss
             self.pub.send(encode(self.state_message()))
             next_t += period
             delay = next_t - time.monotonic()
