@@ -138,6 +138,17 @@ def test_heartbeat_loss_stops_the_arm_within_200_ms(bridge, client):
     assert client.status().last_error is None
 
 
+def test_slow_requests_do_not_count_as_silence(client):
+    """Planning takes tens of ms; back-to-back plan requests keep a motion alive."""
+    plan = client.plan_joints(FAR_TARGET)
+    motion = client.execute(plan.plan_id)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.8 * plan.duration_s:
+        client.plan(**REFERENCE_PRIMITIVE)
+    state = client.wait_motion(motion)
+    assert state.motion["state"] == "succeeded" and state.last_error is None
+
+
 def test_state_is_published_at_100_hz(bridge):
     with bridge.subscriber() as sub:
         assert sub.recv(timeout_s=2.0) is not None
