@@ -1,0 +1,297 @@
+"""The batched rope simulator: E environments, each a rope of n particles with its own ring.
+
+Static parameters (material, ring, grasp) live in a ``RopeModel`` of per-environment arrays,
+the time-varying state is ``positions`` / ``velocities``, and the control input is a gripper pose
+trajectory sampled at frame boundaries: ``(x, y, z, pitch)`` per environment and frame, linearly
+interpolated within a frame. One kernel launch advances a block of environments through a whole
+trajectory; on CPU the environments are split over worker threads (a Warp CPU launch runs on one
+core and releases the GIL); on CUDA the per-frame launches are captured once as a graph and
+replayed.
+
+Imports nothing from models/ or workbench/.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import os
+
+import numpy as np
+import warp as wp
+
+from sim import xpbd_kernels as K
+from sim.materials import PARTICLE_COUNT_RANGE, RopeMaterial, SEGMENT_LENGTH_RANGE_M, check_range
+from sim.ring import Ring
+
+GRAVITY_M_PER_S2 = (0.0, 0.0, -9.81)
+TABLE_Z_M = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    """The one place that declares time: frames are what callers see, substeps what the solver takes."""
+
+    frame_dt_s: float = 1.0 / 60.0
+    """Control and display interval [s]."""
+    substeps: int = 1
+    """Solver steps per frame; a step whose residual is too large is halved automatically, and the
+    static shape does not depend on either."""
+
+    @property
+    def substep_dt_s(self) -> float:
+        return self.frame_dt_s / self.substeps
+
+
+class SimulationDiverged(RuntimeError):
+    """Raised when an environment's particles leave the finite, bounded world."""
+
+    def __init__(self, env_ids: np.ndarray):
+        self.env_ids = np.asarray(env_ids)
+        super().__init__(
+            f"simulation diverged in {len(self.env_ids)} environment(s) {self.env_ids[:8].tolist()}: "
+            "positions became non-finite or left a 100 m box; reset those environments "
+            "(parameters are probably too extreme for the step size: raise Timing.substeps)")
+
+
+@dataclasses.dataclass
+class RolloutResult:
+    """What a rollout returns; every array is a numpy copy."""
+
+    positions_m: np.ndarray  # (E, n, 3) final positions
+    record_m: np.ndarray | None  # (E, K, n, 3) positions after every record_every-th frame
+    max_stretch_ratio: np.ndarray  # (E,) largest |segment| / l seen during the rollout
+    diverged: np.ndarray  # (E,) bool
+
+
+def straight_rope(start_m, direction, num_particles: int, segment_length_m: float) -> np.ndarray:
+    """Particles on a straight line from ``start_m`` along ``direction``, shape (n, 3)."""
+    d = np.asarray(direction, dtype=float)
+    d = d / np.linalg.norm(d)
+    return np.asarray(start_m, dtype=float) + np.arange(num_particles)[:, None] * segment_length_m * d
+
+
+def _alloc(shape, dtype, device):
+    """Zeroed array whose environment axis (first) is fastest in memory on CUDA (coalesced by thread)."""
+    if wp.get_device(device).is_cuda and len(shape) > 1:
+        raw = wp.zeros(tuple(shape[1:]) + (shape[0],), dtype=dtype, device=device)
+        return raw.transpose((len(shape) - 1,) + tuple(range(len(shape) - 1)))
+    return wp.zeros(shape, dtype=dtype, device=device)
+
+
+class BatchedRopeSim:
+    """E ropes advanced together by the direct-solve XPBD kernel of ``sim.xpbd_kernels``."""
+
+    def __init__(self, num_envs: int, num_particles: int = 40, *, device: str | None = None,
+                 timing: Timing = Timing(), threads: int | None = None):
+        if num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs} must be at least 1")
+        check_range("num_particles", num_particles, *PARTICLE_COUNT_RANGE, "")
+        if timing.substeps < 1 or not 1e-4 <= timing.frame_dt_s <= 0.1:
+            raise ValueError(f"timing {timing} is invalid: substeps >= 1 and frame_dt_s in [1e-4, 0.1] s")
+        wp.init()
+        self.device = wp.get_device(device or "cpu")
+        self.num_envs = int(num_envs)
+        self.num_particles = int(num_particles)
+        self.timing = timing
+        E, n = self.num_envs, self.num_particles
+        rows = K.ROWS_PER_BLOCK * (n - 1)
+        dev = self.device
+        self.model = K.RopeModel()
+        for name in ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius",
+                     "damping", "friction", "max_step", "ring_inner", "ring_outer", "ring_depth"):
+            setattr(self.model, name, wp.zeros(E, dtype=float, device=dev))
+        for name in ("ring_enabled", "grasp_index", "clamped"):
+            setattr(self.model, name, wp.zeros(E, dtype=int, device=dev))
+        self.model.ring_centre = wp.zeros(E, dtype=wp.vec3, device=dev)
+        self.model.ring_axis = wp.zeros(E, dtype=wp.vec3, device=dev)
+        self.model.gravity = wp.vec3(*GRAVITY_M_PER_S2)
+        self.model.table_z = TABLE_Z_M
+        self._host = {  # host mirrors of the model, uploaded on change
+            name: getattr(self.model, name).numpy().copy()
+            for name in ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius",
+                         "damping", "friction", "max_step", "ring_inner", "ring_outer", "ring_depth",
+                         "ring_enabled", "grasp_index", "clamped", "ring_centre", "ring_axis")
+        }
+        self._scratch = [  # in the kernel's argument order, after x and v
+            _alloc((E, n), wp.vec3, dev),  # x_prev
+            _alloc((E, n), wp.vec3, dev),  # v_prev
+            _alloc((E, n), wp.vec3, dev),  # normal_1
+            _alloc((E, n), wp.vec3, dev),  # normal_2
+            _alloc((E, n), float, dev),  # depth
+            _alloc((E, n), wp.vec3, dev),  # force
+            _alloc((E, 3 * rows), wp.vec3, dev),  # jac
+            _alloc((E, 3 * rows), wp.vec3, dev),  # wjac
+            _alloc((E, (rows + K.BAND) * (K.BAND + 1)), float, dev),  # band
+            _alloc((E, rows + K.BAND), float, dev),  # rhs
+            _alloc((E, rows), float, dev),  # comp
+            _alloc((E, rows), float, dev),  # mu (warm-start multipliers)
+            _alloc((E, n), wp.vec3, dev),  # warm (J^T mu)
+        ]
+        self.x = _alloc((E, n), wp.vec3, dev)
+        self.v = _alloc((E, n), wp.vec3, dev)
+        self.max_stretch = wp.zeros(E, dtype=float, device=dev)
+        self.diverged = wp.zeros(E, dtype=int, device=dev)
+        self.splits = wp.zeros(E, dtype=int, device=dev)
+        self._empty_record = wp.zeros((E, 0, n), dtype=wp.vec3, device=dev)
+        self._graphs: dict = {}
+        self._threads = max(1, min(threads or os.cpu_count() or 1, E)) if not dev.is_cuda else 1
+        self._pool = (concurrent.futures.ThreadPoolExecutor(self._threads)
+                      if self._threads > 1 else None)
+        self._ring_wall = np.full(E, np.inf)
+        self.set_material(RopeMaterial(1e-4, 1e-2))
+        self.set_ring(None)
+
+    # ---- parameters -------------------------------------------------------------------------
+    def _env_ids(self, env_ids) -> np.ndarray:
+        ids = np.arange(self.num_envs) if env_ids is None else np.atleast_1d(np.asarray(env_ids, dtype=int))
+        if ids.size and (ids.min() < 0 or ids.max() >= self.num_envs):
+            raise ValueError(f"env ids must be in [0, {self.num_envs - 1}], got {ids.tolist()[:8]}")
+        return ids
+
+    def set_material(self, material: RopeMaterial, segment_length_m: float = 0.012, env_ids=None):
+        """Set rope parameters for the given environments (all by default)."""
+        material.validated()
+        check_range("segment_length_m", segment_length_m, *SEGMENT_LENGTH_RANGE_M, "m")
+        ids = self._env_ids(env_ids)
+        h = self._host
+        l = float(segment_length_m)
+        h["rest_length"][ids] = l
+        h["inv_mass"][ids] = 1.0 / (material.linear_density_kg_per_m * l)
+        h["bend_compliance"][ids] = l / material.bend_stiffness_nm2
+        h["stretch_compliance"][ids] = material.stretch_compliance_m_per_n
+        h["radius"][ids] = material.radius_m
+        h["damping"][ids] = material.damping_per_s
+        h["friction"][ids] = material.friction
+        self._upload()
+
+    def set_ring(self, ring: Ring | None, env_ids=None):
+        """Place a ring in the given environments, or remove it (None)."""
+        ids = self._env_ids(env_ids)
+        h = self._host
+        if ring is None:
+            h["ring_enabled"][ids] = 0
+            self._ring_wall[ids] = np.inf
+        else:
+            ring.validated(rope_radius_m=float(h["radius"][ids].max()))
+            h["ring_enabled"][ids] = 1
+            h["ring_centre"][ids] = ring.centre_m
+            h["ring_axis"][ids] = ring.axis
+            h["ring_inner"][ids] = ring.inner_radius_m
+            h["ring_outer"][ids] = ring.outer_radius_m
+            h["ring_depth"][ids] = ring.depth_m
+            self._ring_wall[ids] = ring.wall_thickness_m
+        self._upload()
+
+    def set_grasp(self, grasp_index: int, clamped: bool = True, env_ids=None):
+        """Make the gripper hold particle ``grasp_index`` (or release the rope)."""
+        check_range("grasp_index", grasp_index, 0, self.num_particles - 1, "")
+        ids = self._env_ids(env_ids)
+        self._host["grasp_index"][ids] = int(grasp_index)
+        self._host["clamped"][ids] = int(bool(clamped))
+        self._upload()
+        self._reset_warm_start()
+
+    def _reset_warm_start(self):
+        """Forget the warm-start multipliers (their rows change meaning with the grasp)."""
+        self._scratch[-2].zero_()
+        self._scratch[-1].zero_()
+
+    def _upload(self):
+        h = self._host
+        h["max_step"][:] = np.minimum(1.0, 0.9 * self._ring_wall)  # per-substep travel bound [m]
+        for name, value in h.items():
+            getattr(self.model, name).assign(value)
+
+    # ---- state ------------------------------------------------------------------------------
+    def set_positions(self, positions_m: np.ndarray, env_ids=None):
+        """Set particle positions (E, n, 3) or (n, 3) for all given envs; zero their velocities."""
+        ids = self._env_ids(env_ids)
+        p = np.asarray(positions_m, dtype=np.float32)
+        if p.shape[-2:] != (self.num_particles, 3) or not np.all(np.isfinite(p)):
+            raise ValueError(f"positions must be finite with shape (..., {self.num_particles}, 3), got {p.shape}")
+        x = self.x.numpy()
+        v = self.v.numpy()
+        x[ids] = p
+        v[ids] = 0.0
+        self.x.assign(x)
+        self.v.assign(v)
+        div = self.diverged.numpy()
+        div[ids] = 0
+        self.diverged.assign(div)
+        self._reset_warm_start()
+
+    def positions(self) -> np.ndarray:
+        return self.x.numpy().copy()
+
+    def velocities(self) -> np.ndarray:
+        return self.v.numpy().copy()
+
+    # ---- time -------------------------------------------------------------------------------
+    def simulate(self, gripper_poses: np.ndarray, *, record_every: int = 0,
+                 on_divergence: str = "raise") -> RolloutResult:
+        """Advance every environment through a gripper trajectory.
+
+        gripper_poses: (E, F + 1, 4) or (F + 1, 4) poses (x, y, z, pitch_rad) at frame boundaries.
+        record_every: keep the positions after every k-th frame (0 keeps only the final state).
+        on_divergence: "raise" raises SimulationDiverged, "report" returns the mask.
+        """
+        poses = np.asarray(gripper_poses, dtype=np.float32)
+        if poses.ndim == 2:
+            poses = np.broadcast_to(poses, (self.num_envs,) + poses.shape)
+        if poses.ndim != 3 or poses.shape[0] != self.num_envs or poses.shape[2] != 4 or poses.shape[1] < 2:
+            raise ValueError(f"gripper_poses must have shape ({self.num_envs}, F + 1, 4), got {poses.shape}")
+        if not np.all(np.isfinite(poses)):
+            raise ValueError("gripper_poses contains NaN or infinite values")
+        frames = poses.shape[1] - 1
+        record_slots = frames // record_every if record_every > 0 else 0
+        self.max_stretch.zero_()
+        key = (frames, record_every)
+        if key not in self._graphs:
+            gripper = _alloc((self.num_envs, frames + 1), wp.vec4, self.device)
+            record = (_alloc((self.num_envs, record_slots, self.num_particles), wp.vec3, self.device)
+                      if record_slots else self._empty_record)
+            self._graphs = {key: [gripper, record, None]}  # keep one trajectory length cached
+        entry = self._graphs[key]
+        gripper, record = entry[0], entry[1]
+        gripper.assign(poses)
+        if self.device.is_cuda:
+            if entry[2] is None:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    for f in range(frames):
+                        self._launch(gripper, record, record_every, f, 1, 0, self.num_envs)
+                entry[2] = capture.graph
+            wp.capture_launch(entry[2])
+        else:
+            self._launch_threads(gripper, record, record_every, frames)
+        result = RolloutResult(
+            positions_m=self.x.numpy().copy(),
+            record_m=record.numpy().copy() if record_slots else None,
+            max_stretch_ratio=self.max_stretch.numpy().copy(),
+            diverged=self.diverged.numpy().astype(bool),
+        )
+        if on_divergence == "raise" and result.diverged.any():
+            raise SimulationDiverged(np.flatnonzero(result.diverged))
+        return result
+
+    def _launch_threads(self, gripper, record, record_every, frames):
+        E = self.num_envs
+        bounds = np.linspace(0, E, self._threads + 1).astype(int)
+        jobs = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        if self._pool is None or len(jobs) == 1:
+            for offset, count in jobs:
+                self._launch(gripper, record, record_every, 0, frames, offset, count)
+        else:
+            futures = [self._pool.submit(self._launch, gripper, record, record_every, 0, frames, o, c)
+                       for o, c in jobs]
+            for fut in futures:
+                fut.result()
+
+    def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
+        wp.launch(
+            K.simulate_frames, dim=env_count,
+            inputs=[self.model, gripper, frame_begin, frame_count, self.timing.substeps,
+                    self.timing.substep_dt_s, self.num_particles, env_offset, self.x, self.v,
+                    *self._scratch, record, record_every, self.max_stretch, self.diverged, self.splits],
+            device=self.device,
+        )
