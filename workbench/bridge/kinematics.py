@@ -260,8 +260,10 @@ class Kinematics:
         eye6 = np.eye(6)
         err = np.full(6, np.inf)
         for it in range(max_iterations + 1):
-            pin.framesForwardKinematics(model, data, q)
-            dMf = oMdes.actInv(data.oMf[self.tcp_id])  # current TCP seen from the target
+            # One pass computes the joint placements and Jacobians; the TCP's follow from them.
+            pin.computeJointJacobians(model, data, q)
+            oMtcp = pin.updateFramePlacement(model, data, self.tcp_id)
+            dMf = oMdes.actInv(oMtcp)  # current TCP seen from the target
             err = pin.log6(dMf).vector
             e_lin, e_ang = err[:3], err[3:]
             if e_lin @ e_lin < tol_position_m**2 and e_ang @ e_ang < tol_rotation_rad**2:
@@ -269,8 +271,7 @@ class Kinematics:
                                 float(np.linalg.norm(err[3:])), it)
             if it == max_iterations:
                 break
-            J = pin.computeFrameJacobian(model, data, q, self.tcp_id, pin.LOCAL)
-            J = pin.Jlog6(dMf) @ J
+            J = pin.Jlog6(dMf) @ pin.getFrameJacobian(model, data, self.tcp_id, pin.LOCAL)
             # Damped least squares, scaled up far from the target (Levenberg-style) so that
             # big first steps stay well-conditioned near singularities.
             lam = damping + 1e-3 * float(err @ err)
