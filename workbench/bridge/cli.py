@@ -15,7 +15,14 @@ import signal
 import sys
 import threading
 
-from .server import TOKEN_ENV, ServerConfig, is_loopback
+from .protocol import (
+    DEFAULT_HEARTBEAT_TIMEOUT_S,
+    DEFAULT_PORT,
+    DEFAULT_STATE_PORT,
+    DEFAULT_STATE_RATE_HZ,
+    TOKEN_ENV,
+    is_loopback,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,16 +37,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="franka backend against an embedded franky-sim FR3 on loopback")
     parser.add_argument("--bind", default="127.0.0.1",
                         help="address to bind; beyond loopback a token is required")
-    parser.add_argument("--port", type=int, default=ServerConfig.port,
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                         help="command (REQ/REP) port; 0 picks a free one")
-    parser.add_argument("--state-port", type=int, default=ServerConfig.state_port,
+    parser.add_argument("--state-port", type=int, default=DEFAULT_STATE_PORT,
                         help="state (PUB) port; 0 picks a free one")
     parser.add_argument("--token", default=None,
                         help=f"shared secret every request must carry (default: ${TOKEN_ENV})")
     parser.add_argument("--heartbeat-timeout", type=float,
-                        default=ServerConfig.heartbeat_timeout_s,
+                        default=DEFAULT_HEARTBEAT_TIMEOUT_S,
                         help="stop a motion after this long without a request [s]")
-    parser.add_argument("--state-rate", type=float, default=ServerConfig.state_rate_hz,
+    parser.add_argument("--state-rate", type=float, default=DEFAULT_STATE_RATE_HZ,
                         help="state publish rate [Hz]")
     parser.add_argument("--speed-scale", type=float, default=None,
                         help="default fraction of Franka's joint limits plans use (0, 1]")
@@ -54,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     # Heavy imports here, so that `dlo --help` stays fast.
     from .kinematics import Kinematics, robot_spec
     from .planner import Planner, PlannerConfig
-    from .server import BridgeServer
+    from .server import BridgeServer, ServerConfig
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None

@@ -15,6 +15,7 @@ the client imports it too.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
 from dataclasses import dataclass
@@ -29,6 +30,27 @@ MAX_REQUEST_BYTES = 64 * 1024
 
 MAX_STRING_CHARS = 256
 """Longest string field accepted (tokens, ids, names) [characters]."""
+
+DEFAULT_PORT = 5755
+"""Command (REQ/REP) port."""
+DEFAULT_STATE_PORT = 5756
+"""State (PUB/SUB) port."""
+DEFAULT_HEARTBEAT_TIMEOUT_S = 0.1
+"""A running motion is stopped when no request arrived for this long [s]."""
+DEFAULT_STATE_RATE_HZ = 100.0
+
+TOKEN_ENV = "DLO_BRIDGE_TOKEN"
+"""Environment variable the CLI reads the token from when ``--token`` is not given."""
+
+
+def is_loopback(address: str) -> bool:
+    """Whether binding to ``address`` keeps the bridge on this machine (no token needed)."""
+    if address == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(address).is_loopback
+    except ValueError:
+        return False
 
 
 class ErrorCode(str, Enum):

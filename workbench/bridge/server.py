@@ -15,7 +15,6 @@ motions on its own thread.
 from __future__ import annotations
 
 import hmac
-import ipaddress
 import logging
 import threading
 import time
@@ -32,10 +31,16 @@ from .frames import as_transform, sim_pose_of_tcp
 from .kinematics import Kinematics
 from .planner import GripperAction, Plan, Planner, Primitive, preview, ring_from_message
 from .protocol import (
+    DEFAULT_HEARTBEAT_TIMEOUT_S,
+    DEFAULT_PORT,
+    DEFAULT_STATE_PORT,
+    DEFAULT_STATE_RATE_HZ,
     PROTOCOL_VERSION,
+    TOKEN_ENV,
     ErrorCode,
     ProtocolError,
     encode,
+    is_loopback,
     parse_request,
     reply_error,
     reply_ok,
@@ -43,35 +48,22 @@ from .protocol import (
 
 log = logging.getLogger(__name__)
 
-TOKEN_ENV = "DLO_BRIDGE_TOKEN"
-"""Environment variable the CLI reads the token from when ``--token`` is not given."""
-
-
 @dataclass(frozen=True)
 class ServerConfig:
     bind: str = "127.0.0.1"
     """Address to bind both sockets to; anything but loopback requires ``token``."""
-    port: int = 5755
+    port: int = DEFAULT_PORT
     """Command (REP) port; 0 picks a free one."""
-    state_port: int = 5756
+    state_port: int = DEFAULT_STATE_PORT
     """State (PUB) port; 0 picks a free one."""
     token: str | None = None
-    heartbeat_timeout_s: float = 0.1
+    heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S
     """A running motion is stopped when no request arrived for this long [s]."""
-    state_rate_hz: float = 100.0
+    state_rate_hz: float = DEFAULT_STATE_RATE_HZ
     preview_dt_s: float = 0.02
     """Default sample period of the trajectory in a ``plan`` reply [s]."""
     max_plans: int = 16
     """Plans kept for ``execute``; older ones are forgotten."""
-
-
-def is_loopback(address: str) -> bool:
-    if address in ("localhost",):
-        return True
-    try:
-        return ipaddress.ip_address(address).is_loopback
-    except ValueError:
-        return False
 
 
 class BridgeServer:
