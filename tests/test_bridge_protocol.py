@@ -159,6 +159,10 @@ def test_fuzz_1000_bad_messages_change_nothing_then_a_primitive_runs():
             assert reply["ok"] is False
             assert set(reply["error"]) == {"code", "message"}
             codes.add(reply["error"]["code"])
+        for n in (2, 3):  # a request is one frame
+            sock.send_multipart([b'{"cmd": "stop"}'] * n)
+            reply = json.loads(sock.recv())
+            assert reply["ok"] is False and reply["error"]["code"] == "malformed"
         sock.close()
         assert {"malformed", "too_large", "unknown_command", "invalid_request",
                 "not_finite", "version_mismatch"} <= codes

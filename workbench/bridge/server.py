@@ -128,8 +128,15 @@ class BridgeServer:
             while not self._shutdown.is_set():
                 if not poller.poll(20):
                     continue
-                raw = self.rep.recv()
-                self.rep.send(encode(self.handle(raw)))
+                frames = self.rep.recv_multipart()
+                if len(frames) == 1:
+                    reply = self.handle(frames[0])
+                else:
+                    reply = reply_error(ProtocolError(
+                        ErrorCode.MALFORMED,
+                        f"a request is one frame; this one had {len(frames)}",
+                    ))
+                self.rep.send(encode(reply))
         finally:
             self._shutdown.set()
             self.backend.close()
@@ -252,7 +259,10 @@ class BridgeServer:
     def _cmd_plan_joints(self, args) -> dict[str, Any]:
         t0 = time.perf_counter()
         plan = self.planner.plan_joints(
-            np.array(args["q"]), self.backend.arm_state().q, args.get("speed_scale")
+            np.array(args["q"]),
+            self.backend.arm_state().q,
+            args.get("speed_scale"),
+            baseMsim=self._baseMsim,
         )
         plan.planning_time_s = time.perf_counter() - t0
         self._store(plan)
@@ -279,7 +289,10 @@ class BridgeServer:
     def _cmd_home(self, args) -> dict[str, Any]:
         self._require_can_move()
         plan = self.planner.plan_joints(
-            self.kin.spec.ready_q, self.backend.arm_state().q, args.get("speed_scale")
+            self.kin.spec.ready_q,
+            self.backend.arm_state().q,
+            args.get("speed_scale"),
+            baseMsim=self._baseMsim,
         )
         self._store(plan)
         return self._start(plan)
