@@ -1,0 +1,253 @@
+"""The viewer's physics owner: one simulated rope, and every change to it validated first.
+
+GUI callbacks and the real-time loop call in from different threads; one lock serialises them.
+Each setter takes a value in GUI units, clamps out-of-range values and refuses non-numbers or
+values the simulator rejects (leaving everything as it was), records a notice for the user either
+way, and returns the value now in effect so the GUI can show it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from sim.materials import PRESETS, RopeMaterial
+from sim.ring import Ring
+from sim.rope_sim import BatchedRopeSim, SimulationDiverged, Timing, straight_rope
+from workbench.app import params
+from workbench.app.state import CUSTOM_PRESET, ViewerConfig, ViewerState
+
+GRIPPER_CLEARANCE_M = 0.01
+"""The gripper must stay this far outside the ring's solid, or the clamp fights the contact."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Snapshot:
+    """A consistent copy of what the scene draws after one frame."""
+
+    positions_m: np.ndarray
+    gripper_pose: np.ndarray
+    ring: Ring
+    ring_version: int
+    rope_radius_m: float
+    grasp_index: int
+    frame: int
+
+
+def tangent(pitch_rad: float) -> np.ndarray:
+    """Direction of the held rope for a gripper pitch: (cos p, 0, -sin p), as in sim.trajectory."""
+    return np.array([math.cos(pitch_rad), 0.0, -math.sin(pitch_rad)])
+
+
+class RopeController:
+    """Owns the ``BatchedRopeSim`` (one environment) and the ``ViewerState`` it produces."""
+
+    def __init__(self, config: ViewerConfig = ViewerConfig()):
+        self.config = config
+        self._lock = threading.RLock()
+        self._listeners: list[Callable[[str], None]] = []
+        self.sim = BatchedRopeSim(1, config.num_particles, timing=Timing(substeps=config.substeps))
+        material = PRESETS[config.preset]
+        self.sim.set_material(material, config.segment_length_m)
+        self.sim.set_ring(config.ring)
+        self.sim.set_grasp(config.grasp_index, True)
+        pose = np.asarray(config.gripper_pose, dtype=float)
+        self.state = ViewerState(
+            ring=config.ring, ring_version=0, material=material, preset=config.preset,
+            gripper_target=pose.copy(), gripper_pose=pose.copy(),
+            positions_m=np.zeros((config.num_particles, 3)), grasp_index=config.grasp_index)
+        self.step_seconds = 0.0
+        """Wall time of the last frame's physics [s]."""
+        self._restart_rope()
+
+    # ---- notices -----------------------------------------------------------------------------
+    def on_notice(self, listener: Callable[[str], None]) -> None:
+        """Call ``listener(text)`` for every notice (from whichever thread raised it)."""
+        self._listeners.append(listener)
+
+    def _notify(self, text: str) -> None:
+        self.state.notice = text
+        self.state.notice_count += 1
+        for listener in self._listeners:
+            listener(text)
+
+    def _accept(self, rng: params.Range, value) -> float | None:
+        accepted, notice = rng.check(value)
+        if notice:
+            self._notify(notice)
+        return accepted
+
+    # ---- ring --------------------------------------------------------------------------------
+    def set_ring_angle_deg(self, value) -> float:
+        with self._lock:
+            v = self._accept(params.RING_ANGLE_DEG, value)
+            if v is not None:
+                self._try_ring(dataclasses.replace(self.state.ring, angle_rad=math.radians(v)))
+            return math.degrees(self.state.ring.angle_rad)
+
+    def set_ring_inner_radius_cm(self, value) -> float:
+        with self._lock:
+            v = self._accept(params.RING_INNER_RADIUS_CM, value)
+            if v is not None:
+                self._try_ring(dataclasses.replace(self.state.ring, inner_radius_m=v / 100.0))
+            return self.state.ring.inner_radius_m * 100.0
+
+    def set_ring_x_cm(self, value) -> float:
+        return self._set_ring_coordinate(params.RING_X_CM, 0, value)
+
+    def set_ring_z_cm(self, value) -> float:
+        return self._set_ring_coordinate(params.RING_Z_CM, 2, value)
+
+    def _set_ring_coordinate(self, rng: params.Range, axis: int, value) -> float:
+        with self._lock:
+            v = self._accept(rng, value)
+            if v is not None:
+                centre = list(self.state.ring.centre_m)
+                centre[axis] = v / 100.0
+                self._try_ring(dataclasses.replace(self.state.ring, centre_m=tuple(centre)))
+            return self.state.ring.centre_m[axis] * 100.0
+
+    def set_ring(self, ring: Ring) -> bool:
+        """Replace the whole ring (SI units); False, with a notice, if it was refused."""
+        with self._lock:
+            return self._try_ring(ring)
+
+    def _try_ring(self, ring: Ring) -> bool:
+        gripper = [self.state.gripper_pose[:3], self.state.gripper_target[:3]]
+        if np.min(ring.signed_distance(np.array(gripper))) < GRIPPER_CLEARANCE_M:
+            self._notify("refused: that ring would overlap the gripper; move the gripper first")
+            return False
+        try:
+            self.sim.set_ring(ring)
+        except ValueError as err:
+            self._notify(f"refused: {err}")
+            self.sim.set_ring(self.state.ring)
+            return False
+        self.state.ring = ring
+        self.state.ring_version += 1
+        return True
+
+    # ---- rope --------------------------------------------------------------------------------
+    def set_preset(self, name: str) -> str:
+        with self._lock:
+            if name == CUSTOM_PRESET:
+                return self.state.preset
+            if name not in PRESETS:
+                self._notify(f"refused: unknown rope preset {name!r}; choose one of {sorted(PRESETS)}")
+            else:
+                self._try_material(PRESETS[name], name)
+            return self.state.preset
+
+    def set_bend_stiffness_log10(self, value) -> float:
+        with self._lock:
+            v = self._accept(params.BEND_STIFFNESS_LOG10, value)
+            if v is not None:
+                self._try_material(dataclasses.replace(self.state.material, bend_stiffness_nm2=10.0 ** v),
+                                   CUSTOM_PRESET)
+            return math.log10(self.state.material.bend_stiffness_nm2)
+
+    def set_linear_density_g_per_m(self, value) -> float:
+        with self._lock:
+            v = self._accept(params.LINEAR_DENSITY_G_PER_M, value)
+            if v is not None:
+                self._try_material(dataclasses.replace(self.state.material,
+                                                       linear_density_kg_per_m=v / 1000.0), CUSTOM_PRESET)
+            return self.state.material.linear_density_kg_per_m * 1000.0
+
+    def set_material(self, material: RopeMaterial, preset: str = CUSTOM_PRESET) -> bool:
+        """Replace the whole material (SI units); False, with a notice, if it was refused."""
+        with self._lock:
+            return self._try_material(material, preset)
+
+    def _try_material(self, material: RopeMaterial, preset: str) -> bool:
+        try:
+            material.validated()
+            self.state.ring.validated(rope_radius_m=material.radius_m)  # the hole must fit the rope
+            self.sim.set_material(material, self.config.segment_length_m)
+        except ValueError as err:
+            self._notify(f"refused: {err}")
+            return False
+        self.state.material = material
+        self.state.preset = preset
+        return True
+
+    # ---- gripper -----------------------------------------------------------------------------
+    def set_gripper_height_cm(self, value) -> float:
+        with self._lock:
+            v = self._accept(params.GRIPPER_HEIGHT_CM, value)
+            if v is not None:
+                target = self.state.gripper_target.copy()
+                target[2] = v / 100.0
+                path = np.linspace(self.state.gripper_pose[:3], target[:3], 32)
+                if np.min(self.state.ring.signed_distance(path)) < GRIPPER_CLEARANCE_M:
+                    self._notify("refused: the gripper would run into the ring; move the ring first")
+                else:
+                    self.state.gripper_target = target
+            return self.state.gripper_target[2] * 100.0
+
+    def set_gripper_pitch_deg(self, value) -> float:
+        with self._lock:
+            v = self._accept(params.GRIPPER_PITCH_DEG, value)
+            if v is not None:
+                self.state.gripper_target[3] = math.radians(v)
+            return math.degrees(self.state.gripper_target[3])
+
+    # ---- time --------------------------------------------------------------------------------
+    def step(self) -> Snapshot:
+        """Advance one frame (1/60 s) with the gripper moving towards its target; reset on divergence."""
+        with self._lock:
+            t0 = time.perf_counter()
+            s = self.state
+            dt = self.sim.timing.frame_dt_s
+            start = s.gripper_pose.copy()
+            end = start.copy()
+            end[:3] = _approach(start[:3], s.gripper_target[:3], self.config.gripper_speed_m_per_s * dt)
+            end[3:] = _approach(start[3:], s.gripper_target[3:], self.config.gripper_turn_rate_rad_per_s * dt)
+            s.gripper_pose = end
+            try:
+                s.positions_m = self.sim.simulate(np.stack([start, end])).positions_m[0]
+            except SimulationDiverged:
+                s.resets += 1
+                self._notify(f"the simulation diverged with {s.preset} (EI {s.material.bend_stiffness_nm2:.2g} "
+                             "N m^2); the rope was reset to hang from the gripper")
+                self._restart_rope()
+            s.frame += 1
+            self.step_seconds = time.perf_counter() - t0
+            return self.snapshot()
+
+    def snapshot(self) -> Snapshot:
+        with self._lock:
+            s = self.state
+            return Snapshot(s.positions_m.copy(), s.gripper_pose.copy(), s.ring, s.ring_version,
+                            s.material.radius_m, s.grasp_index, s.frame)
+
+    def _restart_rope(self) -> None:
+        """A straight rope along the gripper's tangent, settled under extra drag so it starts hanging."""
+        s = self.state
+        cfg = self.config
+        direction = tangent(s.gripper_pose[3])
+        start = s.gripper_pose[:3] - cfg.grasp_index * cfg.segment_length_m * direction
+        self.sim.set_positions(straight_rope(start, direction, cfg.num_particles, cfg.segment_length_m))
+        calm = dataclasses.replace(s.material, damping_per_s=cfg.settle_damping_per_s)
+        self.sim.set_material(calm, cfg.segment_length_m)
+        frames = int(round(cfg.settle_s / self.sim.timing.frame_dt_s))
+        try:
+            s.positions_m = self.sim.simulate(np.repeat(s.gripper_pose[None], frames + 1, axis=0)).positions_m[0]
+        except SimulationDiverged:
+            # Even the calm settle blew up: show the straight rope and let the next frame try again.
+            self.sim.set_positions(straight_rope(start, direction, cfg.num_particles, cfg.segment_length_m))
+            s.positions_m = self.sim.positions()[0]
+        finally:
+            self.sim.set_material(s.material, cfg.segment_length_m)
+
+
+def _approach(current: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    """Move ``current`` towards ``target`` by at most ``max_step`` (Euclidean)."""
+    delta = target - current
+    dist = float(np.linalg.norm(delta))
+    return target.copy() if dist <= max_step else current + delta * (max_step / dist)

@@ -1,0 +1,93 @@
+"""The GUI: a Status line and the Ring, Rope and Gripper folders, mirroring the controller's setters.
+
+Callbacks are one line into the controller; afterwards every control is re-synchronised from the
+state, so a clamped or refused value springs back to what is really simulated and a preset moves
+the stiffness and density sliders with it.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+from sim.materials import PRESETS
+from workbench.app import params
+from workbench.app.controller import RopeController
+from workbench.app.state import CUSTOM_PRESET
+
+NOTICE_SECONDS = 8.0
+"""How long a notice's pop-up stays; the Status folder keeps the last one."""
+
+
+class ControlPanels:
+    """Builds the folders on ``server.gui`` and keeps them in step with ``controller.state``."""
+
+    def __init__(self, server, controller: RopeController):
+        self._server = server
+        self._controller = controller
+        self._local = threading.local()  # marks writes-back, so they do not re-enter the controller
+        gui = server.gui
+        c = controller
+        with gui.add_folder("Status"):
+            self.notice = gui.add_markdown("No notices.")
+            self.stats = gui.add_markdown("starting...")
+        with gui.add_folder("Ring"):
+            self.ring_angle = self._slider(gui, params.RING_ANGLE_DEG, c.set_ring_angle_deg)
+            self.ring_radius = self._slider(gui, params.RING_INNER_RADIUS_CM, c.set_ring_inner_radius_cm)
+            self.ring_x = self._slider(gui, params.RING_X_CM, c.set_ring_x_cm)
+            self.ring_z = self._slider(gui, params.RING_Z_CM, c.set_ring_z_cm)
+        with gui.add_folder("Rope"):
+            self.preset = gui.add_dropdown("material", (*PRESETS, CUSTOM_PRESET), initial_value=c.state.preset)
+            self.preset.on_update(lambda _: self._apply(lambda: c.set_preset(self.preset.value)))
+            self.stiffness = self._slider(gui, params.BEND_STIFFNESS_LOG10, c.set_bend_stiffness_log10)
+            self.density = self._slider(gui, params.LINEAR_DENSITY_G_PER_M, c.set_linear_density_g_per_m)
+        with gui.add_folder("Gripper"):
+            self.height = self._slider(gui, params.GRIPPER_HEIGHT_CM, c.set_gripper_height_cm)
+            self.pitch = self._slider(gui, params.GRIPPER_PITCH_DEG, c.set_gripper_pitch_deg)
+        self.sync()
+        controller.on_notice(self.show_notice)
+
+    def _slider(self, gui, rng: params.Range, setter):
+        handle = gui.add_slider(f"{rng.label.split()[-1]} [{rng.unit}]", rng.low, rng.high, rng.step,
+                                rng.low, hint=f"{rng.label} in {rng.unit}, {rng.low:g} to {rng.high:g}")
+        handle.on_update(lambda _: self._apply(lambda: setter(handle.value)))
+        return handle
+
+    def _apply(self, change) -> None:
+        if getattr(self._local, "syncing", False):
+            return
+        change()
+        self.sync()
+
+    def sync(self) -> None:
+        """Show the state's values in every control (without calling back into the controller)."""
+        s = self._controller.state
+        values = [
+            (self.ring_angle, params.RING_ANGLE_DEG, math.degrees(s.ring.angle_rad)),
+            (self.ring_radius, params.RING_INNER_RADIUS_CM, s.ring.inner_radius_m * 100.0),
+            (self.ring_x, params.RING_X_CM, s.ring.centre_m[0] * 100.0),
+            (self.ring_z, params.RING_Z_CM, s.ring.centre_m[2] * 100.0),
+            (self.stiffness, params.BEND_STIFFNESS_LOG10, math.log10(s.material.bend_stiffness_nm2)),
+            (self.density, params.LINEAR_DENSITY_G_PER_M, s.material.linear_density_kg_per_m * 1000.0),
+            (self.height, params.GRIPPER_HEIGHT_CM, s.gripper_target[2] * 100.0),
+            (self.pitch, params.GRIPPER_PITCH_DEG, math.degrees(s.gripper_target[3])),
+        ]
+        self._local.syncing = True
+        try:
+            for handle, rng, value in values:
+                if abs(handle.value - value) > 0.01 * rng.step:  # a preset's log10 EI is off the step grid
+                    handle.value = round(value, 3)
+            if self.preset.value != s.preset:
+                self.preset.value = s.preset
+        finally:
+            self._local.syncing = False
+
+    def show_notice(self, text: str) -> None:
+        """Keep the notice in the Status folder and pop it up in every open browser."""
+        self.notice.content = f"**Notice:** {text}"
+        for client in self._server.get_clients().values():
+            client.add_notification("Workbench", text, auto_close_seconds=NOTICE_SECONDS, color="yellow")
+
+    def show_stats(self, rate_hz: float, physics_ms: float, resets: int) -> None:
+        self.stats.content = (f"simulation {rate_hz:.0f} frames/s (real time is 60), "
+                              f"physics {physics_ms:.2f} ms/frame, resets {resets}")

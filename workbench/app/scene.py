@@ -1,0 +1,90 @@
+"""The 3D scene: rope (tube + particles), ring, table and gripper, updated in place every frame.
+
+Handles are created once and their properties assigned afterwards (``handle.points = ...``), so a
+frame sends a few small property updates instead of re-adding nodes. The ring mesh comes from
+``Ring.mesh()``, the same geometry the simulator collides with.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from workbench.app.controller import Snapshot
+
+ROPE_COLOR = (235, 120, 20)
+PARTICLE_COLOR = (120, 50, 0)
+HELD_PARTICLE_COLOR = (200, 20, 20)
+RING_COLOR = (40, 90, 210)
+TABLE_COLOR = (205, 190, 165)
+GRIPPER_COLOR = (90, 90, 100)
+MIN_DRAWN_DIAMETER_M = 0.006
+"""Thin ropes (silk is 2 mm) are drawn at least this thick so they stay visible."""
+TABLE_SIZE_M = (0.9, 0.5, 0.02)
+PARTICLE_SIZE_RATIO = 1.0
+"""Particle marker size relative to the tube: as wide, so the tube shows between the beads."""
+
+
+def pitch_quaternion(pitch_rad: float) -> tuple[float, float, float, float]:
+    """wxyz of a rotation by ``pitch`` about +y: it maps +x onto the held tangent (cos p, 0, -sin p)."""
+    return (math.cos(pitch_rad / 2), 0.0, math.sin(pitch_rad / 2), 0.0)
+
+
+class RopeScene:
+    """Owns the scene handles; ``update(snapshot)`` moves them to the latest frame."""
+
+    def __init__(self, scene, snapshot: Snapshot):
+        scene.set_up_direction("+z")
+        # No shadows on the table: under SwiftShader they render as streaks of shadow acne.
+        scene.add_box("/table", color=TABLE_COLOR, dimensions=TABLE_SIZE_M, receive_shadow=False,
+                      position=(0.05, 0.0, -TABLE_SIZE_M[2] / 2))
+        scene.add_grid("/table/grid", width=TABLE_SIZE_M[0], height=TABLE_SIZE_M[1], cell_size=0.05,
+                       section_size=0.25, shadow_opacity=0.0, position=(0.0, 0.0, TABLE_SIZE_M[2] / 2 + 1e-3))
+        ring_mesh = snapshot.ring.mesh()
+        self._ring = scene.add_mesh_simple("/ring", vertices=ring_mesh.vertices.astype(np.float32),
+                                           faces=ring_mesh.faces.astype(np.uint32), color=RING_COLOR)
+        self._ring_version = snapshot.ring_version
+        p = snapshot.positions_m.astype(np.float32)
+        self._tube = scene.add_spline_catmull_rom("/rope/tube", points=p, color=ROPE_COLOR,
+                                                  thickness=self._diameter(snapshot), segments=4 * len(p))
+        self._particles = scene.add_point_cloud("/rope/particles", points=p, colors=self._colors(snapshot),
+                                                point_size=PARTICLE_SIZE_RATIO * self._diameter(snapshot),
+                                                point_shape="circle")
+        self._gripper = scene.add_frame("/gripper", show_axes=False,
+                                        position=tuple(snapshot.gripper_pose[:3]),
+                                        wxyz=pitch_quaternion(snapshot.gripper_pose[3]))
+        # A parallel-jaw clamp: a palm above the rope and two fingers either side of it (y).
+        scene.add_box("/gripper/palm", color=GRIPPER_COLOR, dimensions=(0.03, 0.05, 0.012),
+                      position=(0.0, 0.0, 0.028))
+        for side in (-1, 1):
+            scene.add_box(f"/gripper/finger_{'left' if side > 0 else 'right'}", color=GRIPPER_COLOR,
+                          dimensions=(0.02, 0.006, 0.03), position=(0.0, side * 0.012, 0.008))
+        self._radius = snapshot.rope_radius_m
+
+    @staticmethod
+    def _diameter(snapshot: Snapshot) -> float:
+        return max(2.0 * snapshot.rope_radius_m, MIN_DRAWN_DIAMETER_M)
+
+    @staticmethod
+    def _colors(snapshot: Snapshot) -> np.ndarray:
+        colors = np.tile(np.array(PARTICLE_COLOR, dtype=np.uint8), (len(snapshot.positions_m), 1))
+        colors[snapshot.grasp_index] = HELD_PARTICLE_COLOR
+        return colors
+
+    def update(self, snapshot: Snapshot) -> None:
+        """Move every handle to ``snapshot``; call inside ``server.atomic()`` so a frame lands at once."""
+        p = snapshot.positions_m.astype(np.float32)
+        self._tube.points = p
+        self._particles.points = p
+        self._gripper.position = tuple(snapshot.gripper_pose[:3])
+        self._gripper.wxyz = pitch_quaternion(snapshot.gripper_pose[3])
+        if snapshot.rope_radius_m != self._radius:
+            self._radius = snapshot.rope_radius_m
+            self._tube.thickness = self._diameter(snapshot)
+            self._particles.point_size = PARTICLE_SIZE_RATIO * self._diameter(snapshot)
+        if snapshot.ring_version != self._ring_version:
+            self._ring_version = snapshot.ring_version
+            mesh = snapshot.ring.mesh()
+            self._ring.vertices = mesh.vertices.astype(np.float32)
+            self._ring.faces = mesh.faces.astype(np.uint32)
