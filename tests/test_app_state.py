@@ -9,7 +9,7 @@ import socket
 import numpy as np
 import pytest
 
-from sim.materials import PRESETS
+from sim.materials import PRESETS, RopeMaterial
 from workbench.app import RopeController, WorkbenchViewer
 from workbench.app.state import CUSTOM_PRESET
 
@@ -126,7 +126,7 @@ def test_a_ring_over_the_gripper_is_refused_and_changes_nothing(viewer):
 def test_a_material_the_simulator_rejects_is_refused(viewer):
     c = viewer.controller
     before = c.state.material
-    assert not c.set_material(PRESETS["silk"].__class__(bend_stiffness_nm2=-1.0, linear_density_kg_per_m=0.01))
+    assert not c.set_material(RopeMaterial(bend_stiffness_nm2=-1.0, linear_density_kg_per_m=0.01))
     assert c.state.material == before
     assert "bend_stiffness_nm2" in c.state.notice
 
