@@ -34,9 +34,9 @@ class Timing:
 
     frame_dt_s: float = 1.0 / 60.0
     """Control and display interval [s]."""
-    substeps: int = 1
-    """Solver steps per frame; a step whose residual is too large is halved automatically, and the
-    static shape does not depend on either."""
+    substeps: int = 2
+    """Solver steps per frame (1/120 s steps by default); a step whose stretch residual is too
+    large is halved automatically, and the static shape depends on neither."""
 
     @property
     def substep_dt_s(self) -> float:
@@ -77,6 +77,23 @@ def _alloc(shape, dtype, device):
         raw = wp.zeros(tuple(shape[1:]) + (shape[0],), dtype=dtype, device=device)
         return raw.transpose((len(shape) - 1,) + tuple(range(len(shape) - 1)))
     return wp.zeros(shape, dtype=dtype, device=device)
+
+
+def _read(array) -> np.ndarray:
+    """Host copy of a Warp array, also of the strided (env-minor) views used on CUDA."""
+    if array.is_contiguous:
+        return array.numpy().copy()
+    dense = wp.empty(array.shape, dtype=array.dtype, device=array.device)
+    wp.copy(dense, array)
+    return dense.numpy()
+
+
+def _write(array, values: np.ndarray) -> None:
+    """Upload host values into a Warp array, also into a strided view."""
+    if array.is_contiguous:
+        array.assign(values)
+    else:
+        wp.copy(array, wp.array(np.ascontiguousarray(values), dtype=array.dtype, device=array.device))
 
 
 class BatchedRopeSim:
@@ -210,22 +227,29 @@ class BatchedRopeSim:
         p = np.asarray(positions_m, dtype=np.float32)
         if p.shape[-2:] != (self.num_particles, 3) or not np.all(np.isfinite(p)):
             raise ValueError(f"positions must be finite with shape (..., {self.num_particles}, 3), got {p.shape}")
-        x = self.x.numpy()
-        v = self.v.numpy()
+        x = _read(self.x)
+        v = _read(self.v)
         x[ids] = p
         v[ids] = 0.0
-        self.x.assign(x)
-        self.v.assign(v)
+        _write(self.x, x)
+        _write(self.v, v)
         div = self.diverged.numpy()
         div[ids] = 0
         self.diverged.assign(div)
         self._reset_warm_start()
 
     def positions(self) -> np.ndarray:
-        return self.x.numpy().copy()
+        return _read(self.x)
 
     def velocities(self) -> np.ndarray:
-        return self.v.numpy().copy()
+        return _read(self.v)
+
+    def set_velocities(self, velocities_m_per_s: np.ndarray) -> None:
+        """Set particle velocities (E, n, 3) [m/s]."""
+        v = np.asarray(velocities_m_per_s, dtype=np.float32)
+        if v.shape != (self.num_envs, self.num_particles, 3) or not np.all(np.isfinite(v)):
+            raise ValueError(f"velocities must be finite with shape ({self.num_envs}, {self.num_particles}, 3)")
+        _write(self.v, v)
 
     # ---- time -------------------------------------------------------------------------------
     def simulate(self, gripper_poses: np.ndarray, *, record_every: int = 0,
@@ -254,7 +278,7 @@ class BatchedRopeSim:
             self._graphs = {key: [gripper, record, None]}  # keep one trajectory length cached
         entry = self._graphs[key]
         gripper, record = entry[0], entry[1]
-        gripper.assign(poses)
+        _write(gripper, poses)
         if self.device.is_cuda:
             if entry[2] is None:
                 with wp.ScopedCapture(device=self.device) as capture:
@@ -265,8 +289,8 @@ class BatchedRopeSim:
         else:
             self._launch_threads(gripper, record, record_every, frames)
         result = RolloutResult(
-            positions_m=self.x.numpy().copy(),
-            record_m=record.numpy().copy() if record_slots else None,
+            positions_m=_read(self.x),
+            record_m=_read(record) if record_slots else None,
             max_stretch_ratio=self.max_stretch.numpy().copy(),
             diverged=self.diverged.numpy().astype(bool),
         )

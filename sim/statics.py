@@ -62,10 +62,15 @@ def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time
     trajectory = np.repeat(poses[:, None, :], chunk_frames + 1, axis=1)
     elapsed = 0.0
     calm_chunks = 0
+    previous = sim.positions()
     while elapsed < max_time_s:
         result = sim.simulate(trajectory)
         elapsed += chunk_frames * timing.frame_dt_s
-        speed = np.linalg.norm(sim.velocities(), axis=-1).max()
+        # judge rest by the drift over a whole chunk: a single step's velocity is float32 noise
+        # of about 1e-7 m / dt, which grows as the step shrinks
+        drift = np.abs(result.positions_m - previous).max()
+        previous = result.positions_m
+        speed = drift / (chunk_frames * timing.frame_dt_s)
         if progress is not None:
             progress(elapsed, speed)
         calm_chunks = calm_chunks + 1 if speed < speed_tol_m_per_s else 0

@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})  # forward-only physics
+
 BAND = wp.constant(7)
 """Half-bandwidth of J W J^T: rows [bend_1, bend_2, stretch] per segment, outward from the clamp."""
 BAND1 = wp.constant(8)

@@ -1,0 +1,171 @@
+"""The ``dlo`` command line: one entry point, one subcommand per capability.
+
+Subcommands import their implementation lazily, so ``dlo --help`` is instant and a missing
+optional part (the real-robot extra, say) only affects the command that needs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _print_json_or_table(obj: dict, as_json: bool, lines: list[str]) -> None:
+    if as_json:
+        print(json.dumps(obj))
+    else:
+        print("\n".join(lines))
+
+
+# ---- dlo sim hang ---------------------------------------------------------------------------
+def _add_sim(sub) -> None:
+    sim_p = sub.add_parser("sim", help="physics commands (the Warp XPBD rope)")
+    sim_sub = sim_p.add_subparsers(dest="sim_command", required=True)
+    hang = sim_sub.add_parser(
+        "hang", help="settle a rope held by the clamp and print its static shape",
+        description="Settle a rope held by the clamp at particle I (tangent along +x, tilted "
+                    "--clamp-angle below horizontal) to static equilibrium. Prints the [x, z] "
+                    "positions [m] of particles I..N-1 in the clamp's vertical plane, origin at "
+                    "particle I, x along the clamp direction, z up.")
+    hang.add_argument("--bend-stiffness", type=float, required=True, metavar="EI",
+                      help="bending stiffness EI [N m^2], e.g. 1e-2 (steel wire) to 1e-7 (silk)")
+    hang.add_argument("--linear-density", type=float, required=True, metavar="RHO",
+                      help="mass per length [kg/m]")
+    hang.add_argument("--segment-length", type=float, default=0.012, metavar="L",
+                      help="segment rest length [m] (default 0.012, the paper's 1.2 cm)")
+    hang.add_argument("--particles", type=int, default=40, metavar="N", help="particle count (default 40)")
+    hang.add_argument("--grasp-index", type=int, default=10, metavar="I", help="clamped particle (default 10)")
+    hang.add_argument("--clamp-angle", type=float, default=0.0, metavar="RAD",
+                      help="clamp tangent below the horizontal [rad] (default 0)")
+    hang.add_argument("--stretch-compliance", type=float, default=0.0, metavar="M_PER_N",
+                      help="segment stretch compliance l/EA [m/N] (default 0: inextensible)")
+    hang.add_argument("--substeps", type=int, default=2, help="solver substeps per 1/60 s frame (default 2)")
+    hang.add_argument("--device", default=None, help="Warp device (default cpu)")
+    hang.add_argument("--json", action="store_true", help="print one JSON object")
+    hang.set_defaults(func=_run_sim_hang)
+
+
+def _run_sim_hang(args) -> int:
+    from tqdm import tqdm
+
+    from sim.materials import RopeMaterial
+    from sim.rope_sim import Timing
+    from sim.statics import HangSpec, clamp_plane_points, settle_hanging
+
+    spec = HangSpec(
+        RopeMaterial(args.bend_stiffness, args.linear_density,
+                     stretch_compliance_m_per_n=args.stretch_compliance),
+        num_particles=args.particles, grasp_index=args.grasp_index,
+        clamp_angle_rad=args.clamp_angle, segment_length_m=args.segment_length)
+    with tqdm(desc="settling", unit="sim s", disable=args.json, leave=False) as bar:
+        def progress(elapsed_s, speed):
+            bar.n = round(elapsed_s, 2)
+            bar.set_postfix(max_speed=f"{speed:.1e} m/s")
+            bar.refresh()
+
+        positions = settle_hanging([spec], timing=Timing(substeps=args.substeps), device=args.device,
+                                   progress=progress)[0]
+    points = clamp_plane_points(positions, spec)
+    obj = {"points": points.round(7).tolist(), "grasp_index": spec.grasp_index,
+           "segment_length_m": spec.segment_length_m, "bend_stiffness_nm2": args.bend_stiffness,
+           "linear_density_kg_per_m": args.linear_density}
+    lines = [f"particle {spec.grasp_index + k:3d}: x = {p[0]: .4f} m, z = {p[1]: .4f} m"
+             for k, p in enumerate(points)]
+    _print_json_or_table(obj, args.json, lines)
+    return 0
+
+
+# ---- dlo bench sim ----------------------------------------------------------------------------
+def _add_bench(sub) -> None:
+    bench = sub.add_parser("bench", help="benchmarks (speed targets are measured here)")
+    bench_sub = bench.add_subparsers(dest="bench_command", required=True)
+    b = bench_sub.add_parser(
+        "sim", help="rollouts per second of the standard 3 s insertion primitive",
+        description="Time the standard 3 s insertion rollout (40-particle rope, the seven presets "
+                    "spread over the environments) at several batch sizes.")
+    b.add_argument("--envs", default="1,64,1024", help="comma-separated batch sizes (default 1,64,1024)")
+    b.add_argument("--device", action="append", default=None,
+                   help="Warp device, repeatable (default: cpu, plus cuda:0 when present)")
+    b.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
+    b.add_argument("--repeats", type=int, default=3, help="timed rollouts per configuration (best is kept)")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.set_defaults(func=_run_bench_sim)
+    br = bench_sub.add_parser(
+        "bridge", help="Franka bridge: planning latency and status round trip over loopback",
+        description="Start a sim-backend bridge on loopback and time plan requests and status round trips.")
+    br.add_argument("--plans", type=int, default=30, help="plan requests to time (default 30)")
+    br.add_argument("--status", type=int, default=500, help="status round trips to time (default 500)")
+    br.add_argument("--json", action="store_true", help="print one JSON object")
+    br.set_defaults(func=_run_bench_bridge)
+
+
+def _run_bench_bridge(args) -> int:
+    from workbench.bridge import bench
+
+    argv = ["--plans", str(args.plans), "--status", str(args.status)] + (["--json"] if args.json else [])
+    return int(bench.main(argv) or 0)
+
+
+def _run_bench_sim(args) -> int:
+    import warp as wp
+    from tqdm import tqdm
+
+    from sim.benchmark import bench_rollouts
+
+    wp.config.quiet = True
+    wp.init()
+    devices = args.device or (["cpu"] + (["cuda:0"] if wp.is_cuda_available() else []))
+    envs = [int(v) for v in args.envs.split(",") if v.strip()]
+    results = []
+    for device in tqdm([(d, e) for d in devices for e in envs], desc="bench sim", disable=args.json):
+        results.append(bench_rollouts(device[1], device=device[0], threads=args.threads,
+                                      repeats=args.repeats).as_dict())
+    lines = [f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s}"]
+    lines += [f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
+              f"{r['max_stretch_ratio']:11.4f}" for r in results]
+    _print_json_or_table({"benchmark": "sim", "rollout": "standard_insertion 3 s", "results": results},
+                         args.json, lines)
+    return 0
+
+
+# ---- dlo bridge / dlo workbench -----------------------------------------------------------------
+def _add_delegated(sub, name: str, module: str, help_text: str) -> None:
+    """A subcommand whose arguments and behaviour live in ``module`` (add_arguments / run)."""
+    p = sub.add_parser(name, help=help_text, description=help_text)
+    try:
+        impl = __import__(module, fromlist=["add_arguments", "run"])
+    except ImportError as exc:  # keep the rest of the CLI usable
+        def missing(_args, exc=exc):
+            print(f"dlo {name}: unavailable ({exc}); reinstall with: pip install -e .", file=sys.stderr)
+            return 2
+        p.set_defaults(func=missing)
+        return
+    impl.add_arguments(p)
+    p.set_defaults(func=impl.run)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dlo", description="DLO insertion workbench: simulation, learning, robot bridge and UI.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_delegated(sub, "workbench", "workbench.app.cli",
+                   "run the interactive viser workbench (browse to http://127.0.0.1:8080)")
+    _add_sim(sub)
+    _add_bench(sub)
+    _add_delegated(sub, "bridge", "workbench.bridge.cli",
+                   "run the Franka bridge process (sim backend by default, or a real arm via franky)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:  # invalid parameters: the message names the parameter and its range
+        print(f"dlo {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
