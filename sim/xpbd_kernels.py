@@ -2,31 +2,37 @@
 
 Why a direct solve: small-step Gauss-Seidel XPBD propagates a correction one particle per sweep,
 so a stiff rope on a long lever arm sags with a shape that depends on the step size. Here every
-substep takes one exact Newton step of the XPBD dual system (Macklin et al. 2016, eq. 9, with the
-multipliers reset every substep as in Macklin et al. 2019)
+substep takes one exact Newton step of the XPBD dual system (Macklin et al. 2016, eq. 9)
 
-    (J W J^T + alpha / dt^2) dlambda = -C(x*),   dx = W J^T dlambda
+    (J W J^T + alpha / dt^2) dlambda = -C(x*) - alpha / dt^2 lambda_0,   dx = W J^T dlambda
 
 on *all* stretch and bending constraints of the chain at once. Ordering the rows outward from the
-clamp gives a band matrix of half-bandwidth 7 that a banded Cholesky factors in O(n), so one exact
-step costs about what four Gauss-Seidel sweeps cost; because it is exact, the step can be 4-5x
-longer than a Gauss-Seidel step, and the static shape is the discrete rod's equilibrium whatever
-dt is (C = -alpha * force at the fixed point).
+clamp gives a band matrix of half-bandwidth 7 that a banded Cholesky factors in O(n). Because the
+solve is exact, the static shape is the discrete rod's equilibrium whatever dt is
+(C = -alpha * force at the fixed point).
+
+Three things make one linearisation per substep enough:
+- warm start: lambda_0 is the previous step's multipliers (kept as forces, mu = lambda / dt^2)
+  and J(x)^T mu is part of the prediction x*, so a rope at rest predicts itself;
+- two nonlinear Gauss-Seidel sweeps over the stretch rows, continuing from the Newton multipliers
+  (same fixed point), remove what the linearisation leaves when segments rotate quickly;
+- error control: a substep whose stretch residual stays above RESIDUAL_TOLERANCE (fast folds of
+  a soft rope) is undone and retaken as two halves, recursively up to MAX_SPLIT.
 
 Contacts live inside the solve: a particle touching the table or the ring is projected to the
 surface first, and its inverse mass in W loses the normal direction (W_p = w (I - n n^T)), so the
-exact solve cannot push it back into the solid. Contact side is chosen from the particle's
-position at the start of the substep (which face it crossed), not from the nearest face, so a
-fast particle cannot be pushed out through the far side of the wall. A contact that the solve
-would pull away from the surface is released in the same substep; Coulomb friction is applied to
-the tangential motion with the normal load from the solve.
+exact solve cannot push it back into the solid. A contact that the solve pulls away from its
+surface is dropped and the solve repeated (an active set, at most ACTIVE_SET_PASSES solves).
+Coulomb friction acts on the tangential travel with the normal load from the solve. The ring
+collides through its exact signed distance (rounded edges); a particle whose centre ends inside
+the wall leaves through the face its path entered by, never the far side.
 
-Row layout: block i (segment i -> i+1) holds rows [bend_1, bend_2, stretch] (right of the clamp)
-or [stretch, bend_1, bend_2] (left of it). Segments on the
-clamp's right (i >= g, or every segment when unclamped) bend against their predecessor (joint i),
-segments on the left (i < g) against their successor (joint i+1); the two segments touching the
-clamped particle bend against the clamp's tangent with half a joint's length (compliance
-l / (2 EI)). Each block touches three consecutive particles starting at ``base(i)``.
+Row layout: block i (segment i -> i+1) holds rows [bend_1, bend_2, stretch] right of the clamp
+and [stretch, bend_1, bend_2] left of it. Segments on the clamp's right (i >= g, or every segment
+when unclamped) bend against their predecessor (joint i), segments on the left (i < g) against
+their successor (joint i+1); the two segments touching the clamped particle bend against the
+clamp's tangent with half a joint's length (compliance l / (2 EI)). Each block touches three
+consecutive particles starting at ``block_base(i)``.
 
 Imports nothing from models/ or workbench/.
 """
