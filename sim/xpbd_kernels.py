@@ -326,6 +326,22 @@ def build_block(x: wp.array2d(dtype=wp.vec3), jac: wp.array2d(dtype=wp.vec3), rh
 
 
 @wp.func
+def jacobian_transpose_times(jac: wp.array2d(dtype=wp.vec3), values: wp.array2d(dtype=float), offset: int,
+                             out: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int, clamped: int):
+    """out[p] = sum over rows r of J[r, p] * values[offset + r]: per-particle J^T v."""
+    for p in range(n):
+        out[e, p] = wp.vec3(0.0)
+    for i in range(n - 1):
+        base = block_base(i, g, clamped)
+        for row in range(3):
+            value = values[e, offset + 3 * i + row]
+            for slot in range(3):
+                p = base + slot
+                if p >= 0 and p < n:
+                    out[e, p] = out[e, p] + jac[e, 9 * i + 3 * row + slot] * value
+
+
+@wp.func
 def solve_constraints(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
                       normal_2: wp.array2d(dtype=wp.vec3), force: wp.array2d(dtype=wp.vec3),
                       jac: wp.array2d(dtype=wp.vec3), wjac: wp.array2d(dtype=wp.vec3),
@@ -413,16 +429,7 @@ def solve_constraints(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=w
                 s -= band[e, band_at(j + k, k)] * rhs[e, BAND + j + k]
         rhs[e, BAND + j] = s / band[e, band_at(j, 0)]
     # J^T dlambda per particle
-    for p in range(n):
-        force[e, p] = wp.vec3(0.0)
-    for i in range(n - 1):
-        base = block_base(i, g, clamped)
-        for row in range(3):
-            dl = rhs[e, BAND + 3 * i + row]
-            for slot in range(3):
-                p = base + slot
-                if p >= 0 and p < n:
-                    force[e, p] = force[e, p] + jac[e, 9 * i + 3 * row + slot] * dl
+    jacobian_transpose_times(jac, rhs, BAND, force, e, n, g, clamped)
     for r in range(m):
         rhs[e, BAND + r] = rhs[e, BAND + r] + mu[e, r] * dt2
 
@@ -466,16 +473,7 @@ def take_step(
     for i in range(n - 1):
         build_block(x, jac, rhs, comp, e, i, g, clamped, rest_length, stretch_alpha, bend_alpha,
                     tangent_clamp)
-    for p in range(n):
-        warm[e, p] = zero
-    for i in range(n - 1):
-        base = block_base(i, g, clamped)
-        for row in range(3):
-            mr = mu[e, 3 * i + row]
-            for slot in range(3):
-                p = base + slot
-                if p >= 0 and p < n:
-                    warm[e, p] = warm[e, p] + jac[e, 9 * i + 3 * row + slot] * mr
+    jacobian_transpose_times(jac, mu, 0, warm, e, n, g, clamped)
     # predict, then project contacts (the projection is part of x*)
     for p in range(n):
         xp = x[e, p]
