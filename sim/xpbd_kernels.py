@@ -58,6 +58,8 @@ MAX_SPLIT = wp.constant(32)
 """A substep is halved at most log2(MAX_SPLIT) times."""
 ACTIVE_SET_PASSES = wp.constant(3)
 """Solves per substep at most: contacts that pull are dropped and the solve repeated."""
+TRUST_REGION = wp.constant(0.5)
+"""Largest displacement one Newton step may give a particle, in segment lengths."""
 MAX_SPEED = wp.constant(3.0)
 """Per-particle speed cap [m/s] (with the ring's wall thickness it bounds a substep's travel)."""
 
@@ -474,6 +476,18 @@ def take_step(
         build_block(x, jac, rhs, comp, e, i, g, clamped, rest_length, stretch_alpha, bend_alpha,
                     tangent_clamp)
     jacobian_transpose_times(jac, mu, 0, warm, e, n, g, clamped)
+    # the warm start obeys the same trust region as the Newton step: far from equilibrium it is
+    # shortened, so last step's large impulse is not replayed at full strength
+    warm_largest = float(0.0)
+    for p in range(n):
+        w = particle_inv_mass(w_interior, g, clamped, p, n)
+        warm_largest = wp.max(warm_largest, wp.length(warm[e, p]) * w * dt * dt)
+    if warm_largest > TRUST_REGION * rest_length:
+        shrink_warm = TRUST_REGION * rest_length / warm_largest
+        for p in range(n):
+            warm[e, p] = warm[e, p] * shrink_warm
+        for r in range(ROWS_PER_BLOCK * (n - 1)):
+            mu[e, r] = mu[e, r] * shrink_warm
     # predict, then project contacts (the projection is part of x*)
     for p in range(n):
         xp = x[e, p]
@@ -537,6 +551,21 @@ def take_step(
         attempt = attempt + 1
         if released == 0:
             attempt = ACTIVE_SET_PASSES
+    # trust region: a Newton step that would move a particle more than half a segment (a stiff
+    # rope released far from equilibrium) is shortened as a whole; later substeps finish it
+    largest = float(0.0)
+    for p in range(n):
+        w = particle_inv_mass(w_interior, g, clamped, p, n)
+        largest = wp.max(largest, wp.length(apply_inverse_mass(w, normal_1[e, p], normal_2[e, p], force[e, p])))
+    limit = TRUST_REGION * rest_length
+    if largest > limit:
+        shrink = limit / largest
+        for p in range(n):
+            force[e, p] = force[e, p] * shrink
+        dt2 = dt * dt
+        for r in range(ROWS_PER_BLOCK * (n - 1)):
+            warm_lambda = mu[e, r] * dt2
+            rhs[e, BAND + r] = warm_lambda + (rhs[e, BAND + r] - warm_lambda) * shrink
     # apply W J^T dlambda; the normal load each contact carries feeds friction
     for p in range(n):
         w = particle_inv_mass(w_interior, g, clamped, p, n)

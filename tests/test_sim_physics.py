@@ -183,3 +183,19 @@ def test_ring_mesh_is_the_collision_geometry():
     assert np.abs(ring.signed_distance(mesh.vertices)).max() < 1e-9
     expected_volume = np.pi * (ring.outer_radius_m**2 - ring.inner_radius_m**2) * ring.depth_m
     assert mesh.volume == pytest.approx(expected_volume, rel=1e-3)
+
+
+def test_switching_a_hanging_silk_thread_to_steel_wire_does_not_diverge():
+    """The wire starts 90 degrees from its equilibrium at the clamp: a huge, sudden restoring
+    moment that the trust region must take over several substeps instead of one explosive one."""
+    sim = BatchedRopeSim(1, 40, threads=1)
+    sim.set_material(PRESETS["silk"])
+    sim.set_grasp(10, True)
+    sim.set_positions(straight_rope((-0.12, 0.0, 0.45), (1.0, 0.0, 0.0), 40, 0.012))
+    hold = np.tile([0.0, 0.0, 0.45, 0.0], (121, 1))
+    sim.simulate(hold)
+    sim.set_material(PRESETS["wire_rope"])
+    result = sim.simulate(hold)  # raises SimulationDiverged on failure
+    tip = result.positions_m[0, -1]
+    assert tip[2] > 0.40, "the wire should have sprung back up towards the horizontal clamp"
+    assert np.abs(sim.velocities()).max() < 0.05
