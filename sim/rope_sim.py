@@ -144,12 +144,15 @@ class BatchedRopeSim:
             _alloc((E, rows), float, dev),  # comp
             _alloc((E, rows), float, dev),  # mu (warm-start multipliers)
             _alloc((E, n), wp.vec3, dev),  # warm (J^T mu)
+            _alloc((E, n), int, dev),  # lifting (active-set guess from the last substep)
+            _alloc((E, n), wp.vec3, dev),  # lift_normal
         ]
         self.x = _alloc((E, n), wp.vec3, dev)
         self.v = _alloc((E, n), wp.vec3, dev)
         self.max_stretch = wp.zeros(E, dtype=float, device=dev)
         self.diverged = wp.zeros(E, dtype=int, device=dev)
-        self.splits = wp.zeros(E, dtype=int, device=dev)
+        self.splits = wp.zeros(E, dtype=int, device=dev)  # health statistics, cumulative
+        self.solves = wp.zeros(E, dtype=int, device=dev)
         self._empty_record = wp.zeros((E, 0, n), dtype=wp.vec3, device=dev)
         self._graphs: dict = {}
         self._threads = max(1, min(threads or os.cpu_count() or 1, E)) if not dev.is_cuda else 1
@@ -211,8 +214,8 @@ class BatchedRopeSim:
 
     def _reset_warm_start(self):
         """Forget the warm-start multipliers (their rows change meaning with the grasp)."""
-        self._scratch[-2].zero_()
-        self._scratch[-1].zero_()
+        for array in self._scratch[-4:]:  # mu, warm, lifting, lift_normal
+            array.zero_()
 
     def _upload(self):
         h = self._host
@@ -316,6 +319,6 @@ class BatchedRopeSim:
             K.simulate_frames, dim=env_count,
             inputs=[self.model, gripper, frame_begin, frame_count, self.timing.substeps,
                     self.timing.substep_dt_s, self.num_particles, env_offset, self.x, self.v,
-                    *self._scratch, record, record_every, self.max_stretch, self.diverged, self.splits],
+                    *self._scratch, record, record_every, self.max_stretch, self.diverged, self.splits, self.solves],
             device=self.device,
         )

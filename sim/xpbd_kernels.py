@@ -448,7 +448,8 @@ def take_step(
     normal_2: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float), force: wp.array2d(dtype=wp.vec3),
     jac: wp.array2d(dtype=wp.vec3), wjac: wp.array2d(dtype=wp.vec3), band: wp.array2d(dtype=float),
     rhs: wp.array2d(dtype=float), comp: wp.array2d(dtype=float), mu: wp.array2d(dtype=float),
-    warm: wp.array2d(dtype=wp.vec3), ring: RingGeom, e: int, n: int, g: int,
+    warm: wp.array2d(dtype=wp.vec3), lifting: wp.array2d(dtype=int), lift_normal: wp.array2d(dtype=wp.vec3),
+    solves: wp.array(dtype=int), ring: RingGeom, e: int, n: int, g: int,
     clamped: int, pose: wp.vec4, dt: float, model: RopeModel, w_interior: float, rest_length: float,
     radius: float, friction: float, wall_step: float,
 ) -> float:
@@ -524,6 +525,15 @@ def take_step(
                     n2 = wp.normalize(o)
             dep = wp.max(dep, dr)
         x[e, p] = xs
+        lift_normal[e, p] = zero
+        if lifting[e, p] != 0 and dep > 0.0:
+            # released last substep: start this solve free (the active set's best guess); the
+            # projection above keeps it out of the surface, and it is re-examined after the solve
+            lift_normal[e, p] = n1
+            n1 = zero
+            n2 = zero
+            dep = 0.0
+        lifting[e, p] = 0
         normal_1[e, p] = n1
         normal_2[e, p] = n2
         depth[e, p] = dep
@@ -534,23 +544,32 @@ def take_step(
         solve_constraints(x, normal_1, normal_2, force, jac, wjac, band, rhs, comp, mu, e, n, g, clamped,
                           w_interior, rest_length, stretch_alpha, bend_alpha, tangent_clamp, dt * dt)
         released = int(0)
-        if attempt < ACTIVE_SET_PASSES - 1:
-            for p in range(n):
-                n1 = normal_1[e, p]
-                n2 = normal_2[e, p]
-                fp = force[e, p]
-                if wp.dot(n2, fp) > 0.0:
+        for p in range(n):
+            n1 = normal_1[e, p]
+            n2 = normal_2[e, p]
+            fp = force[e, p]
+            pull2 = wp.dot(n2, fp) > 0.0
+            pull1 = wp.dot(n1, fp) > 0.0
+            if pull1 or pull2:
+                lifting[e, p] = 1  # the next substep starts this particle free
+            if attempt < ACTIVE_SET_PASSES - 1:
+                if pull2:
                     normal_2[e, p] = zero
                     released = released + 1
-                if wp.dot(n1, fp) > 0.0:
+                if pull1:
                     normal_1[e, p] = normal_2[e, p]
                     normal_2[e, p] = zero
                     released = released + 1
                 if wp.length(normal_1[e, p]) == 0.0:
                     depth[e, p] = 0.0
         attempt = attempt + 1
+        solves[e] = solves[e] + 1
         if released == 0:
             attempt = ACTIVE_SET_PASSES
+    for p in range(n):
+        ln = lift_normal[e, p]
+        if wp.dot(ln, force[e, p]) > 0.0:
+            lifting[e, p] = 1
     # trust region: a Newton step that would move a particle more than half a segment (a stiff
     # rope released far from equilibrium) is shortened as a whole; later substeps finish it
     largest = float(0.0)
@@ -670,11 +689,14 @@ def simulate_frames(
     comp: wp.array2d(dtype=float),  # [env, row] alpha / dt^2
     mu: wp.array2d(dtype=float),  # [env, row] last step's multipliers / dt^2 (warm start)
     warm: wp.array2d(dtype=wp.vec3),  # [env, particle] J^T mu
+    lifting: wp.array2d(dtype=int),  # [env, particle] 1 if the last solve pulled it off a surface
+    lift_normal: wp.array2d(dtype=wp.vec3),  # that surface's normal while it starts a solve free
     record: wp.array3d(dtype=wp.vec3),  # [env, k, particle] state after frame (k + 1) * record_every
     record_every: int,
     max_stretch: wp.array(dtype=float),  # running max of |segment| / l
     diverged: wp.array(dtype=int),  # 1 once any particle left the finite, bounded world
     splits: wp.array(dtype=int),  # substeps that had to be split (a health statistic)
+    solves: wp.array(dtype=int),  # exact solves taken (active-set passes included)
 ):
     e = wp.tid() + env_offset
     g = model.grasp_index[e]
@@ -700,7 +722,7 @@ def simulate_frames(
                 alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
                 pose = gripper_pose(gripper, e, frame, alpha)
                 residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, jac, wjac, band,
-                                     rhs, comp, mu, warm, ring, e, n, g, clamped, pose, h, model, w_interior,
+                                     rhs, comp, mu, warm, lifting, lift_normal, solves, ring, e, n, g, clamped, pose, h, model, w_interior,
                                      rest_length, radius, friction, wall_step)
                 if residual > tolerance and split < MAX_SPLIT:
                     for p in range(n):
