@@ -1,0 +1,164 @@
+"""Flexibility data, estimators, checkpoints and the `dlo flex` runners (tiny sizes)."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models import flex_data
+from models.flex_data import augment, collect, load_dataset, save_dataset
+from models.flex_estimators import (NetworkEstimator, load_checkpoint, load_estimator, validate_points)
+from models.flex_train import TrainConfig, train
+from workbench import flex_cli
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset():
+    return collect(24, seed=3)
+
+
+def _args(adder, argv):
+    p = argparse.ArgumentParser()
+    adder(p)
+    return p.parse_args(argv)
+
+
+def test_collection_is_deterministic_for_a_seed_and_labels_span_the_presets(tiny_dataset):
+    again = collect(24, seed=3)
+    np.testing.assert_array_equal(tiny_dataset.points_m, again.points_m)
+    np.testing.assert_array_equal(tiny_dataset.flexibility, again.flexibility)
+    assert tiny_dataset.points_m.shape == (24, 20, 2)
+    lo, hi = tiny_dataset.meta["f_target_range_per_m"]
+    assert lo < 2.0 < 100.0 < hi
+    assert np.all((tiny_dataset.flexibility > lo - 1) & (tiny_dataset.flexibility < hi + 1))
+    assert not np.array_equal(collect(24, seed=4).flexibility, tiny_dataset.flexibility)
+
+
+def test_dataset_round_trip_keeps_arrays_and_metadata(tiny_dataset, tmp_path):
+    npz, meta = save_dataset(tmp_path / "d.npz", tiny_dataset)
+    back = load_dataset(npz)
+    np.testing.assert_array_equal(back.points_m, tiny_dataset.points_m)
+    assert json.loads(meta.read_text())["seed"] == 3 and back.meta["version"] == flex_data.DATASET_VERSION
+
+
+def test_dataset_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.npz"):
+        load_dataset(tmp_path / "nope.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz.*unreadable"):
+        load_dataset(bad)
+
+
+def test_augmentation_statistics():
+    rng = np.random.default_rng(0)
+    p = np.ones((4000, 20, 2))
+    out = augment(np.zeros_like(p), rng)
+    assert abs(out.std() - 0.003 * np.sqrt(np.mean(np.linspace(0.85, 1, 1001) ** 2))) < 1e-4
+    scaled = augment(p, rng, noise_std_m=0.0)
+    lam = scaled[:, 0, 0]
+    assert lam.min() >= 0.85 and lam.max() <= 1.0 and abs(lam.mean() - 0.925) < 0.005
+    assert np.allclose(scaled, lam[:, None, None])  # one lambda per rope
+
+
+def test_input_points_are_paper_p21_to_p40_relative_to_the_grasp(tiny_dataset):
+    # p_21 is 11 segments from the grasp p_10: within 11 * 1.2 cm of the clamp
+    dist = np.linalg.norm(tiny_dataset.points_m[:, 0], axis=-1)
+    assert np.all(dist <= 11 * 0.012 + 1e-4) and np.all(dist > 0.05)
+
+
+def test_short_training_lowers_the_loss_and_checkpoint_round_trips(tiny_dataset, tmp_path):
+    res = train(tiny_dataset, TrainConfig(kind="gnn", epochs=15, batch_size=8))
+    assert res.train_loss[-1] < res.train_loss[0]
+    path = res.estimator.save(tmp_path / "g.pt")
+    back = load_checkpoint(path, expected_kind="gnn")
+    x = tiny_dataset.points_m[:5]
+    np.testing.assert_allclose(back.predict(x), res.estimator.predict(x), rtol=1e-6)
+    assert back.meta["config"]["hidden"] == 32 and back.meta["dataset_version"] == flex_data.DATASET_VERSION
+
+
+def test_checkpoint_errors_name_file_and_problem(tiny_dataset, tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"\x00garbage")
+    with pytest.raises(ValueError, match="corrupt.pt.*corrupt"):
+        load_checkpoint(corrupt)
+    est = train(tiny_dataset, TrainConfig(kind="mlp", epochs=1)).estimator
+    path = est.save(tmp_path / "m.pt")
+    with pytest.raises(ValueError, match="m.pt.*'mlp'.*expected 'gnn'"):
+        load_checkpoint(path, expected_kind="gnn")
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["meta"]["dataset_version"] = 999
+    torch.save(ckpt, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="old.pt.*dataset version 999"):
+        load_checkpoint(tmp_path / "old.pt")
+    ckpt["meta"]["dataset_version"] = flex_data.DATASET_VERSION
+    ckpt["meta"]["config"]["hidden"] = 16
+    torch.save(ckpt, tmp_path / "shape.pt")
+    with pytest.raises(ValueError, match="shape.pt.*does not match"):
+        load_checkpoint(tmp_path / "shape.pt")
+    with pytest.raises(ValueError, match="unknown estimator"):
+        load_estimator("cnn")
+
+
+def test_point_validation_says_what_is_wrong():
+    with pytest.raises(ValueError, match="exactly 20 points"):
+        validate_points(np.zeros((12, 2)))
+    with pytest.raises(ValueError, match="shape"):
+        validate_points(np.zeros((20, 3)))
+    bad = np.zeros((20, 2))
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        validate_points(bad)
+
+
+def test_estimate_command_reports_bad_files(tmp_path, capsys):
+    cases = {"short.json": {"points": [[0.1, -0.1]] * 5}, "nan.json": {"points": [[0.1, float("nan")]] * 20},
+             "nokey.json": {"pts": []}, "ragged.json": {"points": [[0.1], [0.2, 0.3]]}}
+    for name, obj in cases.items():
+        (tmp_path / name).write_text(json.dumps(obj))
+        rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
+                                         ["--points", str(tmp_path / name), "--model", "analytic", "--json"]))
+        assert rc == 2
+        assert name in capsys.readouterr().err
+    rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate, ["--points", str(tmp_path / "x.json")]))
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
+
+
+def test_shipped_gnn_estimates_a_settled_rope(tmp_path, capsys):
+    from models.flex_estimators import shipped_checkpoint
+
+    if not shipped_checkpoint("gnn").exists():
+        pytest.skip("no shipped checkpoint yet")
+    from sim.materials import PRESETS
+
+    pts = flex_data.observed_points([PRESETS["thin_nylon"]])[0]
+    (tmp_path / "p.json").write_text(json.dumps({"points": pts.tolist()}))
+    rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate, ["--points", str(tmp_path / "p.json"), "--json"]))
+    out = json.loads(capsys.readouterr().out)
+    true_f = float(flex_data.label_flexibility([PRESETS["thin_nylon"]])[0])
+    assert rc == 0 and out["model"] == "gnn" and out["flexibility"] == pytest.approx(true_f, rel=0.15)
+
+
+@pytest.mark.slow
+def test_collect_train_eval_end_to_end(tmp_path, capsys):
+    data = tmp_path / "d.npz"
+    assert flex_cli.run_collect(_args(flex_cli.add_arguments_collect,
+                                      ["--samples", "16", "--out", str(data), "--json"])) == 0
+    assert json.loads(capsys.readouterr().out)["samples"] == 16
+    assert flex_cli.run_train(_args(flex_cli.add_arguments_train,
+                                    ["--model", "all", "--dataset", str(data), "--epochs", "3",
+                                     "--out-dir", str(tmp_path), "--json"])) == 0
+    trained = json.loads(capsys.readouterr().out)["models"]
+    assert set(trained) == {"gnn", "mlp", "gnn-noaug"} and (tmp_path / "flex_gnn_curve.png").exists()
+    assert flex_cli.run_eval(_args(flex_cli.add_arguments_eval,
+                                   ["--eval-set", str(tmp_path / "e.npz"), "--bank-size", "20",
+                                    "--checkpoint-dir", str(tmp_path), "--out-dir", str(tmp_path),
+                                    "--json"])) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["model"] for r in out["rows"]] == ["analytic", "mlp", "gnn", "gnn-noaug"]
+    assert all(np.isfinite(r["d_pp_mm_mean"]) for r in out["rows"]) and out["frames"] == 31
+    assert (tmp_path / "table1.md").exists() and (tmp_path / "table1.png").exists()
