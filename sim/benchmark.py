@@ -32,6 +32,9 @@ class BenchResult:
     seconds_per_rollout_batch: float
     max_stretch_ratio: float
     diverged: int
+    solves_per_substep: float
+    """Exact solves per nominal substep, averaged over envs (active-set passes and splits included)."""
+    splits_per_substep: float
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -58,14 +61,19 @@ def bench_rollouts(envs: int, device: str | None = None, threads: int | None = N
     best = np.inf
     for _ in range(repeats):
         sim.set_positions(start)
+        sim.solves.zero_()
+        sim.splits.zero_()
         wp.synchronize_device(sim.device)
         t0 = time.perf_counter()
         result = sim.simulate(trajectory, on_divergence="report")
         wp.synchronize_device(sim.device)
         best = min(best, time.perf_counter() - t0)
     sim_seconds = (len(trajectory) - 1) * sim.timing.frame_dt_s
+    substeps = (len(trajectory) - 1) * sim.timing.substeps * envs
     return BenchResult(
         device=str(sim.device), envs=envs, threads=sim._threads, rollouts_per_s=envs / best,
         sim_seconds_per_s=envs * sim_seconds / best, seconds_per_rollout_batch=best,
         max_stretch_ratio=float(result.max_stretch_ratio.max()), diverged=int(result.diverged.sum()),
+        solves_per_substep=float(sim.solves.numpy().sum() / substeps),
+        splits_per_substep=float(sim.splits.numpy().sum() / substeps),
     )
