@@ -1,4 +1,4 @@
-"""``dlo flex collect|train|eval|estimate``: argument builders and runners for workbench/cli.py to wire.
+"""``dlo flex collect|train|eval|estimate|bench``: argument builders and runners for workbench/cli.py to wire.
 
 Each ``add_arguments_<cmd>(parser)`` fills an argparse parser; ``run_<cmd>(args)`` returns an exit code.
 With ``--json`` a command prints exactly one JSON object on stdout (progress bars go to stderr and
@@ -172,4 +172,37 @@ def run_estimate(args) -> int:
     except (FileNotFoundError, ValueError, TypeError) as exc:
         return _fail(f"{args.points}: {exc}")
     _emit({"flexibility": f, "model": args.model}, args.json, [f"flexibility f = {f:.4f} 1/m ({args.model})"])
+    return 0
+
+
+# ---- bench -----------------------------------------------------------------------------------
+def add_arguments_bench(p) -> None:
+    p.add_argument("--model", choices=["gnn", "mlp", "gnn-noaug"], default="gnn")
+    p.add_argument("--batches", default="1,1024", help="comma-separated batch sizes (default 1,1024)")
+    p.add_argument("--repeats", type=int, default=200, help="timed calls per batch size (median kept)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run_bench(args) -> int:
+    import numpy as np
+
+    from models.flex_estimators import load_estimator
+
+    try:
+        est = load_estimator(args.model)
+    except (FileNotFoundError, ValueError) as exc:
+        return _fail(str(exc))
+    rng = np.random.default_rng(0)
+    rows = []
+    for b in (int(s) for s in args.batches.split(",")):
+        x = rng.normal(0.0, 0.1, (b, 20, 2))
+        est.predict(x)
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            est.predict(x)
+            times.append(time.perf_counter() - t0)
+        rows.append({"batch": b, "median_ms": round(1e3 * float(np.median(times)), 4)})
+    _emit({"model": args.model, "rows": rows}, args.json,
+          [f"{args.model} batch {r['batch']}: {r['median_ms']} ms per call (median)" for r in rows])
     return 0
