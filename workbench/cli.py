@@ -145,6 +145,27 @@ def _add_delegated(sub, name: str, module: str, help_text: str) -> None:
     p.set_defaults(func=impl.run)
 
 
+# ---- dlo flex -----------------------------------------------------------------------------------
+FLEX_COMMANDS = {
+    "collect": "simulate the flexibility dataset (labels from settled ropes, augmented inputs)",
+    "train": "train the GNN, MLP or GNN without augmentation; checkpoint plus training curve",
+    "eval": "Table I: d_pp of every estimator on the held-out real-like set, table and figure",
+    "estimate": "estimate the flexibility of one observed rope from a JSON file of points",
+    "bench": "estimator inference latency",
+}
+
+
+def _add_flex(sub) -> None:
+    from workbench import flex_cli
+
+    flex = sub.add_parser("flex", help="flexibility: data, estimators and Table I")
+    flex_sub = flex.add_subparsers(dest="flex_command", required=True)
+    for name, help_text in FLEX_COMMANDS.items():
+        p = flex_sub.add_parser(name, help=help_text, description=help_text)
+        getattr(flex_cli, f"add_arguments_{name}")(p)
+        p.set_defaults(func=getattr(flex_cli, f"run_{name}"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dlo", description="DLO insertion workbench: simulation, learning, robot bridge and UI.")
@@ -152,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_delegated(sub, "workbench", "workbench.app.cli",
                    "run the interactive viser workbench (browse to http://127.0.0.1:8080)")
     _add_sim(sub)
+    _add_flex(sub)
     _add_bench(sub)
     _add_delegated(sub, "bridge", "workbench.bridge.cli",
                    "run the Franka bridge process (sim backend by default, or a real arm via franky)")
