@@ -197,6 +197,20 @@ class RopeController:
                 self.state.gripper_target[3] = math.radians(v)
             return math.degrees(self.state.gripper_target[3])
 
+    def follow_gripper(self, pose) -> None:
+        """Drive the gripper towards ``pose`` (x, y, z, pitch; the arm's TCP) at the follow speed,
+        or, with None, go back to the sliders' speed. The bridge has already checked the arm's path
+        against the ring, so no clearance check here."""
+        with self._lock:
+            if pose is None:
+                self.state.following = False
+                return
+            pose = np.asarray(pose, dtype=float)
+            if pose.shape != (4,) or not np.all(np.isfinite(pose)):
+                return
+            self.state.gripper_target = pose.copy()
+            self.state.following = True
+
     # ---- time --------------------------------------------------------------------------------
     def step(self) -> Snapshot:
         """Advance one frame (1/60 s) with the gripper moving towards its target; reset on divergence."""
@@ -206,8 +220,11 @@ class RopeController:
             dt = self.sim.timing.frame_dt_s
             start = s.gripper_pose.copy()
             end = start.copy()
-            end[:3] = _approach(start[:3], s.gripper_target[:3], self.config.gripper_speed_m_per_s * dt)
-            end[3:] = _approach(start[3:], s.gripper_target[3:], self.config.gripper_turn_rate_rad_per_s * dt)
+            speed, turn = self.config.gripper_speed_m_per_s, self.config.gripper_turn_rate_rad_per_s
+            if s.following:
+                speed, turn = self.config.follow_speed_m_per_s, self.config.follow_turn_rate_rad_per_s
+            end[:3] = _approach(start[:3], s.gripper_target[:3], speed * dt)
+            end[3:] = _approach(start[3:], s.gripper_target[3:], turn * dt)
             s.gripper_pose = end
             try:
                 s.positions_m = self.sim.simulate(np.stack([start, end])).positions_m[0]

@@ -22,6 +22,10 @@ GRIPPER_COLOR = (90, 90, 100)
 MIN_DRAWN_DIAMETER_M = 0.006
 """Thin ropes (silk is 2 mm) are drawn at least this thick so they stay visible."""
 TABLE_SIZE_M = (0.9, 0.5, 0.02)
+TABLE_CENTRE_X_M = 0.05
+ROBOT_TABLE_X_RANGE_M = (-0.65, 0.5)
+"""With the arm drawn the table reaches under its base (at x = -0.45 by default): the arm is mounted
+on the same table top, z = 0, as in the bridge's default T_base_sim."""
 PARTICLE_SIZE_RATIO = 1.0
 """Particle marker size relative to the tube: as wide, so the tube shows between the beads."""
 
@@ -34,12 +38,16 @@ def pitch_quaternion(pitch_rad: float) -> tuple[float, float, float, float]:
 class RopeScene:
     """Owns the scene handles; ``update(snapshot)`` moves them to the latest frame."""
 
-    def __init__(self, scene, snapshot: Snapshot):
+    def __init__(self, scene, snapshot: Snapshot, with_robot: bool = False):
         scene.set_up_direction("+z")
+        size, centre_x = TABLE_SIZE_M, TABLE_CENTRE_X_M
+        if with_robot:
+            lo, hi = ROBOT_TABLE_X_RANGE_M
+            size, centre_x = (hi - lo, TABLE_SIZE_M[1], TABLE_SIZE_M[2]), (hi + lo) / 2
         # No shadows on the table: under SwiftShader they render as streaks of shadow acne.
-        scene.add_box("/table", color=TABLE_COLOR, dimensions=TABLE_SIZE_M, receive_shadow=False,
-                      position=(0.05, 0.0, -TABLE_SIZE_M[2] / 2))
-        scene.add_grid("/table/grid", width=TABLE_SIZE_M[0], height=TABLE_SIZE_M[1], cell_size=0.05,
+        scene.add_box("/table", color=TABLE_COLOR, dimensions=size, receive_shadow=False,
+                      position=(centre_x, 0.0, -size[2] / 2))
+        scene.add_grid("/table/grid", width=size[0], height=size[1], cell_size=0.05,
                        section_size=0.25, shadow_opacity=0.0, position=(0.0, 0.0, TABLE_SIZE_M[2] / 2 + 1e-3))
         ring_mesh = snapshot.ring.mesh()
         self._ring = scene.add_mesh_simple("/ring", vertices=ring_mesh.vertices.astype(np.float32),

@@ -35,6 +35,10 @@ class ViewerConfig:
     gripper_speed_m_per_s: float = 0.3
     """How fast the gripper follows a new height: a slider jump must not teleport the clamp."""
     gripper_turn_rate_rad_per_s: float = np.pi / 2
+    follow_speed_m_per_s: float = 2.0
+    """While the gripper follows the arm's TCP: fast enough to track any planned motion, yet the
+    first catch-up (the arm starts elsewhere) takes a few frames instead of one jump."""
+    follow_turn_rate_rad_per_s: float = 4 * np.pi
     settle_damping_per_s: float = 8.0
     """Drag used only while a fresh rope settles (at start and after a reset) [1/s]."""
     settle_s: float = 2.0
@@ -64,3 +68,5 @@ class ViewerState:
     notice: str = ""
     """The last message for the user (a clamp, a refusal, a reset); empty when nothing happened."""
     notice_count: int = 0
+    following: bool = False
+    """True while the gripper follows the robot's TCP (sim backend, a motion running)."""

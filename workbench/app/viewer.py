@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import time
 
 import viser
@@ -9,34 +10,68 @@ import viser
 from workbench.app.controller import RopeController
 from workbench.app.loop import RealTimeLoop
 from workbench.app.panels import ControlPanels
+from workbench.app.robot import BridgeOptions, RobotLink
 from workbench.app.scene import RopeScene
 from workbench.app.state import ViewerConfig, ViewerState
 
 FRAME_RATE_HZ = 60.0
 STATS_PERIOD_S = 0.5
+ROBOT_PANEL_PERIOD_S = 0.1
+READY_Q = (0.0, -0.7853981633974483, 0.0, -2.356194490192345, 0.0, 1.5707963267948966, 0.7853981633974483)
+"""The bridge's ready pose, drawn until the bridge reports the arm's joints."""
 CAMERA_POSITION_M = (0.26, -0.46, 0.32)
 CAMERA_LOOK_AT_M = (0.12, 0.0, 0.25)
 """Looking at the insertion plane (x-z) from -y, slightly above; the look-at point sits right of the
 scene so the GUI panel (top right) does not cover the rope."""
+ROBOT_CAMERA_POSITION_M = (0.0, -1.25, 0.6)
+ROBOT_CAMERA_LOOK_AT_M = (-0.08, 0.0, 0.3)
+"""With the arm: further back and left, so the arm on its pedestal, the rope and the ring all show."""
 
 
 class WorkbenchViewer:
     """Serve the live rope on ``http://host:port``; ``start()`` begins stepping, ``stop()`` ends everything.
 
     Binds loopback by default; viser's share-URL feature is never used and its button is hidden.
+
+    With ``robot`` (bridge options) the viewer also owns a bridge process (``RobotLink``), draws the
+    arm from its URDF, and adds the STOP button and the Robot folder; ``start_bridge=False`` (the
+    CLI's ``--no-bridge``) leaves it disconnected until "Restart bridge" is pressed. With the sim
+    backend the gripper, and so the rope's clamp, follows the arm's TCP while a motion runs.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig = ViewerConfig(),
-                 verbose: bool = False):
+                 verbose: bool = False, robot: BridgeOptions | None = None, start_bridge: bool = True):
         self.controller = RopeController(config)
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.gui.configure_theme(show_share_button=False, control_width="medium")
-        self.server.initial_camera.position = CAMERA_POSITION_M
-        self.server.initial_camera.look_at = CAMERA_LOOK_AT_M
-        self.scene = RopeScene(self.server.scene, self.controller.snapshot())
+        self.server.initial_camera.position = CAMERA_POSITION_M if robot is None else ROBOT_CAMERA_POSITION_M
+        self.server.initial_camera.look_at = CAMERA_LOOK_AT_M if robot is None else ROBOT_CAMERA_LOOK_AT_M
+        try:
+            self._build(robot, start_bridge)
+        except BaseException:  # Ctrl-C while loading the arm: do not leave the server running
+            self.server.stop()
+            raise
+
+    def _build(self, robot: BridgeOptions | None, start_bridge: bool) -> None:
+        self.scene = RopeScene(self.server.scene, self.controller.snapshot(), with_robot=robot is not None)
+        self.robot: RobotLink | None = None
+        self.arm = None
+        self.robot_panel = None
+        self._start_bridge = start_bridge
+        if robot is not None:
+            from workbench.app.arm import ArmScene
+            from workbench.app.robot_panel import RobotPanel
+
+            self.robot = RobotLink(robot)
+            self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
+            self.robot_panel = RobotPanel(self.server, self.robot, self.controller)
         self.panels = ControlPanels(self.server, self.controller)
+        if self.robot is not None:
+            self.robot.on_notice(self.panels.show_notice)
+            self.robot.on_motion_end(self.panels.sync)  # the gripper sliders show where the arm left it
         self.loop = RealTimeLoop(self._frame, FRAME_RATE_HZ)
         self._last_stats = 0.0
+        self._last_robot_panel = 0.0
 
     @property
     def state(self) -> ViewerState:
@@ -51,21 +86,46 @@ class WorkbenchViewer:
         return f"http://{self.server.get_host()}:{self.port}"
 
     def _frame(self) -> None:
+        robot = self.robot
+        if robot is not None:
+            self.controller.follow_gripper(robot.follow_pose)
         snapshot = self.controller.step()
         with self.server.atomic():
             self.scene.update(snapshot)
+            if robot is not None:
+                self._draw_robot()
         now = time.perf_counter()
+        if robot is not None and now - self._last_robot_panel >= ROBOT_PANEL_PERIOD_S:
+            self._last_robot_panel = now
+            self.robot_panel.refresh()
         if now - self._last_stats >= STATS_PERIOD_S:
             self._last_stats = now
             self.panels.show_stats(self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds,
                                    self.controller.state.resets)
 
+    def _draw_robot(self) -> None:
+        state = self.robot.state
+        if state is not None:
+            self.arm.set_joints(state.q, state.gripper_width_m)
+        plan = self.robot.plan
+        self.arm.show_plan(self.server, None if plan is None else plan.tcp_sim, self.robot.plan_version)
+
     def start(self) -> "WorkbenchViewer":
+        """Start the bridge (if asked; it takes a second or two) and the real-time loop."""
+        if self.robot is not None and self._start_bridge:
+            self.robot.start()
+        # Move everything built so far (warp, viser, the arm's meshes: ~10^5 objects) out of the
+        # collector's reach: a full collection of them paused every thread for ~0.1 s, longer than
+        # the bridge's heartbeat timeout, so motions were stopped as "heartbeat_lost".
+        gc.collect()
+        gc.freeze()
         self.loop.start()
         return self
 
     def stop(self) -> None:
         self.loop.stop()
+        if self.robot is not None:
+            self.robot.close()
         self.server.stop()
 
     def __enter__(self) -> "WorkbenchViewer":

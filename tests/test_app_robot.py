@@ -1,0 +1,204 @@
+"""The Robot panel against a real sim-backend bridge process (loopback, free ports): Plan draws the
+planned TCP path, Run needs the Arm tick, a run moves the arm and the rope's gripper follows its TCP,
+STOP halts it, and a killed bridge shows as disconnected until Restart brings it back.
+
+Buttons are pressed server-side (``button.value = True`` runs the click callbacks, as a browser
+click does); the page itself is tested in test_app_browser.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from browser import free_port, wait_until
+from workbench.app import WorkbenchViewer, cli
+from workbench.app.robot import BridgeOptions, RobotLink
+
+FAST = BridgeOptions(speed_scale=1.0)
+"""Plans at Franka's full limits: the placeholder primitive then takes about 4 s instead of 10."""
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    v = WorkbenchViewer(port=free_port(), robot=FAST).start()
+    assert wait_until(lambda: v.robot.connected, timeout_s=10), v.robot.status_line()
+    yield v
+    v.stop()
+
+
+def press(button) -> None:
+    button.value = True
+
+
+def wait_idle(link: RobotLink, timeout_s: float = 30.0) -> None:
+    assert wait_until(lambda: not link.motion_active and link.state is not None and link.state.mode != "moving",
+                      timeout_s=timeout_s), link.motion_line()
+
+
+def test_cli_flags_default_to_the_simulated_robot_and_a_started_bridge():
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args([])
+    assert (args.robot, args.robot_ip, args.no_bridge) == ("sim", None, False)
+    args = parser.parse_args(["--robot", "franka", "--robot-ip", "172.16.0.2", "--no-bridge"])
+    assert (args.robot, args.robot_ip, args.no_bridge) == ("franka", "172.16.0.2", True)
+    assert BridgeOptions("franka", "172.16.0.2").bridge_args()[:2] == ["--backend", "franka"]
+    assert "172.16.0.2" in BridgeOptions("franka", "172.16.0.2").bridge_args()
+    assert "127.0.0.1" in BridgeOptions().bridge_args()  # loopback only
+
+
+def test_status_shows_the_connected_sim_bridge_and_the_arm_at_its_joints(viewer):
+    link = viewer.robot
+    viewer.robot_panel.refresh()
+    status = viewer.robot_panel.status.content
+    assert "**connected**" in status and "backend sim" in status and "robot panda" in status, status
+    assert "mode idle" in status
+    assert wait_until(lambda: viewer.arm.configuration is not None
+                      and np.allclose(viewer.arm.configuration[:7], link.state.q, atol=1e-4))
+    assert viewer.robot_panel.stop.visible and viewer.robot_panel.run.visible
+
+
+def test_plan_returns_a_trajectory_and_draws_its_tcp_path(viewer):
+    link, panel = viewer.robot, viewer.robot_panel
+    press(panel.plan_button)
+    plan = link.plan
+    assert plan is not None, link.notice
+    assert plan.q.shape[1] == 7 and len(plan.t) > 20
+    assert [s.get("name", s.get("action")) for s in plan.steps][-1] == "insert"
+    end = viewer.state.gripper_pose
+    assert np.allclose(plan.tcp_sim[-1, :3], end[:3] - [0, 0, 0.10], atol=2e-3)  # lowered by 10 cm
+    assert math.isclose(plan.tcp_sim[-1, 3], math.pi / 2, abs_tol=1e-3)  # pitch 90 degrees
+    assert wait_until(lambda: viewer.arm.plan_points is not None
+                      and len(viewer.arm.plan_points) == len(plan.tcp_sim) - 1)
+    assert np.allclose(viewer.arm.plan_points[-1, 1], plan.tcp_sim[-1, :3], atol=1e-5)
+    assert plan.plan_id in panel.plan_info.content
+
+
+def test_run_without_arming_is_refused_with_a_notice(viewer):
+    link, panel = viewer.robot, viewer.robot_panel
+    press(panel.plan_button)
+    q0 = link.state.q.copy()
+    panel.arm.value = False
+    count = link.notice_count
+    press(panel.run)
+    assert link.notice_count == count + 1 and "Arm" in link.notice
+    assert "Arm" in viewer.panels.notice.content  # shown in the Status folder too
+    time.sleep(0.3)
+    assert not link.motion_active and link.state.mode == "idle"
+    assert np.allclose(link.state.q, q0)
+
+
+def test_armed_run_moves_the_arm_and_the_gripper_follows_its_tcp_to_the_end_pose(viewer):
+    link, panel = viewer.robot, viewer.robot_panel
+    press(panel.plan_button)
+    plan = link.plan
+    q0 = link.state.q.copy()
+    panel.arm.value = True
+    press(panel.run)
+    assert link.motion_active, link.notice
+    assert not link.armed and not panel.arm.value  # one confirmation, one motion
+    assert wait_until(lambda: np.abs(link.state.q - q0).max() > 0.05, timeout_s=5)
+    # Mid-motion (after the first catch-up) the simulated gripper is where the arm's TCP is.
+    assert wait_until(lambda: link.state.motion["progress"] > 0.3, timeout_s=10)
+    gaps = []
+    for _ in range(10):
+        gaps.append(np.linalg.norm(viewer.state.gripper_pose[:3] - np.array(link.state.tcp_sim[:3])))
+        time.sleep(0.05)
+    assert viewer.state.following
+    assert np.median(gaps) < 0.03, gaps  # within a few frames of TCP travel
+    wait_idle(link)
+    assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
+    assert "succeeded" in link.result
+    assert np.allclose(link.state.q, plan.q_end, atol=1e-3)
+    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, plan.tcp_sim[-1], atol=2e-3), timeout_s=2), \
+        (viewer.state.gripper_pose, plan.tcp_sim[-1])
+    held = viewer.state.positions_m[viewer.state.grasp_index]
+    assert np.allclose(held, plan.tcp_sim[-1, :3], atol=2e-3)  # the rope's clamp came along
+    assert wait_until(lambda: not viewer.state.following, timeout_s=1)
+
+
+def test_stop_halts_a_running_motion_and_latches_until_recover(viewer):
+    link, panel = viewer.robot, viewer.robot_panel
+    press(panel.plan_button)
+    assert link.plan is not None, link.notice
+    panel.arm.value = True
+    press(panel.run)
+    assert wait_until(lambda: link.state.mode == "moving", timeout_s=3)
+    time.sleep(0.5)
+    press(panel.stop)
+    assert wait_until(lambda: link.state.mode == "estopped" and not link.motion_active, timeout_s=3)
+    assert link.state.motion["state"] == "stopped" and "stopped" in link.result
+    q = link.state.q.copy()
+    time.sleep(0.3)
+    assert np.allclose(link.state.q, q, atol=1e-6)  # it stays stopped
+    assert np.abs(link.state.dq).max() < 1e-6
+    press(panel.recover)
+    assert wait_until(lambda: link.state.mode == "idle", timeout_s=2)
+
+
+def test_a_killed_bridge_shows_disconnected_and_restart_brings_it_back(viewer):
+    link, panel = viewer.robot, viewer.robot_panel
+    old = link.process
+    old.process.kill()
+    assert wait_until(lambda: not link.connected, timeout_s=2)
+    assert wait_until(lambda: "**disconnected**" in panel.status.content, timeout_s=2), panel.status.content
+    count = link.notice_count
+    press(panel.plan_button)
+    assert link.notice_count > count and "disconnected" in link.notice
+    press(panel.restart)
+    assert wait_until(lambda: link.connected, timeout_s=15), link.status_line()
+    assert link.process is not old and link.process.process.poll() is None
+    assert wait_until(lambda: "**connected**" in panel.status.content, timeout_s=2)
+    press(panel.plan_button)
+    assert link.plan is not None, link.notice
+
+
+def test_a_bridge_that_cannot_start_shows_why():
+    link = RobotLink(BridgeOptions(robot="franka"))  # no --robot-ip: the bridge refuses to start
+    try:
+        assert not link.start()
+        assert not link.connected
+        assert "robot-ip" in link.status_line() and "**disconnected**" in link.status_line()
+        assert "did not start" in link.notice
+    finally:
+        link.close()
+
+
+def _children(pid: int) -> list[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(c) for c in f.read().split()]
+
+
+def test_ctrl_c_stops_the_workbench_and_its_bridge_process():
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "workbench.app", "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if "Ctrl-C stops" in line:
+                break
+        children = _children(proc.pid)
+        assert len(children) == 1, "".join(lines)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = "".join(lines) + out
+    assert proc.returncode == 0, out
+    assert "robot bridge (sim) on tcp://127.0.0.1:" in out and "stopped" in out
+    assert "Traceback" not in out, out
+    assert wait_until(lambda: not os.path.exists(f"/proc/{children[0]}"), timeout_s=5), \
+        f"the bridge process {children[0]} outlived the workbench"

@@ -1,0 +1,93 @@
+"""The Franka arm in the scene, from its URDF, and the planned TCP path.
+
+The arm is drawn with viser's ``ViserUrdf`` under ``/arm``, a frame placed at the robot base in the
+simulator frame: the bridge maps p_base = T_base_sim @ p_sim, so the base sits at T_base_sim^-1.
+The URDF is found from the installed ``example-robot-data`` distribution's file list (as
+``workbench.bridge.kinematics`` does), never from a hard-coded path.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import pathlib
+
+import numpy as np
+
+PANDA_URDF_SUFFIX = "robots/panda_description/urdf/panda.urdf"
+PLAN_COLOR = (20, 170, 60)
+PLAN_THICKNESS_M = 0.004
+
+
+def panda_urdf() -> pathlib.Path:
+    """The Panda URDF shipped by example-robot-data (FileNotFoundError saying what to install)."""
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        raise FileNotFoundError("the Python package 'example-robot-data' is not installed; "
+                                "pip install example-robot-data") from None
+    for f in dist.files or ():
+        if str(f).replace("\\", "/").endswith(PANDA_URDF_SUFFIX):
+            return pathlib.Path(dist.locate_file(f)).resolve()
+    raise FileNotFoundError(f"example-robot-data has no file ending in {PANDA_URDF_SUFFIX!r}")
+
+
+def rotation_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (w, x, y, z) of a proper rotation matrix."""
+    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    return float(w), float(x), float(y), float(z)
+
+
+class ArmScene:
+    """``/arm`` (the URDF at the base pose) and ``/robot/plan`` (the planned TCP path)."""
+
+    def __init__(self, server, T_base_sim: np.ndarray, urdf: pathlib.Path | None = None,
+                 ready_q: np.ndarray | None = None):
+        from viser.extras import ViserUrdf  # yourdfpy + pycollada: only when an arm is drawn
+
+        T_sim_base = np.linalg.inv(np.asarray(T_base_sim, dtype=float))
+        scene = server.scene
+        self.base = scene.add_frame("/arm", show_axes=False, position=tuple(T_sim_base[:3, 3]),
+                                    wxyz=rotation_wxyz(T_sim_base[:3, :3]))
+        self.urdf = ViserUrdf(server, urdf if urdf is not None else panda_urdf(), root_node_name="/arm")
+        self.joint_names = self.urdf.get_actuated_joint_names()
+        self._cfg: np.ndarray | None = None
+        self._plan = None
+        self._plan_version = -1
+        if ready_q is not None:
+            self.set_joints(ready_q, 0.08)
+
+    def set_joints(self, q, gripper_width_m: float) -> None:
+        """Pose the arm: 7 joint angles [rad] and the finger opening [m] (each finger moves half)."""
+        cfg = np.zeros(len(self.joint_names))
+        cfg[:7] = np.asarray(q, dtype=float)[:7]
+        if len(cfg) > 7:
+            cfg[7:] = max(0.0, min(0.04, gripper_width_m / 2))
+        if self._cfg is None or not np.allclose(cfg, self._cfg, atol=1e-5):
+            self._cfg = cfg
+            self.urdf.update_cfg(cfg)
+
+    @property
+    def configuration(self) -> np.ndarray | None:
+        return None if self._cfg is None else self._cfg.copy()
+
+    def show_plan(self, server, tcp_sim: np.ndarray | None, version: int) -> None:
+        """Draw the planned TCP path (gripper poses, (N, 4)) as line segments; None removes it."""
+        if version == self._plan_version:
+            return
+        self._plan_version = version
+        if self._plan is not None:
+            self._plan.remove()
+            self._plan = None
+        if tcp_sim is not None and len(tcp_sim) >= 2:
+            p = np.asarray(tcp_sim, dtype=np.float32)[:, :3]
+            segments = np.stack([p[:-1], p[1:]], axis=1)
+            self._plan = server.scene.add_line_segments("/robot/plan", segments, PLAN_COLOR,
+                                                        thickness=PLAN_THICKNESS_M)
+
+    @property
+    def plan_points(self) -> np.ndarray | None:
+        """The drawn path's segment end points, (N-1, 2, 3), or None when none is drawn."""
+        return None if self._plan is None else np.asarray(self._plan.points)

@@ -1,0 +1,374 @@
+"""The workbench's side of the Franka bridge: the bridge process, its clients and what the page shows.
+
+``RobotLink`` owns one bridge child process (``workbench.bridge.local.spawn_bridge``, loopback, free
+ports), a command client, a state subscriber thread and the motion thread. It holds no GUI: the
+Robot panel and the arm in the scene read its fields, and tests drive it directly.
+
+Safety lives in the bridge; this class adds only the page's own rules: a motion needs a plan and an
+explicit arm step (disarmed again when a motion starts or a new plan arrives), and the e-stop is
+always sent, whatever the page believes about the bridge. While a motion runs, the motion thread
+polls ``status`` through ``BridgeClient.wait_motion``, which is the client's heartbeat.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from workbench.bridge.client import BridgeClient, BridgeError, BridgeState, PlanPreview, StateSubscriber
+from workbench.bridge.frames import default_T_base_sim
+from workbench.bridge.local import BridgeProcess, spawn_bridge
+
+STATE_STALE_S = 1.0
+"""No state message for this long means the bridge is shown as disconnected."""
+LIFT_HEIGHT_M = 0.1
+END_DROP_M = 0.10
+"""Placeholder primitive until the policy supplies one: end = start lowered by 10 cm, pitch 90 deg."""
+END_PITCH_RAD = math.pi / 2
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeOptions:
+    """How the workbench starts its bridge (``--robot``, ``--robot-ip``)."""
+
+    robot: str = "sim"
+    """``sim`` (simulated Panda, the default) or ``franka`` (a real arm through franky)."""
+    robot_ip: str | None = None
+    speed_scale: float | None = None
+    """Fraction of Franka's joint limits the plans use; None: the bridge's default."""
+    extra_args: tuple[str, ...] = ()
+
+    def bridge_args(self) -> list[str]:
+        args = ["--backend", self.robot, "--bind", "127.0.0.1", "--port", "0", "--state-port", "0"]
+        if self.robot_ip:
+            args += ["--robot-ip", self.robot_ip]
+        return args + list(self.extra_args)
+
+
+def placeholder_primitive(held_position_m, gripper_pose) -> dict:
+    """The primitive the Robot panel plans until the policy supplies one (see module constants)."""
+    start = [float(v) for v in gripper_pose]
+    end = [start[0], start[1], start[2] - END_DROP_M, END_PITCH_RAD]
+    return {"grasp": [float(v) for v in held_position_m], "lift_height_m": LIFT_HEIGHT_M,
+            "start": start, "end": end}
+
+
+def ring_obstacle(ring) -> dict:
+    """The protocol's ring object for a ``sim.ring.Ring``."""
+    return {"center": [float(v) for v in ring.centre_m], "axis_angle_rad": float(ring.angle_rad),
+            "inner_radius_m": float(ring.inner_radius_m), "outer_radius_m": float(ring.outer_radius_m),
+            "depth_m": float(ring.depth_m)}
+
+
+class RobotLink:
+    """One bridge process and the page's view of it; ``start()`` spawns it, ``close()`` stops it."""
+
+    def __init__(self, options: BridgeOptions = BridgeOptions(), T_base_sim: np.ndarray | None = None,
+                 spawn: Callable[[list[str]], BridgeProcess] = spawn_bridge):
+        self.options = options
+        self.T_base_sim = default_T_base_sim() if T_base_sim is None else np.asarray(T_base_sim, float)
+        self._spawn = spawn
+        self._lock = threading.RLock()
+        self._listeners: list[Callable[[str], None]] = []
+        self._motion_listeners: list[Callable[[], None]] = []
+        self._generation = 0
+        self._start_threads: list[threading.Thread] = []
+        self.process: BridgeProcess | None = None
+        self._cmd: BridgeClient | None = None
+        self.hello: dict | None = None
+        self.state: BridgeState | None = None
+        self.state_time = 0.0
+        """``time.monotonic()`` of the last state received."""
+        self.starting = False
+        self.start_error: str | None = None
+        """Why the last start failed (the bridge's own output), None if it did not."""
+        self.plan: PlanPreview | None = None
+        self.plan_version = 0
+        self.armed = False
+        self.motion_active = False
+        """True from ``run()`` until the motion thread saw the motion end."""
+        self.result = "no motion yet"
+        self.notice = ""
+        self.notice_count = 0
+        self.closed = False
+
+    # ---- notices -----------------------------------------------------------------------------
+    def on_notice(self, listener: Callable[[str], None]) -> None:
+        self._listeners.append(listener)
+
+    def _notify(self, text: str) -> None:
+        self.notice = text
+        self.notice_count += 1
+        for listener in self._listeners:
+            listener(text)
+
+    # ---- process -----------------------------------------------------------------------------
+    def start(self) -> bool:
+        """Spawn the bridge and connect; False (with a notice and ``start_error``) if it did not come up.
+
+        The spawn runs on its own thread, joined here: a Ctrl-C that interrupts the wait cannot lose
+        the child process, because ``close()`` waits for that thread and it stops what it started.
+        """
+        result: list[bool] = []
+        thread = threading.Thread(target=lambda: result.append(self._start()), name="bridge-start",
+                                  daemon=True)
+        with self._lock:
+            self._start_threads = [t for t in self._start_threads if t.is_alive()] + [thread]
+        thread.start()
+        thread.join()
+        return bool(result and result[0])
+
+    def _start(self) -> bool:
+        with self._lock:
+            self._generation += 1
+            generation = self._generation
+            self.starting = True
+        try:
+            process = self._spawn(self.options.bridge_args())
+        except (RuntimeError, OSError) as err:
+            with self._lock:
+                self.starting = False
+                self.start_error = str(err).strip() or repr(err)
+            self._notify(f"the robot bridge did not start: {self.start_error.splitlines()[-1]}")
+            return False
+        try:
+            cmd = BridgeClient(process.endpoint)
+            hello = cmd.hello()
+        except BridgeError as err:
+            process.stop()
+            with self._lock:
+                self.starting = False
+                self.start_error = f"the bridge did not answer hello: {err}"
+            self._notify(self.start_error)
+            return False
+        with self._lock:
+            if self.closed or generation != self._generation:  # closed or restarted meanwhile
+                cmd.close()
+                process.stop()
+                return False
+            self.process, self._cmd, self.hello = process, cmd, hello
+            self.start_error = None
+            self.state = None
+            self.state_time = 0.0
+            self.plan = None  # plan ids belong to that process
+            self.plan_version += 1
+            self.armed = False
+            self.starting = False
+        threading.Thread(target=self._subscribe, args=(generation, process.state_endpoint),
+                         name="bridge-state", daemon=True).start()
+        return True
+
+    def start_async(self) -> None:
+        """``restart()`` without waiting for it (a spawn takes a second or two): for GUI callbacks."""
+        if self.closed:
+            return
+        with self._lock:
+            self.starting = True
+        thread = threading.Thread(target=lambda: (self._stop_process(), self._start()), name="bridge-restart",
+                                  daemon=True)
+        with self._lock:
+            self._start_threads = [t for t in self._start_threads if t.is_alive()] + [thread]
+        thread.start()
+
+    def restart(self) -> bool:
+        self._stop_process()
+        return self.start()
+
+    def _stop_process(self) -> None:
+        with self._lock:
+            self._generation += 1
+            process, cmd = self.process, self._cmd
+            self.process, self._cmd = None, None
+        if cmd is not None:
+            cmd.close()
+        if process is not None:
+            process.stop()
+
+    def close(self, timeout_s: float = 20.0) -> None:
+        """Stop the bridge process (it brakes any motion itself when it is terminated), also one
+        that is still starting."""
+        self.closed = True
+        self._stop_process()
+        for thread in list(self._start_threads):
+            thread.join(timeout_s)
+
+    def _subscribe(self, generation: int, endpoint: str) -> None:
+        with StateSubscriber(endpoint) as sub:
+            while generation == self._generation:
+                try:
+                    state = sub.recv(timeout_s=0.2)
+                except Exception:  # a malformed message must not end the page's view of the arm
+                    continue
+                if state is not None and generation == self._generation:
+                    self._take_state(state)
+
+    def _take_state(self, state: BridgeState) -> None:
+        with self._lock:
+            if self.state is None or state.seq >= self.state.seq:
+                self.state = state
+                self.state_time = time.monotonic()
+
+    # ---- what the page shows -----------------------------------------------------------------
+    @property
+    def alive(self) -> bool:
+        p = self.process
+        return p is not None and p.process.poll() is None
+
+    @property
+    def connected(self) -> bool:
+        return self.alive and self.state is not None and time.monotonic() - self.state_time < STATE_STALE_S
+
+    @property
+    def backend(self) -> str | None:
+        return self.hello["backend"] if self.hello else None
+
+    @property
+    def follow_pose(self) -> np.ndarray | None:
+        """The TCP pose the simulated gripper should follow now: with the sim backend, while a motion runs."""
+        s = self.state
+        if self.backend != "sim" or s is None or not self.connected:
+            return None
+        if self.motion_active or s.mode == "moving":
+            return np.array(s.tcp_sim, dtype=float)
+        return None
+
+    def status_line(self) -> str:
+        if self.starting:
+            return "starting the bridge..."
+        if self.process is None and self.start_error is None:
+            return "**disconnected**: no bridge (started with --no-bridge); press Restart bridge"
+        if not self.connected:
+            why = self.start_error.splitlines()[-1] if self.start_error else (
+                "the bridge process exited" if not self.alive else "no state from the bridge")
+            return f"**disconnected**: {why}; press Restart bridge"
+        h, s = self.hello, self.state
+        err = s.last_error
+        err_text = "none" if err is None else f"{err['code']}: {err['message']}"
+        return (f"**connected** · backend {h['backend']} · robot {h['robot_model']} · mode {s.mode} · "
+                f"last error: {err_text}")
+
+    def motion_line(self) -> tuple[str, float]:
+        s = self.state
+        if s is None or s.motion["id"] == 0:
+            return "no motion", 0.0
+        m = s.motion
+        return (f"motion {m['id']} {m['state']}: step {m['step_index'] + 1}/{m['n_steps']} {m['step']}, "
+                f"{100 * m['progress']:.0f} %"), float(m["progress"])
+
+    def joints_line(self) -> str:
+        s = self.state
+        if s is None:
+            return "q: -"
+        q = " ".join(f"{math.degrees(v):.1f}" for v in s.q)
+        return f"q [deg]: {q} · gripper {1000 * s.gripper_width_m:.0f} mm"
+
+    # ---- commands ----------------------------------------------------------------------------
+    def _client(self) -> BridgeClient | None:
+        with self._lock:
+            return self._cmd
+
+    def make_plan(self, primitive: dict, ring: dict | None = None) -> PlanPreview | None:
+        """Ask the bridge to plan ``primitive`` (protocol fields); None, with a notice, if refused."""
+        cmd = self._client()
+        if cmd is None or not self.alive:
+            self._notify("cannot plan: the robot bridge is disconnected; press Restart bridge")
+            return None
+        try:
+            plan = cmd.plan(primitive["grasp"], primitive["lift_height_m"], primitive["start"],
+                            primitive["end"], T_base_sim=self.T_base_sim, ring=ring,
+                            speed_scale=self.options.speed_scale)
+        except BridgeError as err:
+            self._notify(f"plan refused by the bridge: {err}")
+            return None
+        with self._lock:
+            self.plan = plan
+            self.plan_version += 1
+            self.armed = False  # arming confirms one plan: a new one needs a new confirmation
+        return plan
+
+    def set_armed(self, armed: bool) -> None:
+        self.armed = bool(armed)
+
+    def run(self) -> bool:
+        """Execute the current plan if armed; returns whether a motion was started (notice if not)."""
+        with self._lock:
+            if not self.armed:
+                self._notify("Run refused: tick Arm first to confirm that the arm may move")
+                return False
+            if self.plan is None:
+                self._notify("Run refused: press Plan first")
+                return False
+            if self.motion_active:
+                self._notify("Run refused: a motion is already running")
+                return False
+            cmd = self._client()
+            if cmd is None or not self.connected:
+                self._notify("Run refused: the robot bridge is disconnected")
+                return False
+            self.armed = False  # one confirmation, one motion
+            self.motion_active = True
+            plan_id = self.plan.plan_id
+            endpoint = cmd.endpoint
+        self.result = f"running {plan_id}"
+        threading.Thread(target=self._run_motion, args=(endpoint, plan_id), name="bridge-motion",
+                         daemon=True).start()
+        return True
+
+    def _run_motion(self, endpoint: str, plan_id: str) -> None:
+        """Execute and wait on one client: its status polls are the heartbeat from the first moment."""
+        try:
+            with BridgeClient(endpoint) as client:
+                motion_id = client.execute(plan_id)
+                timeout = (self.plan.duration_s if self.plan else 60.0) + 30.0
+                final = client.wait_motion(motion_id, timeout_s=timeout)
+            self._take_state(final)
+            m = final.motion
+            self.result = f"motion {motion_id} {m['state']}" + (f": {m['error']}" if m.get("error") else "")
+            if m["state"] != "succeeded":
+                self._notify(f"robot {self.result}")
+        except (BridgeError, TimeoutError) as err:
+            self.result = f"motion of {plan_id} failed: {err}"
+            self._notify(f"Run failed: {err}")
+        finally:
+            self.motion_active = False
+            for listener in self._motion_listeners:
+                listener()
+
+    def on_motion_end(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` (on the motion thread) after every motion ended, however it ended."""
+        self._motion_listeners.append(listener)
+
+    def estop(self) -> bool:
+        """Send ``stop`` (always allowed by the bridge); False, with a notice, if it could not be delivered."""
+        with self._lock:
+            self.armed = False
+            endpoint = self._cmd.endpoint if self._cmd is not None else None
+        if endpoint is None:
+            self._notify("STOP: no bridge connected, nothing to stop")
+            return False
+        try:
+            with BridgeClient(endpoint, timeout_s=1.0) as client:  # never queued behind a slow plan
+                reply = client.stop()
+        except BridgeError as err:
+            self._notify(f"STOP could not reach the bridge: {err}")
+            return False
+        self._notify("STOP sent: the bridge is e-stopped" + (" (the arm was moving)" if reply["was_moving"] else "")
+                     + "; press Recover before the next motion")
+        return True
+
+    def recover(self) -> bool:
+        cmd = self._client()
+        if cmd is None:
+            self._notify("cannot recover: the robot bridge is disconnected")
+            return False
+        try:
+            cmd.recover()
+        except BridgeError as err:
+            self._notify(f"recover refused: {err}")
+            return False
+        return True

@@ -1,0 +1,82 @@
+"""The Robot GUI: an always-visible STOP button above every folder, and the "Robot" folder.
+
+The folder shows the bridge's status, Plan (the primitive from the viewer's state, drawn in the
+scene), an Arm checkbox that must be ticked before "Run on robot", Recover (clears the e-stop),
+Restart bridge, live joints, the motion's progress and its result. Callbacks are one line into
+``RobotLink``; ``refresh()`` (called by the viewer a few times a second) writes the link's state
+back into the controls.
+"""
+
+from __future__ import annotations
+
+from workbench.app.robot import RobotLink, placeholder_primitive, ring_obstacle
+
+
+class RobotPanel:
+    def __init__(self, server, link: RobotLink, controller, on_plan=None):
+        self._server = server
+        self._link = link
+        self._controller = controller
+        self._on_plan = on_plan
+        gui = server.gui
+        # First in the panel and outside every folder, so collapsing folders never hides it.
+        self.stop = gui.add_button("STOP robot", color="red", icon=None, order=-100.0,
+                                   hint="e-stop: halts any motion at once; Recover clears it")
+        self.stop.on_click(lambda _: link.estop())
+        with gui.add_folder("Robot"):
+            self.status = gui.add_markdown("starting...")
+            self.restart = gui.add_button("Restart bridge", hint="stop the bridge process and start a new one")
+            self.restart.on_click(lambda _: link.start_async())
+            self.plan_button = gui.add_button("Plan", hint="plan the current primitive on the bridge and draw it")
+            self.plan_button.on_click(lambda _: self.plan())
+            self.plan_info = gui.add_markdown("no plan")
+            self.arm = gui.add_checkbox("Arm (confirm motion)", False,
+                                        hint="tick to confirm that the arm may move; cleared after each run")
+            self.arm.on_update(lambda _: link.set_armed(self.arm.value))
+            self.run = gui.add_button("Run on robot", color="orange",
+                                      hint="execute the plan; needs Arm ticked")
+            self.run.on_click(lambda _: self._run())
+            self.recover = gui.add_button("Recover", hint="clear the e-stop or a fault")
+            self.recover.on_click(lambda _: link.recover())
+            self.progress = gui.add_progress_bar(0.0)
+            self.motion = gui.add_markdown("no motion")
+            self.joints = gui.add_markdown("q: -")
+            self.result = gui.add_markdown("result: -")
+
+    def primitive(self) -> dict:
+        """The primitive from the viewer's state (the policy will supply real ones later)."""
+        s = self._controller.snapshot()
+        return placeholder_primitive(s.positions_m[s.grasp_index], s.gripper_pose)
+
+    def plan(self):
+        plan = self._link.make_plan(self.primitive(), ring=ring_obstacle(self._controller.state.ring))
+        if self._on_plan is not None:
+            self._on_plan()
+        self.refresh()
+        return plan
+
+    def _run(self) -> None:
+        self._link.run()
+        self.refresh()  # the Arm tick clears at once, refused or not
+
+    @staticmethod
+    def _set(key, handle, attr, value) -> None:
+        """Assign only on change (each assignment is a message to every browser). Compared with the
+        handle's own value, which a browser may have changed (the Arm tick)."""
+        if getattr(handle, attr) != value:
+            setattr(handle, attr, value)
+
+    def refresh(self) -> None:
+        link = self._link
+        self._set("status", self.status, "content", link.status_line())
+        plan = link.plan
+        self._set("plan", self.plan_info, "content", "no plan" if plan is None else
+                  f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
+                  f"(planned in {1000 * plan.planning_time_s:.0f} ms)")
+        self._set("armed", self.arm, "value", link.armed)
+        text, progress = link.motion_line()
+        self._set("motion", self.motion, "content", text)
+        self._set("progress", self.progress, "value", round(100.0 * progress, 1))
+        self._set("joints", self.joints, "content", link.joints_line())
+        self._set("result", self.result, "content", f"result: {link.result}")
+        self._set("restart", self.restart, "disabled", link.starting)
