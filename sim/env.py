@@ -1,0 +1,180 @@
+"""The insertion task as a gymnasium environment: one open-loop primitive per episode.
+
+``DLOInsertionEnv`` owns a batched simulator of ``num_envs`` scenes; ``reset`` randomises them as
+the paper does (ring position within a 10 cm square, rope start within 10 cm, ring radius
+1-2.5 cm, ring angle fixed at pi/2 or in [0, 3 pi/4], materials spanning the presets) and ``step``
+runs every scene's primitive in one batched rollout. With ``num_envs = 1`` it is a plain
+``gymnasium.Env`` (registered as ``DLOInsertion-v0``); a vectorised adapter for SB3 builds on
+``step_batch``.
+
+Observation (float32): the rope's [x, z] per particle (2 n), the ring's [x, z], angle and inner
+radius, and optionally the flexibility f [1/m]: ``"none"``, ``"random"`` (the Random f baseline:
+uniform over the presets' range) or ``"given"`` (the caller's ``flexibility_fn(materials)``, e.g.
+``models.flex_data.label_flexibility`` for the ground truth or an estimator), so that sim/ needs
+no learning code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from sim.insertion import insertion_metrics
+from sim.materials import RopeMaterial
+from sim.primitive import ACTION_DIM, PrimitiveConfig, primitive_trajectory
+from sim.ring import Ring
+from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
+
+NUM_PARTICLES = 40
+SEGMENT_LENGTH_M = 0.012
+ROPE_RADIUS_M = 0.002
+F_RANGE_PER_M = (0.0, 60.0)
+"""Flexibility range used by the Random f baseline (wire rope to silk, eq. (2) labels)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """Randomisation ranges, SI units."""
+
+    ring_centre_m: tuple[float, float] = (0.20, 0.22)
+    """Nominal ring centre [x, z]; randomised within +-ring_box_half_m."""
+    ring_box_half_m: float = 0.05
+    rope_head_x_m: float = -0.40
+    rope_shift_half_m: float = 0.05
+    ring_radius_range_m: tuple[float, float] = (0.01, 0.025)
+    theta: str = "rand"
+    """"fix" (pi/2) or "rand" (uniform in [0, 3 pi / 4])."""
+    bend_stiffness_range_nm2: tuple[float, float] = (1e-7, 1e-2)
+    linear_density_range_kg_per_m: tuple[float, float] = (1e-3, 2e-2)
+    flexibility: str = "none"
+    """"none", "random" or "given" (see the module docstring)."""
+
+
+class DLOInsertionEnv(gym.Env):
+    """Batched DLO insertion; with num_envs = 1 a standard single-agent gymnasium env."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, num_envs: int = 1, task: TaskConfig = TaskConfig(),
+                 primitive: PrimitiveConfig = PrimitiveConfig(), timing: Timing = Timing(),
+                 flexibility_fn: Callable[[list[RopeMaterial]], np.ndarray] | None = None,
+                 device: str | None = None):
+        if task.theta not in ("fix", "rand"):
+            raise ValueError(f"theta = {task.theta!r}: choose 'fix' or 'rand'")
+        if task.flexibility not in ("none", "random", "given"):
+            raise ValueError(f"flexibility = {task.flexibility!r}: choose 'none', 'random' or 'given'")
+        if task.flexibility == "given" and flexibility_fn is None:
+            raise ValueError("flexibility='given' needs flexibility_fn(materials) -> f, e.g. "
+                             "models.flex_data.label_flexibility")
+        self.num_envs = int(num_envs)
+        self.task, self.primitive, self.timing = task, primitive, timing
+        self.flexibility_fn = flexibility_fn
+        self.sim = BatchedRopeSim(self.num_envs, NUM_PARTICLES, device=device, timing=timing)
+        low = [-2.0] * (2 * NUM_PARTICLES) + [-2.0, -2.0, -np.pi, 0.0]
+        high = [2.0] * (2 * NUM_PARTICLES) + [2.0, 2.0, np.pi, 0.05]
+        if task.flexibility != "none":
+            low.append(-1e3)
+            high.append(1e3)
+        self.observation_space = gym.spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
+                                                dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self._scenes: dict = {}
+
+    # ---- scenes -------------------------------------------------------------------------------
+    def _sample_scenes(self, rng: np.random.Generator, options: dict | None) -> dict:
+        t, E, options = self.task, self.num_envs, options or {}
+        centre = np.zeros((E, 3))
+        centre[:, 0] = t.ring_centre_m[0] + rng.uniform(-t.ring_box_half_m, t.ring_box_half_m, E)
+        centre[:, 2] = t.ring_centre_m[1] + rng.uniform(-t.ring_box_half_m, t.ring_box_half_m, E)
+        angle = (np.full(E, np.pi / 2) if t.theta == "fix"
+                 else rng.uniform(0.0, 0.75 * np.pi, E))
+        radius = rng.uniform(*t.ring_radius_range_m, E)
+        if "ring_radius_m" in options:
+            radius[:] = float(options["ring_radius_m"])
+        log_ei = rng.uniform(*np.log(t.bend_stiffness_range_nm2), E)
+        log_rho = rng.uniform(*np.log(t.linear_density_range_kg_per_m), E)
+        head_x = t.rope_head_x_m + rng.uniform(-t.rope_shift_half_m, t.rope_shift_half_m, E)
+        materials = [RopeMaterial(float(np.exp(a)), float(np.exp(b)), radius_m=ROPE_RADIUS_M)
+                     for a, b in zip(log_ei, log_rho)]
+        scenes = {"ring_centre_m": centre, "ring_angle_rad": angle, "ring_radius_m": radius,
+                  "materials": materials, "head_x_m": head_x}
+        if t.flexibility == "random":
+            scenes["flexibility"] = rng.uniform(*F_RANGE_PER_M, E)
+        elif t.flexibility == "given":
+            scenes["flexibility"] = np.asarray(self.flexibility_fn(materials), dtype=float).reshape(E)
+        return scenes
+
+    def _apply_scenes(self, scenes: dict) -> np.ndarray:
+        start = np.zeros((self.num_envs, NUM_PARTICLES, 3))
+        for e, material in enumerate(scenes["materials"]):
+            self.sim.set_material(material, SEGMENT_LENGTH_M, env_ids=e)
+            self.sim.set_ring(Ring(centre_m=tuple(scenes["ring_centre_m"][e]),
+                                   angle_rad=float(scenes["ring_angle_rad"][e]),
+                                   inner_radius_m=float(scenes["ring_radius_m"][e])), env_ids=e)
+            start[e] = straight_rope((scenes["head_x_m"][e], 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0),
+                                     NUM_PARTICLES, SEGMENT_LENGTH_M)
+        return start
+
+    def _observe(self) -> np.ndarray:
+        s = self._scenes
+        rope = self._start[:, :, [0, 2]].reshape(self.num_envs, -1)
+        ring = np.stack([s["ring_centre_m"][:, 0], s["ring_centre_m"][:, 2], s["ring_angle_rad"],
+                         s["ring_radius_m"]], axis=1)
+        parts = [rope, ring] + ([s["flexibility"][:, None]] if "flexibility" in s else [])
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    # ---- gymnasium ----------------------------------------------------------------------------
+    def reset_batch(self, *, seed: int | None = None, options: dict | None = None) -> np.ndarray:
+        """Randomise every scene; observations (E, obs_dim)."""
+        super().reset(seed=seed)
+        self._scenes = self._sample_scenes(self.np_random, options)
+        self._start = self._apply_scenes(self._scenes)
+        return self._observe()
+
+    def step_batch(self, actions: np.ndarray) -> tuple[np.ndarray, list[dict]]:
+        """Run every scene's primitive in one batched rollout; rewards (E,) and infos."""
+        if not self._scenes:
+            raise RuntimeError("call reset() before step()")
+        act = np.asarray(actions, dtype=float).reshape(self.num_envs, ACTION_DIM)
+        s = self._scenes
+        grasp, poses, decoded = primitive_trajectory(act, self._start, s["ring_centre_m"], s["ring_angle_rad"],
+                                                     self.timing.frame_dt_s, self.primitive)
+        for g in np.unique(grasp):  # the grasp index is per-env data of the model
+            self.sim.set_grasp(int(g), True, env_ids=np.flatnonzero(grasp == g))
+        self.sim.set_positions(self._start)
+        result = self.sim.simulate(poses, on_divergence="report")
+        infos = []
+        rewards = np.zeros(self.num_envs)
+        for e in range(self.num_envs):
+            if result.diverged[e]:
+                info = {"success": False, "diverged": True, "reward": -10.0, "avg_distance_cm": -100.0,
+                        "reward_terms": {"divergence": -10.0}}
+            else:
+                info = insertion_metrics(result.positions_m[e], s["ring_centre_m"][e], s["ring_angle_rad"][e],
+                                         s["ring_radius_m"][e], 0.04, result.max_stretch_ratio[e])
+                info["diverged"] = False
+            info["grasp_index"] = int(grasp[e])
+            infos.append(info)
+            rewards[e] = info["reward"]
+        self._scenes = {}
+        return rewards, infos
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if self.num_envs != 1:
+            raise RuntimeError("reset() is the single-env API; use reset_batch() with num_envs > 1")
+        return self.reset_batch(seed=seed, options=options)[0], {}
+
+    def step(self, action):
+        if self.num_envs != 1:
+            raise RuntimeError("step() is the single-env API; use step_batch() with num_envs > 1")
+        if not self._scenes:
+            raise RuntimeError("call reset() before step()")
+        obs = self._observe()[0]
+        rewards, infos = self.step_batch(np.asarray(action)[None])
+        return obs, float(rewards[0]), True, False, infos[0]
+
+
+gym.register(id="DLOInsertion-v0", entry_point="sim.env:DLOInsertionEnv")

@@ -1,0 +1,140 @@
+"""The paper's motion primitive: a 7-D action in [-1, 1] -> a gripper trajectory, open loop.
+
+Action ``(i_p, p0_s, p0_t, pT_s, pT_t, q0, qT)``:
+- ``i_p`` picks the grasped particle among 1 .. n - 2 (the rope's *head*, the paper's particle 1,
+  is our particle 0 and goes into the ring first; a small i_p grasps near the head);
+- ``p0`` and ``pT`` are points in two rectangles of the ring's local frame in the insertion plane
+  (the paper's action-space figure): p0 before the ring's entry face, pT around and beyond it,
+  coordinates ``s`` along the insertion direction a and ``t`` along the in-plane normal of a;
+- ``q0`` and ``qT`` set the gripper pitch relative to the pitch that points the head along a.
+
+The trajectory (grasp the rope on the table, lift, go to (p0, q0), then to (pT, qT), hold) comes
+from a critically damped PD controller with velocity limits tracking the waypoints, sampled at the
+simulator's frame rate; every episode has the same length so episodes batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+ACTION_DIM = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class PrimitiveConfig:
+    """Ranges of the action rectangles [m, rad] and the controller's limits."""
+
+    p0_s_range_m: tuple[float, float] = (-0.30, -0.08)
+    """p0 along the insertion direction from the ring centre (negative: before the entry face)."""
+    p0_t_range_m: tuple[float, float] = (-0.10, 0.10)
+    pT_s_range_m: tuple[float, float] = (-0.12, 0.06)
+    pT_t_range_m: tuple[float, float] = (-0.10, 0.10)
+    pitch_offset_range_rad: tuple[float, float] = (-np.pi / 2, np.pi / 2)
+    lift_height_m: float = 0.30
+    """Height above the table the grasped particle is lifted to before moving."""
+    phase_durations_s: tuple[float, float, float, float] = (0.8, 1.2, 1.2, 0.8)
+    """lift, go to p0, go to pT, hold."""
+    max_speed_m_per_s: float = 0.5
+    max_pitch_rate_rad_per_s: float = 2.0
+    natural_frequency_rad_per_s: float = 12.0
+    """PD gains kp = w^2, kd = 2 w (critically damped)."""
+
+    @property
+    def episode_s(self) -> float:
+        return float(sum(self.phase_durations_s))
+
+
+def _lerp(unit: np.ndarray, bounds) -> np.ndarray:
+    low, high = bounds
+    return low + 0.5 * (np.clip(unit, -1.0, 1.0) + 1.0) * (high - low)
+
+
+def ring_plane_frame(angle_rad: np.ndarray):
+    """In-plane unit vectors (a, t) of rings with the given angles: a the insertion direction,
+    t its normal rotated towards +z. Shapes (..., 3)."""
+    angle = np.asarray(angle_rad, dtype=float)
+    a = np.stack([np.cos(angle), np.zeros_like(angle), -np.sin(angle)], axis=-1)
+    t = np.stack([np.sin(angle), np.zeros_like(angle), np.cos(angle)], axis=-1)
+    return a, t
+
+
+def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
+    """Angles in (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(angle_rad, dtype=float), 2.0 * np.pi)
+
+
+def head_down_pitch(angle_rad: np.ndarray) -> np.ndarray:
+    """Pitch whose clamp tangent points the rope's head (particle 0, behind the clamp) along a."""
+    return wrap_angle(np.asarray(angle_rad, dtype=float) + np.pi)
+
+
+def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
+                  num_particles: int, config: PrimitiveConfig = PrimitiveConfig()) -> dict:
+    """Map actions (E, 7) in [-1, 1] to grasp indices and start/end poses (E, 4) in the world."""
+    act = np.asarray(action, dtype=float).reshape(-1, ACTION_DIM)
+    if not np.all(np.isfinite(act)):
+        raise ValueError("action contains NaN or infinite values")
+    centre = np.asarray(ring_centre_m, dtype=float).reshape(-1, 3)
+    angle = np.asarray(ring_angle_rad, dtype=float).reshape(-1)
+    a, t = ring_plane_frame(angle)
+    grasp = np.rint(_lerp(act[:, 0], (1, num_particles - 2))).astype(int)
+    p0 = centre + _lerp(act[:, 1], config.p0_s_range_m)[:, None] * a + _lerp(act[:, 2], config.p0_t_range_m)[:, None] * t
+    pT = centre + _lerp(act[:, 3], config.pT_s_range_m)[:, None] * a + _lerp(act[:, 4], config.pT_t_range_m)[:, None] * t
+    base = head_down_pitch(angle)
+    q0 = base + _lerp(act[:, 5], config.pitch_offset_range_rad)
+    qT = base + _lerp(act[:, 6], config.pitch_offset_range_rad)
+    start = np.concatenate([p0, q0[:, None]], axis=1)
+    end = np.concatenate([pT, qT[:, None]], axis=1)
+    start[:, 1] = end[:, 1] = 0.0  # the insertion plane
+    return {"grasp_index": grasp, "start_pose": start, "end_pose": end}
+
+
+def pd_trajectory(waypoints: np.ndarray, frame_dt_s: float,
+                  config: PrimitiveConfig = PrimitiveConfig()) -> np.ndarray:
+    """Track (E, K, 4) waypoints (the first is the initial pose), one phase per later waypoint.
+
+    Returns poses (E, F + 1, 4) at frame boundaries. Velocities are clipped per frame to the
+    controller's translation and pitch limits.
+    """
+    wps = np.asarray(waypoints, dtype=float)
+    durations = config.phase_durations_s
+    if wps.shape[1] != len(durations) + 1:
+        raise ValueError(f"need {len(durations) + 1} waypoints (initial + one per phase), got {wps.shape[1]}")
+    w = config.natural_frequency_rad_per_s
+    kp, kd = w * w, 2.0 * w
+    frames_per_phase = [int(round(d / frame_dt_s)) for d in durations]
+    total = sum(frames_per_phase)
+    poses = np.empty((wps.shape[0], total + 1, 4))
+    x = wps[:, 0].copy()
+    v = np.zeros_like(x)
+    poses[:, 0] = x
+    f = 0
+    for phase, count in enumerate(frames_per_phase):
+        target = wps[:, phase + 1]
+        for _ in range(count):
+            v = v + frame_dt_s * (kp * (target - x) - kd * v)
+            speed = np.linalg.norm(v[:, :3], axis=1, keepdims=True)
+            v[:, :3] *= np.minimum(1.0, config.max_speed_m_per_s / np.maximum(speed, 1e-12))
+            v[:, 3] = np.clip(v[:, 3], -config.max_pitch_rate_rad_per_s, config.max_pitch_rate_rad_per_s)
+            x = x + frame_dt_s * v
+            f += 1
+            poses[:, f] = x
+    return poses
+
+
+def primitive_trajectory(action: np.ndarray, rope_positions_m: np.ndarray, ring_centre_m: np.ndarray,
+                         ring_angle_rad: np.ndarray, frame_dt_s: float,
+                         config: PrimitiveConfig = PrimitiveConfig()):
+    """Grasp indices (E,) and gripper poses (E, F + 1, 4) for actions on ropes lying on the table."""
+    rope = np.asarray(rope_positions_m, dtype=float)
+    decoded = decode_action(action, ring_centre_m, ring_angle_rad, rope.shape[1], config)
+    g = decoded["grasp_index"]
+    grasp_point = rope[np.arange(len(g)), g]
+    grasp_pose = np.concatenate([grasp_point, np.zeros((len(g), 1))], axis=1)
+    lifted = grasp_pose.copy()
+    lifted[:, 2] = grasp_point[:, 2] + config.lift_height_m
+    start, end = decoded["start_pose"], decoded["end_pose"]
+    waypoints = np.stack([grasp_pose, lifted, start, end, end], axis=1)
+    return g, pd_trajectory(waypoints, frame_dt_s, config), decoded

@@ -1,0 +1,117 @@
+"""The insertion task's pieces: primitive decoding, the PD trajectory, equation (3), the env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sim.env import DLOInsertionEnv, TaskConfig
+from sim.insertion import insertion_metrics
+from sim.primitive import PrimitiveConfig, decode_action, head_down_pitch, pd_trajectory
+
+RING = dict(ring_centre_m=(0.2, 0.0, 0.2), ring_angle_rad=np.pi / 2, inner_radius_m=0.015, depth_m=0.04)
+
+
+def _vertical_rope(head_z: float, x: float = 0.2) -> np.ndarray:
+    """A rope whose head (particle 0) is lowest, hanging straight down at x."""
+    return np.stack([np.full(40, x), np.zeros(40), head_z + 0.012 * np.arange(40)], axis=1)
+
+
+def test_rope_through_the_hole_is_in_and_out():
+    m = insertion_metrics(_vertical_rope(0.10), max_stretch_ratio=1.0, **RING)
+    assert m["rope_in"] and m["rope_out"] and m["success"]
+    assert m["d_floor_m"] == pytest.approx(0.08, abs=1e-9)
+    assert m["avg_distance_cm"] == pytest.approx(8.0)
+    assert m["reward"] == pytest.approx(0.5 * 2 + 10 * 0.08)
+
+
+def test_rope_halfway_in_the_hole_is_in_not_out():
+    m = insertion_metrics(_vertical_rope(0.19), max_stretch_ratio=1.0, **RING)
+    assert m["rope_in"] and not m["rope_out"]
+    assert m["reward_terms"]["distance"] == pytest.approx(5 * m["d_ceil_m"])
+
+
+def test_rope_beside_the_ring_is_not_in_and_pays_its_distance():
+    m = insertion_metrics(_vertical_rope(0.10, x=0.30), max_stretch_ratio=1.0, **RING)
+    assert not m["rope_in"] and not m["success"]
+    assert m["reward"] == pytest.approx(-10 * m["d_floor_m"])
+    assert m["avg_distance_cm"] < 0
+
+
+def test_overstretched_rope_is_penalised_and_terms_sum_to_the_reward():
+    m = insertion_metrics(_vertical_rope(0.10), max_stretch_ratio=1.25, **RING)
+    assert m["reward_terms"]["stretch_penalty"] == -2.0
+    assert m["reward"] == pytest.approx(sum(m["reward_terms"].values()))
+
+
+def test_actions_map_into_the_ring_frame_rectangles():
+    cfg = PrimitiveConfig()
+    rng = np.random.default_rng(0)
+    act = rng.uniform(-1, 1, (200, 7))
+    angle = rng.uniform(0, 0.75 * np.pi, 200)
+    centre = np.tile([0.2, 0.0, 0.2], (200, 1))
+    d = decode_action(act, centre, angle, 40, cfg)
+    assert d["grasp_index"].min() >= 1 and d["grasp_index"].max() <= 38
+    a = np.stack([np.cos(angle), np.zeros(200), -np.sin(angle)], axis=1)
+    s0 = np.einsum("ij,ij->i", d["start_pose"][:, :3] - centre, a)
+    assert np.all((s0 >= cfg.p0_s_range_m[0] - 1e-9) & (s0 <= cfg.p0_s_range_m[1] + 1e-9))
+    assert np.all(d["start_pose"][:, 1] == 0.0)
+    offset = np.angle(np.exp(1j * (d["end_pose"][:, 3] - head_down_pitch(angle))))
+    assert np.all(np.abs(offset) <= np.pi / 2 + 1e-9)
+    with pytest.raises(ValueError, match="NaN"):
+        decode_action(np.full((1, 7), np.nan), centre[:1], angle[:1], 40)
+
+
+def test_pd_trajectory_respects_the_speed_limit_and_arrives():
+    cfg = PrimitiveConfig()
+    wps = np.array([[[0, 0, 0, 0], [0, 0, 0.3, 0], [0.3, 0, 0.4, -1.5], [0.35, 0, 0.2, -1.6], [0.35, 0, 0.2, -1.6]]],
+                   dtype=float)
+    poses = pd_trajectory(wps, 1 / 60, cfg)
+    speed = np.linalg.norm(np.diff(poses[0, :, :3], axis=0), axis=1) * 60
+    assert speed.max() <= cfg.max_speed_m_per_s + 1e-9
+    np.testing.assert_allclose(poses[0, -1], wps[0, -1], atol=2e-3)
+
+
+def test_env_passes_gymnasium_and_sb3_checks():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make("DLOInsertion-v0", task=TaskConfig(flexibility="random"))
+    check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(DLOInsertionEnv(task=TaskConfig(flexibility="random")), warn=True)
+
+
+def test_env_is_deterministic_for_a_seed_and_logs_its_reward_terms():
+    env = DLOInsertionEnv(num_envs=4, task=TaskConfig(theta="fix"))
+    action = np.random.default_rng(3).uniform(-1, 1, (4, 7))
+    obs_a = env.reset_batch(seed=7)
+    rew_a, infos = env.step_batch(action)
+    obs_b = env.reset_batch(seed=7)
+    rew_b, _ = env.step_batch(action)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    np.testing.assert_allclose(rew_a, rew_b, atol=1e-6)
+    for info, r in zip(infos, rew_a):
+        assert info["reward"] == pytest.approx(r) == pytest.approx(sum(info["reward_terms"].values()))
+    assert np.allclose(obs_a[:, 80 + 2], np.pi / 2)  # fix theta
+
+
+def test_a_sensible_primitive_inserts_most_ropes_into_a_wide_ring():
+    """Grasp near the head, start above the ring with the head pointing along the axis, push
+    through: a hand-written policy must succeed often, or the task is broken."""
+    env = DLOInsertionEnv(num_envs=16, task=TaskConfig(theta="fix"))
+    env.reset_batch(seed=1, options={"ring_radius_m": 0.025})
+    action = np.zeros((16, 7))
+    action[:, 0], action[:, 3] = -0.8, 1.0
+    _, infos = env.step_batch(action)
+    assert sum(i["success"] for i in infos) >= 8
+    assert not any(i["diverged"] for i in infos)
+
+
+def test_env_refuses_bad_configuration():
+    with pytest.raises(ValueError, match="theta"):
+        DLOInsertionEnv(task=TaskConfig(theta="sideways"))
+    with pytest.raises(ValueError, match="flexibility_fn"):
+        DLOInsertionEnv(task=TaskConfig(flexibility="given"))
+    with pytest.raises(RuntimeError, match="reset"):
+        DLOInsertionEnv().step(np.zeros(7))
