@@ -110,12 +110,13 @@ class DLOInsertionEnv(gym.Env):
     def _apply_scenes(self, scenes: dict) -> np.ndarray:
         start = np.zeros((self.num_envs, NUM_PARTICLES, 3))
         for e, material in enumerate(scenes["materials"]):
-            self.sim.set_material(material, SEGMENT_LENGTH_M, env_ids=e)
+            self.sim.set_material(material, SEGMENT_LENGTH_M, env_ids=e, upload=False)
             self.sim.set_ring(Ring(centre_m=tuple(scenes["ring_centre_m"][e]),
                                    angle_rad=float(scenes["ring_angle_rad"][e]),
-                                   inner_radius_m=float(scenes["ring_radius_m"][e])), env_ids=e)
+                                   inner_radius_m=float(scenes["ring_radius_m"][e])), env_ids=e, upload=False)
             start[e] = straight_rope((scenes["head_x_m"][e], 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0),
                                      NUM_PARTICLES, SEGMENT_LENGTH_M)
+        self.sim.upload()
         return start
 
     def _observe(self) -> np.ndarray:

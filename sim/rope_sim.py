@@ -169,8 +169,11 @@ class BatchedRopeSim:
             raise ValueError(f"env ids must be in [0, {self.num_envs - 1}], got {ids.tolist()[:8]}")
         return ids
 
-    def set_material(self, material: RopeMaterial, segment_length_m: float = 0.012, env_ids=None):
-        """Set rope parameters for the given environments (all by default)."""
+    def set_material(self, material: RopeMaterial, segment_length_m: float = 0.012, env_ids=None,
+                     upload: bool = True):
+        """Set rope parameters for the given environments (all by default).
+
+        ``upload=False`` defers the copy to the device until ``upload()`` (many envs at once)."""
         material.validated()
         check_range("segment_length_m", segment_length_m, *SEGMENT_LENGTH_RANGE_M, "m")
         ids = self._env_ids(env_ids)
@@ -183,9 +186,10 @@ class BatchedRopeSim:
         h["radius"][ids] = material.radius_m
         h["damping"][ids] = material.damping_per_s
         h["friction"][ids] = material.friction
-        self._upload()
+        if upload:
+            self.upload()
 
-    def set_ring(self, ring: Ring | None, env_ids=None):
+    def set_ring(self, ring: Ring | None, env_ids=None, upload: bool = True):
         """Place a ring in the given environments, or remove it (None)."""
         ids = self._env_ids(env_ids)
         h = self._host
@@ -201,7 +205,8 @@ class BatchedRopeSim:
             h["ring_outer"][ids] = ring.outer_radius_m
             h["ring_depth"][ids] = ring.depth_m
             self._ring_wall[ids] = ring.wall_thickness_m
-        self._upload()
+        if upload:
+            self.upload()
 
     def set_grasp(self, grasp_index: int, clamped: bool = True, env_ids=None):
         """Make the gripper hold particle ``grasp_index`` (or release the rope)."""
@@ -209,7 +214,7 @@ class BatchedRopeSim:
         ids = self._env_ids(env_ids)
         self._host["grasp_index"][ids] = int(grasp_index)
         self._host["clamped"][ids] = int(bool(clamped))
-        self._upload()
+        self.upload()
         self._reset_warm_start()
 
     def _reset_warm_start(self):
@@ -217,7 +222,8 @@ class BatchedRopeSim:
         for array in self._scratch[-4:]:  # mu, warm, lifting, lift_normal
             array.zero_()
 
-    def _upload(self):
+    def upload(self):
+        """Copy the host-side parameters to the device."""
         h = self._host
         h["max_step"][:] = np.minimum(1.0, 0.9 * self._ring_wall)  # per-substep travel bound [m]
         for name, value in h.items():

@@ -166,6 +166,18 @@ def _add_flex(sub) -> None:
         p.set_defaults(func=getattr(flex_cli, f"run_{name}"))
 
 
+def _add_policy(sub) -> None:
+    from workbench import policy_cli
+
+    policy = sub.add_parser("policy", help="SAC insertion policies: train and evaluate")
+    policy_sub = policy.add_subparsers(dest="policy_command", required=True)
+    for name, help_text in (("train", "train SAC on the insertion task (progress bar, TensorBoard, curve)"),
+                            ("eval", "success rate and average distance of trained policies")):
+        p = policy_sub.add_parser(name, help=help_text, description=help_text)
+        getattr(policy_cli, f"add_arguments_{name}")(p)
+        p.set_defaults(func=getattr(policy_cli, f"run_{name}"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dlo", description="DLO insertion workbench: simulation, learning, robot bridge and UI.")
@@ -174,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "run the interactive viser workbench (browse to http://127.0.0.1:8080)")
     _add_sim(sub)
     _add_flex(sub)
+    _add_policy(sub)
     _add_bench(sub)
     _add_delegated(sub, "bridge", "workbench.bridge.cli",
                    "run the Franka bridge process (sim backend by default, or a real arm via franky)")

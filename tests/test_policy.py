@@ -1,0 +1,39 @@
+"""SAC on the insertion task end to end on a tiny budget: files appear, evaluation reports."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from models.insertion_policy import InsertionVecEnv, TrainConfig, train, true_flexibility
+from sim.materials import PRESETS
+
+
+def test_true_flexibility_orders_the_presets_from_wire_to_silk():
+    f = true_flexibility([PRESETS["wire_rope"], PRESETS["thin_nylon"], PRESETS["silk"]])
+    assert f[0] < f[1] < f[2]
+
+
+def test_vec_env_ends_every_episode_and_resamples_scenes():
+    venv = InsertionVecEnv(4, theta="rand", flex="true", seed=0)
+    obs = venv.reset()
+    assert obs.shape == (4, 85)
+    obs2, rewards, dones, infos = venv.step(np.zeros((4, 7), dtype=np.float32))
+    assert dones.all() and rewards.shape == (4,)
+    assert all("terminal_observation" in i and "reward_terms" in i for i in infos)
+    assert not np.allclose(obs2, obs)
+
+
+@pytest.mark.slow
+def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
+    result = train(TrainConfig(theta="fix", flex="true", episodes=128, num_envs=16, eval_every_episodes=64,
+                               eval_episodes=16, out_dir=str(tmp_path)))
+    out = pathlib.Path(result["out_dir"])
+    assert (out / "final.zip").is_file() and (out / "training_curve.png").is_file()
+    history = json.loads((out / "history.json").read_text())["history"]
+    assert [h["episodes_trained"] for h in history] == [64, 128]
+    assert all(0.0 <= h["success_rate"] <= 1.0 for h in history)
+    assert any(p.name.startswith("events") for p in (out / "tb").rglob("*"))
