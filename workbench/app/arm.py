@@ -14,6 +14,11 @@ import pathlib
 import numpy as np
 
 PANDA_URDF_SUFFIX = "robots/panda_description/urdf/panda.urdf"
+MESH_CELL_M = 0.01
+"""The arm's visual meshes (135k triangles) are decimated by merging vertices on a grid of this
+pitch: software WebGL (the headless tests) drew them at a few frames per second, which made every
+browser action seconds slow. On a 1 cm grid the Panda keeps its shape with a sixth of them."""
+DECIMATE_ABOVE_FACES = 600
 PLAN_COLOR = (20, 170, 60)
 PLAN_THICKNESS_M = 0.004
 
@@ -29,6 +34,47 @@ def panda_urdf() -> pathlib.Path:
         if str(f).replace("\\", "/").endswith(PANDA_URDF_SUFFIX):
             return pathlib.Path(dist.locate_file(f)).resolve()
     raise FileNotFoundError(f"example-robot-data has no file ending in {PANDA_URDF_SUFFIX!r}")
+
+
+def decimate(mesh, cell_m: float = MESH_CELL_M):
+    """A copy of ``mesh`` with its vertices merged on a ``cell_m`` grid (vertex clustering), in
+    the mesh's main colour: needs nothing beyond numpy and trimesh."""
+    import trimesh
+
+    v = np.asarray(mesh.vertices, dtype=float)
+    keys = np.floor(v / cell_m).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centres = np.zeros((len(counts), 3))
+    np.add.at(centres, inverse, v)
+    centres /= counts[:, None]
+    faces = inverse[np.asarray(mesh.faces)]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    faces = faces[np.sort(first)]  # duplicates dropped, original winding kept
+    try:
+        colour = np.asarray(mesh.visual.main_color)
+    except Exception:
+        colour = np.array([200, 200, 200, 255])
+    out = trimesh.Trimesh(centres, faces, process=False)
+    out.visual = trimesh.visual.ColorVisuals(out, face_colors=np.tile(colour, (len(faces), 1)))
+    return out
+
+
+def load_arm_urdf(urdf: pathlib.Path, cell_m: float = MESH_CELL_M):
+    """The URDF with its visual meshes, the large ones decimated (``decimate``)."""
+    import functools
+
+    import yourdfpy
+
+    model = yourdfpy.URDF.load(urdf, build_scene_graph=True, load_meshes=True,
+                               filename_handler=functools.partial(yourdfpy.filename_handler_magic,
+                                                                  dir=urdf.parent))
+    if cell_m > 0:
+        for name, mesh in list(model.scene.geometry.items()):
+            if len(mesh.faces) > DECIMATE_ABOVE_FACES:
+                model.scene.geometry[name] = decimate(mesh, cell_m)
+    return model
 
 
 def rotation_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -51,7 +97,8 @@ class ArmScene:
         scene = server.scene
         self.base = scene.add_frame("/arm", show_axes=False, position=tuple(T_sim_base[:3, 3]),
                                     wxyz=rotation_wxyz(T_sim_base[:3, :3]))
-        self.urdf = ViserUrdf(server, urdf if urdf is not None else panda_urdf(), root_node_name="/arm")
+        model = load_arm_urdf(urdf if urdf is not None else panda_urdf())
+        self.urdf = ViserUrdf(server, model, root_node_name="/arm")
         self.joint_names = self.urdf.get_actuated_joint_names()
         self._cfg: np.ndarray | None = None
         self._plan = None

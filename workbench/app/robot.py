@@ -30,6 +30,7 @@ LIFT_HEIGHT_M = 0.1
 END_DROP_M = 0.10
 """Placeholder primitive until the policy supplies one: end = start lowered by 10 cm, pitch 90 deg."""
 END_PITCH_RAD = math.pi / 2
+SIM_HEARTBEAT_TIMEOUT_S = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,12 +42,21 @@ class BridgeOptions:
     robot_ip: str | None = None
     speed_scale: float | None = None
     """Fraction of Franka's joint limits the plans use; None: the bridge's default."""
+    heartbeat_timeout_s: float | None = None
+    """None: 0.5 s for the sim backend, the bridge's own default (0.1 s) for a real arm. The simulated
+    arm moves no hardware, and on a loaded 2-core machine (the headless-browser tests render in
+    software) the workbench was seen silent for 90 ms: 0.1 s stopped simulated motions at random."""
     extra_args: tuple[str, ...] = ()
 
     def bridge_args(self) -> list[str]:
         args = ["--backend", self.robot, "--bind", "127.0.0.1", "--port", "0", "--state-port", "0"]
         if self.robot_ip:
             args += ["--robot-ip", self.robot_ip]
+        heartbeat = self.heartbeat_timeout_s
+        if heartbeat is None and self.robot == "sim":
+            heartbeat = SIM_HEARTBEAT_TIMEOUT_S
+        if heartbeat is not None:
+            args += ["--heartbeat-timeout", repr(float(heartbeat))]
         return args + list(self.extra_args)
 
 
@@ -320,15 +330,20 @@ class RobotLink:
         return True
 
     def _run_motion(self, endpoint: str, plan_id: str) -> None:
-        """Execute and wait on one client: its status polls are the heartbeat from the first moment."""
+        """Execute and wait on one client, whose status polls are the heartbeat from the first
+        moment, with a second client's keepalive beside it: on a loaded 2-core machine (a headless
+        browser rendering in software) one thread alone was seen silent for 90 ms."""
         try:
-            with BridgeClient(endpoint) as client:
+            with BridgeClient(endpoint) as client, BridgeClient(endpoint) as beat:
                 motion_id = client.execute(plan_id)
-                timeout = (self.plan.duration_s if self.plan else 60.0) + 30.0
-                final = client.wait_motion(motion_id, timeout_s=timeout)
+                with beat.keepalive(period_s=0.02):
+                    timeout = (self.plan.duration_s if self.plan else 60.0) + 30.0
+                    final = client.wait_motion(motion_id, timeout_s=timeout)
             self._take_state(final)
             m = final.motion
             self.result = f"motion {motion_id} {m['state']}" + (f": {m['error']}" if m.get("error") else "")
+            if final.last_error is not None and m["state"] != "succeeded":
+                self.result += f" ({final.last_error['code']})"
             if m["state"] != "succeeded":
                 self._notify(f"robot {self.result}")
         except (BridgeError, TimeoutError) as err:

@@ -23,8 +23,8 @@ CAMERA_POSITION_M = (0.26, -0.46, 0.32)
 CAMERA_LOOK_AT_M = (0.12, 0.0, 0.25)
 """Looking at the insertion plane (x-z) from -y, slightly above; the look-at point sits right of the
 scene so the GUI panel (top right) does not cover the rope."""
-ROBOT_CAMERA_POSITION_M = (0.0, -1.25, 0.6)
-ROBOT_CAMERA_LOOK_AT_M = (-0.08, 0.0, 0.3)
+ROBOT_CAMERA_POSITION_M = (0.05, -0.95, 0.5)
+ROBOT_CAMERA_LOOK_AT_M = (-0.1, 0.0, 0.3)
 """With the arm: further back and left, so the arm on its pedestal, the rope and the ring all show."""
 
 
