@@ -7,10 +7,16 @@ Layout (one concept per file):
 - ``loop``: the background thread that steps the controller in real time at 60 Hz.
 - ``scene``: draws rope, particles, ring, table and gripper; updates handles in place.
 - ``panels``: the GUI folders; one-line callbacks into the controller.
+- ``robot``: ``RobotLink``, the bridge child process and its clients, GUI-free (Plan, Arm, Run, STOP).
+- ``robot_panel``: the STOP button and the Robot folder; one-line callbacks into ``RobotLink``.
+- ``arm``: the Franka arm from its URDF (viser's ``ViserUrdf``) at the bridge's base frame, and
+  the planned TCP path.
 - ``viewer``: puts the above together around one ``viser.ViserServer``.
 - ``cli``: ``add_arguments`` / ``run`` for ``dlo workbench`` and ``python -m workbench.app``.
 
-Imports sim and viser only: no torch, no models (yet), no bridge.
+Imports sim, viser, and of the bridge its client, ``local`` (to spawn it) and ``frames``; no torch,
+no models (yet). ``bridge.local`` imports the planner modules too (for its in-process bridge), but
+the planner and the backend the workbench uses run in the bridge's own process.
 """
 
 from workbench.app.controller import RopeController

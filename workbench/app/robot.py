@@ -100,6 +100,8 @@ class RobotLink:
         self.plan: PlanPreview | None = None
         self.plan_version = 0
         self.armed = False
+        self.disarms = 0
+        """Counts every time the link cleared ``armed`` itself (a run, a new plan, STOP, a restart)."""
         self.motion_active = False
         """True from ``run()`` until the motion thread saw the motion end."""
         self.result = "no motion yet"
@@ -167,7 +169,7 @@ class RobotLink:
             self.state_time = 0.0
             self.plan = None  # plan ids belong to that process
             self.plan_version += 1
-            self.armed = False
+            self._disarm()
             self.starting = False
         threading.Thread(target=self._subscribe, args=(generation, process.state_endpoint),
                          name="bridge-state", daemon=True).start()
@@ -298,11 +300,16 @@ class RobotLink:
         with self._lock:
             self.plan = plan
             self.plan_version += 1
-            self.armed = False  # arming confirms one plan: a new one needs a new confirmation
+            self._disarm()  # arming confirms one plan: a new one needs a new confirmation
         return plan
 
     def set_armed(self, armed: bool) -> None:
         self.armed = bool(armed)
+
+    def _disarm(self) -> None:
+        if self.armed:
+            self.armed = False
+            self.disarms += 1
 
     def run(self) -> bool:
         """Execute the current plan if armed; returns whether a motion was started (notice if not)."""
@@ -320,7 +327,7 @@ class RobotLink:
             if cmd is None or not self.connected:
                 self._notify("Run refused: the robot bridge is disconnected")
                 return False
-            self.armed = False  # one confirmation, one motion
+            self._disarm()  # one confirmation, one motion
             self.motion_active = True
             plan_id = self.plan.plan_id
             endpoint = cmd.endpoint
@@ -361,7 +368,7 @@ class RobotLink:
     def estop(self) -> bool:
         """Send ``stop`` (always allowed by the bridge); False, with a notice, if it could not be delivered."""
         with self._lock:
-            self.armed = False
+            self._disarm()
             endpoint = self._cmd.endpoint if self._cmd is not None else None
         if endpoint is None:
             self._notify("STOP: no bridge connected, nothing to stop")

@@ -42,6 +42,7 @@ class RobotPanel:
             self.motion = gui.add_markdown("no motion")
             self.joints = gui.add_markdown("q: -")
             self.result = gui.add_markdown("result: -")
+        self._disarms = link.disarms
 
     def primitive(self) -> dict:
         """The primitive from the viewer's state (the policy will supply real ones later)."""
@@ -73,7 +74,9 @@ class RobotPanel:
         self._set("plan", self.plan_info, "content", "no plan" if plan is None else
                   f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
                   f"(planned in {1000 * plan.planning_time_s:.0f} ms)")
-        self._set("armed", self.arm, "value", link.armed)
+        if link.disarms != self._disarms:  # only the link's own disarming is written back: the tick
+            self._disarms = link.disarms  # is the user's, and a refresh racing it must not undo it
+            self._set("armed", self.arm, "value", False)
         text, progress = link.motion_line()
         self._set("motion", self.motion, "content", text)
         self._set("progress", self.progress, "value", round(100.0 * progress, 1))
