@@ -112,6 +112,7 @@ def test_the_arm_renders_and_the_robot_folder_offers_run_and_stop(page, viewer):
     assert len(viewer.arm.urdf._meshes) >= 8  # link0-7 and the hand, from the URDF
 
 
+@pytest.mark.slow  # a 4 s motion, and every page action is slow under software WebGL
 def test_plan_arm_and_run_on_robot_from_the_page_moves_the_arm_to_completion(page, viewer):
     link = viewer.robot
     page.get_by_role("button", name="Plan").click()
@@ -130,6 +131,7 @@ def test_plan_arm_and_run_on_robot_from_the_page_moves_the_arm_to_completion(pag
     assert page.get_by_text("result: motion", exact=False).count() >= 1
 
 
+@pytest.mark.slow
 def test_stop_from_the_page_halts_a_running_motion(page, viewer):
     link = viewer.robot
     if link.state.mode == "estopped":

@@ -97,6 +97,7 @@ def test_run_without_arming_is_refused_with_a_notice(viewer):
     assert np.allclose(link.state.q, q0)
 
 
+@pytest.mark.slow  # the whole primitive at full speed: about 4 s
 def test_armed_run_moves_the_arm_and_the_gripper_follows_its_tcp_to_the_end_pose(viewer):
     link, panel = viewer.robot, viewer.robot_panel
     press(panel.plan_button)
@@ -202,3 +203,17 @@ def test_ctrl_c_stops_the_workbench_and_its_bridge_process():
     assert "Traceback" not in out, out
     assert wait_until(lambda: not os.path.exists(f"/proc/{children[0]}"), timeout_s=5), \
         f"the bridge process {children[0]} outlived the workbench"
+
+
+def test_decimated_arm_meshes_keep_their_shape_and_colour_with_fewer_triangles():
+    import trimesh
+
+    from workbench.app.arm import decimate
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.05)  # 20480 faces
+    sphere.visual = trimesh.visual.ColorVisuals(sphere, face_colors=(64, 64, 64, 255))
+    small = decimate(sphere, cell_m=0.01)
+    assert len(small.faces) < len(sphere.faces) / 5
+    assert np.allclose(small.bounds, sphere.bounds, atol=0.01)
+    assert np.all(small.visual.face_colors[:, :3] == 64)
+    assert len(np.unique(np.sort(small.faces, axis=1), axis=0)) == len(small.faces)  # no duplicates

@@ -52,10 +52,11 @@ def decimate(mesh, cell_m: float = MESH_CELL_M):
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
     faces = faces[np.sort(first)]  # duplicates dropped, original winding kept
-    try:
-        colour = np.asarray(mesh.visual.main_color)
-    except Exception:
-        colour = np.array([200, 200, 200, 255])
+    material = getattr(mesh.visual, "material", None)
+    colour = getattr(material, "main_color", None)
+    if colour is None:
+        colour = getattr(mesh.visual, "main_color", (200, 200, 200, 255))
+    colour = np.asarray(colour, dtype=np.uint8)
     out = trimesh.Trimesh(centres, faces, process=False)
     out.visual = trimesh.visual.ColorVisuals(out, face_colors=np.tile(colour, (len(faces), 1)))
     return out
