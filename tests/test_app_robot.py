@@ -217,3 +217,17 @@ def test_decimated_arm_meshes_keep_their_shape_and_colour_with_fewer_triangles()
     assert np.allclose(small.bounds, sphere.bounds, atol=0.01)
     assert np.all(small.visual.face_colors[:, :3] == 64)
     assert len(np.unique(np.sort(small.faces, axis=1), axis=0)) == len(small.faces)  # no duplicates
+
+
+def test_no_bridge_starts_disconnected_and_the_page_can_start_it():
+    v = WorkbenchViewer(port=free_port(), robot=FAST, start_bridge=False)
+    try:
+        assert v.robot.process is None and not v.robot.connected
+        v.robot_panel.refresh()
+        assert "**disconnected**" in v.robot_panel.status.content and "--no-bridge" in v.robot_panel.status.content
+        press(v.robot_panel.restart)
+        assert wait_until(lambda: v.robot.connected, timeout_s=15), v.robot.status_line()
+        child = v.robot.process.process
+    finally:
+        v.stop()
+    assert child.poll() is not None  # stopping the viewer stopped the bridge it started
