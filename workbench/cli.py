@@ -145,7 +145,7 @@ def _add_delegated(sub, name: str, module: str, help_text: str) -> None:
     p.set_defaults(func=impl.run)
 
 
-# ---- dlo flex -----------------------------------------------------------------------------------
+# ---- dlo flex / dlo policy --------------------------------------------------------------------
 FLEX_COMMANDS = {
     "collect": "simulate the flexibility dataset (labels from settled ropes, augmented inputs)",
     "train": "train the GNN, MLP or GNN without augmentation; checkpoint plus training curve",
@@ -153,29 +153,21 @@ FLEX_COMMANDS = {
     "estimate": "estimate the flexibility of one observed rope from a JSON file of points",
     "bench": "estimator inference latency",
 }
+POLICY_COMMANDS = {
+    "train": "train SAC on the insertion task (progress bar, TensorBoard, curve)",
+    "eval": "success rate and average distance of trained policies",
+}
 
 
-def _add_flex(sub) -> None:
-    from workbench import flex_cli
-
-    flex = sub.add_parser("flex", help="flexibility: data, estimators and Table I")
-    flex_sub = flex.add_subparsers(dest="flex_command", required=True)
-    for name, help_text in FLEX_COMMANDS.items():
-        p = flex_sub.add_parser(name, help=help_text, description=help_text)
-        getattr(flex_cli, f"add_arguments_{name}")(p)
-        p.set_defaults(func=getattr(flex_cli, f"run_{name}"))
-
-
-def _add_policy(sub) -> None:
-    from workbench import policy_cli
-
-    policy = sub.add_parser("policy", help="SAC insertion policies: train and evaluate")
-    policy_sub = policy.add_subparsers(dest="policy_command", required=True)
-    for name, help_text in (("train", "train SAC on the insertion task (progress bar, TensorBoard, curve)"),
-                            ("eval", "success rate and average distance of trained policies")):
-        p = policy_sub.add_parser(name, help=help_text, description=help_text)
-        getattr(policy_cli, f"add_arguments_{name}")(p)
-        p.set_defaults(func=getattr(policy_cli, f"run_{name}"))
+def _add_group(sub, name: str, help_text: str, module: str, commands: dict) -> None:
+    """``dlo NAME CMD`` for each CMD, implemented by ``module.add_arguments_CMD`` / ``run_CMD``."""
+    impl = __import__(module, fromlist=["run"])
+    group = sub.add_parser(name, help=help_text)
+    group_sub = group.add_subparsers(dest=f"{name}_command", required=True)
+    for command, command_help in commands.items():
+        p = group_sub.add_parser(command, help=command_help, description=command_help)
+        getattr(impl, f"add_arguments_{command}")(p)
+        p.set_defaults(func=getattr(impl, f"run_{command}"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -185,8 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_delegated(sub, "workbench", "workbench.app.cli",
                    "run the interactive viser workbench (browse to http://127.0.0.1:8080)")
     _add_sim(sub)
-    _add_flex(sub)
-    _add_policy(sub)
+    _add_group(sub, "flex", "flexibility: data, estimators and Table I", "workbench.flex_cli", FLEX_COMMANDS)
+    _add_group(sub, "policy", "SAC insertion policies: train and evaluate", "workbench.policy_cli",
+               POLICY_COMMANDS)
     _add_bench(sub)
     _add_delegated(sub, "bridge", "workbench.bridge.cli",
                    "run the Franka bridge process (sim backend by default, or a real arm via franky)")
