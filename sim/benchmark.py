@@ -71,7 +71,7 @@ def bench_rollouts(envs: int, device: str | None = None, threads: int | None = N
     sim_seconds = (len(trajectory) - 1) * sim.timing.frame_dt_s
     substeps = (len(trajectory) - 1) * sim.timing.substeps * envs
     return BenchResult(
-        device=str(sim.device), envs=envs, threads=sim._threads, rollouts_per_s=envs / best,
+        device=str(sim.device), envs=envs, threads=sim.threads, rollouts_per_s=envs / best,
         sim_seconds_per_s=envs * sim_seconds / best, seconds_per_rollout_batch=best,
         max_stretch_ratio=float(result.max_stretch_ratio.max()), diverged=int(result.diverged.sum()),
         solves_per_substep=float(sim.solves.numpy().sum() / substeps),

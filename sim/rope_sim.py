@@ -116,7 +116,7 @@ class BatchedRopeSim:
         dev = self.device
         self.model = K.RopeModel()
         for name in ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius",
-                     "damping", "friction", "max_step", "ring_inner", "ring_outer", "ring_depth"):
+                     "damping", "friction", "wall_step", "ring_inner", "ring_outer", "ring_depth"):
             setattr(self.model, name, wp.zeros(E, dtype=float, device=dev))
         for name in ("ring_enabled", "grasp_index", "clamped"):
             setattr(self.model, name, wp.zeros(E, dtype=int, device=dev))
@@ -127,7 +127,7 @@ class BatchedRopeSim:
         self._host = {  # host mirrors of the model, uploaded on change
             name: getattr(self.model, name).numpy().copy()
             for name in ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius",
-                         "damping", "friction", "max_step", "ring_inner", "ring_outer", "ring_depth",
+                         "damping", "friction", "wall_step", "ring_inner", "ring_outer", "ring_depth",
                          "ring_enabled", "grasp_index", "clamped", "ring_centre", "ring_axis")
         }
         self._scratch = [  # in the kernel's argument order, after x and v
@@ -154,13 +154,23 @@ class BatchedRopeSim:
         self.splits = wp.zeros(E, dtype=int, device=dev)  # health statistics, cumulative
         self.solves = wp.zeros(E, dtype=int, device=dev)
         self._empty_record = wp.zeros((E, 0, n), dtype=wp.vec3, device=dev)
-        self._graphs: dict = {}
+        self._rollout_buffers: dict = {}
         self._threads = max(1, min(threads or os.cpu_count() or 1, E)) if not dev.is_cuda else 1
         self._pool = (concurrent.futures.ThreadPoolExecutor(self._threads)
                       if self._threads > 1 else None)
         self._ring_wall = np.full(E, np.inf)
         self.set_material(RopeMaterial(1e-4, 1e-2))
         self.set_ring(None)
+
+    @property
+    def threads(self) -> int:
+        """CPU worker threads that launch blocks of environments (1 on CUDA)."""
+        return self._threads
+
+    def parameters(self) -> dict[str, np.ndarray]:
+        """Copies of the per-environment parameters the kernel reads (inv_mass, bend_compliance,
+        ring_axis, grasp_index, ...), for inspection and tests."""
+        return {name: value.copy() for name, value in self._host.items()}
 
     # ---- parameters -------------------------------------------------------------------------
     def _env_ids(self, env_ids) -> np.ndarray:
@@ -225,7 +235,7 @@ class BatchedRopeSim:
     def upload(self):
         """Copy the host-side parameters to the device."""
         h = self._host
-        h["max_step"][:] = np.minimum(1.0, 0.9 * self._ring_wall)  # per-substep travel bound [m]
+        h["wall_step"][:] = np.minimum(1.0, 0.9 * self._ring_wall)  # travel bound per substep [m]
         for name, value in h.items():
             getattr(self.model, name).assign(value)
 
@@ -280,12 +290,13 @@ class BatchedRopeSim:
         record_slots = frames // record_every if record_every > 0 else 0
         self.max_stretch.zero_()
         key = (frames, record_every)
-        if key not in self._graphs:
+        if key not in self._rollout_buffers:
             gripper = _alloc((self.num_envs, frames + 1), wp.vec4, self.device)
             record = (_alloc((self.num_envs, record_slots, self.num_particles), wp.vec3, self.device)
                       if record_slots else self._empty_record)
-            self._graphs = {key: [gripper, record, None]}  # keep one trajectory length cached
-        entry = self._graphs[key]
+            # control, record and (on CUDA) the captured graph, for one trajectory length at a time
+            self._rollout_buffers = {key: [gripper, record, None]}
+        entry = self._rollout_buffers[key]
         gripper, record = entry[0], entry[1]
         _write(gripper, poses)
         if self.device.is_cuda:

@@ -75,7 +75,7 @@ class RopeModel:
     radius: wp.array(dtype=float)  # rope radius [m]
     damping: wp.array(dtype=float)  # velocity drag [1/s]
     friction: wp.array(dtype=float)  # Coulomb coefficient [-]
-    max_step: wp.array(dtype=float)  # largest displacement of a particle per substep [m]
+    wall_step: wp.array(dtype=float)  # largest travel of a particle per substep, from the ring's wall [m]
     ring_centre: wp.array(dtype=wp.vec3)  # [m]
     ring_axis: wp.array(dtype=wp.vec3)  # unit insertion direction
     ring_inner: wp.array(dtype=float)  # r [m]
@@ -705,7 +705,7 @@ def simulate_frames(
     rest_length = model.rest_length[e]
     w_interior = model.inv_mass[e]
     friction = model.friction[e]
-    wall_step = model.max_step[e]
+    wall_step = model.wall_step[e]
     ring = load_ring(model, e)
     tolerance = RESIDUAL_TOLERANCE * rest_length
     split = int(1)

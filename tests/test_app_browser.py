@@ -66,7 +66,7 @@ def test_keyboard_on_the_ring_angle_slider_turns_the_simulated_and_drawn_ring(pa
     expected = before_deg + (3 if key == "ArrowRight" else -3)
     assert wait_until(lambda: abs(math.degrees(viewer.state.ring.angle_rad) - expected) < 1e-6), \
         f"ring angle stayed {math.degrees(viewer.state.ring.angle_rad):.1f} deg, expected {expected:.1f}"
-    axis = viewer.controller.sim._host["ring_axis"][0]
+    axis = viewer.controller.sim.parameters()["ring_axis"][0]
     assert np.allclose(axis, viewer.state.ring.axis, atol=1e-6)  # the simulator collides with it
     assert wait_until(lambda: np.allclose(viewer.scene._ring.vertices, viewer.state.ring.mesh().vertices,
                                           atol=1e-6))  # and the scene draws the same ring
@@ -75,14 +75,14 @@ def test_keyboard_on_the_ring_angle_slider_turns_the_simulated_and_drawn_ring(pa
 def test_keyboard_on_the_stiffness_slider_changes_the_simulated_material(page, viewer):
     thumb = slider(page, -7, -2)
     before_ei = viewer.state.material.bend_stiffness_nm2
-    before_compliance = float(viewer.controller.sim._host["bend_compliance"][0])
+    before_compliance = float(viewer.controller.sim.parameters()["bend_compliance"][0])
     key = "ArrowLeft" if math.log10(before_ei) > -6.5 else "ArrowRight"
     thumb.focus()
     for _ in range(4):
         thumb.press(key)
     assert wait_until(lambda: abs(math.log10(viewer.state.material.bend_stiffness_nm2 / before_ei)) > 0.1), \
         "the simulated bending stiffness did not change"
-    after_compliance = float(viewer.controller.sim._host["bend_compliance"][0])
+    after_compliance = float(viewer.controller.sim.parameters()["bend_compliance"][0])
     assert math.isclose(after_compliance, 0.012 / viewer.state.material.bend_stiffness_nm2, rel_tol=1e-5)
     assert after_compliance != before_compliance
     assert viewer.state.resets == 0

@@ -26,13 +26,13 @@ def viewer():
 
 
 def simulated_ring(controller: RopeController) -> dict:
-    h = controller.sim._host  # the arrays the kernel reads, uploaded on every change
+    h = controller.sim.parameters()  # the arrays the kernel reads, uploaded on every change
     return {"axis": h["ring_axis"][0].copy(), "centre": h["ring_centre"][0].copy(),
             "inner": float(h["ring_inner"][0])}
 
 
 def simulated_bend_compliance(controller: RopeController) -> float:
-    return float(controller.sim._host["bend_compliance"][0])
+    return float(controller.sim.parameters()["bend_compliance"][0])
 
 
 def test_default_scene_holds_particle_10_beside_the_ring():
