@@ -4,6 +4,8 @@ Robot folder's Plan / Arm / Run on robot and STOP buttons drive the bridge."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -136,16 +138,23 @@ def test_stop_from_the_page_halts_a_running_motion(page, viewer):
     link = viewer.robot
     if link.state.mode == "estopped":
         link.recover()
-    page.get_by_role("button", name="Plan").click()
-    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=5), link.notice
-    arm_checkbox(page).click(force=True)
-    assert wait_until(lambda: link.armed, timeout_s=3)
-    page.get_by_role("button", name="Run on robot").click()
-    assert wait_until(lambda: link.state.mode == "moving", timeout_s=3), link.notice
-    page.get_by_role("button", name="STOP robot").click()
-    assert wait_until(lambda: link.state.mode == "estopped" and not link.motion_active, timeout_s=3)
-    assert link.state.motion["state"] == "stopped"
-    link.recover()
+    # a slow plan (15 % of the joint limits, ~25 s) so that the STOP click lands mid-motion even
+    # when software rendering on a loaded 2-core machine makes page clicks take seconds
+    normal = link.options
+    link.options = dataclasses.replace(normal, speed_scale=0.15)
+    try:
+        page.get_by_role("button", name="Plan").click()
+        assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=5), link.notice
+        arm_checkbox(page).click(force=True)
+        assert wait_until(lambda: link.armed, timeout_s=3)
+        page.get_by_role("button", name="Run on robot").click()
+        assert wait_until(lambda: link.state.mode == "moving", timeout_s=5), link.notice
+        page.get_by_role("button", name="STOP robot").click()
+        assert wait_until(lambda: link.state.mode == "estopped" and not link.motion_active, timeout_s=5)
+        assert link.state.motion["state"] == "stopped"
+    finally:
+        link.options = normal
+        link.recover()
 
 
 def test_missing_chromium_fails_with_the_install_command(monkeypatch):

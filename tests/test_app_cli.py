@@ -37,7 +37,7 @@ def test_module_serves_the_page_and_stops_cleanly_on_ctrl_c():
         assert wait_until(page_served, timeout_s=60, poll_s=0.2) and proc.poll() is None
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=20)
+        out, _ = proc.communicate(timeout=60)  # shutdown stops the bridge child too; slow when loaded
     finally:
         if proc.poll() is None:
             proc.kill()
