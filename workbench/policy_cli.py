@@ -72,7 +72,8 @@ def run_eval(args) -> int:
         rows.append(evaluate(model, args.theta, flex, args.episodes, args.seed, args.ring_radius))
     sr = np.array([r["success_rate"] for r in rows])
     dist = np.array([r["avg_distance_cm"] for r in rows])
-    out = {"rows": [{"method": f"Ours {'w/' if flex == 'true' else ('random f' if flex == 'random' else 'w/o')} f",
+    method = {"true": "Ours w/ f", "none": "Ours w/o f", "random": "Random f"}[flex]
+    out = {"rows": [{"method": method,
                      "theta": args.theta, "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
                      "avg_distance_cm": float(dist.mean()), "avg_distance_cm_std": float(dist.std()),
                      "seeds": len(rows), "episodes": args.episodes, "ring_radius_m": args.ring_radius}]}
