@@ -37,3 +37,16 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     assert [h["episodes_trained"] for h in history] == [64, 128]
     assert all(0.0 <= h["success_rate"] <= 1.0 for h in history)
     assert any(p.name.startswith("events") for p in (out / "tb").rglob("*"))
+
+
+def test_policy_eval_names_a_missing_or_corrupt_checkpoint(tmp_path):
+    import subprocess
+    import sys
+
+    corrupt = tmp_path / "broken.zip"
+    corrupt.write_bytes(b"not a zip file")
+    for path, words in ((tmp_path / "missing.zip", "does not exist"), (corrupt, "cannot load")):
+        out = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "eval", "--model", str(path),
+                              "--episodes", "1", "--json"], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 2 and str(path) in out.stderr and words in out.stderr
+        assert out.stdout == ""
