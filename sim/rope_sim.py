@@ -28,6 +28,13 @@ GRAVITY_M_PER_S2 = (0.0, 0.0, -9.81)
 TABLE_Z_M = 0.0
 
 
+FLOAT_FIELDS = ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius", "damping",
+                "friction", "wall_step", "ring_inner", "ring_outer", "ring_depth")
+INT_FIELDS = ("ring_enabled", "grasp_index", "clamped")
+VEC3_FIELDS = ("ring_centre", "ring_axis")
+"""The per-environment arrays of ``xpbd_kernels.RopeModel``."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Timing:
     """The one place that declares time: frames are what callers see, substeps what the solver takes."""
@@ -115,20 +122,13 @@ class BatchedRopeSim:
         rows = K.ROWS_PER_BLOCK * (n - 1)
         dev = self.device
         self.model = K.RopeModel()
-        for name in ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius",
-                     "damping", "friction", "wall_step", "ring_inner", "ring_outer", "ring_depth"):
-            setattr(self.model, name, wp.zeros(E, dtype=float, device=dev))
-        for name in ("ring_enabled", "grasp_index", "clamped"):
-            setattr(self.model, name, wp.zeros(E, dtype=int, device=dev))
-        self.model.ring_centre = wp.zeros(E, dtype=wp.vec3, device=dev)
-        self.model.ring_axis = wp.zeros(E, dtype=wp.vec3, device=dev)
+        for names, dtype in ((FLOAT_FIELDS, float), (INT_FIELDS, int), (VEC3_FIELDS, wp.vec3)):
+            for name in names:
+                setattr(self.model, name, wp.zeros(E, dtype=dtype, device=dev))
         self.model.gravity = wp.vec3(*GRAVITY_M_PER_S2)
         self.model.table_z = TABLE_Z_M
-        self._host = {  # host mirrors of the model, uploaded on change
-            name: getattr(self.model, name).numpy().copy()
-            for name in ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius",
-                         "damping", "friction", "wall_step", "ring_inner", "ring_outer", "ring_depth",
-                         "ring_enabled", "grasp_index", "clamped", "ring_centre", "ring_axis")
+        self._host = {  # host mirrors of the model's arrays, uploaded on change
+            name: getattr(self.model, name).numpy().copy() for name in FLOAT_FIELDS + INT_FIELDS + VEC3_FIELDS
         }
         self._scratch = [  # in the kernel's argument order, after x and v
             _alloc((E, n), wp.vec3, dev),  # x_prev
