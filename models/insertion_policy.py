@@ -106,14 +106,15 @@ def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius
              num_envs: int = 64, policy=None) -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
 
-    ``policy(obs) -> actions`` overrides the SB3 model (for the visual baselines).
+    ``policy(obs, env) -> actions`` overrides the SB3 model (the visual baselines read the env's
+    scenes, as a camera would see them).
     """
     options = {"ring_radius_m": ring_radius_m} if ring_radius_m is not None else None
     venv = InsertionVecEnv(num_envs, theta, flex, seed=seed, reset_options=options)
     obs = venv.reset()
     successes, distances = [], []
     while len(successes) < episodes:
-        actions = policy(obs) if policy is not None else model.predict(obs, deterministic=True)[0]
+        actions = policy(obs, venv.env) if policy is not None else model.predict(obs, deterministic=True)[0]
         obs, _, _, infos = venv.step(actions)
         successes += [bool(i["success"]) for i in infos]
         distances += [float(i["avg_distance_cm"]) for i in infos]

@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from sim.insertion import insertion_metrics
-from sim.materials import RopeMaterial
+from sim.materials import PRESETS, RopeMaterial
 from sim.primitive import ACTION_DIM, PrimitiveConfig, primitive_trajectory
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
@@ -47,7 +47,11 @@ class TaskConfig:
     ring_radius_range_m: tuple[float, float] = (0.01, 0.025)
     theta: str = "rand"
     """"fix" (pi/2) or "rand" (uniform in [0, 3 pi / 4])."""
-    bend_stiffness_range_nm2: tuple[float, float] = (1e-7, 1e-2)
+    stiffness_ratio_range: tuple[float, float] = (
+        min(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()),
+        max(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()))
+    """EI / rho [m^3/s^2], log-uniform: the static shape depends on this ratio only, and the range
+    is the presets' (silk to wire rope)."""
     linear_density_range_kg_per_m: tuple[float, float] = (1e-3, 2e-2)
     flexibility: str = "none"
     """"none", "random" or "given" (see the module docstring)."""
@@ -94,8 +98,9 @@ class DLOInsertionEnv(gym.Env):
         radius = rng.uniform(*t.ring_radius_range_m, E)
         if "ring_radius_m" in options:
             radius[:] = float(options["ring_radius_m"])
-        log_ei = rng.uniform(*np.log(t.bend_stiffness_range_nm2), E)
+        log_ratio = rng.uniform(*np.log(t.stiffness_ratio_range), E)
         log_rho = rng.uniform(*np.log(t.linear_density_range_kg_per_m), E)
+        log_ei = log_ratio + log_rho
         head_x = t.rope_head_x_m + rng.uniform(-t.rope_shift_half_m, t.rope_shift_half_m, E)
         materials = [RopeMaterial(float(np.exp(a)), float(np.exp(b)), radius_m=ROPE_RADIUS_M)
                      for a, b in zip(log_ei, log_rho)]

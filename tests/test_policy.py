@@ -50,3 +50,15 @@ def test_policy_eval_names_a_missing_or_corrupt_checkpoint(tmp_path):
                               "--episodes", "1", "--json"], capture_output=True, text=True, timeout=300)
         assert out.returncode == 2 and str(path) in out.stderr and words in out.stderr
         assert out.stdout == ""
+
+
+def test_visual_baselines_produce_valid_actions_and_grasp_by_flexibility():
+    from models.visual_baselines import VB_GRASP_INDEX, vb_grasp_index, visual_baseline_actions
+
+    venv = InsertionVecEnv(4, theta="fix", flex="true", seed=3)
+    venv.reset()
+    for with_f in (False, True):
+        actions = visual_baseline_actions(venv.env, with_f)
+        assert actions.shape == (4, 7) and np.all(np.abs(actions) <= 1.0)
+    assert vb_grasp_index(np.array([0.0, 60.0])).tolist() == [20, 2]  # stiff far from the head, soft near
+    assert VB_GRASP_INDEX == 4  # the paper's i_p = 5, counted from the head

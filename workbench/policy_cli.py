@@ -41,8 +41,11 @@ def run_train(args) -> int:
 
 
 def add_arguments_eval(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", action="append", required=True, metavar="PATH",
-                   help="SAC checkpoint(s) (.zip) written by `dlo policy train`; repeat for seeds")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--model", action="append", metavar="PATH",
+                     help="SAC checkpoint(s) (.zip) written by `dlo policy train`; repeat for seeds")
+    who.add_argument("--baseline", choices=["vb-wo-f", "vb-w-f"],
+                     help="a visual baseline instead of a trained policy")
     p.add_argument("--theta", choices=["fix", "rand"], default="rand")
     p.add_argument("--flex", choices=["true", "false", "random"], default="true",
                    help="flexibility shown to the policy: true, none (false) or random (the Random f baseline)")
@@ -59,6 +62,17 @@ def run_eval(args) -> int:
     from models.insertion_policy import evaluate
 
     flex = {"true": "true", "false": "none", "random": "random"}[args.flex]
+    if args.baseline:
+        from models.visual_baselines import visual_baseline_actions
+
+        with_f = args.baseline == "vb-w-f"
+        r = evaluate(None, args.theta, "true" if with_f else flex, args.episodes, args.seed, args.ring_radius,
+                     policy=lambda obs, env: visual_baseline_actions(env, with_f))
+        row = {"method": "VB w/ f" if with_f else "VB w/o f", "theta": args.theta, **r,
+               "ring_radius_m": args.ring_radius}
+        print(json.dumps({"rows": [row]}) if args.json else
+              f"{row['method']}: success {100 * r['success_rate']:.1f} %, avg. distance {r['avg_distance_cm']:.2f} cm")
+        return 0
     rows = []
     for path in args.model:
         if not pathlib.Path(path).is_file():

@@ -1,0 +1,75 @@
+"""The paper's visual baselines (VB w/o f, VB w/ f) as policies over the insertion env's scenes.
+
+VB w/o f: grasp the paper's particle i_p = 5 (ours: 4, counted from the head), hold the rope
+horizontally (head towards the ring), look at the angle the head sags below the gripper (the
+angle formed by gripping point and DLO tip; measured here on the settled simulated rope, which is
+what a camera would see), and rotate the gripper by it so that the head lies along the ring's
+axis; start before the entry face on the axis and push through along it.
+VB w/ f: the same, with the grasp index from a square-root function of the flexibility f
+(stiff ropes are grasped further from the head): i_p = clip(20 - 2.3 sqrt(max(f, 0)), 2, 20).
+Both are expressed as actions of ``sim.primitive`` (inverted rectangle mapping), so they run
+through exactly the same primitive, simulator and reward as the learned policies.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.primitive import PrimitiveConfig, wrap_angle
+from sim.statics import HangSpec, settle_hanging
+
+VB_GRASP_INDEX = 4
+"""The paper's i_p = 5 (1-based from the head) in our 0-based indices."""
+
+
+def vb_grasp_index(flexibility: np.ndarray) -> np.ndarray:
+    """Square-root rule of VB w/ f: near the head for flexible ropes, further for stiff ones."""
+    return np.clip(np.rint(20.0 - 2.3 * np.sqrt(np.maximum(flexibility, 0.0))), 2, 20).astype(int)
+
+
+def _unlerp(value, bounds) -> np.ndarray:
+    low, high = bounds
+    return np.clip(2.0 * (np.asarray(value, dtype=float) - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
+def head_sag_rad(materials, grasp_index: np.ndarray, num_particles: int, segment_length_m: float) -> np.ndarray:
+    """Angle [rad] by which the head (grip -> particle 0) sags below horizontal when the rope is
+    held horizontally with the head side free (one batched settle)."""
+    specs = [HangSpec(m, num_particles, int(g), 0.0, segment_length_m) for m, g in zip(materials, grasp_index)]
+    pos = settle_hanging(specs)
+    grip = pos[np.arange(len(specs)), grasp_index]
+    head = pos[:, 0]
+    d = head - grip  # the head is behind the clamp (towards -x)
+    return np.arctan2(-d[:, 2], -d[:, 0])
+
+
+def visual_baseline_actions(env, with_flexibility: bool, config: PrimitiveConfig = PrimitiveConfig()) -> np.ndarray:
+    """Actions (E, 7) of VB w/ f or VB w/o f for the env's current scenes."""
+    from sim.env import NUM_PARTICLES, SEGMENT_LENGTH_M
+
+    s = env._scenes
+    if not s:
+        raise RuntimeError("reset the env before asking the visual baseline for actions")
+    E = env.num_envs
+    if with_flexibility:
+        if "flexibility" not in s:
+            raise ValueError("VB w/ f needs an env that observes the flexibility")
+        grasp = vb_grasp_index(s["flexibility"])
+    else:
+        grasp = np.full(E, VB_GRASP_INDEX)
+    sag = head_sag_rad(s["materials"], grasp, NUM_PARTICLES, SEGMENT_LENGTH_M)
+    theta = s["ring_angle_rad"]
+    head_length = grasp * SEGMENT_LENGTH_M
+    action = np.zeros((E, 7))
+    action[:, 0] = _unlerp(grasp, (1, NUM_PARTICLES - 2))
+    # start on the axis with the head a few cm before the entry face; end pushed through
+    action[:, 1] = _unlerp(-(0.02 + 0.03 + head_length), config.p0_s_range_m)
+    action[:, 2] = _unlerp(0.0, config.p0_t_range_m)
+    action[:, 3] = _unlerp(config.pT_s_range_m[1], config.pT_s_range_m)
+    action[:, 4] = _unlerp(0.0, config.pT_t_range_m)
+    # held horizontally the head lies along -tangent rotated by -sag about +y; if that shape turns
+    # with the gripper (the baseline's assumption), pitching `sag` further lays the head on the axis
+    offset = wrap_angle(sag)
+    action[:, 5] = _unlerp(offset, config.pitch_offset_range_rad)
+    action[:, 6] = action[:, 5]
+    return action.astype(np.float32)
