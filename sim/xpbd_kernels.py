@@ -177,6 +177,17 @@ def load_ring(model: RopeModel, e: int) -> RingGeom:
 
 
 @wp.func
+def add_contact_normal(n1: wp.vec3, n2: wp.vec3, normal: wp.vec3):
+    """Record a contact normal: in the first free slot, or orthogonalised into the second."""
+    if wp.length(n1) == 0.0:
+        return normal, n2
+    o = normal - n1 * wp.dot(n1, normal)
+    if wp.length(o) > 1.0e-6:
+        return n1, wp.normalize(o)
+    return n1, n2
+
+
+@wp.func
 def ring_contact(ring: RingGeom, x: wp.vec3, x_start: wp.vec3, radius: float):
     """Project a particle of the given radius out of the ring solid.
 
@@ -504,9 +515,7 @@ def take_step(
         speed = wp.length(vp)
         if speed > max_speed:
             vp = vp * (max_speed / speed)
-        xs = xp + vp * dt + warm[e, p] * (w_interior * dt * dt)
-        if p == 0 or p == n - 1:
-            xs = xs + warm[e, p] * (w_interior * dt * dt)
+        xs = xp + vp * dt + warm[e, p] * (particle_inv_mass(w_interior, g, clamped, p, n) * dt * dt)
         n1 = zero
         n2 = zero
         dep = float(0.0)
@@ -517,12 +526,7 @@ def take_step(
         xr, nr, dr = ring_contact(ring, xs, xp, radius)
         if dr > 0.0:
             xs = xr
-            if n1[2] == 0.0:
-                n1 = nr
-            else:
-                o = nr - n1 * wp.dot(n1, nr)
-                if wp.length(o) > 1.0e-6:
-                    n2 = wp.normalize(o)
+            n1, n2 = add_contact_normal(n1, n2, nr)
             dep = wp.max(dep, dr)
         x[e, p] = xs
         lift_normal[e, p] = zero
@@ -621,15 +625,12 @@ def take_step(
                 if wp.length(n1) == 0.0:
                     n1 = wp.vec3(0.0, 0.0, 1.0)
             xr, nr, dr = ring_contact(ring, xn, x_prev[e, p], radius)
+            n2 = normal_2[e, p]
             if dr > 0.0:
                 xn = xr
-                if wp.length(n1) == 0.0:
-                    n1 = nr
-                else:
-                    o = nr - n1 * wp.dot(n1, nr)
-                    if wp.length(o) > 1.0e-6:
-                        normal_2[e, p] = wp.normalize(o)
+                n1, n2 = add_contact_normal(n1, n2, nr)
             normal_1[e, p] = n1
+            normal_2[e, p] = n2
             x[e, p] = xn
     # nonlinear Gauss-Seidel sweeps on the stretch rows, continuing from the Newton
     # multipliers: it removes what the linearisation left when segments rotate fast, and
