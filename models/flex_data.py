@@ -31,7 +31,7 @@ import pathlib
 import numpy as np
 
 from sim.flexibility import flexibility, project_to_gripper_plane
-from sim.materials import PRESETS, RopeMaterial
+from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, PRESETS, SAMPLED_DENSITY_RANGE_KG_PER_M, RopeMaterial
 from sim.statics import HangSpec, settle_hanging
 
 DATASET_VERSION = 1
@@ -43,10 +43,8 @@ INPUT_FIRST = 20
 NUM_INPUT_POINTS = INPUT_PARTICLES - INPUT_FIRST
 AUG_SCALE_RANGE = (0.85, 1.0)
 AUG_NOISE_STD_M = 0.003
-DENSITY_RANGE_KG_PER_M = (1e-3, 2e-2)
-PRESET_RATIOS = {k: m.bend_stiffness_nm2 / m.linear_density_kg_per_m for k, m in PRESETS.items()}
-RATIO_RANGE = (min(PRESET_RATIOS.values()), max(PRESET_RATIOS.values()))
-"""EI / rho [m^3/s^2] of the most and least flexible presets (silk, wire rope)."""
+DENSITY_RANGE_KG_PER_M = SAMPLED_DENSITY_RANGE_KG_PER_M
+RATIO_RANGE = PRESET_STIFFNESS_RATIO_RANGE
 
 
 @dataclasses.dataclass
@@ -136,7 +134,7 @@ def collect(num_samples: int, seed: int, batch_size: int = 256, progress=None) -
     meta = {
         "version": DATASET_VERSION, "seed": int(seed), "num_samples": int(num_samples),
         "f_target_range_per_m": [f_lo, f_hi], "ratio_range_m3_per_s2": list(RATIO_RANGE),
-        "density_range_kg_per_m": list(DENSITY_RANGE_KG_PER_M), "presets_spanned": PRESET_RATIOS,
+        "density_range_kg_per_m": list(DENSITY_RANGE_KG_PER_M), "presets_spanned": {k: m.bend_stiffness_nm2 / m.linear_density_kg_per_m for k, m in PRESETS.items()},
         "label": {"particles": LABEL_PARTICLES, "grasp_index_0based": LABEL_GRASP},
         "input": {"particles": INPUT_PARTICLES, "grasp_index_0based": INPUT_GRASP,
                   "points_0based": [INPUT_FIRST, INPUT_PARTICLES - 1]},

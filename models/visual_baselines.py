@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.primitive import PrimitiveConfig, wrap_angle
+from sim.primitive import PrimitiveConfig, unit_from_range, wrap_angle
 from sim.statics import HangSpec, settle_hanging
 
 VB_GRASP_INDEX = 4
@@ -25,11 +25,6 @@ VB_GRASP_INDEX = 4
 def vb_grasp_index(flexibility: np.ndarray) -> np.ndarray:
     """Square-root rule of VB w/ f: near the head for flexible ropes, further for stiff ones."""
     return np.clip(np.rint(20.0 - 2.3 * np.sqrt(np.maximum(flexibility, 0.0))), 2, 20).astype(int)
-
-
-def _unlerp(value, bounds) -> np.ndarray:
-    low, high = bounds
-    return np.clip(2.0 * (np.asarray(value, dtype=float) - low) / (high - low) - 1.0, -1.0, 1.0)
 
 
 def head_sag_rad(materials, grasp_index: np.ndarray, num_particles: int, segment_length_m: float) -> np.ndarray:
@@ -61,15 +56,15 @@ def visual_baseline_actions(env, with_flexibility: bool, config: PrimitiveConfig
     theta = s["ring_angle_rad"]
     head_length = grasp * SEGMENT_LENGTH_M
     action = np.zeros((E, 7))
-    action[:, 0] = _unlerp(grasp, (1, NUM_PARTICLES - 2))
+    action[:, 0] = unit_from_range(grasp, (1, NUM_PARTICLES - 2))
     # start on the axis with the head a few cm before the entry face; end pushed through
-    action[:, 1] = _unlerp(-(0.02 + 0.03 + head_length), config.p0_s_range_m)
-    action[:, 2] = _unlerp(0.0, config.p0_t_range_m)
-    action[:, 3] = _unlerp(config.pT_s_range_m[1], config.pT_s_range_m)
-    action[:, 4] = _unlerp(0.0, config.pT_t_range_m)
+    action[:, 1] = unit_from_range(-(0.02 + 0.03 + head_length), config.p0_s_range_m)
+    action[:, 2] = unit_from_range(0.0, config.p0_t_range_m)
+    action[:, 3] = unit_from_range(config.pT_s_range_m[1], config.pT_s_range_m)
+    action[:, 4] = unit_from_range(0.0, config.pT_t_range_m)
     # held horizontally the head lies along -tangent rotated by -sag about +y; if that shape turns
     # with the gripper (the baseline's assumption), pitching `sag` further lays the head on the axis
     offset = wrap_angle(sag)
-    action[:, 5] = _unlerp(offset, config.pitch_offset_range_rad)
+    action[:, 5] = unit_from_range(offset, config.pitch_offset_range_rad)
     action[:, 6] = action[:, 5]
     return action.astype(np.float32)

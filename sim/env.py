@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from sim.insertion import insertion_metrics
-from sim.materials import PRESETS, RopeMaterial
+from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, SAMPLED_DENSITY_RANGE_KG_PER_M, RopeMaterial
 from sim.primitive import ACTION_DIM, PrimitiveConfig, primitive_trajectory
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
@@ -47,12 +47,9 @@ class TaskConfig:
     ring_radius_range_m: tuple[float, float] = (0.01, 0.025)
     theta: str = "rand"
     """"fix" (pi/2) or "rand" (uniform in [0, 3 pi / 4])."""
-    stiffness_ratio_range: tuple[float, float] = (
-        min(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()),
-        max(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()))
-    """EI / rho [m^3/s^2], log-uniform: the static shape depends on this ratio only, and the range
-    is the presets' (silk to wire rope)."""
-    linear_density_range_kg_per_m: tuple[float, float] = (1e-3, 2e-2)
+    stiffness_ratio_range: tuple[float, float] = PRESET_STIFFNESS_RATIO_RANGE
+    """EI / rho [m^3/s^2], log-uniform over the presets' range (silk to wire rope)."""
+    linear_density_range_kg_per_m: tuple[float, float] = SAMPLED_DENSITY_RANGE_KG_PER_M
     flexibility: str = "none"
     """"none", "random" or "given" (see the module docstring)."""
 

@@ -72,6 +72,15 @@ PRESETS: dict[str, RopeMaterial] = {
 }
 
 
+PRESET_STIFFNESS_RATIO_RANGE = (
+    min(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()),
+    max(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()))
+"""EI / rho [m^3/s^2] of the most and least flexible presets (silk, wire rope). A held inextensible
+rope's static shape depends on this ratio only, so sampled materials draw it in this range."""
+SAMPLED_DENSITY_RANGE_KG_PER_M = (1e-3, 2e-2)
+"""Linear densities sampled materials draw (log-uniform), spanning the presets."""
+
+
 def preset(name: str) -> RopeMaterial:
     """Look up a preset by name with an error that lists the valid names."""
     try:

@@ -51,6 +51,12 @@ def _lerp(unit: np.ndarray, bounds) -> np.ndarray:
     return low + 0.5 * (np.clip(unit, -1.0, 1.0) + 1.0) * (high - low)
 
 
+def unit_from_range(value, bounds) -> np.ndarray:
+    """Inverse of the action mapping: the action coordinate in [-1, 1] that gives ``value``."""
+    low, high = bounds
+    return np.clip(2.0 * (np.asarray(value, dtype=float) - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
 def ring_plane_frame(angle_rad: np.ndarray):
     """In-plane unit vectors (a, t) of rings with the given angles: a the insertion direction,
     t its normal rotated towards +z. Shapes (..., 3)."""
