@@ -33,7 +33,10 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--robot franka needs --robot-ip (the arm's FCI address)")
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        # Ctrl-C and SIGTERM both just set the event: a KeyboardInterrupt raised inside a native
+        # call or a library's handler can be lost, and then the page never stops
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
     robot = BridgeOptions(robot=args.robot, robot_ip=args.robot_ip)
     print(f"workbench viewer starting on http://{args.host}:{args.port}", flush=True)
     viewer = None
