@@ -4,8 +4,12 @@
 SB3's ``VecEnv``: every episode is one decision, so every step ends all E episodes and the next
 observations come from freshly randomised scenes. Flexibility observations: ``"true"`` is the
 label of ``models.flex_data`` (eq. (2) on the settled n = 20 rope), looked up from a table over
-EI / rho because the static shape depends on that ratio only; ``"random"`` is the Random f
-baseline; ``"none"`` is Ours w/o f.
+EI / rho because the static shape depends on that ratio only; ``"none"`` is Ours w/o f;
+``"random"`` shows a uniformly random f: the paper's Random f baseline is a policy trained with
+the true f and evaluated this way.
+
+The workbench loads the shipped policy with ``load_policy`` and builds its input with
+``sim.env.observation``.
 
 Imports sim and models, never workbench.
 """
@@ -23,6 +27,45 @@ from stable_baselines3.common.vec_env import VecEnv
 from sim.env import DLOInsertionEnv, TaskConfig
 
 _F_TABLE: dict | None = None
+
+DEFAULT_POLICY_PATH = pathlib.Path(__file__).resolve().parent.parent / "static" / "models" / "policy_theta-rand_flex-true.zip"
+"""The shipped "Ours w/ f, rand theta" policy (written by `dlo reproduce`, copied by `dlo policy ship`)."""
+
+
+class PolicyLoadError(ValueError):
+    """A policy checkpoint is missing, corrupt or was trained for another observation."""
+
+
+def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None):
+    """Load an SB3 SAC checkpoint on the CPU; raise PolicyLoadError saying what to do otherwise."""
+    from stable_baselines3 import SAC
+
+    from sim.env import NUM_PARTICLES
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise PolicyLoadError(f"policy checkpoint {path} does not exist: train one with `dlo policy train` "
+                              f"or restore the shipped file with `git checkout -- {path.name}`")
+    try:
+        model = SAC.load(path, device="cpu")
+    except Exception as exc:  # a truncated zip, a foreign pickle: say which file
+        raise PolicyLoadError(f"cannot load policy {path}: {type(exc).__name__}: {exc}") from exc
+    dim = model.observation_space.shape[0]
+    base = 2 * NUM_PARTICLES + 4
+    if dim not in (base, base + 1) or model.action_space.shape != (7,):
+        raise PolicyLoadError(f"policy {path} expects observations of size {dim} and actions "
+                              f"{model.action_space.shape}; this task has {base} (+1 with f) and (7,)")
+    if expect_flexibility is not None and (dim == base + 1) != expect_flexibility:
+        raise PolicyLoadError(f"policy {path} was trained {'with' if dim == base + 1 else 'without'} the "
+                              f"flexibility input, but {'with' if expect_flexibility else 'without'} was asked for")
+    return model
+
+
+def observes_flexibility(model) -> bool:
+    """Whether a loaded policy takes f as its last input."""
+    from sim.env import NUM_PARTICLES
+
+    return model.observation_space.shape[0] == 2 * NUM_PARTICLES + 5
 
 
 def true_flexibility(materials) -> np.ndarray:

@@ -42,7 +42,7 @@ def visual_baseline_actions(env, with_flexibility: bool, config: PrimitiveConfig
     """Actions (E, 7) of VB w/ f or VB w/o f for the env's current scenes."""
     from sim.env import NUM_PARTICLES, SEGMENT_LENGTH_M
 
-    s = env._scenes
+    s = env.scenes
     if not s:
         raise RuntimeError("reset the env before asking the visual baseline for actions")
     E = env.num_envs

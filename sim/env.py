@@ -7,11 +7,13 @@ runs every scene's primitive in one batched rollout. With ``num_envs = 1`` it is
 ``gymnasium.Env`` (registered as ``DLOInsertion-v0``); a vectorised adapter for SB3 builds on
 ``step_batch``.
 
-Observation (float32): the rope's [x, z] per particle (2 n), the ring's [x, z], angle and inner
-radius, and optionally the flexibility f [1/m]: ``"none"``, ``"random"`` (the Random f baseline:
-uniform over the presets' range) or ``"given"`` (the caller's ``flexibility_fn(materials)``, e.g.
-``models.flex_data.label_flexibility`` for the ground truth or an estimator), so that sim/ needs
-no learning code.
+Observation (float32, ``observation()``): the rope's [x, z] per particle (2 n) [m], the ring's
+[x, z] [m], angle [rad] and inner radius [cm], and optionally the flexibility f in units of
+F_REF_PER_M (so that every feature is of order one for a network): ``"none"``, ``"random"``
+(uniform over the presets' range: the Random f baseline evaluates a policy trained with f on
+this) or ``"given"`` (the caller's ``flexibility_fn(materials)``, e.g. the ground-truth label or an
+estimator), so that sim/ needs no learning code. ``set_scenes`` poses explicit scenes (the
+workbench's preview and preflight) instead of random ones.
 """
 
 from __future__ import annotations
@@ -33,6 +35,27 @@ SEGMENT_LENGTH_M = 0.012
 ROPE_RADIUS_M = 0.002
 F_RANGE_PER_M = (0.0, 60.0)
 """Flexibility range used by the Random f baseline (wire rope to silk, eq. (2) labels)."""
+F_REF_PER_M = 30.0
+"""The observation carries f / F_REF_PER_M."""
+RADIUS_REF_M = 0.01
+"""The observation carries the ring's inner radius / RADIUS_REF_M (in cm)."""
+
+
+def observation(rope_m: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
+                ring_radius_m: np.ndarray, flexibility_per_m: np.ndarray | None = None) -> np.ndarray:
+    """Observations (E, obs_dim) float32 of ropes (E, n, 3) on the table and their rings.
+
+    The one definition of what a policy sees; the workbench builds its policy input with it.
+    """
+    rope = np.asarray(rope_m, dtype=float)
+    E = rope.shape[0]
+    centre = np.asarray(ring_centre_m, dtype=float).reshape(E, 3)
+    ring = np.stack([centre[:, 0], centre[:, 2], np.asarray(ring_angle_rad, dtype=float).reshape(E),
+                     np.asarray(ring_radius_m, dtype=float).reshape(E) / RADIUS_REF_M], axis=1)
+    parts = [rope[:, :, [0, 2]].reshape(E, -1), ring]
+    if flexibility_per_m is not None:
+        parts.append(np.asarray(flexibility_per_m, dtype=float).reshape(E, 1) / F_REF_PER_M)
+    return np.concatenate(parts, axis=1).astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,10 +98,10 @@ class DLOInsertionEnv(gym.Env):
         self.flexibility_fn = flexibility_fn
         self.sim = BatchedRopeSim(self.num_envs, NUM_PARTICLES, device=device, timing=timing)
         low = [-2.0] * (2 * NUM_PARTICLES) + [-2.0, -2.0, -np.pi, 0.0]
-        high = [2.0] * (2 * NUM_PARTICLES) + [2.0, 2.0, np.pi, 0.05]
+        high = [2.0] * (2 * NUM_PARTICLES) + [2.0, 2.0, np.pi, 5.0]
         if task.flexibility != "none":
-            low.append(-1e3)
-            high.append(1e3)
+            low.append(-100.0)
+            high.append(100.0)
         self.observation_space = gym.spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
                                                 dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -123,11 +146,38 @@ class DLOInsertionEnv(gym.Env):
 
     def _observe(self) -> np.ndarray:
         s = self._scenes
-        rope = self._start[:, :, [0, 2]].reshape(self.num_envs, -1)
-        ring = np.stack([s["ring_centre_m"][:, 0], s["ring_centre_m"][:, 2], s["ring_angle_rad"],
-                         s["ring_radius_m"]], axis=1)
-        parts = [rope, ring] + ([s["flexibility"][:, None]] if "flexibility" in s else [])
-        return np.concatenate(parts, axis=1).astype(np.float32)
+        return observation(self._start, s["ring_centre_m"], s["ring_angle_rad"], s["ring_radius_m"],
+                           s.get("flexibility") if self.task.flexibility != "none" else None)
+
+    @property
+    def scenes(self) -> dict:
+        """The current scenes (ring_centre_m (E, 3), ring_angle_rad, ring_radius_m, materials,
+        head_x_m, flexibility if observed); empty between step and reset."""
+        return self._scenes
+
+    def set_scenes(self, scenes: dict) -> np.ndarray:
+        """Pose explicit scenes (same keys as ``scenes``, arrays of length E) instead of random ones;
+        returns the observations. ``flexibility`` is required when the task observes it."""
+        E = self.num_envs
+        need = ["ring_centre_m", "ring_angle_rad", "ring_radius_m", "materials", "head_x_m"]
+        if self.task.flexibility != "none":
+            need.append("flexibility")
+        missing = [k for k in need if k not in scenes]
+        if missing:
+            raise ValueError(f"set_scenes: missing {missing}; give arrays of length {E} for {need}")
+        s = {k: (list(scenes[k]) if k == "materials" else np.asarray(scenes[k], dtype=float)) for k in need}
+        s["ring_centre_m"] = s["ring_centre_m"].reshape(E, 3)
+        for k in need:
+            if len(s[k]) != E:
+                raise ValueError(f"set_scenes: {k} has {len(s[k])} entries, the env has {E} scenes")
+        for m in s["materials"]:
+            m.validated()
+        for e in range(E):  # the same checks as the simulator's, before anything is uploaded
+            Ring(centre_m=tuple(s["ring_centre_m"][e]), angle_rad=float(s["ring_angle_rad"][e]),
+                 inner_radius_m=float(s["ring_radius_m"][e])).validated(ROPE_RADIUS_M)
+        self._scenes = s
+        self._start = self._apply_scenes(s)
+        return self._observe()
 
     # ---- gymnasium ----------------------------------------------------------------------------
     def reset_batch(self, *, seed: int | None = None, options: dict | None = None) -> np.ndarray:
