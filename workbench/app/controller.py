@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from sim.insertion import insertion_metrics
 from sim.materials import PRESETS, RopeMaterial
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, SimulationDiverged, Timing, straight_rope
@@ -37,6 +38,7 @@ class Snapshot:
     rope_radius_m: float
     grasp_index: int
     frame: int
+    previewing: bool = False
 
 
 def tangent(pitch_rad: float) -> np.ndarray:
@@ -63,6 +65,7 @@ class RopeController:
             positions_m=np.zeros((config.num_particles, 3)), grasp_index=config.grasp_index)
         self.step_seconds = 0.0
         """Wall time of the last frame's physics [s]."""
+        self._preview: _Preview | None = None
         self._restart_rope()
 
     # ---- notices -----------------------------------------------------------------------------
@@ -75,6 +78,16 @@ class RopeController:
         self.state.notice_count += 1
         for listener in self._listeners:
             listener(text)
+
+    def notify(self, text: str) -> None:
+        """Show ``text`` to the user as a notice (the panels outside this class report through it)."""
+        with self._lock:
+            self._notify(text)
+
+    def accept(self, rng: params.Range, value) -> float | None:
+        """``value`` checked against ``rng``: clamped (with a notice), or None for a non-number."""
+        with self._lock:
+            return self._accept(rng, value)
 
     def _accept(self, rng: params.Range, value) -> float | None:
         accepted, notice = rng.check(value)
@@ -219,20 +232,34 @@ class RopeController:
             s = self.state
             dt = self.sim.timing.frame_dt_s
             start = s.gripper_pose.copy()
-            end = start.copy()
-            speed, turn = self.config.gripper_speed_m_per_s, self.config.gripper_turn_rate_rad_per_s
-            if s.following:
-                speed, turn = self.config.follow_speed_m_per_s, self.config.follow_turn_rate_rad_per_s
-            end[:3] = _approach(start[:3], s.gripper_target[:3], speed * dt)
-            end[3:] = _approach(start[3:], s.gripper_target[3:], turn * dt)
+            preview = self._preview
+            if preview is not None:
+                end = preview.next_pose()
+            else:
+                end = start.copy()
+                speed, turn = self.config.gripper_speed_m_per_s, self.config.gripper_turn_rate_rad_per_s
+                if s.following:
+                    speed, turn = self.config.follow_speed_m_per_s, self.config.follow_turn_rate_rad_per_s
+                end[:3] = _approach(start[:3], s.gripper_target[:3], speed * dt)
+                end[3:] = _approach(start[3:], s.gripper_target[3:], turn * dt)
             s.gripper_pose = end
             try:
-                s.positions_m = self.sim.simulate(np.stack([start, end])).positions_m[0]
+                result = self.sim.simulate(np.stack([start, end]))
+                s.positions_m = result.positions_m[0]
+                if preview is not None:
+                    if preview.frame <= preview.trajectory_frames:  # the linger is not the primitive's
+                        preview.max_stretch = max(preview.max_stretch, float(result.max_stretch_ratio[0]))
+                        preview.end_positions_m = s.positions_m.copy()
+                    if preview.done:
+                        self._end_preview(self._preview_outcome(preview))
             except SimulationDiverged:
                 s.resets += 1
                 self._notify(f"the simulation diverged with {s.preset} (EI {s.material.bend_stiffness_nm2:.2g} "
                              "N m^2); the rope was reset to hang from the gripper")
-                self._restart_rope()
+                if preview is not None:
+                    self._end_preview("preview diverged")
+                else:
+                    self._restart_rope()
             s.frame += 1
             self.step_seconds = time.perf_counter() - t0
             return self.snapshot()
@@ -241,7 +268,57 @@ class RopeController:
         with self._lock:
             s = self.state
             return Snapshot(s.positions_m.copy(), s.gripper_pose.copy(), s.ring, s.ring_version,
-                            s.material.radius_m, s.grasp_index, s.frame)
+                            s.material.radius_m, s.grasp_index, s.frame, self._preview is not None)
+
+    # ---- preview -----------------------------------------------------------------------------
+    def play_preview(self, trajectory_m, grasp_index: int, rope_m, on_done: Callable[[str], None] | None = None) -> bool:
+        """Play a primitive in the live simulation: the rope is put on the table (``rope_m``, (n, 3)),
+        particle ``grasp_index`` clamped, and the gripper follows ``trajectory_m`` ((F + 1, 4) poses
+        at frame boundaries) one frame per frame, so in real time; then it lingers
+        ``config.preview_linger_s`` and the rope hangs from the gripper again as before.
+        ``on_done(text)`` gets the outcome (eq. (3)'s success test). False, with a notice, if refused."""
+        with self._lock:
+            poses = np.asarray(trajectory_m, dtype=float)
+            rope = np.asarray(rope_m, dtype=float)
+            n = self.config.num_particles
+            if self._preview is not None:
+                self._notify("refused: a preview is already playing")
+                return False
+            if (poses.ndim != 2 or poses.shape[1] != 4 or len(poses) < 2 or rope.shape != (n, 3)
+                    or not 0 <= int(grasp_index) < n or not (np.all(np.isfinite(poses)) and np.all(np.isfinite(rope)))):
+                self._notify(f"refused: a preview needs (F + 1, 4) poses, an ({n}, 3) rope and a particle in "
+                             f"[0, {n - 1}]; got {poses.shape}, {rope.shape}, {grasp_index}")
+                return False
+            linger = int(round(self.config.preview_linger_s / self.sim.timing.frame_dt_s))
+            self._preview = _Preview(np.concatenate([poses, np.repeat(poses[-1:], linger, axis=0)]),
+                                     len(poses) - 1, self.state.gripper_pose.copy(), on_done)
+            self.sim.set_grasp(int(grasp_index), True)
+            self.sim.set_positions(rope)
+            s = self.state
+            s.grasp_index = int(grasp_index)
+            s.gripper_pose = poses[0].copy()
+            s.positions_m = rope.copy()
+            s.previewing = True
+            return True
+
+    def _preview_outcome(self, preview: "_Preview") -> str:
+        s = self.state
+        m = insertion_metrics(preview.end_positions_m, np.array(s.ring.centre_m), s.ring.angle_rad,
+                              s.ring.inner_radius_m, s.ring.depth_m, preview.max_stretch)
+        return (f"preview: {'inserted' if m['success'] else 'not inserted'}, "
+                f"average distance {m['avg_distance_cm']:.1f} cm")
+
+    def _end_preview(self, outcome: str) -> None:
+        """Back to the normal view: the configured particle held at the pose before the preview."""
+        preview, self._preview = self._preview, None
+        s = self.state
+        s.previewing = False
+        s.grasp_index = self.config.grasp_index
+        s.gripper_pose = preview.return_pose
+        self.sim.set_grasp(self.config.grasp_index, True)
+        self._restart_rope()
+        if preview.on_done is not None:
+            preview.on_done(outcome)
 
     def _restart_rope(self) -> None:
         """A straight rope along the gripper's tangent, settled under extra drag so it starts hanging."""
@@ -261,6 +338,28 @@ class RopeController:
             s.positions_m = self.sim.positions()[0]
         finally:
             self.sim.set_material(s.material, cfg.segment_length_m)
+
+
+@dataclasses.dataclass
+class _Preview:
+    """A primitive being played: its poses (the trajectory, then the linger), where the trajectory
+    ends, and where the gripper returns afterwards."""
+
+    poses: np.ndarray
+    trajectory_frames: int
+    return_pose: np.ndarray
+    on_done: Callable[[str], None] | None
+    frame: int = 0
+    max_stretch: float = 1.0
+    end_positions_m: np.ndarray | None = None
+
+    def next_pose(self) -> np.ndarray:
+        self.frame += 1
+        return self.poses[min(self.frame, len(self.poses) - 1)].copy()
+
+    @property
+    def done(self) -> bool:
+        return self.frame >= len(self.poses) - 1
 
 
 def _approach(current: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:

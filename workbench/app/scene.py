@@ -28,6 +28,11 @@ ROBOT_TABLE_X_RANGE_M = (-0.65, 0.5)
 on the same table top, z = 0, as in the bridge's default T_base_sim."""
 PARTICLE_SIZE_RATIO = 1.0
 """Particle marker size relative to the tube: as wide, so the tube shows between the beads."""
+SUGGESTED_PARTICLE_COLOR = (20, 200, 60)
+SUGGESTION_COLOR = (20, 170, 60)
+SUGGESTION_END_COLOR = (150, 40, 200)
+OBSERVED_ROPE_COLOR = (150, 150, 150)
+SUGGESTION_MARKER_RADIUS_M = 0.008
 
 
 def pitch_quaternion(pitch_rad: float) -> tuple[float, float, float, float]:
@@ -69,14 +74,19 @@ class RopeScene:
             scene.add_box(f"/gripper/finger_{'left' if side > 0 else 'right'}", color=GRIPPER_COLOR,
                           dimensions=(0.02, 0.006, 0.03), position=(0.0, side * 0.012, 0.008))
         self._radius = snapshot.rope_radius_m
+        self._colour_key = (snapshot.grasp_index, None)
+        self.suggested_index: int | None = None
+        """A particle drawn in the suggestion's colour (the policy's grasp), or None."""
 
     @staticmethod
     def _diameter(snapshot: Snapshot) -> float:
         return max(2.0 * snapshot.rope_radius_m, MIN_DRAWN_DIAMETER_M)
 
     @staticmethod
-    def _colors(snapshot: Snapshot) -> np.ndarray:
+    def _colors(snapshot: Snapshot, suggested_index: int | None = None) -> np.ndarray:
         colors = np.tile(np.array(PARTICLE_COLOR, dtype=np.uint8), (len(snapshot.positions_m), 1))
+        if suggested_index is not None:
+            colors[suggested_index] = SUGGESTED_PARTICLE_COLOR
         colors[snapshot.grasp_index] = HELD_PARTICLE_COLOR
         return colors
 
@@ -85,6 +95,10 @@ class RopeScene:
         p = snapshot.positions_m.astype(np.float32)
         self._tube.points = p
         self._particles.points = p
+        key = (snapshot.grasp_index, self.suggested_index)
+        if key != self._colour_key:
+            self._colour_key = key
+            self._particles.colors = self._colors(snapshot, self.suggested_index)
         self._gripper.position = tuple(snapshot.gripper_pose[:3])
         self._gripper.wxyz = pitch_quaternion(snapshot.gripper_pose[3])
         if snapshot.rope_radius_m != self._radius:
@@ -96,3 +110,46 @@ class RopeScene:
             mesh = snapshot.ring.mesh()
             self._ring.vertices = mesh.vertices.astype(np.float32)
             self._ring.faces = mesh.faces.astype(np.uint32)
+
+
+class SuggestionMarkers:
+    """The policy's suggestion in the scene, under ``/policy``: a sphere on the suggested grasp
+    particle of the live rope, the start and end gripper poses (axes and a ghost palm), the gripper
+    path, and the rope on the table that the policy observed."""
+
+    def __init__(self, scene):
+        self._scene = scene
+        self._handles: list = []
+        self.grasp_index: int | None = None
+        self.marker = None
+
+    def show(self, suggestion) -> None:
+        """Draw ``suggestion`` (a ``workbench.app.policy.Suggestion``), replacing the last one; None clears."""
+        for handle in self._handles:
+            handle.remove()
+        self._handles, self.marker, self.grasp_index = [], None, None
+        if suggestion is None:
+            return
+        scene = self._scene
+        self.grasp_index = suggestion.grasp_index
+        self.marker = scene.add_icosphere("/policy/grasp", radius=SUGGESTION_MARKER_RADIUS_M,
+                                          color=SUGGESTED_PARTICLE_COLOR, opacity=0.6)
+        self._handles.append(self.marker)
+        for name, pose, colour in (("start", suggestion.start_pose, SUGGESTION_COLOR),
+                                   ("end", suggestion.end_pose, SUGGESTION_END_COLOR)):
+            frame = scene.add_frame(f"/policy/{name}", axes_length=0.04, axes_radius=0.002,
+                                    position=tuple(pose[:3]), wxyz=pitch_quaternion(pose[3]))
+            palm = scene.add_box(f"/policy/{name}/palm", color=colour, dimensions=(0.03, 0.05, 0.012),
+                                 position=(0.0, 0.0, 0.028), opacity=0.5)
+            self._handles += [frame, palm]
+        path = np.asarray(suggestion.trajectory, dtype=np.float32)[:, :3]
+        self._handles.append(scene.add_line_segments("/policy/path", np.stack([path[:-1], path[1:]], axis=1),
+                                                     SUGGESTION_COLOR, thickness=0.002))
+        self._handles.append(scene.add_spline_catmull_rom(
+            "/policy/observed_rope", points=np.asarray(suggestion.rope_m, dtype=np.float32),
+            color=OBSERVED_ROPE_COLOR, thickness=0.004))
+
+    def update(self, snapshot: Snapshot) -> None:
+        """Keep the grasp marker on its particle of the live rope."""
+        if self.marker is not None:
+            self.marker.position = tuple(snapshot.positions_m[self.grasp_index])

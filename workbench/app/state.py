@@ -43,6 +43,8 @@ class ViewerConfig:
     """Drag used only while a fresh rope settles (at start and after a reset) [1/s]."""
     settle_s: float = 2.0
     """Simulated time of that settling [s]."""
+    preview_linger_s: float = 1.5
+    """How long a Preview holds its end pose before the rope hangs from the gripper again [s]."""
 
 
 @dataclasses.dataclass
@@ -70,3 +72,5 @@ class ViewerState:
     notice_count: int = 0
     following: bool = False
     """True while the gripper follows the robot's TCP (sim backend, a motion running)."""
+    previewing: bool = False
+    """True while a policy Preview plays in the simulation (the gripper follows its trajectory)."""

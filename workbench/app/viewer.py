@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import gc
 import time
+from typing import Callable
 
 import viser
 
-from workbench.app.controller import RopeController
+from workbench.app.controller import RopeController, Snapshot
+from workbench.app.flexibility import FlexibilityMonitor
+from workbench.app.flexibility_panel import FlexibilityPanel
 from workbench.app.loop import RealTimeLoop
 from workbench.app.panels import ControlPanels
+from workbench.app.policy import PolicyAdvisor
+from workbench.app.policy_panel import PolicyPanel
 from workbench.app.robot import BridgeOptions, RobotLink
-from workbench.app.scene import RopeScene
+from workbench.app.scene import RopeScene, SuggestionMarkers
 from workbench.app.state import ViewerConfig, ViewerState
 
 FRAME_RATE_HZ = 60.0
@@ -37,11 +42,18 @@ class WorkbenchViewer:
     arm from its URDF, and adds the STOP button and the Robot folder; ``start_bridge=False`` (the
     CLI's ``--no-bridge``) leaves it disconnected until "Restart bridge" is pressed. With the sim
     backend the gripper, and so the rope's clamp, follows the arm's TCP while a motion runs.
+
+    The Flexibility and Policy folders load their models (``flex_model_path``: the GNN checkpoint,
+    default the shipped one; ``policy_path``: the SAC checkpoint, default
+    ``models.insertion_policy.DEFAULT_POLICY_PATH``); a missing or corrupt file disables that folder
+    with the reason and nothing else.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig = ViewerConfig(),
-                 verbose: bool = False, robot: BridgeOptions | None = None, start_bridge: bool = True):
+                 verbose: bool = False, robot: BridgeOptions | None = None, start_bridge: bool = True,
+                 policy_path=None, flex_model_path=None):
         self.controller = RopeController(config)
+        self._policy_path, self._flex_model_path = policy_path, flex_model_path
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.gui.configure_theme(show_share_button=False, control_width="medium")
         self.server.initial_camera.position = CAMERA_POSITION_M if robot is None else ROBOT_CAMERA_POSITION_M
@@ -66,6 +78,13 @@ class WorkbenchViewer:
             self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
             self.robot_panel = RobotPanel(self.server, self.robot, self.controller)
         self.panels = ControlPanels(self.server, self.controller)
+        self.flexibility = FlexibilityMonitor(self._flex_model_path)
+        self.flex_panel = FlexibilityPanel(self.server, self.flexibility)
+        self.markers = SuggestionMarkers(self.server.scene)
+        self.policy = PolicyAdvisor(self._policy_path)
+        self.policy_panel = PolicyPanel(self.server, self.policy, self.controller, self.flexibility, self.markers)
+        self._requested_material = None
+        self._frame_listeners: list[Callable[[Snapshot, float], None]] = []
         if self.robot is not None:
             self.robot.on_notice(self.panels.show_notice)
             self.robot.on_motion_end(self.panels.sync)  # the gripper sliders show where the arm left it
@@ -85,16 +104,29 @@ class WorkbenchViewer:
     def url(self) -> str:
         return f"http://{self.server.get_host()}:{self.port}"
 
+    def on_frame(self, listener: Callable[[Snapshot, float], None]) -> None:
+        """Call ``listener(snapshot, t)`` after each frame's scene update was handed to viser
+        (``t`` from ``time.perf_counter()``); the benchmark measures with it."""
+        self._frame_listeners.append(listener)
+
     def _frame(self) -> None:
         robot = self.robot
         if robot is not None:
             self.controller.follow_gripper(robot.follow_pose)
+        material = self.controller.state.material
+        if material is not self._requested_material:  # a slider, a preset or the API changed it
+            self._requested_material = material
+            self.flexibility.request(material)
         snapshot = self.controller.step()
         with self.server.atomic():
+            self.scene.suggested_index = self.markers.grasp_index
             self.scene.update(snapshot)
+            self.markers.update(snapshot)
             if robot is not None:
                 self._draw_robot()
         now = time.perf_counter()
+        for listener in self._frame_listeners:
+            listener(snapshot, now)
         if robot is not None and now - self._last_robot_panel >= ROBOT_PANEL_PERIOD_S:
             self._last_robot_panel = now
             self.robot_panel.refresh()
@@ -102,6 +134,7 @@ class WorkbenchViewer:
             self._last_stats = now
             self.panels.show_stats(self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds,
                                    self.controller.state.resets)
+            self.flex_panel.refresh()
 
     def _draw_robot(self) -> None:
         state = self.robot.state
@@ -119,11 +152,13 @@ class WorkbenchViewer:
         # the bridge's heartbeat timeout, so motions were stopped as "heartbeat_lost".
         gc.collect()
         gc.freeze()
+        self.flexibility.start()
         self.loop.start()
         return self
 
     def stop(self) -> None:
         self.loop.stop()
+        self.flexibility.stop()
         if self.robot is not None:
             self.robot.close()
         self.server.stop()

@@ -1,0 +1,169 @@
+"""The insertion policy's advice for the viewer's scene, GUI-free: Suggest and Preflight.
+
+``PolicyAdvisor`` loads a SAC checkpoint with ``models.insertion_policy.load_policy`` (default: the
+shipped ``DEFAULT_POLICY_PATH``). A missing or corrupt file leaves ``error`` set ("policy missing:
+<reason>") and the Policy panel disabled; nothing else depends on it.
+
+* ``suggest``: the policy's observation (``sim.env.observation``) of the viewer's ring and the rope
+  lying straight on the table as the env poses it (``table_rope``), with the GNN's flexibility
+  estimate when the policy observes f; the deterministic action is decoded with
+  ``sim.primitive.primitive_trajectory`` into the grasp particle, start/end poses and the whole
+  gripper trajectory (which the viewer's Preview plays in the live simulation).
+* ``preflight``: the same action on ``scenes`` perturbed copies of the scene (ring pose noise and a
+  perturbed bending stiffness, the flexibility estimate's uncertainty), in one batched rollout of
+  ``sim.env.DLOInsertionEnv`` (``set_scenes`` + ``step_batch``): the predicted success rate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+
+import numpy as np
+
+from sim.env import NUM_PARTICLES, ROPE_RADIUS_M, SEGMENT_LENGTH_M, DLOInsertionEnv, TaskConfig, observation
+from sim.materials import BEND_STIFFNESS_RANGE_NM2, RopeMaterial
+from sim.primitive import primitive_trajectory
+from sim.ring import ANGLE_RANGE_RAD, Ring
+from sim.rope_sim import Timing, straight_rope
+
+MISSING_PREFIX = "policy missing: "
+
+
+def table_rope(head_x_m: float = TaskConfig().rope_head_x_m) -> np.ndarray:
+    """The rope lying straight on the table along +x from ``head_x_m``, as
+    ``sim.env.DLOInsertionEnv`` poses it at reset (n = 40, 1.2 cm segments), (n, 3) [m]."""
+    return straight_rope((head_x_m, 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0), NUM_PARTICLES,
+                         SEGMENT_LENGTH_M)
+
+
+@dataclasses.dataclass(frozen=True)
+class Suggestion:
+    """The policy's primitive for one scene."""
+
+    action: np.ndarray
+    """(7,) in [-1, 1]."""
+    grasp_index: int
+    start_pose: np.ndarray
+    """(4,) x, y, z [m], pitch [rad] before the ring."""
+    end_pose: np.ndarray
+    """(4,) the pose it ends at."""
+    trajectory: np.ndarray
+    """(F + 1, 4) gripper poses at frame boundaries (grasp on the table, lift, start, end, hold)."""
+    rope_m: np.ndarray
+    """(n, 3) the rope on the table the policy observed."""
+    ring: Ring
+    material: RopeMaterial
+    flexibility_per_m: float | None
+    """The f the policy saw (None for a policy without the f input)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PreflightConfig:
+    """Perturbations of a preflight (one batched rollout)."""
+
+    scenes: int = 64
+    ring_centre_noise_m: float = 0.01
+    """Standard deviation of the ring centre's x and z (a camera-measured ring pose)."""
+    ring_angle_noise_rad: float = math.radians(3.0)
+    stiffness_log10_noise: float = 0.15
+    """Standard deviation of log10 EI: the flexibility estimate's uncertainty as a material one."""
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class PreflightResult:
+    success_rate: float
+    mean_distance_cm: float
+    """Mean of the paper's average distance over the scenes [cm]."""
+    scenes: int
+    diverged: int
+    wall_s: float
+    """Wall time of the batched rollout (scene setup included) [s]."""
+    nominal_success: bool
+    """Scene 0 is the unperturbed one."""
+
+
+class PolicyAdvisor:
+    """The loaded policy (or the reason there is none), ``suggest`` and ``preflight``."""
+
+    def __init__(self, path=None, preflight: PreflightConfig = PreflightConfig(), timing: Timing = Timing()):
+        self.path = path
+        self.preflight_config = preflight
+        self.timing = timing
+        self.model = None
+        self.error: str | None = None
+        try:
+            from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, observes_flexibility
+
+            self.path = DEFAULT_POLICY_PATH if path is None else path
+            self.model = load_policy(self.path)
+            self.observes_flexibility = observes_flexibility(self.model)
+        except Exception as exc:  # missing file, corrupt zip, wrong observation, missing SB3
+            self.error = MISSING_PREFIX + str(exc)
+            self.observes_flexibility = False
+        self._env: DLOInsertionEnv | None = None
+        self._lock = threading.Lock()  # one preflight at a time (the env is not shareable)
+
+    @property
+    def available(self) -> bool:
+        return self.model is not None
+
+    def observe(self, ring: Ring, rope_m: np.ndarray, flexibility_per_m: float | None) -> np.ndarray:
+        """The policy input (1, obs_dim) for one scene."""
+        f = None
+        if self.observes_flexibility:
+            if flexibility_per_m is None or not math.isfinite(flexibility_per_m):
+                raise ValueError("this policy observes the flexibility f, but no estimate is available")
+            f = np.array([flexibility_per_m])
+        return observation(rope_m[None], np.array(ring.centre_m)[None], np.array([ring.angle_rad]),
+                           np.array([ring.inner_radius_m]), f)
+
+    def suggest(self, ring: Ring, material: RopeMaterial, flexibility_per_m: float | None) -> Suggestion:
+        """The deterministic action for the scene, decoded into the primitive."""
+        if self.model is None:
+            raise RuntimeError(self.error)
+        rope = table_rope()
+        obs = self.observe(ring, rope, flexibility_per_m)
+        action = np.asarray(self.model.predict(obs, deterministic=True)[0], dtype=float).reshape(1, -1)
+        grasp, poses, decoded = primitive_trajectory(action, rope[None], np.array(ring.centre_m)[None],
+                                                     np.array([ring.angle_rad]), self.timing.frame_dt_s)
+        return Suggestion(action[0], int(grasp[0]), decoded["start_pose"][0], decoded["end_pose"][0], poses[0],
+                          rope, ring, material, flexibility_per_m if self.observes_flexibility else None)
+
+    def perturbed_scenes(self, suggestion: Suggestion, config: PreflightConfig) -> dict:
+        """``config.scenes`` scenes around the suggestion's (scene 0 unperturbed), for ``set_scenes``."""
+        rng = np.random.default_rng(config.seed)
+        E = config.scenes
+        centre = np.tile(np.asarray(suggestion.ring.centre_m, dtype=float), (E, 1))
+        angle = np.full(E, suggestion.ring.angle_rad)
+        log_ei = np.full(E, math.log10(suggestion.material.bend_stiffness_nm2))
+        centre[1:, [0, 2]] += rng.normal(0.0, config.ring_centre_noise_m, (E - 1, 2))
+        angle[1:] = np.clip(angle[1:] + rng.normal(0.0, config.ring_angle_noise_rad, E - 1), *ANGLE_RANGE_RAD)
+        log_ei[1:] += rng.normal(0.0, config.stiffness_log10_noise, E - 1)
+        log_ei = np.clip(log_ei, *np.log10(BEND_STIFFNESS_RANGE_NM2))
+        materials = [dataclasses.replace(suggestion.material, bend_stiffness_nm2=float(10.0 ** v)) for v in log_ei]
+        return {"ring_centre_m": centre, "ring_angle_rad": angle,
+                "ring_radius_m": np.full(E, suggestion.ring.inner_radius_m), "materials": materials,
+                "head_x_m": np.full(E, suggestion.rope_m[0, 0])}
+
+    def preflight(self, suggestion: Suggestion, config: PreflightConfig | None = None) -> PreflightResult:
+        """The suggestion's action on perturbed scenes, batched; blocks for the rollout (~1-2 s)."""
+        config = config or self.preflight_config
+        if config.scenes < 1:
+            raise ValueError(f"preflight scenes = {config.scenes}: need at least 1")
+        with self._lock:
+            t0 = time.perf_counter()
+            if self._env is None or self._env.num_envs != config.scenes:
+                # flexibility "none": every scene gets the same action, so the env need not observe f
+                self._env = DLOInsertionEnv(config.scenes, task=TaskConfig(flexibility="none"), timing=self.timing)
+            env = self._env
+            env.set_scenes(self.perturbed_scenes(suggestion, config))
+            _, infos = env.step_batch(np.tile(suggestion.action, (config.scenes, 1)))
+            wall = time.perf_counter() - t0
+        success = np.array([bool(i["success"]) for i in infos])
+        distance = np.array([float(i["avg_distance_cm"]) for i in infos])
+        return PreflightResult(float(success.mean()), float(distance.mean()), config.scenes,
+                               int(sum(bool(i["diverged"]) for i in infos)), wall, bool(success[0]))

@@ -1,0 +1,157 @@
+"""The Policy folder: Suggest (the policy's primitive drawn in the scene), Preview (played in the live
+simulation) and Preflight (the same primitive on perturbed scenes, batched: the predicted success
+rate). Without a loadable policy the folder says "policy missing: <reason>" and its buttons stay
+disabled. Work that takes long (a preflight, ~1-2 s) runs on its own thread, buttons disabled."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+
+from workbench.app import params
+from workbench.app.controller import RopeController
+from workbench.app.flexibility import FlexibilityMonitor
+from workbench.app.policy import PolicyAdvisor, PreflightResult, Suggestion
+from workbench.app.scene import SuggestionMarkers
+
+
+
+class PolicyPanel:
+    def __init__(self, server, advisor: PolicyAdvisor, controller: RopeController,
+                 monitor: FlexibilityMonitor, markers: SuggestionMarkers, on_suggest=None):
+        self._advisor = advisor
+        self._controller = controller
+        self._monitor = monitor
+        self._markers = markers
+        self._on_suggest = on_suggest
+        self._busy = threading.Lock()
+        self.suggestion: Suggestion | None = None
+        self.preflight_result: PreflightResult | None = None
+        self.preview_outcome: str | None = None
+        gui = server.gui
+        with gui.add_folder("Policy"):
+            self.status = gui.add_markdown("")
+            self.suggest_button = gui.add_button("Suggest", hint="the policy's grasp and primitive for this scene")
+            self.suggest_button.on_click(lambda _: self.suggest())
+            self.suggestion_info = gui.add_markdown("no suggestion")
+            self.preview_button = gui.add_button("Preview", hint="play the suggested primitive in the simulation")
+            self.preview_button.on_click(lambda _: self.preview())
+            self.preview_info = gui.add_markdown("")
+            self.scenes = gui.add_number("preflight scenes", advisor.preflight_config.scenes, min=params.PREFLIGHT_SCENES.low,
+                                         max=params.PREFLIGHT_SCENES.high, step=1,
+                                         hint="perturbed scenes (ring pose noise, stiffness uncertainty)")
+            self.preflight_button = gui.add_button("Preflight", color="green",
+                                                   hint="run the suggestion on perturbed scenes, batched")
+            self.preflight_button.on_click(lambda _: self.preflight_async())
+            self.preflight_info = gui.add_markdown("")
+        if advisor.available:
+            f = "observes the flexibility f (GNN estimate)" if advisor.observes_flexibility else "without f"
+            self.status.content = f"policy `{getattr(advisor.path, 'name', advisor.path)}` · {f}"
+        else:
+            self.status.content = f"**{advisor.error}** (panel disabled)"
+        self._enable()
+
+    @property
+    def enabled(self) -> bool:
+        return self._advisor.available
+
+    def _enable(self, busy: bool = False) -> None:
+        on = self._advisor.available and not busy
+        self.suggest_button.disabled = not on
+        self.scenes.disabled = not on
+        self.preview_button.disabled = not on or self.suggestion is None
+        self.preflight_button.disabled = not on or self.suggestion is None
+
+    def _notify(self, text: str) -> None:
+        self._controller.notify(text)
+
+    def suggest(self) -> Suggestion | None:
+        """The policy's primitive for the current ring and material (drawn in the scene)."""
+        if not self._advisor.available:
+            return None
+        state = self._controller.state
+        ring, material = state.ring, state.material
+        f = None
+        if self._advisor.observes_flexibility:
+            self._monitor.request(material)
+            estimate = self._monitor.estimate_for(material)
+            if estimate is None:
+                self._notify("refused: the policy observes the flexibility f, but there is no GNN estimate "
+                             f"({self._monitor.error or self._monitor.failure or 'still computing'})")
+                return None
+            f = estimate.gnn_per_m
+        try:
+            suggestion = self._advisor.suggest(ring, material, f)
+        except ValueError as err:
+            self._notify(f"refused: {err}")
+            return None
+        self.suggestion = suggestion
+        self.preflight_result = None
+        self._markers.show(suggestion)
+        s, e = suggestion.start_pose, suggestion.end_pose
+        f_text = "" if f is None else f" · f = {f:.2f} 1/m"
+        self.suggestion_info.content = (
+            f"grasp particle **{suggestion.grasp_index}** (of {len(suggestion.rope_m)}){f_text}  \n"
+            f"start x {100 * s[0]:.1f} z {100 * s[2]:.1f} cm, pitch {math.degrees(s[3]):.0f}°  \n"
+            f"end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, pitch {math.degrees(e[3]):.0f}°")
+        self.preflight_info.content = ""
+        self._enable()
+        if self._on_suggest is not None:
+            self._on_suggest(suggestion)
+        return suggestion
+
+    def _current(self) -> Suggestion | None:
+        """The suggestion if it still belongs to the scene on display; otherwise a new one."""
+        state = self._controller.state
+        s = self.suggestion
+        if s is None or s.ring != state.ring or s.material != state.material:
+            s = self.suggest()
+        return s
+
+    def preview(self) -> bool:
+        s = self._current()
+        if s is None:
+            return False
+        self.preview_outcome = None
+        self.preview_info.content = "preview playing..."
+        return self._controller.play_preview(s.trajectory, s.grasp_index, s.rope_m, on_done=self._preview_done)
+
+    def _preview_done(self, outcome: str) -> None:
+        self.preview_outcome = outcome
+        self.preview_info.content = outcome
+
+    def preflight_async(self) -> None:
+        threading.Thread(target=self.preflight, name="workbench-preflight", daemon=True).start()
+
+    def preflight(self) -> PreflightResult | None:
+        """Run the preflight now (blocking); the folder shows the result."""
+        if not self._busy.acquire(blocking=False):
+            return None
+        try:
+            s = self._current()
+            if s is None:
+                return None
+            scenes = self._controller.accept(params.PREFLIGHT_SCENES, self.scenes.value)
+            if scenes is None:
+                scenes = self._advisor.preflight_config.scenes
+            scenes = int(scenes)
+            self.scenes.value = scenes
+            self._enable(busy=True)
+            self.preflight_info.content = f"preflight: {scenes} rollouts running..."
+            config = dataclasses.replace(self._advisor.preflight_config, scenes=scenes)
+            try:
+                r = self._advisor.preflight(s, config)
+            except Exception as err:  # a perturbed scene the simulator refuses: say so, stay usable
+                self.preflight_info.content = f"preflight failed: {type(err).__name__}: {err}"
+                return None
+            self.preflight_result = r
+            self.preflight_info.content = (
+                f"**predicted success {100 * r.success_rate:.0f} %** ({round(r.success_rate * r.scenes)}/{r.scenes})"
+                f", mean distance {r.mean_distance_cm:.1f} cm, nominal scene "
+                f"{'inserted' if r.nominal_success else 'not inserted'}"
+                f"{f', {r.diverged} diverged' if r.diverged else ''} · {r.wall_s:.2f} s")
+            return r
+        finally:
+            self._enable()
+            self._busy.release()
