@@ -16,10 +16,7 @@ Imports sim and models, never workbench.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import pathlib
-import time
 
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
@@ -28,27 +25,85 @@ from sim.env import DLOInsertionEnv, TaskConfig
 
 _F_TABLE: dict | None = None
 
-DEFAULT_POLICY_PATH = pathlib.Path(__file__).resolve().parent.parent / "static" / "models" / "policy_theta-rand_flex-true.zip"
-"""The shipped "Ours w/ f, rand theta" policy (written by `dlo reproduce`, copied by `dlo policy ship`)."""
+SHIPPED_POLICY_DIR = pathlib.Path(__file__).resolve().parent.parent / "static" / "models" / "policies"
+"""Small actor-only exports of the trained policies (`dlo policy export`), one per setting and seed."""
+DEFAULT_POLICY_PATH = SHIPPED_POLICY_DIR / "theta-rand_flex-true_seed-0.pt"
+"""The shipped "Ours w/ f, rand theta" policy the workbench loads."""
+EXPORT_FORMAT = "dlo-sac-actor/1"
 
 
 class PolicyLoadError(ValueError):
     """A policy checkpoint is missing, corrupt or was trained for another observation."""
 
 
-def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None):
-    """Load an SB3 SAC checkpoint on the CPU; raise PolicyLoadError saying what to do otherwise."""
-    from stable_baselines3 import SAC
+def shipped_policy_path(theta: str, flex: str, seed: int) -> pathlib.Path:
+    """Where `dlo policy export` puts the policy of one setting (flex 'true' or 'none') and seed."""
+    return SHIPPED_POLICY_DIR / f"theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
 
+
+def export_policy(model, path, meta: dict) -> pathlib.Path:
+    """Write the actor of a trained SAC (float16 weights, a few hundred kB) with its metadata.
+
+    The critics, optimiser states and replay buffer are training state; acting needs the actor only.
+    """
+    import torch
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().to(torch.float16) for k, v in model.policy.actor.state_dict().items()}
+    torch.save({"format": EXPORT_FORMAT, "actor": state, "observation_dim": int(model.observation_space.shape[0]),
+                "net_arch": list(model.policy.net_arch) if isinstance(model.policy.net_arch, list) else model.policy.net_arch,
+                "meta": meta}, path)
+    return path
+
+
+def _load_export(path: pathlib.Path):
+    import torch
+    from stable_baselines3.sac.policies import SACPolicy
+
+    from sim.env import observation_space
+
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != EXPORT_FORMAT:
+        raise PolicyLoadError(f"{path} is not a policy written by `dlo policy export` (format {EXPORT_FORMAT})")
+    obs_dim = int(blob["observation_dim"])
+    from sim.env import NUM_PARTICLES
+
+    if obs_dim not in (2 * NUM_PARTICLES + 4, 2 * NUM_PARTICLES + 5):
+        raise PolicyLoadError(f"policy {path} expects observations of size {obs_dim}; this task has "
+                              f"{2 * NUM_PARTICLES + 4} (+1 with f)")
+    import gymnasium as gym
+
+    policy = SACPolicy(observation_space(obs_dim == 2 * NUM_PARTICLES + 5), gym.spaces.Box(-1.0, 1.0, (7,)),
+                       lr_schedule=lambda _: 0.0, net_arch=blob["net_arch"])
+    policy.actor.load_state_dict({k: v.float() for k, v in blob["actor"].items()})
+    policy.set_training_mode(False)
+    policy.meta = blob.get("meta", {})
+    return policy
+
+
+def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None):
+    """Load a policy (an exported ``.pt`` actor or a full SB3 SAC ``.zip``) for CPU inference.
+
+    Returns an object with SB3's ``predict(obs, deterministic=True)`` and ``observation_space``;
+    raises PolicyLoadError saying what to do when the file is missing, corrupt or mismatched.
+    """
     from sim.env import NUM_PARTICLES
 
     path = pathlib.Path(path)
     if not path.is_file():
         raise PolicyLoadError(f"policy checkpoint {path} does not exist: train one with `dlo policy train` "
-                              f"or restore the shipped file with `git checkout -- {path.name}`")
+                              f"(or `dlo reproduce`) and write it with `dlo policy export`")
     try:
-        model = SAC.load(path, device="cpu")
-    except Exception as exc:  # a truncated zip, a foreign pickle: say which file
+        if path.suffix == ".zip":
+            from stable_baselines3 import SAC
+
+            model = SAC.load(path, device="cpu")
+        else:
+            model = _load_export(path)
+    except PolicyLoadError:
+        raise
+    except Exception as exc:  # a truncated file, a foreign pickle: say which file
         raise PolicyLoadError(f"cannot load policy {path}: {type(exc).__name__}: {exc}") from exc
     dim = model.observation_space.shape[0]
     base = 2 * NUM_PARTICLES + 4
@@ -131,95 +186,3 @@ class InsertionVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class, indices=None):
         return [False] * len(self._get_indices(indices))
-
-
-@dataclasses.dataclass
-class TrainConfig:
-    theta: str = "rand"
-    flex: str = "true"
-    seed: int = 0
-    episodes: int = 20000
-    num_envs: int = 32
-    eval_every_episodes: int = 2000
-    eval_episodes: int = 256
-    out_dir: str = "runs/policy"
-
-
-def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
-             num_envs: int = 64, policy=None) -> dict:
-    """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
-
-    ``policy(obs, env) -> actions`` overrides the SB3 model (the visual baselines read the env's
-    scenes, as a camera would see them).
-    """
-    options = {"ring_radius_m": ring_radius_m} if ring_radius_m is not None else None
-    venv = InsertionVecEnv(num_envs, theta, flex, seed=seed, reset_options=options)
-    obs = venv.reset()
-    successes, distances = [], []
-    while len(successes) < episodes:
-        actions = policy(obs, venv.env) if policy is not None else model.predict(obs, deterministic=True)[0]
-        obs, _, _, infos = venv.step(actions)
-        successes += [bool(i["success"]) for i in infos]
-        distances += [float(i["avg_distance_cm"]) for i in infos]
-    return {"success_rate": float(np.mean(successes[:episodes])),
-            "avg_distance_cm": float(np.mean(distances[:episodes])), "episodes": episodes}
-
-
-def train(config: TrainConfig, progress=None) -> dict:
-    """Train SAC (SB3 defaults) and return the evaluation history; writes model, logs and curve."""
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    out = pathlib.Path(config.out_dir) / f"sac_theta-{config.theta}_flex-{config.flex}_seed-{config.seed}"
-    out.mkdir(parents=True, exist_ok=True)
-    venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed)
-    model = SAC("MlpPolicy", venv, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"))
-    history = []
-
-    class EvalCallback(BaseCallback):
-        """Periodic evaluation at the paper's 1 cm ring radius, logged to TensorBoard."""
-
-        def __init__(self):
-            super().__init__()
-            self.next_eval = config.eval_every_episodes
-
-        def _on_step(self) -> bool:
-            episodes = self.num_timesteps
-            if progress is not None:
-                progress(episodes)
-            if episodes >= self.next_eval:
-                self.next_eval += config.eval_every_episodes
-                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=10_000)
-                r["episodes_trained"] = episodes
-                history.append(r)
-                self.logger.record("eval/success_rate", r["success_rate"])
-                self.logger.record("eval/avg_distance_cm", r["avg_distance_cm"])
-                self.model.save(out / f"checkpoint_{episodes}")
-            return True
-
-    t0 = time.time()
-    model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
-    model.save(out / "final")
-    (out / "history.json").write_text(json.dumps({"config": dataclasses.asdict(config), "history": history,
-                                                 "wall_s": time.time() - t0}, indent=1))
-    _plot_curve(history, out / "training_curve.png", f"theta {config.theta}, flex {config.flex}")
-    return {"out_dir": str(out), "history": history, "wall_s": time.time() - t0}
-
-
-def _plot_curve(history: list[dict], path: pathlib.Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not history:
-        return
-    x = [h["episodes_trained"] for h in history]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    axes[0].plot(x, [100 * h["success_rate"] for h in history], marker="o")
-    axes[0].set(xlabel="episodes", ylabel="success rate [%]", title=title)
-    axes[1].plot(x, [h["avg_distance_cm"] for h in history], marker="o", color="tab:orange")
-    axes[1].set(xlabel="episodes", ylabel="avg. distance [cm]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

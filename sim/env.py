@@ -35,6 +35,8 @@ SEGMENT_LENGTH_M = 0.012
 ROPE_RADIUS_M = 0.002
 F_RANGE_PER_M = (0.0, 60.0)
 """Flexibility range used by the Random f baseline (wire rope to silk, eq. (2) labels)."""
+THETA_RANGE_RAD = (0.0, 0.75 * np.pi)
+"""Ring angles of rand theta; reset option ``ring_angle_range_rad`` narrows it (the angle figure)."""
 F_REF_PER_M = 30.0
 """The observation carries f / F_REF_PER_M."""
 RADIUS_REF_M = 0.01
@@ -77,6 +79,16 @@ class TaskConfig:
     """"none", "random" or "given" (see the module docstring)."""
 
 
+def observation_space(with_flexibility: bool) -> gym.spaces.Box:
+    """Bounds of ``observation()``: generous boxes, the task never reaches them."""
+    low = [-2.0] * (2 * NUM_PARTICLES) + [-2.0, -2.0, -np.pi, 0.0]
+    high = [2.0] * (2 * NUM_PARTICLES) + [2.0, 2.0, np.pi, 5.0]
+    if with_flexibility:
+        low.append(-100.0)
+        high.append(100.0)
+    return gym.spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
+
+
 class DLOInsertionEnv(gym.Env):
     """Batched DLO insertion; with num_envs = 1 a standard single-agent gymnasium env."""
 
@@ -97,13 +109,7 @@ class DLOInsertionEnv(gym.Env):
         self.task, self.primitive, self.timing = task, primitive, timing
         self.flexibility_fn = flexibility_fn
         self.sim = BatchedRopeSim(self.num_envs, NUM_PARTICLES, device=device, timing=timing)
-        low = [-2.0] * (2 * NUM_PARTICLES) + [-2.0, -2.0, -np.pi, 0.0]
-        high = [2.0] * (2 * NUM_PARTICLES) + [2.0, 2.0, np.pi, 5.0]
-        if task.flexibility != "none":
-            low.append(-100.0)
-            high.append(100.0)
-        self.observation_space = gym.spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
-                                                dtype=np.float32)
+        self.observation_space = observation_space(task.flexibility != "none")
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._scenes: dict = {}
 
@@ -114,7 +120,7 @@ class DLOInsertionEnv(gym.Env):
         centre[:, 0] = t.ring_centre_m[0] + rng.uniform(-t.ring_box_half_m, t.ring_box_half_m, E)
         centre[:, 2] = t.ring_centre_m[1] + rng.uniform(-t.ring_box_half_m, t.ring_box_half_m, E)
         angle = (np.full(E, np.pi / 2) if t.theta == "fix"
-                 else rng.uniform(0.0, 0.75 * np.pi, E))
+                 else rng.uniform(*options.get("ring_angle_range_rad", THETA_RANGE_RAD), E))
         radius = rng.uniform(*t.ring_radius_range_m, E)
         if "ring_radius_m" in options:
             radius[:] = float(options["ring_radius_m"])

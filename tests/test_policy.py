@@ -8,7 +8,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from models.insertion_policy import InsertionVecEnv, TrainConfig, train, true_flexibility
+from models.insertion_policy import InsertionVecEnv, true_flexibility
+from models.policy_train import TrainConfig, train
 from sim.materials import PRESETS
 
 
@@ -62,3 +63,47 @@ def test_visual_baselines_produce_valid_actions_and_grasp_by_flexibility():
         assert actions.shape == (4, 7) and np.all(np.abs(actions) <= 1.0)
     assert vb_grasp_index(np.array([0.0, 60.0])).tolist() == [20, 2]  # stiff far from the head, soft near
     assert VB_GRASP_INDEX == 4  # the paper's i_p = 5, counted from the head
+
+
+def test_exported_policy_acts_like_the_trained_one_and_bad_files_are_named(tmp_path):
+    from stable_baselines3 import SAC
+
+    from models.insertion_policy import PolicyLoadError, export_policy, load_policy, observes_flexibility
+
+    venv = InsertionVecEnv(4, theta="rand", flex="true", seed=1)
+    model = SAC("MlpPolicy", venv, seed=0)
+    obs = venv.reset()
+    exported = load_policy(export_policy(model, tmp_path / "p.pt", {"seed": 0}))
+    full, small = model.predict(obs, deterministic=True)[0], exported.predict(obs, deterministic=True)[0]
+    assert np.abs(full - small).max() < 5e-3  # float16 weights
+    assert observes_flexibility(exported) and exported.meta == {"seed": 0}
+    with pytest.raises(PolicyLoadError, match="trained with the flexibility input, but without"):
+        load_policy(tmp_path / "p.pt", expect_flexibility=False)
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    for path, words in ((tmp_path / "none.pt", "does not exist"), (tmp_path / "bad.pt", "cannot load")):
+        with pytest.raises(PolicyLoadError, match=words):
+            load_policy(path)
+
+
+def test_table_ii_markdown_has_the_papers_columns_and_std_over_seeds():
+    from models.policy_eval import METHODS, table_markdown
+
+    rows = [{"method": m, "theta": t, "success_rate": 0.5, "success_rate_std": 0.1, "avg_distance_cm": 1.0,
+             "avg_distance_cm_std": 0.2, "seeds": 3 if m.startswith("Ours") or m == "Random f" else 1}
+            for m in METHODS for t in ("rand", "fix")]
+    md = table_markdown(rows).splitlines()
+    assert md[0] == "| theta | metric | Ours w/ f | Ours w/o f | VB w/ f | VB w/o f | Random f |"
+    assert md[2].startswith("| rand θ | success rate (%) | 50 ± 10 | 50 ± 10 | 50 | 50 | 50 ± 10 |")
+    assert len(md) == 6
+
+
+def test_policy_eval_json_schema_on_a_visual_baseline():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "eval", "--baseline", "vb-wo-f",
+                          "--theta", "fix", "--episodes", "4", "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    row = json.loads(out.stdout)["rows"][0]
+    assert {"method", "theta", "success_rate", "avg_distance_cm", "success_rate_std", "seeds"} <= set(row)
+    assert row["method"] == "VB w/o f" and row["theta"] == "fix" and 0.0 <= row["success_rate"] <= 1.0

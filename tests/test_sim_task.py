@@ -115,3 +115,22 @@ def test_env_refuses_bad_configuration():
         DLOInsertionEnv(task=TaskConfig(flexibility="given"))
     with pytest.raises(RuntimeError, match="reset"):
         DLOInsertionEnv().step(np.zeros(7))
+
+
+def test_set_scenes_poses_explicit_scenes_and_names_what_is_wrong():
+    from sim.env import F_REF_PER_M, RADIUS_REF_M
+    from sim.materials import PRESETS
+
+    env = DLOInsertionEnv(2, task=TaskConfig(flexibility="random"))
+    scenes = {"ring_centre_m": [[0.2, 0.0, 0.2], [0.25, 0.0, 0.2]], "ring_angle_rad": [1.0, 1.5],
+              "ring_radius_m": [0.01, 0.02], "materials": [PRESETS["silk"], PRESETS["wire_rope"]],
+              "head_x_m": [-0.4, -0.35], "flexibility": [30.0, 3.0]}
+    obs = env.set_scenes(scenes)
+    assert obs.shape == (2, 85)
+    assert np.allclose(obs[:, -1], np.array([30.0, 3.0]) / F_REF_PER_M)  # f scaled to order one
+    assert np.allclose(obs[:, -2], np.array([0.01, 0.02]) / RADIUS_REF_M)
+    assert np.isclose(obs[1, 0], -0.35)  # the rope's head x
+    with pytest.raises(ValueError, match="flexibility"):
+        env.set_scenes({k: v for k, v in scenes.items() if k != "flexibility"})
+    with pytest.raises(ValueError, match="inner_radius"):
+        env.set_scenes({**scenes, "ring_radius_m": [0.01, 0.5]})

@@ -98,6 +98,25 @@ def _add_bench(sub) -> None:
     br.add_argument("--status", type=int, default=500, help="status round trips to time (default 500)")
     br.add_argument("--json", action="store_true", help="print one JSON object")
     br.set_defaults(func=_run_bench_bridge)
+    wb = bench_sub.add_parser(
+        "workbench", help="viewer: slider and flexibility latency, Preflight time, scene rate",
+        description="Run the workbench viewer in this process and time a stiffness slider change until the "
+                    "rope visibly moves and until the flexibility readout follows, a 64-scene Preflight, "
+                    "and the scene update rate while the simulation keeps real time.")
+    _add_bench_workbench_arguments(wb)
+    wb.set_defaults(func=_run_bench_workbench)
+
+
+def _add_bench_workbench_arguments(parser) -> None:
+    from workbench.app import bench
+
+    bench.add_arguments(parser)
+
+
+def _run_bench_workbench(args) -> int:
+    from workbench.app import bench
+
+    return bench.run(args)
 
 
 def _run_bench_bridge(args) -> int:
@@ -155,7 +174,9 @@ FLEX_COMMANDS = {
 }
 POLICY_COMMANDS = {
     "train": "train SAC on the insertion task (progress bar, TensorBoard, curve)",
-    "eval": "success rate and average distance of trained policies",
+    "export": "write the small actor-only file of a trained SAC (what ships and what eval loads)",
+    "eval": "Table II: success rate and average distance of the policies and baselines",
+    "angles": "the ring-angle figure: rand-theta methods on low, mid and high angles",
 }
 
 
@@ -180,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_group(sub, "flex", "flexibility: data, estimators and Table I", "workbench.flex_cli", FLEX_COMMANDS)
     _add_group(sub, "policy", "SAC insertion policies: train and evaluate", "workbench.policy_cli",
                POLICY_COMMANDS)
+    _add_delegated(sub, "reproduce", "workbench.reproduce",
+                   "the paper's whole pipeline (Table I, SAC x 4 settings x 3 seeds, Table II, figures) "
+                   "into one folder with a report; --quick for a minutes-long check")
     _add_bench(sub)
     _add_delegated(sub, "bridge", "workbench.bridge.cli",
                    "run the Franka bridge process (sim backend by default, or a real arm via franky)")

@@ -1,4 +1,7 @@
-"""`dlo policy train|eval`: SAC on the insertion task (models.insertion_policy)."""
+"""`dlo policy train|export|eval|angles`: SAC on the insertion task and Table II.
+
+Implementations live in models.policy_train / models.policy_eval / models.insertion_policy.
+"""
 
 from __future__ import annotations
 
@@ -7,29 +10,46 @@ import json
 import pathlib
 import sys
 
+SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "none")]
+
 
 def add_arguments_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--theta", choices=["fix", "rand"], default="rand", help="ring angle pi/2 or random in [0, 3pi/4]")
     p.add_argument("--flex", choices=["true", "false"], default="true", help="observe the flexibility f")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=20000, help="training episodes (one primitive each)")
-    p.add_argument("--envs", type=int, default=32, help="scenes simulated per batched step")
-    p.add_argument("--eval-every", type=int, default=2000, help="episodes between evaluations")
+    p.add_argument("--episodes", type=int, default=8192, help="training episodes (one primitive each)")
+    p.add_argument("--envs", type=int, default=64, help="scenes simulated per batched step")
+    p.add_argument("--updates-per-episode", type=float, default=1.0,
+                   help="SAC gradient steps per collected episode (1 = SB3's default ratio per transition)")
+    p.add_argument("--eval-every", type=int, default=2048, help="episodes between evaluations")
     p.add_argument("--eval-episodes", type=int, default=256)
     p.add_argument("--out", default="runs/policy", help="output folder (model, TensorBoard logs, curve)")
+    p.add_argument("--export", metavar="PATH", nargs="?", const="shipped",
+                   help="also write the small actor-only file the workbench and `dlo policy eval` load "
+                        "(default: static/models/policies/theta-*_flex-*_seed-*.pt)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _flex_name(flag: str) -> str:
+    return "true" if flag == "true" else "none"
 
 
 def run_train(args) -> int:
     from tqdm import tqdm
 
-    from models.insertion_policy import TrainConfig, train
+    from models.insertion_policy import export_policy, shipped_policy_path
+    from models.policy_train import TrainConfig, train
 
-    config = TrainConfig(theta=args.theta, flex="true" if args.flex == "true" else "none", seed=args.seed,
-                         episodes=args.episodes, num_envs=args.envs, eval_every_episodes=args.eval_every,
-                         eval_episodes=args.eval_episodes, out_dir=args.out)
+    config = TrainConfig(theta=args.theta, flex=_flex_name(args.flex), seed=args.seed, episodes=args.episodes,
+                         num_envs=args.envs, eval_every_episodes=args.eval_every, eval_episodes=args.eval_episodes,
+                         out_dir=args.out, updates_per_episode=args.updates_per_episode)
     with tqdm(total=args.episodes, desc="SAC episodes", disable=args.json) as bar:
         result = train(config, progress=lambda k: bar.update(k - bar.n))
+    model = result.pop("model")
+    if args.export:
+        path = shipped_policy_path(config.theta, config.flex, config.seed) if args.export == "shipped" else args.export
+        result["exported"] = str(export_policy(model, path, {"theta": config.theta, "flex": config.flex,
+                                                              "seed": config.seed, "episodes": config.episodes}))
     if args.json:
         print(json.dumps(result))
     else:
@@ -40,57 +60,139 @@ def run_train(args) -> int:
     return 0
 
 
-def add_arguments_eval(p: argparse.ArgumentParser) -> None:
-    who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--model", action="append", metavar="PATH",
-                     help="SAC checkpoint(s) (.zip) written by `dlo policy train`; repeat for seeds")
-    who.add_argument("--baseline", choices=["vb-wo-f", "vb-w-f"],
-                     help="a visual baseline instead of a trained policy")
-    p.add_argument("--theta", choices=["fix", "rand"], default="rand")
-    p.add_argument("--flex", choices=["true", "false", "random"], default="true",
-                   help="flexibility shown to the policy: true, none (false) or random (the Random f baseline)")
-    p.add_argument("--episodes", type=int, default=500)
-    p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
+def add_arguments_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="a final.zip / checkpoint_*.zip written by `dlo policy train`")
+    p.add_argument("--out", help="output .pt (default: the shipped path for the run's setting and seed)")
+
+
+def run_export(args) -> int:
+    from models.insertion_policy import export_policy, load_policy, shipped_policy_path
+
+    path = pathlib.Path(args.model)
+    model = load_policy(path)
+    if args.out:
+        out = pathlib.Path(args.out)
+        meta = {}
+    else:
+        try:
+            config = json.loads((path.parent / "history.json").read_text())["config"]
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{path.parent}/history.json names the run's setting; without it give --out ({exc})")
+        out = shipped_policy_path(config["theta"], config["flex"], config["seed"])
+        meta = {k: config[k] for k in ("theta", "flex", "seed", "episodes")}
+    print(export_policy(model, out, meta))
+    return 0
+
+
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policies", default=None, metavar="DIR",
+                   help="folder of exported policies (default: the shipped static/models/policies)")
+    p.add_argument("--seeds", default="0,1,2", help="training seeds to average (comma-separated)")
+    p.add_argument("--episodes", type=int, default=512, help="evaluation episodes per policy")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation scenes")
     p.add_argument("--json", action="store_true")
 
 
+def add_arguments_eval(p: argparse.ArgumentParser) -> None:
+    _eval_arguments(p)
+    p.add_argument("--model", action="append", metavar="PATH",
+                   help="evaluate only these checkpoint(s) (.zip or .pt; repeat for seeds) with --theta/--flex")
+    p.add_argument("--baseline", choices=["vb-wo-f", "vb-w-f"], help="evaluate only one visual baseline")
+    p.add_argument("--theta", choices=["fix", "rand"], default=None, help="only this theta setting")
+    p.add_argument("--flex", choices=["true", "false", "random"], default="true",
+                   help="with --model: flexibility shown to the policy (random = the Random f baseline)")
+    p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
+    p.add_argument("--table", default="runs/table_ii.md", help="where the full Table II markdown goes")
+
+
+def load_shipped(folder, seeds: list[int], settings=SETTINGS) -> dict:
+    """{(theta, flex): [policy per seed]} from a folder of exported policies; missing ones are skipped."""
+    from models.insertion_policy import SHIPPED_POLICY_DIR, load_policy
+
+    folder = pathlib.Path(folder) if folder else SHIPPED_POLICY_DIR
+    policies = {}
+    for theta, flex in settings:
+        for seed in seeds:
+            path = folder / f"theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
+            if path.is_file():
+                policies.setdefault((theta, flex), []).append(load_policy(path))
+    return policies
+
+
+def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> None:
+    if as_json:
+        print(json.dumps({"rows": rows, **(extra or {})}))
+        return
+    for r in rows:
+        std = f" +- {100 * r['success_rate_std']:.1f}" if r["seeds"] > 1 else ""
+        angle = f" [{r['angle_range']}]" if "angle_range" in r else ""
+        print(f"{r['method']:10s} {r['theta']:4s}{angle}: success {100 * r['success_rate']:5.1f}{std} %, "
+              f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)")
+
+
 def run_eval(args) -> int:
-    import numpy as np
-    from stable_baselines3 import SAC
+    from models.insertion_policy import PolicyLoadError, load_policy
+    from models.policy_eval import METHODS, evaluate_method, table_markdown
 
-    from models.insertion_policy import evaluate
-
-    flex = {"true": "true", "false": "none", "random": "random"}[args.flex]
+    thetas = [args.theta] if args.theta else ["rand", "fix"]
     if args.baseline:
-        from models.visual_baselines import visual_baseline_actions
-
-        with_f = args.baseline == "vb-w-f"
-        r = evaluate(None, args.theta, "true" if with_f else flex, args.episodes, args.seed, args.ring_radius,
-                     policy=lambda obs, env: visual_baseline_actions(env, with_f))
-        row = {"method": "VB w/ f" if with_f else "VB w/o f", "theta": args.theta, **r,
-               "ring_radius_m": args.ring_radius}
-        print(json.dumps({"rows": [row]}) if args.json else
-              f"{row['method']}: success {100 * r['success_rate']:.1f} %, avg. distance {r['avg_distance_cm']:.2f} cm")
+        method = "VB w/ f" if args.baseline == "vb-w-f" else "VB w/o f"
+        rows = [evaluate_method(method, {}, t, args.episodes, args.seed, args.ring_radius) for t in thetas]
+        _print_rows(rows, args.json)
         return 0
-    rows = []
-    for path in args.model:
-        if not pathlib.Path(path).is_file():
-            print(f"dlo policy eval: error: checkpoint {path} does not exist", file=sys.stderr)
-            return 2
+    if args.model:
         try:
-            model = SAC.load(path, device="cpu")
-        except Exception as exc:  # corrupt or foreign zip: say which file
-            print(f"dlo policy eval: error: cannot load {path}: {exc}", file=sys.stderr)
+            models = [load_policy(p) for p in args.model]
+        except PolicyLoadError as exc:
+            print(f"dlo policy eval: error: {exc}", file=sys.stderr)
             return 2
-        rows.append(evaluate(model, args.theta, flex, args.episodes, args.seed, args.ring_radius))
-    sr = np.array([r["success_rate"] for r in rows])
-    dist = np.array([r["avg_distance_cm"] for r in rows])
-    method = {"true": "Ours w/ f", "none": "Ours w/o f", "random": "Random f"}[flex]
-    out = {"rows": [{"method": method,
-                     "theta": args.theta, "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
-                     "avg_distance_cm": float(dist.mean()), "avg_distance_cm_std": float(dist.std()),
-                     "seeds": len(rows), "episodes": args.episodes, "ring_radius_m": args.ring_radius}]}
-    print(json.dumps(out) if args.json else
-          f"success {100 * sr.mean():.1f} +- {100 * sr.std():.1f} %, avg. distance {dist.mean():.2f} cm")
+        method = {"true": "Ours w/ f", "false": "Ours w/o f", "random": "Random f"}[args.flex]
+        trained = "none" if args.flex == "false" else "true"
+        rows = [evaluate_method(method, {(t, trained): models}, t, args.episodes, args.seed, args.ring_radius)
+                for t in thetas]
+        _print_rows(rows, args.json)
+        return 0
+    from tqdm import tqdm
+
+    seeds = [int(s) for s in args.seeds.split(",")]
+    policies = load_shipped(args.policies, seeds)
+    if not policies:
+        print("dlo policy eval: error: no exported policies found; run `dlo reproduce` or "
+              "`dlo policy train --export`", file=sys.stderr)
+        return 2
+    jobs = [(m, t) for t in thetas for m in METHODS
+            if m.startswith("VB") or (t, "none" if m == "Ours w/o f" else "true") in policies]
+    rows = []
+    for method, theta in tqdm(jobs, desc="Table II", disable=args.json):
+        rows.append(evaluate_method(method, policies, theta, args.episodes, args.seed, args.ring_radius))
+    table = pathlib.Path(args.table)
+    table.parent.mkdir(parents=True, exist_ok=True)
+    table.write_text(table_markdown(rows))
+    _print_rows(rows, args.json, {"table_markdown": str(table)})
+    if not args.json:
+        print(f"Table II written to {table}")
+    return 0
+
+
+def add_arguments_angles(p: argparse.ArgumentParser) -> None:
+    _eval_arguments(p)
+    p.set_defaults(episodes=256)
+    p.add_argument("--out", default="runs/policy_angles.png", help="figure path (a .json with the rows goes beside it)")
+
+
+def run_angles(args) -> int:
+    from models.policy_eval import angle_rows, plot_angles
+
+    seeds = [int(s) for s in args.seeds.split(",")]
+    policies = load_shipped(args.policies, seeds, [("rand", "true"), ("rand", "none")])
+    if len(policies) < 2:
+        print("dlo policy angles: error: needs the exported rand-theta policies with and without f; run "
+              "`dlo reproduce` or `dlo policy train --theta rand --export`", file=sys.stderr)
+        return 2
+    rows = angle_rows(policies, args.episodes, args.seed)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_angles(rows, out)
+    out.with_suffix(".json").write_text(json.dumps({"rows": rows}, indent=1))
+    _print_rows(rows, args.json, {"figure": str(out)})
     return 0

@@ -1,0 +1,123 @@
+"""Evaluating insertion policies and baselines: Table II, the ring-angle figure.
+
+Methods (the paper's Table II columns):
+- Ours w/ f: SAC trained with the true flexibility, evaluated with it;
+- Ours w/o f: SAC trained and evaluated without f;
+- VB w/ f, VB w/o f: the visual baselines (``models.visual_baselines``), no training;
+- Random f: the Ours w/ f policy evaluated with a uniformly random f (the paper's definition).
+Every method sees the same scenes for a given seed; the ring radius is the paper's 1 cm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.insertion_policy import InsertionVecEnv
+
+METHODS = ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
+ANGLE_RANGES_RAD = {"low": (0.0, np.pi / 4), "mid": (np.pi / 4, np.pi / 2), "high": (np.pi / 2, 0.75 * np.pi)}
+"""The paper's angle figure: low, mid and high ring angles within rand theta."""
+
+
+def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
+             num_envs: int = 64, policy=None, angle_range_rad=None) -> dict:
+    """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
+
+    ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
+    baselines read the env's scenes, as a camera would see them).
+    """
+    options = {}
+    if ring_radius_m is not None:
+        options["ring_radius_m"] = ring_radius_m
+    if angle_range_rad is not None:
+        options["ring_angle_range_rad"] = tuple(angle_range_rad)
+    venv = InsertionVecEnv(min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None)
+    obs = venv.reset()
+    successes, distances = [], []
+    while len(successes) < episodes:
+        actions = policy(obs, venv.env) if policy is not None else model.predict(obs, deterministic=True)[0]
+        obs, _, _, infos = venv.step(actions)
+        successes += [bool(i["success"]) for i in infos]
+        distances += [float(i["avg_distance_cm"]) for i in infos]
+    return {"success_rate": float(np.mean(successes[:episodes])),
+            "avg_distance_cm": float(np.mean(distances[:episodes])), "episodes": episodes}
+
+
+def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed: int,
+                    ring_radius_m: float = 0.01, angle_range_rad=None) -> dict:
+    """One Table II cell: mean and std over the training seeds of ``policies[(theta, flex)]``."""
+    from models.visual_baselines import visual_baseline_actions
+
+    if method not in METHODS:
+        raise ValueError(f"method {method!r}: choose one of {METHODS}")
+    kw = dict(ring_radius_m=ring_radius_m, angle_range_rad=angle_range_rad)
+    if method.startswith("VB"):
+        with_f = method == "VB w/ f"
+        runs = [evaluate(None, theta, "true" if with_f else "none", episodes, seed,
+                         policy=lambda obs, env: visual_baseline_actions(env, with_f), **kw)]
+    else:
+        trained = "none" if method == "Ours w/o f" else "true"
+        shown = {"Ours w/ f": "true", "Ours w/o f": "none", "Random f": "random"}[method]
+        models = policies.get((theta, trained), [])
+        if not models:
+            raise ValueError(f"{method} at theta {theta}: no policy trained with flex {trained!r} was given")
+        runs = [evaluate(m, theta, shown, episodes, seed, **kw) for m in models]
+    sr = np.array([r["success_rate"] for r in runs])
+    dist = np.array([r["avg_distance_cm"] for r in runs])
+    return {"method": method, "theta": theta, "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
+            "avg_distance_cm": float(dist.mean()), "avg_distance_cm_std": float(dist.std()),
+            "seeds": len(runs), "episodes": episodes, "ring_radius_m": ring_radius_m}
+
+
+def table_markdown(rows: list[dict]) -> str:
+    """Table II in the paper's layout: methods as columns, success rate and distance per theta."""
+    def cell(row, key, scale, fmt):
+        value = f"{scale * row[key]:{fmt}}"
+        return value + (f" ± {scale * row[key + '_std']:{fmt}}" if row["seeds"] > 1 else "")
+
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    lines = ["| theta | metric | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
+    for theta in ("rand", "fix"):
+        by_method = {r["method"]: r for r in rows if r["theta"] == theta}
+        if not by_method:
+            continue
+        for key, label, scale, fmt in (("success_rate", "success rate (%)", 100.0, ".0f"),
+                                       ("avg_distance_cm", "avg. distance (cm)", 1.0, ".2f")):
+            cells = [cell(by_method[m], key, scale, fmt) if m in by_method else "" for m in methods]
+            lines.append(f"| {theta} θ | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def angle_rows(policies: dict, episodes: int, seed: int, methods=METHODS) -> list[dict]:
+    """Rand-theta methods evaluated on the low, mid and high ring-angle ranges."""
+    rows = []
+    for name, bounds in ANGLE_RANGES_RAD.items():
+        for method in methods:
+            row = evaluate_method(method, policies, "rand", episodes, seed, angle_range_rad=bounds)
+            rows.append({**row, "angle_range": name, "angle_range_rad": list(bounds)})
+    return rows
+
+
+def plot_angles(rows: list[dict], path) -> None:
+    """Grouped bars of success rate per angle range and method (the paper's angle figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ranges = list(ANGLE_RANGES_RAD)
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    for k, method in enumerate(methods):
+        cells = [next(r for r in rows if r["method"] == method and r["angle_range"] == a) for a in ranges]
+        ax.bar(np.arange(len(ranges)) + (k - (len(methods) - 1) / 2) * width,
+               [100 * c["success_rate"] for c in cells], width,
+               yerr=[100 * c["success_rate_std"] for c in cells], label=method, capsize=2)
+    ax.set_xticks(np.arange(len(ranges)),
+                  [f"{a}\n[{ANGLE_RANGES_RAD[a][0] / np.pi:.2g}π, {ANGLE_RANGES_RAD[a][1] / np.pi:.2g}π]" for a in ranges])
+    ax.set(ylabel="success rate [%]", ylim=(0, 100), title="rand θ policies by ring angle (1 cm ring)")
+    ax.legend(fontsize=7, ncol=len(methods), loc="upper center", bbox_to_anchor=(0.5, -0.22))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,116 @@
+"""Training SAC (stable-baselines3) on the batched insertion task, with evaluation, logs and curve.
+
+Every episode is one decision (an open-loop primitive), so SAC here learns a contextual bandit:
+the discount never matters (every transition is terminal). SB3's defaults stand except the
+update-to-data ratio, see ``TrainConfig.updates_per_episode``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from models.insertion_policy import InsertionVecEnv
+from models.policy_eval import evaluate
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    theta: str = "rand"
+    flex: str = "true"
+    """"true" (Ours w/ f) or "none" (Ours w/o f)."""
+    seed: int = 0
+    episodes: int = 20000
+    num_envs: int = 32
+    eval_every_episodes: int = 2000
+    eval_episodes: int = 256
+    out_dir: str = "runs/policy"
+    updates_per_episode: float = 1.0
+    """Gradient steps per collected episode. SB3's SAC default (train_freq 1, gradient_steps 1) is
+    one update per transition for a single env; with E batched scenes per step that default
+    would give 1/E, so gradient_steps = E keeps SAC's update-to-data ratio of one."""
+    initial_entropy_coefficient: float = 0.05
+    """SB3 tunes the entropy coefficient automatically from 1.0. That start suits rewards summed
+    over long episodes; here one decision earns a reward of order one, an entropy bonus of 1.0
+    outweighs it for thousands of updates and the deterministic policy gets worse while it
+    decays (measured: 46 % -> 19 % success over 4096 episodes). Auto-tuning stays on."""
+
+    def run_name(self) -> str:
+        return f"sac_theta-{self.theta}_flex-{self.flex}_seed-{self.seed}"
+
+
+def train(config: TrainConfig, progress=None) -> dict:
+    """Train SAC and return the evaluation history; writes final.zip, checkpoints, TensorBoard
+    logs, history.json and training_curve.png under ``out_dir/run_name``."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    if config.flex not in ("true", "none"):
+        raise ValueError(f"flex = {config.flex!r}: train with 'true' or 'none' (Random f evaluates a 'true' policy)")
+    out = pathlib.Path(config.out_dir) / config.run_name()
+    out.mkdir(parents=True, exist_ok=True)
+    venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed)
+    model = SAC("MlpPolicy", venv, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"),
+                gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
+                ent_coef=f"auto_{config.initial_entropy_coefficient}")
+    history = []
+
+    class EvalCallback(BaseCallback):
+        """Periodic evaluation at the paper's 1 cm ring radius, logged to TensorBoard."""
+
+        def __init__(self):
+            super().__init__()
+            self.next_eval = config.eval_every_episodes
+
+        def _on_step(self) -> bool:
+            episodes = self.num_timesteps
+            if progress is not None:
+                progress(episodes)
+            infos = self.locals.get("infos") or []
+            if infos:  # every reward term of eq. (3), the success rate and distance of the batch
+                for name in sorted({k for i in infos for k in i["reward_terms"]}):
+                    self.logger.record(f"reward/{name}", float(np.mean([i["reward_terms"].get(name, 0.0) for i in infos])))
+                self.logger.record("train/success_rate", float(np.mean([i["success"] for i in infos])))
+                self.logger.record("train/avg_distance_cm", float(np.mean([i["avg_distance_cm"] for i in infos])))
+            if episodes >= self.next_eval:
+                self.next_eval += config.eval_every_episodes
+                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=10_000)
+                r["episodes_trained"] = episodes
+                history.append(r)
+                self.logger.record("eval/success_rate", r["success_rate"])
+                self.logger.record("eval/avg_distance_cm", r["avg_distance_cm"])
+                self.model.save(out / f"checkpoint_{episodes}")
+            return True
+
+    t0 = time.time()
+    model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
+    model.save(out / "final")
+    wall_s = time.time() - t0
+    (out / "history.json").write_text(json.dumps({"config": dataclasses.asdict(config), "history": history,
+                                                 "wall_s": wall_s}, indent=1))
+    plot_curve(history, out / "training_curve.png", f"theta {config.theta}, flex {config.flex}")
+    return {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
+
+
+def plot_curve(history: list[dict], path: pathlib.Path, title: str) -> None:
+    """Success rate and average distance against training episodes (the paper's curve figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    x = [h["episodes_trained"] for h in history]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    axes[0].plot(x, [100 * h["success_rate"] for h in history], marker="o")
+    axes[0].set(xlabel="episodes", ylabel="success rate [%]", title=title)
+    axes[1].plot(x, [h["avg_distance_cm"] for h in history], marker="o", color="tab:orange")
+    axes[1].set(xlabel="episodes", ylabel="avg. distance [cm]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

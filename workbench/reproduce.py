@@ -1,0 +1,143 @@
+"""`dlo reproduce [--quick]`: the paper's whole pipeline into one folder with a markdown report.
+
+Stages (each one `dlo` command, so the report shows exactly what a person would type):
+1. flexibility data, the three trained estimators and Table I (`dlo flex collect|train|eval`);
+2. SAC for the four settings (rand/fix theta x with/without f), three seeds each, two runs at a
+   time on the two cores (`dlo policy train --export`);
+3. Table II over all methods (`dlo policy eval`) and the ring-angle figure (`dlo policy angles`);
+4. REPORT.md: both tables, the figures, the training curves and the wall time of every stage.
+`--quick` is the same pipeline on a tiny budget (CI runs it; its numbers mean nothing).
+`--ship` copies the estimators and exported policies to static/models/ (what the workbench loads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+
+FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0, 1, 2], "episodes": 4096,
+        "envs": 64, "eval_every": 1024, "train_eval_episodes": 128, "table_episodes": 512, "angle_episodes": 192}
+QUICK = {"flex_samples": 96, "flex_epochs": 3, "eval_bank": 48, "seeds": [0], "episodes": 64, "envs": 16,
+         "eval_every": 64, "train_eval_episodes": 16, "table_episodes": 16, "angle_episodes": 16}
+SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "false")]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="tiny budget (minutes): checks the pipeline, not the science")
+    p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
+    p.add_argument("--episodes", type=int, default=None, help="override the SAC training episodes per run")
+    p.add_argument("--parallel", type=int, default=2, help="SAC runs trained at the same time (default 2)")
+    p.add_argument("--ship", action="store_true", help="copy estimators and policies to static/models/")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+
+
+class Stage:
+    """Runs `dlo` subcommands, records their wall time and JSON output, fails loudly."""
+
+    def __init__(self, out: pathlib.Path, quiet: bool):
+        self.out, self.quiet, self.times = out, quiet, {}
+        self.log = (out / "commands.log").open("a")
+
+    def _command(self, args: list[str]) -> list[str]:
+        line = "dlo " + " ".join(args)
+        self.log.write(line + "\n")
+        self.log.flush()
+        if not self.quiet:
+            print(f"$ {line}", file=sys.stderr, flush=True)
+        return [sys.executable, "-m", "workbench.cli", *args]
+
+    def run(self, name: str, args: list[str]) -> dict:
+        return self.run_many(name, [args], 1)[0]
+
+    def run_many(self, name: str, commands: list[list[str]], parallel: int) -> list[dict]:
+        t0 = time.perf_counter()
+        pending = list(enumerate(commands))
+        running, results = [], [None] * len(commands)
+        while pending or running:
+            while pending and len(running) < parallel:
+                k, args = pending.pop(0)
+                running.append((k, args, subprocess.Popen(self._command(args), stdout=subprocess.PIPE,
+                                                          stderr=subprocess.PIPE, text=True)))
+            k, args, proc = running.pop(0)
+            stdout, stderr = proc.communicate()
+            if proc.returncode != 0:
+                raise RuntimeError(f"stage {name}: `dlo {' '.join(args)}` failed ({proc.returncode}):\n{stderr[-2000:]}")
+            results[k] = json.loads(stdout.strip().splitlines()[-1])
+        self.times[name] = round(time.perf_counter() - t0, 1)
+        if not self.quiet:
+            print(f"[{name}] {self.times[name]} s", file=sys.stderr, flush=True)
+        return results
+
+
+def run(args) -> int:
+    budget = dict(QUICK if args.quick else FULL)
+    if args.episodes:
+        budget["episodes"] = args.episodes
+    out = pathlib.Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Stage(out, args.json)
+    t0 = time.perf_counter()
+    flex = out / "flex"
+    stage.run("flex data", ["flex", "collect", "--samples", str(budget["flex_samples"]),
+                            "--out", str(flex / "flex_dataset.npz"), "--json"])
+    stage.run("flex estimators", ["flex", "train", "--model", "all", "--dataset", str(flex / "flex_dataset.npz"),
+                                  "--epochs", str(budget["flex_epochs"]), "--out-dir", str(flex), "--json"])
+    table1 = stage.run("Table I", ["flex", "eval", "--make-set", "--bank-size", str(budget["eval_bank"]),
+                                   "--eval-set", str(flex / "flex_eval_set.npz"), "--checkpoint-dir", str(flex),
+                                   "--out-dir", str(flex), "--json"])
+    policies = out / "policies"
+    runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]]
+    stage.run_many("SAC training", [
+        ["policy", "train", "--theta", t, "--flex", f, "--seed", str(s), "--episodes", str(budget["episodes"]),
+         "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
+         "--eval-episodes", str(budget["train_eval_episodes"]), "--out", str(out / "policy"),
+         "--export", str(policies / f"theta-{t}_flex-{f}_seed-{s}.pt"), "--json"]
+        for t, f, s in runs], max(1, args.parallel))
+    seeds = ",".join(str(s) for s in budget["seeds"])
+    table2 = stage.run("Table II", ["policy", "eval", "--policies", str(policies), "--seeds", seeds,
+                                    "--episodes", str(budget["table_episodes"]), "--table", str(out / "table_ii.md"),
+                                    "--json"])
+    angles = stage.run("angle figure", ["policy", "angles", "--policies", str(policies), "--seeds", seeds,
+                                        "--episodes", str(budget["angle_episodes"]),
+                                        "--out", str(out / "policy_angles.png"), "--json"])
+    total = round(time.perf_counter() - t0, 1)
+    _write_report(out, budget, args.quick, table1, table2, angles, stage.times, total)
+    if args.ship:
+        _ship(out, budget["seeds"])
+    summary = {"out_dir": str(out), "report": str(out / "REPORT.md"), "wall_s": total, "stages_s": stage.times,
+               "table_ii": table2["rows"], "table_i": table1["rows"], "quick": args.quick}
+    print(json.dumps(summary) if args.json else f"done in {total / 60:.1f} min: {out / 'REPORT.md'}")
+    return 0
+
+
+def _ship(out: pathlib.Path, seeds: list[int]) -> None:
+    from models.flex_estimators import TRAINED_KINDS, shipped_checkpoint
+    from models.insertion_policy import SHIPPED_POLICY_DIR
+
+    for kind in TRAINED_KINDS:
+        shutil.copyfile(out / "flex" / f"flex_{kind}.pt", shipped_checkpoint(kind))
+    SHIPPED_POLICY_DIR.mkdir(parents=True, exist_ok=True)
+    for path in sorted((out / "policies").glob("*.pt")):
+        shutil.copyfile(path, SHIPPED_POLICY_DIR / path.name)
+
+
+def _write_report(out, budget, quick, table1, table2, angles, times, total) -> None:
+    from models.policy_eval import table_markdown
+
+    curves = sorted(p.relative_to(out) for p in (out / "policy").glob("*/training_curve.png"))
+    lines = [f"# Reproduction report{' (quick: pipeline check, numbers mean nothing)' if quick else ''}", "",
+             f"Command: `dlo reproduce{' --quick' if quick else ''} --out {out}`; total wall time "
+             f"{total / 60:.1f} min. Budget: `{json.dumps(budget)}`.", "",
+             "## Table I: flexibility estimation (d_pp, mm)", "",
+             pathlib.Path(table1["table"]).read_text(), "![Table I](flex/table1.png)", "", "## Table II: insertion (1 cm ring)", "",
+              table_markdown(table2["rows"]), "## Success by ring angle (rand θ)", "",
+              "![angles](policy_angles.png)", "", "## Training curves", ""]
+    lines += [f"![{c.parent.name}]({c})" for c in curves]
+    lines += ["", "## Wall time per stage", "", "| stage | s |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in times.items()]
+    (out / "REPORT.md").write_text("\n".join(lines) + "\n")
