@@ -7,6 +7,11 @@ Layout (one concept per file):
 - ``loop``: the background thread that steps the controller in real time at 60 Hz.
 - ``scene``: draws rope, particles, ring, table and gripper; updates handles in place.
 - ``panels``: the GUI folders; one-line callbacks into the controller.
+- ``flexibility`` / ``flexibility_panel``: the GNN's and eq. (2)'s f of the current material under
+  the estimation grasp (``models.flex_data``), on a worker thread; the folder and its live plot.
+- ``policy`` / ``policy_panel``: the SAC policy's Suggest (drawn by ``scene.SuggestionMarkers``),
+  Preview (played by the controller in the live simulation) and the batched Preflight.
+- ``bench``: ``dlo bench workbench``, the latency and rate figures measured in a running viewer.
 - ``robot``: ``RobotLink``, the bridge child process and its clients, GUI-free (Plan, Arm, Run, STOP).
 - ``robot_panel``: the STOP button and the Robot folder; one-line callbacks into ``RobotLink``.
 - ``arm``: the Franka arm from its URDF (viser's ``ViserUrdf``) at the bridge's base frame, and
@@ -14,8 +19,10 @@ Layout (one concept per file):
 - ``viewer``: puts the above together around one ``viser.ViserServer``.
 - ``cli``: ``add_arguments`` / ``run`` for ``dlo workbench`` and ``python -m workbench.app``.
 
-Imports sim, viser, and of the bridge its client, ``local`` (to spawn it) and ``frames``; no torch,
-no models (yet). ``bridge.local`` imports the planner modules too (for its in-process bridge), but
+Imports sim, viser, models (``load_estimator``, ``load_policy``, the flexibility data's settles;
+torch and SB3 come with them, imported when the folders are built, and a failed import only
+disables its folder), and of the bridge its client, ``local`` (to spawn it) and ``frames``.
+``bridge.local`` imports the planner modules too (for its in-process bridge), but
 the planner and the backend the workbench uses run in the bridge's own process.
 """
 

@@ -19,6 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot-ip", default=None, help="the arm's FCI address (with --robot franka)")
     parser.add_argument("--no-bridge", action="store_true",
                         help="do not start the robot bridge (the Robot panel can start it later)")
+    parser.add_argument("--policy", default=None, metavar="PATH",
+                        help="policy for the Policy panel: an exported actor (.pt) or an SB3 SAC .zip "
+                             "(default: the shipped models.insertion_policy.DEFAULT_POLICY_PATH)")
+    parser.add_argument("--flex-model", default=None, metavar="PATH",
+                        help="GNN checkpoint for the Flexibility panel (default: static/models/flex_gnn.pt)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     viewer = None
     try:
         viewer = WorkbenchViewer(host=args.host, port=args.port, verbose=False, robot=robot,
-                                 start_bridge=not args.no_bridge)
+                                 start_bridge=not args.no_bridge, policy_path=args.policy,
+                                 flex_model_path=args.flex_model)
         viewer.start()
         link = viewer.robot
         if link.process is not None:
@@ -50,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
                   f"(state {link.process.state_endpoint})", flush=True)
         elif not args.no_bridge:
             print(f"robot bridge did not start: {link.start_error}", flush=True)
+        for name, error in (("flexibility", viewer.flexibility.error), ("policy", viewer.policy.error)):
+            if error:
+                print(f"{name} panel disabled: {error}", flush=True)
         print(f"workbench viewer on {viewer.url} (Ctrl-C stops)", flush=True)
         while not stop.wait(0.5):
             pass
