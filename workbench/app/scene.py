@@ -139,9 +139,9 @@ class SuggestionMarkers:
                                    ("end", suggestion.end_pose, SUGGESTION_END_COLOR)):
             frame = scene.add_frame(f"/policy/{name}", axes_length=0.04, axes_radius=0.002,
                                     position=tuple(pose[:3]), wxyz=pitch_quaternion(pose[3]))
-            palm = scene.add_box(f"/policy/{name}/palm", color=colour, dimensions=(0.03, 0.05, 0.012),
-                                 position=(0.0, 0.0, 0.028), opacity=0.5)
-            self._handles += [frame, palm]
+            scene.add_box(f"/policy/{name}/palm", color=colour, dimensions=(0.03, 0.05, 0.012),
+                          position=(0.0, 0.0, 0.028), opacity=0.5)  # removed with its frame
+            self._handles.append(frame)
         path = np.asarray(suggestion.trajectory, dtype=np.float32)[:, :3]
         self._handles.append(scene.add_line_segments("/policy/path", np.stack([path[:-1], path[1:]], axis=1),
                                                      SUGGESTION_COLOR, thickness=0.002))
