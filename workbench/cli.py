@@ -191,6 +191,12 @@ def _add_group(sub, name: str, help_text: str, module: str, commands: dict) -> N
         p.set_defaults(func=getattr(impl, f"run_{command}"))
 
 
+# ---- dlo perceive ------------------------------------------------------------------------------
+def _add_perceive(sub) -> None:
+    _add_delegated(sub, "perceive", "workbench.perception_cli",
+                   "camera frames -> rope particles, flexibility and ring pose (also: render, eval)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dlo", description="DLO insertion workbench: simulation, learning, robot bridge and UI.")
@@ -204,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_delegated(sub, "reproduce", "workbench.reproduce",
                    "the paper's whole pipeline (Table I, SAC x 4 settings x 3 seeds, Table II, figures) "
                    "into one folder with a report; --quick for a minutes-long check")
+    _add_perceive(sub)
     _add_bench(sub)
     _add_delegated(sub, "bridge", "workbench.bridge.cli",
                    "run the Franka bridge process (sim backend by default, or a real arm via franky)")

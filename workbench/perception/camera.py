@@ -148,8 +148,9 @@ def open_storage(path) -> cv2.FileStorage:
                                "`dlo perceive render` (OpenCV FileStorage YAML/JSON)")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"calibration file {path} is not OpenCV FileStorage YAML/JSON ({exc.err})") from exc
+    except (cv2.error, SystemError) as exc:  # the parser's error surfaces as either
+        raise CalibrationError(f"calibration file {path} could not be parsed as OpenCV FileStorage YAML/JSON; "
+                               "write it with cv2.FileStorage or save_camera()") from exc
     if not fs.isOpened():
         raise CalibrationError(f"calibration file {path} could not be opened as OpenCV FileStorage YAML/JSON")
     return fs

@@ -13,7 +13,8 @@ the centre line is taken from geodesic level sets instead of a skeleton:
    (3-4 mm over the 36 cm the estimator reads), so they are smoothed along the line by a Gaussian
    with end points held (odd reflection at both ends).
 
-Bins much larger than the rope's cross-section mean the region forks (two ropes touching or
+Bins much larger than the rope's cross-section (its width, from the distance transform's median
+over the bins, times the bin width) mean the region forks (two ropes touching or
 crossing); ``CentreLine.fork_fraction`` reports how many bins do.
 """
 
@@ -28,7 +29,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 FORK_AREA_FACTOR = 1.8
-"""A bin with more than this times the median bin area counts as forked."""
+"""A bin with more than this times a straight rope's cross-section (width x step) counts as forked."""
 
 
 @dataclasses.dataclass
@@ -151,5 +152,6 @@ def centre_line(region: Region, start_uv, step_px: float = 2.0, seed_band_px: fl
         line = np.vstack([line, tip])
     areas = count[filled]
     interior = areas[2:-max(2, int(np.ceil(2 * radius / step_px)))]
-    fork = float(np.mean(interior > FORK_AREA_FACTOR * np.median(interior))) if len(interior) else 0.0
+    cross_section = max(2 * radius - 1, 1.0) * step_px
+    fork = float(np.mean(interior > FORK_AREA_FACTOR * cross_section)) if len(interior) else 0.0
     return CentreLine(smooth_polyline(line, smooth_bins), radius, length, fork)

@@ -137,6 +137,12 @@ def _detector(layout: RingMarkerLayout):
     return make_detector(layout)
 
 
+def warm_up(config: PerceptionConfig = PerceptionConfig()) -> None:
+    """Load the estimator and the marker detector now, so the first ``perceive`` is not slower."""
+    _estimator(config.estimator, config.estimator_path)
+    _detector(config.layout)
+
+
 def _px_per_m(camera: Camera, point_m) -> float:
     """Image scale at a world point [px/m]."""
     return float(camera.K[0, 0] / camera.to_camera(np.asarray(point_m)[None])[0, 2])

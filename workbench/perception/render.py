@@ -55,9 +55,11 @@ ROPE_RADIUS_RANGE_M = (0.0015, 0.004)
 DENSITY_KG_PER_M = 1e-2
 """A held inextensible rope's shape depends on EI / rho only, so one density serves."""
 SHIPPED_SEED = 0
-"""Seed of the frames in static/perception (also used to tune the thresholds)."""
-HELD_OUT_SEED = 1000
-"""Default seed of ``dlo perceive eval``: frames never used for tuning."""
+"""Seed of the frames in static/perception."""
+TUNING_SEEDS = (0, 1000)
+"""Seeds of the frames the thresholds were tuned on (the shipped ones and 24 more)."""
+HELD_OUT_SEED = 2024
+"""Default seed of ``dlo perceive eval``: frames never looked at while tuning."""
 
 
 @dataclasses.dataclass
@@ -408,7 +410,7 @@ def ground_truth(scene: Scene, material: RopeMaterial, label_per_m: float) -> di
     }
 
 
-def render_dataset(out_dir, count: int, seed: int, jpeg_quality: int = 90, backgrounds: bool = False,
+def render_dataset(out_dir, count: int, seed: int, jpeg_quality: int = 85, backgrounds: bool = False,
                    progress=None) -> list[pathlib.Path]:
     """Render ``count`` frames with ground truth into ``out_dir``; returns the image paths.
 

@@ -7,6 +7,8 @@ colour, and any rope by the difference to a frame of the empty scene.
 * ``method="color"``: a pixel is rope if its HSV hue lies in ``hue_range`` (OpenCV hue, 0..180,
   ``lo > hi`` wraps through red) and saturation / value lie in their ranges. The default accepts
   any clearly saturated colour, i.e. "not the grey/white/black background, ring, board or gripper".
+  HSV saturation alone calls dark greys coloured (S = chroma / V blows up as V -> 0), so the
+  chroma ``max(R, G, B) - min(R, G, B)`` must also reach ``min_chroma``.
 * ``method="background"``: a pixel is rope if its largest per-channel difference to the
   background frame (same camera, same pose, no rope) exceeds ``difference_threshold``.
 
@@ -32,8 +34,10 @@ class SegmentConfig:
     """"color" (HSV thresholds) or "background" (difference to an empty-scene frame)."""
     hue_range: tuple[int, int] = (0, 180)
     """OpenCV hue interval [0, 180]; lo > hi wraps through red (e.g. (170, 10))."""
-    saturation_range: tuple[int, int] = (70, 255)
-    """HSV saturation interval [0, 255]; the lower bound rejects grey, white and black."""
+    saturation_range: tuple[int, int] = (100, 255)
+    """HSV saturation interval [0, 255]; the lower bound rejects grey and white."""
+    min_chroma: int = 25
+    """Least max(R, G, B) - min(R, G, B) [0, 255]; rejects dark greys with noisy hue."""
     value_range: tuple[int, int] = (35, 255)
     """HSV value interval [0, 255]; the lower bound rejects dark pixels whose hue is noise."""
     difference_threshold: int = 40
@@ -52,6 +56,8 @@ class SegmentConfig:
                 raise ValueError(f"{name} = {(lo, hi)} must lie in [0, {top}]")
             if name != "hue_range" and lo > hi:
                 raise ValueError(f"{name} = {(lo, hi)} is empty (lower bound above upper bound)")
+        if not 0 <= self.min_chroma <= 255:
+            raise ValueError(f"min_chroma = {self.min_chroma} must lie in [0, 255]")
         if not 0 < self.difference_threshold < 255:
             raise ValueError(f"difference_threshold = {self.difference_threshold} must lie in (0, 255)")
         if self.open_px < 0 or self.close_px < 0:
@@ -70,8 +76,13 @@ def color_mask(image_bgr: np.ndarray, config: SegmentConfig) -> np.ndarray:
     hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
     (h0, h1), (s0, s1), (v0, v1) = config.hue_range, config.saturation_range, config.value_range
     if h0 <= h1:
-        return cv2.inRange(hsv, (h0, s0, v0), (h1, s1, v1))
-    return cv2.inRange(hsv, (h0, s0, v0), (180, s1, v1)) | cv2.inRange(hsv, (0, s0, v0), (h1, s1, v1))
+        mask = cv2.inRange(hsv, (h0, s0, v0), (h1, s1, v1))
+    else:
+        mask = cv2.inRange(hsv, (h0, s0, v0), (180, s1, v1)) | cv2.inRange(hsv, (0, s0, v0), (h1, s1, v1))
+    if config.min_chroma > 0:
+        chroma = hsv[..., 1].astype(np.uint16) * hsv[..., 2]  # S V / 255 = max - min
+        mask[chroma < 255 * config.min_chroma] = 0
+    return mask
 
 
 def difference_mask(image_bgr: np.ndarray, background_bgr: np.ndarray, config: SegmentConfig) -> np.ndarray:
@@ -82,8 +93,9 @@ def difference_mask(image_bgr: np.ndarray, background_bgr: np.ndarray, config: S
     if background_bgr.shape != image_bgr.shape:
         raise ValueError(f"background frame is {background_bgr.shape[1]} x {background_bgr.shape[0]} px but the image is "
                          f"{image_bgr.shape[1]} x {image_bgr.shape[0]} px; use a background taken with the same camera")
-    diff = cv2.absdiff(image_bgr, background_bgr).max(axis=2)
-    return np.where(diff > config.difference_threshold, 255, 0).astype(np.uint8)
+    b, g, r = cv2.split(cv2.absdiff(image_bgr, background_bgr))
+    diff = cv2.max(cv2.max(b, g), r)
+    return cv2.threshold(diff, config.difference_threshold, 255, cv2.THRESH_BINARY)[1]
 
 
 def segment_rope(image_bgr: np.ndarray, config: SegmentConfig = SegmentConfig(),
