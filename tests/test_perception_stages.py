@@ -78,7 +78,7 @@ def test_centre_line_follows_a_drawn_rope_from_the_chosen_end():
     # the drawn line has round caps: the centre line starts at the mask's edge, on the tangent
     extended = np.vstack([np.stack([np.linspace(92, 100, 17), np.full(17, 100.0)], axis=1), truth])
     gap = np.min(np.linalg.norm(line.points_uv[:, None] - extended[None], axis=2), axis=1)
-    assert gap[:-2].max() < 0.6 and gap.max() < 1.0  # sub-pixel (the drawn tip is a rasterised disc)
+    assert gap.mean() < 0.35 and gap.max() < 1.0  # sub-pixel on a rasterised (8-connected) drawing
     assert line.points_uv[0, 0] < truth[0, 0] - 3  # starts at the chosen end's edge...
     assert np.linalg.norm(line.points_uv[-1] - truth[-1]) < 3.0  # ...ends at the far one, cap removed
     length = np.linalg.norm(np.diff(line.points_uv, axis=0), axis=1).sum()
