@@ -126,3 +126,10 @@ def wait_until(condition, timeout_s: float = 10.0, poll_s: float = 0.05) -> bool
     while not (ok := condition()) and time.monotonic() < deadline:
         time.sleep(poll_s)
     return bool(ok)
+
+
+def slider(page, minimum, maximum):
+    """A viser slider's thumb (role=slider); its range tells which control it is."""
+    thumb = page.locator(f'[role="slider"][aria-valuemin="{minimum:g}"][aria-valuemax="{maximum:g}"]')
+    assert thumb.count() == 1, f"expected one slider over [{minimum}, {maximum}], found {thumb.count()}"
+    return thumb

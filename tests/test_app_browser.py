@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from browser import colour_count, free_port, headless_page, screenshot_pixels, wait_for_scene, wait_until
+from browser import colour_count, free_port, headless_page, screenshot_pixels, slider, wait_for_scene, wait_until
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
 from workbench.app.scene import RING_COLOR, ROPE_COLOR
@@ -36,13 +36,6 @@ def page(viewer):
         page.goto(viewer.url)
         page.get_by_text("Ring", exact=True).wait_for(timeout=30_000)
         yield page
-
-
-def slider(page, minimum, maximum):
-    """A viser slider's thumb (role=slider); its range tells which control it is."""
-    thumb = page.locator(f'[role="slider"][aria-valuemin="{minimum:g}"][aria-valuemax="{maximum:g}"]')
-    assert thumb.count() == 1, f"expected one slider over [{minimum}, {maximum}], found {thumb.count()}"
-    return thumb
 
 
 def test_page_renders_the_rope_and_the_ring(page, viewer):

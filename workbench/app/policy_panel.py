@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
 import threading
 
 from workbench.app import params
@@ -47,7 +48,7 @@ class PolicyPanel:
             self.preflight_info = gui.add_markdown("")
         if advisor.available:
             f = "observes the flexibility f (GNN estimate)" if advisor.observes_flexibility else "without f"
-            self.status.content = f"policy `{getattr(advisor.path, 'name', advisor.path)}` · {f}"
+            self.status.content = f"policy `{pathlib.Path(advisor.path).name}` · {f}"
         else:
             self.status.content = f"**{advisor.error}** (panel disabled)"
         self._enable()

@@ -31,7 +31,7 @@ PARTICLE_SIZE_RATIO = 1.0
 SUGGESTED_PARTICLE_COLOR = (20, 200, 60)
 SUGGESTION_COLOR = (20, 170, 60)
 SUGGESTION_END_COLOR = (150, 40, 200)
-OBSERVED_ROPE_COLOR = (150, 150, 150)
+OBSERVED_ROPE_COLOR = (70, 70, 80)
 SUGGESTION_MARKER_RADIUS_M = 0.008
 
 
@@ -147,7 +147,7 @@ class SuggestionMarkers:
                                                      SUGGESTION_COLOR, thickness=0.002))
         self._handles.append(scene.add_spline_catmull_rom(
             "/policy/observed_rope", points=np.asarray(suggestion.rope_m, dtype=np.float32),
-            color=OBSERVED_ROPE_COLOR, thickness=0.004))
+            color=OBSERVED_ROPE_COLOR, thickness=0.006))
 
     def update(self, snapshot: Snapshot) -> None:
         """Keep the grasp marker on its particle of the live rope."""
