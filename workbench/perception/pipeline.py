@@ -57,8 +57,9 @@ class PerceptionConfig:
     """How rope pixels are found."""
     grasp: GripperPlane = GripperPlane()
     """The predefined grasp pose; ``GripperPlane.from_file`` reads it from the calibration file."""
-    min_area_px: int = 150
-    """Mask regions smaller than this are clutter [px]."""
+    min_area_px: int = 400
+    """Mask regions smaller than this are clutter [px] (stickers on the wall reach 330 px; the
+    thinnest rope's 36 cm are about 2500 px at the nominal 0.68 m)."""
     attach_radius_m: float = 0.03
     """A region within this distance of the grasp point (in the plane) is attached to the gripper [m]."""
     rival_area_fraction: float = 0.3

@@ -405,9 +405,24 @@ def ground_truth(scene: Scene, material: RopeMaterial, label_per_m: float) -> di
                  "depth_m": scene.ring.depth_m},
         "gripper": {"origin_m": list(scene.grasp.origin_m), "normal": list(scene.grasp.normal)},
         "appearance": {"rope_radius_m": scene.rope_radius_m, "rope_rgb": list(scene.rope_rgb),
-                       "blur_px": scene.blur_px, "noise": scene.noise, "ambient": scene.ambient,
-                       "light_dir": list(scene.light_dir), "clutter_seed": scene.clutter_seed},
+                       "light_dir": list(scene.light_dir), "ambient": scene.ambient, "diffuse": scene.diffuse,
+                       "specular": scene.specular, "gradient": list(scene.gradient),
+                       "white_balance": list(scene.white_balance), "blur_px": scene.blur_px, "noise": scene.noise,
+                       "clutter_seed": scene.clutter_seed},
     }
+
+
+def scene_from_truth(truth: dict) -> Scene:
+    """The Scene a ground-truth JSON describes (to re-render a frame, or a variant of it)."""
+    a = truth["appearance"]
+    ring = truth["ring"]
+    return Scene(np.asarray(truth["particles_world_m"]), a["rope_radius_m"], tuple(a["rope_rgb"]),
+                 Ring(tuple(ring["centre_m"]), ring["angle_rad"], ring["inner_radius_m"], ring["outer_radius_m"],
+                      ring["depth_m"]),
+                 grasp=GripperPlane(tuple(truth["gripper"]["origin_m"]), tuple(truth["gripper"]["normal"])),
+                 light_dir=tuple(a["light_dir"]), ambient=a["ambient"], diffuse=a["diffuse"], specular=a["specular"],
+                 gradient=tuple(a["gradient"]), white_balance=tuple(a["white_balance"]), blur_px=a["blur_px"],
+                 noise=a["noise"], clutter_seed=a["clutter_seed"])
 
 
 def render_dataset(out_dir, count: int, seed: int, jpeg_quality: int = 85, backgrounds: bool = False,
