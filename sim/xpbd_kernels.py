@@ -61,6 +61,14 @@ ACTIVE_SET_PASSES = wp.constant(3)
 TRUST_REGION = wp.constant(0.5)
 """Largest displacement one Newton step may give a particle, in segment lengths."""
 MAX_SPEED = wp.constant(3.0)
+NEWTON_ITERATIONS = wp.constant(3)
+"""Newton iterations per substep with contacts at most: another is taken only while the stretch
+residual is above tolerance and halves per iteration; what remains is split. Contact-free steps
+take one (their residual comes from fast rotation, which splitting handles)."""
+LIFT_GUESS = wp.constant(0)
+"""1 starts a particle that the last solve pulled off a surface free. Off: the warm start already
+predicts such a particle off the surface, and the guess made resting contacts chatter."""
+
 """Per-particle speed cap [m/s] (with the ring's wall thickness it bounds a substep's travel)."""
 
 
@@ -500,6 +508,7 @@ def take_step(
             warm[e, p] = warm[e, p] * shrink_warm
         for r in range(ROWS_PER_BLOCK * (n - 1)):
             mu[e, r] = mu[e, r] * shrink_warm
+    touching = int(0)  # 1 once a particle touched a surface this step
     # predict, then project contacts (the projection is part of x*)
     for p in range(n):
         xp = x[e, p]
@@ -530,7 +539,7 @@ def take_step(
             dep = wp.max(dep, dr)
         x[e, p] = xs
         lift_normal[e, p] = zero
-        if lifting[e, p] != 0 and dep > 0.0:
+        if LIFT_GUESS != 0 and lifting[e, p] != 0 and dep > 0.0:
             # released last substep: start this solve free (the active set's best guess); the
             # projection above keeps it out of the surface, and it is re-examined after the solve
             lift_normal[e, p] = n1
@@ -538,124 +547,167 @@ def take_step(
             n2 = zero
             dep = 0.0
         lifting[e, p] = 0
+        if dep > 0.0:
+            touching = 1
         normal_1[e, p] = n1
         normal_2[e, p] = n2
         depth[e, p] = dep
-    # exact solve with the active contacts; a contact the solve pulls away from its surface is
-    # dropped and the solve repeated (active set), so contacts stay unilateral and consistent
-    attempt = int(0)
-    while attempt < ACTIVE_SET_PASSES:
-        solve_constraints(x, normal_1, normal_2, force, jac, wjac, band, rhs, comp, mu, e, n, g, clamped,
-                          w_interior, rest_length, stretch_alpha, bend_alpha, tangent_clamp, dt * dt)
-        released = int(0)
+    newton = int(0)
+    previous_residual = float(1.0e9)
+    while newton < NEWTON_ITERATIONS:
+        if newton > 0:
+            # the step's residual is too large: one more Newton iteration from here, continuing
+            # from the multipliers reached (same fixed point), before the caller splits the step;
+            # the iterate is kept (x in warm, lambda in mu) in case the iteration does not improve it
+            for r in range(ROWS_PER_BLOCK * (n - 1)):
+                mu[e, r] = rhs[e, BAND + r] * inv_dt2
+            for p in range(n):
+                depth[e, p] = 0.0
+                warm[e, p] = x[e, p]
+        # exact solve with the active contacts; a contact the solve pulls away from its surface is
+        # dropped and the solve repeated (active set), so contacts stay unilateral and consistent
+        attempt = int(0)
+        if newton > 0:
+            attempt = ACTIVE_SET_PASSES - 1  # a correction iteration keeps the contacts it starts with
+        while attempt < ACTIVE_SET_PASSES:
+            solve_constraints(x, normal_1, normal_2, force, jac, wjac, band, rhs, comp, mu, e, n, g, clamped,
+                              w_interior, rest_length, stretch_alpha, bend_alpha, tangent_clamp, dt * dt)
+            released = int(0)
+            for p in range(n):
+                n1 = normal_1[e, p]
+                n2 = normal_2[e, p]
+                fp = force[e, p]
+                wpp = particle_inv_mass(w_interior, g, clamped, p, n)
+                # released only when the solve pulls harder than the prediction pressed it in (its
+                # total normal impulse turns negative): a resting contact whose small correction
+                # points outwards keeps its contact instead of chattering
+                thr = depth[e, p] / wp.max(wpp, 1.0e-20)
+                pull2 = wp.dot(n2, fp) > thr
+                pull1 = wp.dot(n1, fp) > thr
+                if pull1 or pull2:
+                    lifting[e, p] = 1  # the next substep starts this particle free
+                if attempt < ACTIVE_SET_PASSES - 1:
+                    if pull2:
+                        normal_2[e, p] = zero
+                        released = released + 1
+                    if pull1:
+                        normal_1[e, p] = normal_2[e, p]
+                        normal_2[e, p] = zero
+                        released = released + 1
+                    if wp.length(normal_1[e, p]) == 0.0:
+                        depth[e, p] = 0.0
+            attempt = attempt + 1
+            solves[e] = solves[e] + 1
+            if released == 0:
+                attempt = ACTIVE_SET_PASSES
         for p in range(n):
-            n1 = normal_1[e, p]
-            n2 = normal_2[e, p]
-            fp = force[e, p]
-            pull2 = wp.dot(n2, fp) > 0.0
-            pull1 = wp.dot(n1, fp) > 0.0
-            if pull1 or pull2:
-                lifting[e, p] = 1  # the next substep starts this particle free
-            if attempt < ACTIVE_SET_PASSES - 1:
-                if pull2:
-                    normal_2[e, p] = zero
-                    released = released + 1
-                if pull1:
-                    normal_1[e, p] = normal_2[e, p]
-                    normal_2[e, p] = zero
-                    released = released + 1
-                if wp.length(normal_1[e, p]) == 0.0:
-                    depth[e, p] = 0.0
-        attempt = attempt + 1
-        solves[e] = solves[e] + 1
-        if released == 0:
-            attempt = ACTIVE_SET_PASSES
-    for p in range(n):
-        ln = lift_normal[e, p]
-        if wp.dot(ln, force[e, p]) > 0.0:
-            lifting[e, p] = 1
-    # trust region: a Newton step that would move a particle more than half a segment (a stiff
-    # rope released far from equilibrium) is shortened as a whole; later substeps finish it
-    largest = float(0.0)
-    for p in range(n):
-        w = particle_inv_mass(w_interior, g, clamped, p, n)
-        largest = wp.max(largest, wp.length(apply_inverse_mass(w, normal_1[e, p], normal_2[e, p], force[e, p])))
-    limit = TRUST_REGION * rest_length
-    if largest > limit:
-        shrink = limit / largest
+            ln = lift_normal[e, p]
+            if wp.dot(ln, force[e, p]) > 0.0:
+                lifting[e, p] = 1
+        # trust region: a Newton step that would move a particle more than half a segment (a stiff
+        # rope released far from equilibrium) is shortened as a whole; later substeps finish it
+        largest = float(0.0)
         for p in range(n):
-            force[e, p] = force[e, p] * shrink
-        dt2 = dt * dt
-        for r in range(ROWS_PER_BLOCK * (n - 1)):
-            warm_lambda = mu[e, r] * dt2
-            rhs[e, BAND + r] = warm_lambda + (rhs[e, BAND + r] - warm_lambda) * shrink
-    # apply W J^T dlambda; the normal load each contact carries feeds friction
-    for p in range(n):
-        w = particle_inv_mass(w_interior, g, clamped, p, n)
-        if w > 0.0:
+            w = particle_inv_mass(w_interior, g, clamped, p, n)
+            largest = wp.max(largest, wp.length(apply_inverse_mass(w, normal_1[e, p], normal_2[e, p], force[e, p])))
+        limit = TRUST_REGION * rest_length
+        if largest > limit:
+            shrink = limit / largest
+            for p in range(n):
+                force[e, p] = force[e, p] * shrink
+            dt2 = dt * dt
+            for r in range(ROWS_PER_BLOCK * (n - 1)):
+                warm_lambda = mu[e, r] * dt2
+                rhs[e, BAND + r] = warm_lambda + (rhs[e, BAND + r] - warm_lambda) * shrink
+        # apply W J^T dlambda; the normal load each contact carries feeds friction
+        for p in range(n):
+            w = particle_inv_mass(w_interior, g, clamped, p, n)
+            if w > 0.0:
+                n1 = normal_1[e, p]
+                n2 = normal_2[e, p]
+                fp = force[e, p]
+                x[e, p] = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
+                load = depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w - wp.min(wp.dot(n2, fp), 0.0) * w
+                depth[e, p] = load  # from here on: the normal load for friction [m]
+        # Coulomb friction on the substep's tangential travel, with the normal load from the solve
+        for p in range(n):
+            load = depth[e, p]
             n1 = normal_1[e, p]
-            n2 = normal_2[e, p]
-            fp = force[e, p]
-            x[e, p] = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
-            load = depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w - wp.min(wp.dot(n2, fp), 0.0) * w
-            depth[e, p] = load  # from here on: the normal load for friction [m]
-    # Coulomb friction on the substep's tangential travel, with the normal load from the solve
-    for p in range(n):
-        load = depth[e, p]
-        n1 = normal_1[e, p]
-        if load > 0.0 and wp.length(n1) > 0.0 and particle_inv_mass(w_interior, g, clamped, p, n) > 0.0:
-            n2 = normal_2[e, p]
-            xn = x[e, p]
-            travel = xn - x_prev[e, p]
-            tangential = travel - n1 * wp.dot(n1, travel) - n2 * wp.dot(n2, travel)
-            tl = wp.length(tangential)
-            limit = friction * load
-            if tl <= limit:
-                x[e, p] = xn - tangential
-            else:
-                x[e, p] = xn - tangential * (limit / tl)
-    # particles the solve pulled into a surface they were not touching at prediction: project
-    # them out and hold them there for the sweeps below
-    for p in range(n):
-        if particle_inv_mass(w_interior, g, clamped, p, n) > 0.0:
-            xn = x[e, p]
-            n1 = normal_1[e, p]
-            if xn[2] < floor_z:
-                xn = wp.vec3(xn[0], xn[1], floor_z)
-                if wp.length(n1) == 0.0:
-                    n1 = wp.vec3(0.0, 0.0, 1.0)
-            xr, nr, dr = ring_contact(ring, xn, x_prev[e, p], radius)
-            n2 = normal_2[e, p]
-            if dr > 0.0:
-                xn = xr
-                n1, n2 = add_contact_normal(n1, n2, nr)
-            normal_1[e, p] = n1
-            normal_2[e, p] = n2
-            x[e, p] = xn
-    # nonlinear Gauss-Seidel sweeps on the stretch rows, continuing from the Newton
-    # multipliers: it removes what the linearisation left when segments rotate fast, and
-    # has the same fixed point, so statics are untouched
-    for sweep in range(STRETCH_SWEEPS):
-        for ii in range(n - 1):
-            i = ii
-            if sweep % 2 == 1:
-                i = n - 2 - ii
-            wa = particle_inv_mass(w_interior, g, clamped, i, n)
-            wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
-            seg = x[e, i + 1] - x[e, i]
-            seg_len = wp.length(seg)
-            t = seg / wp.max(seg_len, 1.0e-12)
-            wta = apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t)
-            wtb = apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t)
-            lam = rhs[e, BAND + stretch_row(i, g, clamped)]
-            gap = rest_length - seg_len - stretch_alpha * lam
-            dlam = gap / (wp.dot(t, wta) + wp.dot(t, wtb) + stretch_alpha + floor_gs)
-            rhs[e, BAND + stretch_row(i, g, clamped)] = lam + dlam
-            x[e, i] = x[e, i] - wta * dlam
-            x[e, i + 1] = x[e, i + 1] + wtb * dlam
-    for i in range(n - 1):
-        gap = rest_length - wp.length(x[e, i + 1] - x[e, i]) - stretch_alpha * rhs[e, BAND + stretch_row(i, g, clamped)]
-        residual = wp.max(residual, wp.abs(gap))
+            if newton == 0 and load > 0.0 and wp.length(n1) > 0.0 and particle_inv_mass(w_interior, g, clamped, p, n) > 0.0:
+                n2 = normal_2[e, p]
+                xn = x[e, p]
+                travel = xn - x_prev[e, p]
+                tangential = travel - n1 * wp.dot(n1, travel) - n2 * wp.dot(n2, travel)
+                tl = wp.length(tangential)
+                limit = friction * load
+                if tl <= limit:
+                    x[e, p] = xn - tangential
+                else:
+                    x[e, p] = xn - tangential * (limit / tl)
+        # particles the solve pulled into a surface they were not touching at prediction: project
+        # them out and hold them there for the sweeps below
+        for p in range(n):
+            if particle_inv_mass(w_interior, g, clamped, p, n) > 0.0:
+                xn = x[e, p]
+                n1 = normal_1[e, p]
+                if xn[2] < floor_z:
+                    xn = wp.vec3(xn[0], xn[1], floor_z)
+                    if wp.length(n1) == 0.0:
+                        n1 = wp.vec3(0.0, 0.0, 1.0)
+                xr, nr, dr = ring_contact(ring, xn, x_prev[e, p], radius)
+                n2 = normal_2[e, p]
+                if dr > 0.0:
+                    xn = xr
+                    n1, n2 = add_contact_normal(n1, n2, nr)
+                if wp.length(n1) > 0.0:
+                    touching = 1
+                normal_1[e, p] = n1
+                normal_2[e, p] = n2
+                x[e, p] = xn
+        # nonlinear Gauss-Seidel sweeps on the stretch rows, continuing from the Newton
+        # multipliers: it removes what the linearisation left when segments rotate fast, and
+        # has the same fixed point, so statics are untouched
+        for sweep in range(STRETCH_SWEEPS):
+            for ii in range(n - 1):
+                i = ii
+                if sweep % 2 == 1:
+                    i = n - 2 - ii
+                wa = particle_inv_mass(w_interior, g, clamped, i, n)
+                wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
+                seg = x[e, i + 1] - x[e, i]
+                seg_len = wp.length(seg)
+                t = seg / wp.max(seg_len, 1.0e-12)
+                wta = apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t)
+                wtb = apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t)
+                lam = rhs[e, BAND + stretch_row(i, g, clamped)]
+                gap = rest_length - seg_len - stretch_alpha * lam
+                dlam = gap / (wp.dot(t, wta) + wp.dot(t, wtb) + stretch_alpha + floor_gs)
+                rhs[e, BAND + stretch_row(i, g, clamped)] = lam + dlam
+                x[e, i] = x[e, i] - wta * dlam
+                x[e, i + 1] = x[e, i + 1] + wtb * dlam
+        residual = float(0.0)
+        for i in range(n - 1):
+            gap = rest_length - wp.length(x[e, i + 1] - x[e, i]) - stretch_alpha * rhs[e, BAND + stretch_row(i, g, clamped)]
+            residual = wp.max(residual, wp.abs(gap))
+        if newton > 0:
+            finite = int(1)
+            for p in range(n):
+                if not (wp.length(x[e, p]) < 100.0):  # also true for NaN
+                    finite = 0
+            if finite == 0 or not (residual < previous_residual):
+                # no improvement (or float32 breakdown of a near-singular system): keep the iterate
+                for p in range(n):
+                    x[e, p] = warm[e, p]
+                for r in range(ROWS_PER_BLOCK * (n - 1)):
+                    rhs[e, BAND + r] = mu[e, r] * dt * dt
+                residual = previous_residual
+                newton = NEWTON_ITERATIONS
+        newton = newton + 1
+        if touching == 0 or residual <= RESIDUAL_TOLERANCE * rest_length:
+            newton = NEWTON_ITERATIONS
+        if newton > 1 and residual > 0.5 * previous_residual:
+            newton = NEWTON_ITERATIONS
+        previous_residual = residual
     for p in range(n):
         v[e, p] = (x[e, p] - x_prev[e, p]) * inv_dt
     # keep the multipliers as forces for the next step's warm start
