@@ -98,25 +98,9 @@ def _add_bench(sub) -> None:
     br.add_argument("--status", type=int, default=500, help="status round trips to time (default 500)")
     br.add_argument("--json", action="store_true", help="print one JSON object")
     br.set_defaults(func=_run_bench_bridge)
-    wb = bench_sub.add_parser(
-        "workbench", help="viewer: slider and flexibility latency, Preflight time, scene rate",
-        description="Run the workbench viewer in this process and time a stiffness slider change until the "
-                    "rope visibly moves and until the flexibility readout follows, a 64-scene Preflight, "
-                    "and the scene update rate while the simulation keeps real time.")
-    _add_bench_workbench_arguments(wb)
-    wb.set_defaults(func=_run_bench_workbench)
-
-
-def _add_bench_workbench_arguments(parser) -> None:
-    from workbench.app import bench
-
-    bench.add_arguments(parser)
-
-
-def _run_bench_workbench(args) -> int:
-    from workbench.app import bench
-
-    return bench.run(args)
+    _add_delegated(bench_sub, "workbench", "workbench.app.bench",
+                   "viewer: slider-to-rope and flexibility-readout latency, 64-scene Preflight time and the "
+                   "scene update rate, measured in a running workbench")
 
 
 def _run_bench_bridge(args) -> int:
