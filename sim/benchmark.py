@@ -1,9 +1,16 @@
-"""``dlo bench sim``: rollouts per second of the standard 3 s insertion primitive.
+"""``dlo bench sim``: rollouts per second of the standard 3 s primitive or of the real task.
 
-The rollout is ``sim.trajectory.standard_insertion``: a 40-particle rope lying on the table is
-grasped at particle 10, lifted, carried above a vertical ring and lowered through it, with the
-seven material presets spread over the environments. Compilation is excluded (one warm-up
-rollout); the figure is the best of ``repeats`` timed rollouts.
+Workload ``standard``: ``sim.trajectory.standard_insertion``, a 40-particle rope lying on the table
+is grasped at particle 10, lifted, carried above a vertical ring and lowered through it, with the
+seven material presets spread over the environments.
+
+Workload ``insertion``: the learning task itself, ``sim.env.DLOInsertionEnv`` scenes (seeded
+random rings and materials) with seeded uniform random actions through ``sim.primitive``: 4 s
+rollouts that push ropes into and against the rings, the contact-rich case.
+
+Compilation is excluded (one warm-up rollout); the figure is the best of ``repeats`` timed
+rollouts. ``solves_per_substep`` and ``splits_per_substep`` count the solver's work per nominal
+substep and do not depend on machine load; wall-clock figures do.
 """
 
 from __future__ import annotations
@@ -33,8 +40,12 @@ class BenchResult:
     max_stretch_ratio: float
     diverged: int
     solves_per_substep: float
-    """Exact solves per nominal substep, averaged over envs (active-set passes and splits included)."""
+    """Exact solves per nominal substep, averaged over envs (active-set passes, Newton iterations
+    and splits included)."""
     splits_per_substep: float
+    workload: str = "standard"
+    us_per_solve: float = 0.0
+    """Wall time per exact solve and thread [us]: seconds * threads / solves (load-sensitive)."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -52,10 +63,40 @@ def make_standard_batch(envs: int, device: str | None = None, threads: int | Non
     return sim, standard_insertion(ring_centre_m=(0.15, 0.0, 0.15), rope_start_x_m=ROPE_START_M[0])
 
 
+WORKLOADS = ("standard", "insertion")
+INSERTION_SEED = 0
+
+
+def make_insertion_batch(envs: int, device: str | None = None, threads: int | None = None,
+                         seed: int = INSERTION_SEED) -> tuple[BatchedRopeSim, np.ndarray, np.ndarray]:
+    """The task's simulator with seeded random scenes and grasps, its start state and trajectories."""
+    from sim.env import DLOInsertionEnv  # the task's scene sampling, imported only for this workload
+    from sim.primitive import ACTION_DIM, primitive_trajectory
+
+    env = DLOInsertionEnv(envs, device=device)
+    env.reset_batch(seed=seed)
+    sim = env.sim
+    if threads is not None and not sim.device.is_cuda:
+        sim.set_threads(threads)
+    scenes = env.scenes
+    actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (envs, ACTION_DIM))
+    grasp, poses, _ = primitive_trajectory(actions, env._start, scenes["ring_centre_m"],
+                                           scenes["ring_angle_rad"], env.timing.frame_dt_s, env.primitive)
+    for g in np.unique(grasp):
+        sim.set_grasp(int(g), True, env_ids=np.flatnonzero(grasp == g))
+    return sim, env._start.copy(), poses
+
+
 def bench_rollouts(envs: int, device: str | None = None, threads: int | None = None,
-                   repeats: int = 3) -> BenchResult:
-    sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
-    start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, 0.012)
+                   repeats: int = 3, workload: str = "standard") -> BenchResult:
+    if workload == "standard":
+        sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
+        start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, 0.012)
+    elif workload == "insertion":
+        sim, start, trajectory = make_insertion_batch(envs, device=device, threads=threads)
+    else:
+        raise ValueError(f"workload = {workload!r}: choose one of {WORKLOADS}")
+    frames = trajectory.shape[-2] - 1
     sim.set_positions(start)
     sim.simulate(trajectory, on_divergence="report")  # compile and warm up
     best = np.inf
@@ -68,12 +109,14 @@ def bench_rollouts(envs: int, device: str | None = None, threads: int | None = N
         result = sim.simulate(trajectory, on_divergence="report")
         wp.synchronize_device(sim.device)
         best = min(best, time.perf_counter() - t0)
-    sim_seconds = (len(trajectory) - 1) * sim.timing.frame_dt_s
-    substeps = (len(trajectory) - 1) * sim.timing.substeps * envs
+    sim_seconds = frames * sim.timing.frame_dt_s
+    substeps = frames * sim.timing.substeps * envs
+    solves = float(sim.solves.numpy().sum())
     return BenchResult(
         device=str(sim.device), envs=envs, threads=sim.threads, rollouts_per_s=envs / best,
         sim_seconds_per_s=envs * sim_seconds / best, seconds_per_rollout_batch=best,
         max_stretch_ratio=float(result.max_stretch_ratio.max()), diverged=int(result.diverged.sum()),
         solves_per_substep=float(sim.solves.numpy().sum() / substeps),
         splits_per_substep=float(sim.splits.numpy().sum() / substeps),
+        workload=workload, us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
     )

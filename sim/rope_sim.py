@@ -167,6 +167,16 @@ class BatchedRopeSim:
         """CPU worker threads that launch blocks of environments (1 on CUDA)."""
         return self._threads
 
+    def set_threads(self, threads: int | None) -> None:
+        """Change the number of CPU worker threads (None: all cores); no effect on CUDA."""
+        if self.device.is_cuda:
+            return
+        if self._pool is not None:
+            self._pool.shutdown()
+        self._threads = max(1, min(threads or os.cpu_count() or 1, self.num_envs))
+        self._pool = (concurrent.futures.ThreadPoolExecutor(self._threads)
+                      if self._threads > 1 else None)
+
     def parameters(self) -> dict[str, np.ndarray]:
         """Copies of the per-environment parameters the kernel reads (inv_mass, bend_compliance,
         ring_axis, grasp_index, ...), for inspection and tests."""

@@ -199,3 +199,16 @@ def test_switching_a_hanging_silk_thread_to_steel_wire_does_not_diverge():
     tip = result.positions_m[0, -1]
     assert tip[2] > 0.40, "the wire should have sprung back up towards the horizontal clamp"
     assert np.abs(sim.velocities()).max() < 0.05
+
+
+def test_insertion_workload_benchmark_reports_solver_work():
+    """``dlo bench sim --workload insertion`` runs the task's seeded scenes and random actions."""
+    from sim.benchmark import bench_rollouts
+
+    result = bench_rollouts(2, threads=1, repeats=1, workload="insertion").as_dict()
+    assert result["workload"] == "insertion" and result["envs"] == 2 and result["diverged"] == 0
+    for key in ("rollouts_per_s", "sim_seconds_per_s", "solves_per_substep", "splits_per_substep", "us_per_solve"):
+        assert result[key] > 0 or key == "splits_per_substep", key
+    assert 1.0 <= result["solves_per_substep"] < 10.0
+    with pytest.raises(ValueError, match="workload"):
+        bench_rollouts(1, workload="nope")

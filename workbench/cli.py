@@ -89,6 +89,9 @@ def _add_bench(sub) -> None:
                    help="Warp device, repeatable (default: cpu, plus cuda:0 when present)")
     b.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
     b.add_argument("--repeats", type=int, default=3, help="timed rollouts per configuration (best is kept)")
+    b.add_argument("--workload", choices=("standard", "insertion"), default="standard",
+                   help="standard: the 3 s reference primitive; insertion: DLOInsertionEnv scenes with "
+                        "seeded random actions (the contact-rich learning task)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_run_bench_sim)
     br = bench_sub.add_parser(
@@ -123,12 +126,15 @@ def _run_bench_sim(args) -> int:
     results = []
     for device in tqdm([(d, e) for d in devices for e in envs], desc="bench sim", disable=args.json):
         results.append(bench_rollouts(device[1], device=device[0], threads=args.threads,
-                                      repeats=args.repeats).as_dict())
-    lines = [f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s}"]
+                                      repeats=args.repeats, workload=args.workload).as_dict())
+    lines = [f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s} "
+             f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s}"]
     lines += [f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
-              f"{r['max_stretch_ratio']:11.4f}" for r in results]
-    _print_json_or_table({"benchmark": "sim", "rollout": "standard_insertion 3 s", "results": results},
-                         args.json, lines)
+              f"{r['max_stretch_ratio']:11.4f} {r['solves_per_substep']:10.2f} {r['splits_per_substep']:10.3f} "
+              f"{r['us_per_solve']:8.1f}" for r in results]
+    rollout = {"standard": "standard_insertion 3 s", "insertion": "DLOInsertionEnv random actions 4 s"}
+    _print_json_or_table({"benchmark": "sim", "workload": args.workload, "rollout": rollout[args.workload],
+                          "results": results}, args.json, lines)
     return 0
 
 
