@@ -7,6 +7,13 @@ normal (world +y), y = z x x, origin at the ring centre.
 
 All detected layout markers are solved together (``cv2.solvePnP`` IPPE on their 4N coplanar
 corners, refined by Levenberg-Marquardt), which is far more precise than one marker's pose.
+
+Corner refinement: OpenCV's AprilTag refinement (edge-line fits), run only on the box around the
+markers a fast unrefined pass found. The default sub-pixel
+(``cornerSubPix``) refinement pulls blurred convex corners inwards, so the markers look smaller
+and the ring farther away: +0.5 mm of depth bias at 1 px of blur on the tuning frames, growing
+with blur. The AprilTag refinement returns corners with pixel (0, 0)'s *corner* at the origin
+(measured: +0.5 px in u and v against OpenCV's pixel-centre convention), so 0.5 px is subtracted.
 """
 
 from __future__ import annotations
@@ -65,6 +72,10 @@ class RingMarkerLayout:
         return board
 
 
+APRILTAG_CORNER_OFFSET_PX = 0.5
+"""What AprilTag-refined corners are shifted by against the pixel-centre convention [px]."""
+
+
 @dataclasses.dataclass
 class RingPose:
     """Ring pose in the world frame, as ``sim.ring.Ring`` takes it."""
@@ -86,32 +97,49 @@ class RingPose:
                 "reprojection_px": round(self.reprojection_px, 3)}
 
 
-def make_detector(layout: RingMarkerLayout) -> cv2.aruco.ArucoDetector:
-    """An ArUco detector for the layout's dictionary with sub-pixel corner refinement."""
+def _detector(layout: RingMarkerLayout, refinement: int) -> cv2.aruco.ArucoDetector:
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    params.cornerRefinementWinSize = 4
-    params.cornerRefinementMaxIterations = 50
-    params.cornerRefinementMinAccuracy = 0.01
+    params.cornerRefinementMethod = refinement
+    # read the bits from 8 px per cell, ignoring 30 % of each cell's margin: decodes blurred
+    # markers of about 5 px per cell that the defaults (4 px, 13 %) miss
+    params.perspectiveRemovePixelPerCell = 8
+    params.perspectiveRemoveIgnoredMarginPerCell = 0.3
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(layout.dictionary), params)
 
 
+def make_detector(layout: RingMarkerLayout) -> tuple[cv2.aruco.ArucoDetector, cv2.aruco.ArucoDetector]:
+    """(coarse, fine) ArUco detectors: unrefined corners over the whole frame, then AprilTag
+    refinement inside the markers' box only (it costs about 40x more per pixel)."""
+    return (_detector(layout, cv2.aruco.CORNER_REFINE_NONE), _detector(layout, cv2.aruco.CORNER_REFINE_APRILTAG))
+
+
+def _layout_corners(corners, ids, layout: RingMarkerLayout) -> dict[int, np.ndarray]:
+    """{marker id: (4, 2) corners} of the layout's markers among the detections (first of each id)."""
+    found = {}
+    for c, marker_id in zip(corners, [] if ids is None else ids.ravel()):
+        if int(marker_id) in layout.marker_ids and int(marker_id) not in found:
+            found[int(marker_id)] = c.reshape(4, 2).astype(np.float64)
+    return found
+
+
 def estimate_ring_pose(image_bgr: np.ndarray, camera: Camera, layout: RingMarkerLayout = RingMarkerLayout(),
-                       detector: cv2.aruco.ArucoDetector | None = None) -> RingPose | None:
+                       detector: tuple | None = None) -> RingPose | None:
     """The ring's pose from the layout's markers in the frame, or None if none of them is seen."""
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
-    corners, ids, _ = (detector or make_detector(layout)).detectMarkers(gray)
-    if ids is None:
+    coarse, fine = detector or make_detector(layout)
+    found = _layout_corners(*coarse.detectMarkers(gray)[:2], layout)
+    if not found:
         return None
-    obj, img, used = [], [], []
-    for c, marker_id in zip(corners, ids.ravel()):
-        if int(marker_id) in layout.marker_ids and int(marker_id) not in used:
-            obj.append(layout.corners_ring(int(marker_id)))
-            img.append(c.reshape(4, 2))
-            used.append(int(marker_id))
-    if not used:
-        return None
-    obj_pts, img_pts = np.concatenate(obj), np.concatenate(img).astype(np.float64)
+    pts = np.concatenate(list(found.values()))
+    side = float(np.mean([np.linalg.norm(c[0] - c[2]) for c in found.values()])) / np.sqrt(2)
+    lo = np.maximum(np.floor(pts.min(axis=0) - side - 10), 0).astype(int)
+    hi = np.minimum(np.ceil(pts.max(axis=0) + side + 10), [gray.shape[1], gray.shape[0]]).astype(int)
+    refined = _layout_corners(*fine.detectMarkers(np.ascontiguousarray(gray[lo[1]:hi[1], lo[0]:hi[0]]))[:2], layout)
+    # refined markers replace their coarse detections; a marker only the coarse pass found keeps it
+    found.update({k: c + lo - APRILTAG_CORNER_OFFSET_PX for k, c in refined.items()})
+    used = sorted(found)
+    obj_pts = np.concatenate([layout.corners_ring(k) for k in used])
+    img_pts = np.concatenate([found[k] for k in used])
     ok, rvec, tvec = cv2.solvePnP(obj_pts, img_pts, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
         return None
@@ -122,5 +150,4 @@ def estimate_ring_pose(image_bgr: np.ndarray, camera: Camera, layout: RingMarker
     T_camera_ring[:3, :3], T_camera_ring[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
     T_world_ring = camera.T_world_camera @ T_camera_ring
     axis = T_world_ring[:3, 2]
-    return RingPose(T_world_ring[:3, 3].copy(), float(math.atan2(-axis[2], axis[0])), T_world_ring,
-                    sorted(used), rms)
+    return RingPose(T_world_ring[:3, 3].copy(), float(math.atan2(-axis[2], axis[0])), T_world_ring, used, rms)

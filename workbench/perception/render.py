@@ -56,9 +56,10 @@ DENSITY_KG_PER_M = 1e-2
 """A held inextensible rope's shape depends on EI / rho only, so one density serves."""
 SHIPPED_SEED = 0
 """Seed of the frames in static/perception."""
-TUNING_SEEDS = (0, 1000)
-"""Seeds of the frames the thresholds were tuned on (the shipped ones and 24 more)."""
-HELD_OUT_SEED = 2024
+TUNING_SEEDS = (0, 1000, 2024)
+"""Seeds of frames looked at while tuning: the shipped ones, 24 more, and 2024 (the first held-out
+set, whose ring errors led to the AprilTag corner refinement)."""
+HELD_OUT_SEED = 3033
 """Default seed of ``dlo perceive eval``: frames never looked at while tuning."""
 
 
@@ -275,8 +276,9 @@ class Renderer:
             inside = (t > 0) & (np.abs(p[:, 1]) <= s) & (np.abs(p[:, 2]) <= s)
             ppm = 2000.0
             board = cv2.GaussianBlur(layout.board_image(ppm).astype(np.float32) / 255.0, (0, 0), 0.8)
-            col = ((p[inside, 2] + s) * ppm).astype(np.float32)
-            row = ((s - p[inside, 1]) * ppm).astype(np.float32)
+            # texel k covers [k, k + 1) / ppm of the board; remap puts texel k's centre at k
+            col = ((p[inside, 2] + s) * ppm - 0.5).astype(np.float32)
+            row = ((s - p[inside, 1]) * ppm - 0.5).astype(np.float32)
             grey = _sample(board, col, row)
             albedo = 0.05 + 0.85 * grey[:, None] * np.ones(3)
             normal = np.tile(-W_r[:3, 0], (int(inside.sum()), 1))
