@@ -171,7 +171,9 @@ def select_rope(mask: np.ndarray, camera: Camera, config: PerceptionConfig):
     if not ropes:
         where = f"; the largest rope-coloured region is at pixel {found[0].centroid_uv.round().astype(int).tolist()}"
         raise NoRopeFound(f"no rope leaves the gripper (grasp at pixel {grasp_uv.round().astype(int).tolist()}) on its "
-                          f"long side{where}; check that the gripper plane in the calibration file matches the grasp pose")
+                          f"long side{where}; check that the gripper plane in the calibration file matches the grasp pose, "
+                          "or, for a thin rope whose mask breaks into pieces, lower SegmentConfig.open_px or the "
+                          "saturation/chroma thresholds")
     if len(ropes) > 1:
         raise SeveralRopes(f"{len(ropes)} rope-coloured regions leave the gripper, at pixels "
                            f"{[r.centroid_uv.round().astype(int).tolist() for r in ropes]}; hold one rope only")

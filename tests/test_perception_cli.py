@@ -1,0 +1,57 @@
+"""`dlo perceive` on the shipped frames, its errors, and `dlo perceive render / eval`."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+
+from workbench.cli import main
+
+STATIC = pathlib.Path(__file__).resolve().parents[1] / "static" / "perception"
+DLO = [sys.executable, "-m", "workbench.cli"]
+
+
+def test_perceive_prints_a_sane_result_for_every_shipped_frame():
+    out = subprocess.run(DLO + ["perceive", "--image", str(STATIC), "--json"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    obj = json.loads(out.stdout)
+    assert obj["failed"] == 0 and len(obj["frames"]) == 6
+    for frame in obj["frames"]:
+        truth = json.loads(pathlib.Path(frame["image"]).with_suffix(".json").read_text())
+        particles = np.array(frame["particles_m"])
+        assert particles.shape == (31, 3)
+        np.testing.assert_allclose(particles[0], truth["gripper"]["origin_m"], atol=1e-6)  # starts at the grasp
+        label = truth["flexibility_label_per_m"]
+        assert abs(frame["flexibility_per_m"] - label) < 0.15 * abs(label) + 0.15
+        ring = frame["ring_pose"]
+        assert np.linalg.norm(np.array(ring["centre_m"]) - truth["ring"]["centre_m"]) < 0.002
+        assert frame["timings_ms"]["total"] < 1000  # generous: the bar (200 ms) is measured, not asserted, on a shared CPU
+
+
+def test_perceive_one_frame_in_text_and_its_errors(capsys, tmp_path):
+    image, camera = STATIC / "frame_002.jpg", STATIC / "camera.yml"
+    assert main(["perceive", "--image", str(image), "--camera", str(camera)]) == 0
+    text = capsys.readouterr().out
+    assert "flexibility f =" in text and "ring: centre" in text
+    broken = tmp_path / "camera.yml"
+    broken.write_text("\n".join(l for l in camera.read_text().splitlines() if not l.startswith("image_height")))
+    assert main(["perceive", "--image", str(image), "--camera", str(broken)]) == 2
+    assert "image_height" in capsys.readouterr().err
+    assert main(["perceive"]) == 2
+    assert "--image" in capsys.readouterr().err
+
+
+def test_render_then_eval_reports_the_bars(capsys, tmp_path):
+    assert main(["perceive", "render", "--out", str(tmp_path), "--count", "2", "--seed", "11", "--json"]) == 0
+    rendered = json.loads(capsys.readouterr().out)
+    assert rendered["frames"] == ["frame_000.jpg", "frame_001.jpg"] and (tmp_path / "frame_001.json").is_file()
+    code = main(["perceive", "eval", "--frames", str(tmp_path), "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert code == (0 if report["passed"] else 1)
+    assert report["frames"] == 2 and set(report["bars"]) >= {"particle_rms_le_3mm", "ring_position_le_2mm"}
+    assert report["particle_rms_mm"]["max"] < 3.0
