@@ -20,7 +20,7 @@ import subprocess
 import sys
 import time
 
-FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0, 1, 2], "episodes": 4096,
+FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0, 1, 2], "episodes": 6144,
         "envs": 64, "eval_every": 1024, "train_eval_episodes": 128, "table_episodes": 512, "angle_episodes": 192}
 QUICK = {"flex_samples": 96, "flex_epochs": 3, "eval_bank": 48, "seeds": [0], "episodes": 64, "envs": 16,
          "eval_every": 64, "train_eval_episodes": 16, "table_episodes": 16, "angle_episodes": 16}
@@ -32,7 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
     p.add_argument("--episodes", type=int, default=None, help="override the SAC training episodes per run")
     p.add_argument("--parallel", type=int, default=2, help="SAC runs trained at the same time (default 2)")
-    p.add_argument("--ship", action="store_true", help="copy estimators and policies to static/models/")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the stages whose outputs already exist in --out (an interrupted run goes on)")
+    p.add_argument("--ship", action="store_true",
+                   help="copy the exported policies to static/models/policies/ (what the workbench and "
+                        "`dlo policy eval` load); the shipped estimators stay (`dlo flex train --ship`)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
 
 
@@ -55,6 +59,11 @@ class Stage:
         return self.run_many(name, [args], 1)[0]
 
     def run_many(self, name: str, commands: list[list[str]], parallel: int) -> list[dict]:
+        """Run commands, ``parallel`` at a time; each child gets one BLAS thread (the networks
+        are small, the cores belong to the simulator)."""
+        import os
+
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
         t0 = time.perf_counter()
         pending = list(enumerate(commands))
         running, results = [], [None] * len(commands)
@@ -62,7 +71,7 @@ class Stage:
             while pending and len(running) < parallel:
                 k, args = pending.pop(0)
                 running.append((k, args, subprocess.Popen(self._command(args), stdout=subprocess.PIPE,
-                                                          stderr=subprocess.PIPE, text=True)))
+                                                          stderr=subprocess.PIPE, text=True, env=env)))
             k, args, proc = running.pop(0)
             stdout, stderr = proc.communicate()
             if proc.returncode != 0:
@@ -83,15 +92,18 @@ def run(args) -> int:
     stage = Stage(out, args.json)
     t0 = time.perf_counter()
     flex = out / "flex"
-    stage.run("flex data", ["flex", "collect", "--samples", str(budget["flex_samples"]),
+    if not (args.resume and (flex / "flex_dataset.npz").exists()):
+        stage.run("flex data", ["flex", "collect", "--samples", str(budget["flex_samples"]),
                             "--out", str(flex / "flex_dataset.npz"), "--json"])
-    stage.run("flex estimators", ["flex", "train", "--model", "all", "--dataset", str(flex / "flex_dataset.npz"),
+    if not (args.resume and (flex / "flex_gnn.pt").exists()):
+        stage.run("flex estimators", ["flex", "train", "--model", "all", "--dataset", str(flex / "flex_dataset.npz"),
                                   "--epochs", str(budget["flex_epochs"]), "--out-dir", str(flex), "--json"])
     table1 = stage.run("Table I", ["flex", "eval", "--make-set", "--bank-size", str(budget["eval_bank"]),
                                    "--eval-set", str(flex / "flex_eval_set.npz"), "--checkpoint-dir", str(flex),
                                    "--out-dir", str(flex), "--json"])
     policies = out / "policies"
-    runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]]
+    runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]
+            if not (args.resume and (policies / f"theta-{t}_flex-{f}_seed-{s}.pt").exists())]
     stage.run_many("SAC training", [
         ["policy", "train", "--theta", t, "--flex", f, "--seed", str(s), "--episodes", str(budget["episodes"]),
          "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
@@ -116,11 +128,8 @@ def run(args) -> int:
 
 
 def _ship(out: pathlib.Path, seeds: list[int]) -> None:
-    from models.flex_estimators import TRAINED_KINDS, shipped_checkpoint
     from models.insertion_policy import SHIPPED_POLICY_DIR
 
-    for kind in TRAINED_KINDS:
-        shutil.copyfile(out / "flex" / f"flex_{kind}.pt", shipped_checkpoint(kind))
     SHIPPED_POLICY_DIR.mkdir(parents=True, exist_ok=True)
     for path in sorted((out / "policies").glob("*.pt")):
         shutil.copyfile(path, SHIPPED_POLICY_DIR / path.name)
