@@ -124,7 +124,7 @@ def test_two_pages_see_the_same_scene_and_a_control_moved_in_one_shows_in_the_ot
 def test_readme_screenshot_shows_the_flexibility_and_policy_folders(page, viewer):
     for folder in ("Robot", "Status", "Ring", "Rope", "Gripper"):  # collapsed on this page only
         page.get_by_text(folder, exact=True).first.click()
-    page.set_viewport_size({"width": 1280, "height": 1000})
+    page.set_viewport_size({"width": 1280, "height": 1100})
     # the browser's "software WebGL" warning is about the test machine, not the workbench
     page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
     for client in viewer.server.get_clients().values():  # the arm, the rope, the ring and the suggestion

@@ -38,7 +38,6 @@ class Snapshot:
     rope_radius_m: float
     grasp_index: int
     frame: int
-    previewing: bool = False
 
 
 def tangent(pitch_rad: float) -> np.ndarray:
@@ -268,7 +267,7 @@ class RopeController:
         with self._lock:
             s = self.state
             return Snapshot(s.positions_m.copy(), s.gripper_pose.copy(), s.ring, s.ring_version,
-                            s.material.radius_m, s.grasp_index, s.frame, self._preview is not None)
+                            s.material.radius_m, s.grasp_index, s.frame)
 
     # ---- preview -----------------------------------------------------------------------------
     def play_preview(self, trajectory_m, grasp_index: int, rope_m, on_done: Callable[[str], None] | None = None) -> bool:
