@@ -9,6 +9,7 @@ click does); the page itself is tested in test_app_browser.py.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import signal
@@ -21,15 +22,23 @@ import pytest
 
 from browser import free_port, wait_until
 from workbench.app import WorkbenchViewer, cli
-from workbench.app.robot import BridgeOptions, RobotLink
+from test_app_models import untrained_policy
+from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive
 
 FAST = BridgeOptions(speed_scale=1.0)
-"""Plans at Franka's full limits: the placeholder primitive then takes about 4 s instead of 10."""
+"""Plans at Franka's full limits: the demo primitive then takes about 4 s instead of 10."""
+REACHABLE_GRASP_X_M = -0.04
+REACHABLE_START = (0.0, 0.0, 0.3, 0.2)
+REACHABLE_END = (0.05, 0.0, 0.25, 0.3)
+"""A primitive the bridge plans from the ready pose with the default ring. The untrained policy's
+own (grasp near the rope's middle, 0.29 m in front of the base; start pitched -87 deg) gets "no IK
+solution" from the bridge, which is what a refusal looks like, not what this test is about."""
 
 
 @pytest.fixture(scope="module")
-def viewer():
-    v = WorkbenchViewer(port=free_port(), robot=FAST).start()
+def viewer(tmp_path_factory):
+    policy = untrained_policy(tmp_path_factory.mktemp("policy") / "untrained_sac.zip")
+    v = WorkbenchViewer(port=free_port(), robot=FAST, policy_path=policy).start()
     assert wait_until(lambda: v.robot.connected, timeout_s=10), v.robot.status_line()
     yield v
     v.stop()
@@ -161,6 +170,69 @@ def test_a_killed_bridge_shows_disconnected_and_restart_brings_it_back(viewer):
     assert wait_until(lambda: "**connected**" in panel.status.content, timeout_s=2)
     press(panel.plan_button)
     assert link.plan is not None, link.notice
+
+
+@pytest.fixture
+def suggested(viewer):
+    """The Policy panel's suggestion for the current scene, moved to poses the arm reaches; cleared
+    afterwards so that Plan goes back to the demo primitive."""
+    policy = viewer.policy_panel
+    assert wait_until(lambda: viewer.flexibility.latest is not None, timeout_s=15)
+    s = policy.suggest()
+    assert s is not None, viewer.state.notice
+    grasp = int(np.argmin(np.abs(s.rope_m[:, 0] - REACHABLE_GRASP_X_M)))
+    policy.suggestion = dataclasses.replace(s, grasp_index=grasp, start_pose=np.array(REACHABLE_START),
+                                            end_pose=np.array(REACHABLE_END))
+    yield policy.suggestion
+    policy.suggestion = None
+
+
+def test_plan_sends_the_policy_suggestion_and_says_which_primitive_is_planned(viewer, suggested):
+    link, panel, policy = viewer.robot, viewer.robot_panel, viewer.policy_panel
+    policy.suggestion = None
+    press(panel.plan_button)
+    assert link.plan is not None and link.plan_source == DEMO_SOURCE, link.notice
+    assert "**demo primitive**" in panel.plan_info.content and "press Suggest" in panel.plan_info.content
+
+    policy.suggestion = suggested
+    press(panel.plan_button)
+    plan = link.plan
+    assert plan is not None and link.plan_source == POLICY_SOURCE, link.notice
+    assert "**policy suggestion**" in panel.plan_info.content and plan.plan_id in panel.plan_info.content
+    sent = link.plan_primitive
+    assert sent == suggestion_primitive(suggested)
+    assert sent["grasp"] == pytest.approx(suggested.rope_m[suggested.grasp_index].tolist())
+    assert sent["start"] == pytest.approx(list(REACHABLE_START)) and sent["end"] == pytest.approx(list(REACHABLE_END))
+    assert sent["lift_height_m"] == pytest.approx(0.30)  # sim.primitive's lift
+    # The bridge planned exactly these poses (simulator frame, through T_base_sim and back): the
+    # descent ends on the grasp particle, the insertion starts at the start pose and ends at the end.
+    starts = {s["name"]: s["t_start_s"] for s in plan.steps if s["type"] == "segment"}
+    at = lambda t: plan.tcp_sim[int(np.argmin(np.abs(plan.t - t)))]  # noqa: E731
+    assert np.allclose(at(starts["lift"])[:3], sent["grasp"], atol=2e-3)
+    assert np.allclose(at(starts["insert"]), REACHABLE_START, atol=2e-3)
+    assert np.allclose(plan.tcp_sim[-1], REACHABLE_END, atol=2e-3)
+
+    viewer.panels.ring_x.value = viewer.panels.ring_x.value + 1.0  # the suggestion no longer fits the scene:
+    press(panel.plan_button)  # Plan asks the policy anew (its own poses may then be refused, with a notice)
+    assert policy.suggestion is not suggested and policy.suggestion.ring == viewer.state.ring
+    viewer.panels.ring_x.value = viewer.panels.ring_x.value - 1.0
+
+
+@pytest.mark.slow  # the whole primitive at full speed: about 6 s
+def test_running_the_planned_suggestion_moves_the_arm_and_the_rope_to_its_end_pose(viewer, suggested):
+    link, panel = viewer.robot, viewer.robot_panel
+    if link.state.mode != "idle":
+        link.recover()
+    press(panel.plan_button)
+    assert link.plan_source == POLICY_SOURCE, link.notice
+    panel.arm.value = True
+    press(panel.run)
+    assert link.motion_active, link.notice
+    wait_idle(link)
+    assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
+    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, REACHABLE_END, atol=2e-3), timeout_s=2)
+    held = viewer.state.positions_m[viewer.state.grasp_index]
+    assert np.allclose(held, REACHABLE_END[:3], atol=2e-3)
 
 
 def test_a_bridge_that_cannot_start_shows_why():

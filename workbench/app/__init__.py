@@ -11,6 +11,9 @@ Layout (one concept per file):
   the estimation grasp (``models.flex_data``), on a worker thread; the folder and its live plot.
 - ``policy`` / ``policy_panel``: the SAC policy's Suggest (drawn by ``scene.SuggestionMarkers``),
   Preview (played by the controller in the live simulation) and the batched Preflight.
+- ``camera`` / ``camera_panel``: the Camera folder: an image or folder of frames perceived by
+  ``workbench.perception`` on a worker thread, drawn beside the simulated rope
+  (``scene.ImageRope``), its f optionally handed to the policy.
 - ``bench``: ``dlo bench workbench``, the latency and rate figures measured in a running viewer.
 - ``robot``: ``RobotLink``, the bridge child process and its clients, GUI-free (Plan, Arm, Run, STOP).
 - ``robot_panel``: the STOP button and the Robot folder; one-line callbacks into ``RobotLink``.
@@ -21,7 +24,8 @@ Layout (one concept per file):
 
 Imports sim, viser, models (``load_estimator``, ``load_policy``, the flexibility data's settles;
 torch and SB3 come with them, imported when the folders are built, and a failed import only
-disables its folder), and of the bridge its client, ``local`` (to spawn it) and ``frames``.
+disables its folder), ``workbench.perception`` (cv2, for the Camera folder; imported when a frame
+is loaded), and of the bridge its client, ``local`` (to spawn it) and ``frames``.
 ``bridge.local`` imports the planner modules too (for its in-process bridge), but
 the planner and the backend the workbench uses run in the bridge's own process.
 """

@@ -1,7 +1,10 @@
 """The Policy folder: Suggest (the policy's primitive drawn in the scene), Preview (played in the live
 simulation) and Preflight (the same primitive on perturbed scenes, batched: the predicted success
 rate). Without a loadable policy the folder says "policy missing: <reason>" and its buttons stay
-disabled. Work that takes long (a preflight, ~1-2 s) runs on its own thread, buttons disabled."""
+disabled. Work that takes long (a preflight, ~1-2 s) runs on its own thread, buttons disabled.
+
+The f a policy observes is the GNN's estimate of the simulated rope, unless another source was set
+with ``use_flexibility`` (the Camera panel's "use image f for policy": f from a camera frame)."""
 
 from __future__ import annotations
 
@@ -16,6 +19,18 @@ from workbench.app.flexibility import FlexibilityMonitor
 from workbench.app.policy import PolicyAdvisor, PreflightResult, Suggestion
 from workbench.app.scene import SuggestionMarkers
 
+GNN_SOURCE = "GNN estimate of the simulated rope"
+
+
+@dataclasses.dataclass(frozen=True)
+class FlexibilitySource:
+    """Where Suggest takes f from instead of the GNN on the simulated rope."""
+
+    label: str
+    """What it is, for the page ("camera image frame_000.jpg")."""
+    f_per_m: float | None
+    """f [1/m], or None while the source has no value (Suggest then refuses, saying ``reason``)."""
+    reason: str = ""
 
 
 class PolicyPanel:
@@ -30,6 +45,9 @@ class PolicyPanel:
         self.suggestion: Suggestion | None = None
         self.preflight_result: PreflightResult | None = None
         self.preview_outcome: str | None = None
+        self.flexibility_source: FlexibilitySource | None = None
+        """None: f is the GNN's estimate of the simulated rope."""
+        self._suggested_with: FlexibilitySource | None = None
         gui = server.gui
         with gui.add_folder("Policy"):
             self.status = gui.add_markdown("")
@@ -46,12 +64,24 @@ class PolicyPanel:
                                                    hint="run the suggestion on perturbed scenes, batched")
             self.preflight_button.on_click(lambda _: self.preflight_async())
             self.preflight_info = gui.add_markdown("")
-        if advisor.available:
-            f = "observes the flexibility f (GNN estimate)" if advisor.observes_flexibility else "without f"
-            self.status.content = f"policy `{pathlib.Path(advisor.path).name}` · {f}"
-        else:
-            self.status.content = f"**{advisor.error}** (panel disabled)"
+        self._show_status()
         self._enable()
+
+    def _show_status(self) -> None:
+        advisor = self._advisor
+        if not advisor.available:
+            self.status.content = f"**{advisor.error}** (panel disabled)"
+            return
+        source = self.flexibility_source
+        f = (f"observes the flexibility f ({GNN_SOURCE if source is None else source.label})"
+             if advisor.observes_flexibility else "without f")
+        self.status.content = f"policy `{pathlib.Path(advisor.path).name}` · {f}"
+
+    def use_flexibility(self, source: FlexibilitySource | None) -> None:
+        """Take f from ``source`` from now on (None: the GNN's estimate of the simulated rope); a
+        suggestion made with another f is replaced at the next Preview, Preflight or Plan."""
+        self.flexibility_source = source
+        self._show_status()
 
     @property
     def enabled(self) -> bool:
@@ -73,8 +103,15 @@ class PolicyPanel:
             return None
         state = self._controller.state
         ring, material = state.ring, state.material
+        source = self.flexibility_source
         f = None
-        if self._advisor.observes_flexibility:
+        if self._advisor.observes_flexibility and source is not None:
+            if source.f_per_m is None:
+                self._notify(f"refused: the policy is to use f from the {source.label}, which has none "
+                             f"({source.reason}); untick \"use image f for policy\" in Camera or load a frame")
+                return None
+            f = source.f_per_m
+        elif self._advisor.observes_flexibility:
             self._monitor.request(material)
             estimate = self._monitor.estimate_for(material)
             if estimate is None:
@@ -88,10 +125,11 @@ class PolicyPanel:
             self._notify(f"refused: {err}")
             return None
         self.suggestion = suggestion
+        self._suggested_with = source
         self.preflight_result = None
         self._markers.show(suggestion)
         s, e = suggestion.start_pose, suggestion.end_pose
-        f_text = "" if f is None else f" · f = {f:.2f} 1/m"
+        f_text = "" if f is None else f" · f = {f:.2f} 1/m ({'GNN' if source is None else source.label})"
         self.suggestion_info.content = (
             f"grasp particle **{suggestion.grasp_index}** (of {len(suggestion.rope_m)}){f_text}  \n"
             f"start x {100 * s[0]:.1f} z {100 * s[2]:.1f} cm, pitch {math.degrees(s[3]):.0f}°  \n"
@@ -103,12 +141,20 @@ class PolicyPanel:
         return suggestion
 
     def _current(self) -> Suggestion | None:
-        """The suggestion if it still belongs to the scene on display; otherwise a new one."""
+        """The suggestion if it still belongs to the scene on display (and the f source); otherwise a new one."""
         state = self._controller.state
         s = self.suggestion
-        if s is None or s.ring != state.ring or s.material != state.material:
+        if (s is None or s.ring != state.ring or s.material != state.material
+                or (self._advisor.observes_flexibility and self._suggested_with != self.flexibility_source)):
             s = self.suggest()
         return s
+
+    def planned_suggestion(self) -> Suggestion | None:
+        """What the Robot panel's Plan sends: None until Suggest was pressed once; then the suggestion
+        for the current scene (made anew if the ring, material or f source changed since)."""
+        if self.suggestion is None or not self._advisor.available:
+            return None
+        return self._current()
 
     def preview(self) -> bool:
         s = self._current()

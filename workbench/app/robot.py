@@ -20,6 +20,7 @@ from typing import Callable
 
 import numpy as np
 
+from sim.primitive import PrimitiveConfig
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeState, PlanPreview, StateSubscriber
 from workbench.bridge.frames import default_T_base_sim
 from workbench.bridge.local import BridgeProcess, spawn_bridge
@@ -28,8 +29,11 @@ STATE_STALE_S = 1.0
 """No state message for this long means the bridge is shown as disconnected."""
 LIFT_HEIGHT_M = 0.1
 END_DROP_M = 0.10
-"""Placeholder primitive until the policy supplies one: end = start lowered by 10 cm, pitch 90 deg."""
+"""The demo primitive, planned while the Policy panel has no suggestion: end = start lowered by
+10 cm, pitch 90 deg."""
 END_PITCH_RAD = math.pi / 2
+POLICY_SOURCE = "policy suggestion"
+DEMO_SOURCE = "demo primitive"
 SIM_HEARTBEAT_TIMEOUT_S = 0.5
 
 
@@ -60,12 +64,25 @@ class BridgeOptions:
         return args + list(self.extra_args)
 
 
-def placeholder_primitive(held_position_m, gripper_pose) -> dict:
-    """The primitive the Robot panel plans until the policy supplies one (see module constants)."""
+def demo_primitive(held_position_m, gripper_pose) -> dict:
+    """The primitive the Robot panel plans while there is no policy suggestion (module constants):
+    pick the held particle where it is, start at the gripper's pose, end lower and pitched down."""
     start = [float(v) for v in gripper_pose]
     end = [start[0], start[1], start[2] - END_DROP_M, END_PITCH_RAD]
     return {"grasp": [float(v) for v in held_position_m], "lift_height_m": LIFT_HEIGHT_M,
             "start": start, "end": end}
+
+
+def suggestion_primitive(suggestion, lift_height_m: float = PrimitiveConfig().lift_height_m) -> dict:
+    """The policy's primitive (a ``workbench.app.policy.Suggestion``) as the bridge's ``plan``
+    message (PROTOCOL.md). Both use the simulator frame and the same gripper pose (x, y, z [m],
+    pitch [rad] about +y, the held tangent (cos p, 0, -sin p)), so the poses go over unchanged:
+    grasp = the suggested particle of the rope on the table, start / end = the suggestion's poses,
+    lift = ``sim.primitive``'s lift (the bridge lifts that far above the grasp point, as the
+    simulated primitive does); the bridge maps them to its base with ``T_base_sim``."""
+    return {"grasp": [float(v) for v in suggestion.rope_m[suggestion.grasp_index]],
+            "lift_height_m": float(lift_height_m),
+            "start": [float(v) for v in suggestion.start_pose], "end": [float(v) for v in suggestion.end_pose]}
 
 
 def ring_obstacle(ring) -> dict:
@@ -98,6 +115,10 @@ class RobotLink:
         self.start_error: str | None = None
         """Why the last start failed (the bridge's own output), None if it did not."""
         self.plan: PlanPreview | None = None
+        self.plan_primitive: dict | None = None
+        """The primitive message of ``plan`` (simulator frame, PROTOCOL.md)."""
+        self.plan_source = ""
+        """``POLICY_SOURCE`` or ``DEMO_SOURCE``: which primitive ``plan`` is."""
         self.plan_version = 0
         self.armed = False
         self.disarms = 0
@@ -167,7 +188,7 @@ class RobotLink:
             self.start_error = None
             self.state = None
             self.state_time = 0.0
-            self.plan = None  # plan ids belong to that process
+            self.plan, self.plan_primitive, self.plan_source = None, None, ""  # plan ids belong to that process
             self.plan_version += 1
             self._disarm()
             self.starting = False
@@ -284,8 +305,9 @@ class RobotLink:
         with self._lock:
             return self._cmd
 
-    def make_plan(self, primitive: dict, ring: dict | None = None) -> PlanPreview | None:
-        """Ask the bridge to plan ``primitive`` (protocol fields); None, with a notice, if refused."""
+    def make_plan(self, primitive: dict, ring: dict | None = None, source: str = DEMO_SOURCE) -> PlanPreview | None:
+        """Ask the bridge to plan ``primitive`` (protocol fields; ``source`` says where it came from,
+        for the page); None, with a notice, if refused."""
         cmd = self._client()
         if cmd is None or not self.alive:
             self._notify("cannot plan: the robot bridge is disconnected; press Restart bridge")
@@ -299,6 +321,7 @@ class RobotLink:
             return None
         with self._lock:
             self.plan = plan
+            self.plan_primitive, self.plan_source = primitive, source
             self.plan_version += 1
             self._disarm()  # arming confirms one plan: a new one needs a new confirmation
         return plan

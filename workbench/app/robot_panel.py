@@ -1,23 +1,30 @@
 """The Robot GUI: an always-visible STOP button above every folder, and the "Robot" folder.
 
-The folder shows the bridge's status, Plan (the primitive from the viewer's state, drawn in the
-scene), an Arm checkbox that must be ticked before "Run on robot", Recover (clears the e-stop),
-Restart bridge, live joints, the motion's progress and its result. Callbacks are one line into
+The folder shows the bridge's status, Plan (the Policy panel's suggestion when it has one, else a
+demo primitive from the viewer's state; drawn in the scene, and the folder says which), an Arm
+checkbox that must be ticked before "Run on robot", Recover (clears the e-stop), Restart bridge,
+live joints, the motion's progress and its result. Callbacks are one line into
 ``RobotLink``; ``refresh()`` (called by the viewer a few times a second) writes the link's state
 back into the controls.
 """
 
 from __future__ import annotations
 
-from workbench.app.robot import RobotLink, placeholder_primitive, ring_obstacle
+import math
+from typing import Callable
+
+from workbench.app.robot import (DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, ring_obstacle,
+                                 suggestion_primitive)
 
 
 class RobotPanel:
-    def __init__(self, server, link: RobotLink, controller, on_plan=None):
+    def __init__(self, server, link: RobotLink, controller, on_plan=None, suggestion: Callable | None = None):
+        """``suggestion()`` gives the Policy panel's suggestion for the current scene, or None."""
         self._server = server
         self._link = link
         self._controller = controller
         self._on_plan = on_plan
+        self._suggestion = suggestion
         gui = server.gui
         # First in the panel and outside every folder, so collapsing folders never hides it.
         self.stop = gui.add_button("STOP robot", color="red", icon=None, order=-100.0,
@@ -27,7 +34,8 @@ class RobotPanel:
             self.status = gui.add_markdown("starting...")
             self.restart = gui.add_button("Restart bridge", hint="stop the bridge process and start a new one")
             self.restart.on_click(lambda _: link.start_async())
-            self.plan_button = gui.add_button("Plan", hint="plan the current primitive on the bridge and draw it")
+            self.plan_button = gui.add_button("Plan", hint="plan the policy's suggestion (or, without one, a demo "
+                                                           "primitive) on the bridge and draw it")
             self.plan_button.on_click(lambda _: self.plan())
             self.plan_info = gui.add_markdown("no plan")
             self.arm = gui.add_checkbox("Arm (confirm motion)", False,
@@ -44,13 +52,18 @@ class RobotPanel:
             self.result = gui.add_markdown("result: -")
         self._disarms = link.disarms
 
-    def primitive(self) -> dict:
-        """The primitive from the viewer's state (the policy will supply real ones later)."""
+    def primitive(self) -> tuple[dict, str]:
+        """The primitive Plan sends and where it comes from: the policy's suggestion when the Policy
+        panel has one, else the demo primitive from the viewer's state."""
+        suggestion = self._suggestion() if self._suggestion is not None else None
+        if suggestion is not None:
+            return suggestion_primitive(suggestion), POLICY_SOURCE
         s = self._controller.snapshot()
-        return placeholder_primitive(s.positions_m[s.grasp_index], s.gripper_pose)
+        return demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose), DEMO_SOURCE
 
     def plan(self):
-        plan = self._link.make_plan(self.primitive(), ring=ring_obstacle(self._controller.state.ring))
+        primitive, source = self.primitive()
+        plan = self._link.make_plan(primitive, ring=ring_obstacle(self._controller.state.ring), source=source)
         if self._on_plan is not None:
             self._on_plan()
         self.refresh()
@@ -72,6 +85,7 @@ class RobotPanel:
         self._set("status", self.status, "content", link.status_line())
         plan = link.plan
         self._set("plan", self.plan_info, "content", "no plan" if plan is None else
+                  f"**{link.plan_source}**{_source_detail(link)}  \n"
                   f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
                   f"(planned in {1000 * plan.planning_time_s:.0f} ms)")
         if link.disarms != self._disarms:  # only the link's own disarming is written back: the tick
@@ -83,3 +97,14 @@ class RobotPanel:
         self._set("joints", self.joints, "content", link.joints_line())
         self._set("result", self.result, "content", f"result: {link.result}")
         self._set("restart", self.restart, "disabled", link.starting)
+
+
+def _source_detail(link: RobotLink) -> str:
+    """What the planned primitive is, in a few words (grasp and end pose, cm and degrees)."""
+    prim = link.plan_primitive
+    if prim is None:
+        return ""
+    g, e = prim["grasp"], prim["end"]
+    where = (f": grasp at x {100 * g[0]:.1f} cm, end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, "
+             f"pitch {math.degrees(e[3]):.0f}°")
+    return where + ("" if link.plan_source == POLICY_SOURCE else " (no suggestion: press Suggest in Policy)")

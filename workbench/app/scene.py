@@ -1,4 +1,5 @@
-"""The 3D scene: rope (tube + particles), ring, table and gripper, updated in place every frame.
+"""The 3D scene: rope (tube + particles), ring, table and gripper, updated in place every frame;
+the policy's suggestion (``SuggestionMarkers``) and the rope and ring seen by the camera (``ImageRope``).
 
 Handles are created once and their properties assigned afterwards (``handle.points = ...``), so a
 frame sends a few small property updates instead of re-adding nodes. The ring mesh comes from
@@ -11,6 +12,7 @@ import math
 
 import numpy as np
 
+from sim.ring import Ring
 from workbench.app.controller import Snapshot
 
 ROPE_COLOR = (235, 120, 20)
@@ -33,6 +35,11 @@ SUGGESTION_COLOR = (20, 170, 60)
 SUGGESTION_END_COLOR = (150, 40, 200)
 OBSERVED_ROPE_COLOR = (70, 70, 80)
 SUGGESTION_MARKER_RADIUS_M = 0.008
+IMAGE_ROPE_COLOR = (20, 185, 200)
+"""The rope and ring found in a camera frame (Camera panel): cyan, unlike every simulated colour."""
+IMAGE_PARTICLE_COLOR = (0, 90, 110)
+IMAGE_RING_OPACITY = 0.45
+IMAGE_ROPE_DIAMETER_M = 0.006
 
 
 def pitch_quaternion(pitch_rad: float) -> tuple[float, float, float, float]:
@@ -153,3 +160,40 @@ class SuggestionMarkers:
         """Keep the grasp marker on its particle of the live rope."""
         if self.marker is not None:
             self.marker.position = tuple(snapshot.positions_m[self.grasp_index])
+
+
+class ImageRope:
+    """What the Camera panel perceived, under ``/camera`` in the viewer's world: the particles
+    (p_10..p_40) as a tube and beads hanging from a small marker at the image's grasp point, and
+    the ring the markers gave as a translucent mesh. Hidden until a frame was perceived, and again
+    after a failed one."""
+
+    def __init__(self, scene):
+        dummy = np.zeros((2, 3), dtype=np.float32)
+        dummy[1, 0] = 0.01
+        self.tube = scene.add_spline_catmull_rom("/camera/rope", points=dummy, color=IMAGE_ROPE_COLOR,
+                                                 thickness=IMAGE_ROPE_DIAMETER_M, segments=4 * 31, visible=False)
+        self.particles = scene.add_point_cloud("/camera/particles", points=dummy, colors=IMAGE_PARTICLE_COLOR,
+                                               point_size=IMAGE_ROPE_DIAMETER_M, point_shape="circle",
+                                               precision="float32", visible=False)  # sub-mm, as perceived
+        self.grasp = scene.add_icosphere("/camera/grasp", radius=0.006, color=IMAGE_PARTICLE_COLOR, visible=False)
+        mesh = Ring().mesh(sections=32)
+        self.ring = scene.add_mesh_simple("/camera/ring", vertices=mesh.vertices.astype(np.float32),
+                                          faces=mesh.faces.astype(np.uint32), color=IMAGE_ROPE_COLOR,
+                                          opacity=IMAGE_RING_OPACITY, visible=False)
+
+    def show(self, reading) -> None:
+        """Draw ``reading`` (a ``workbench.app.camera.Reading``); a failed one hides everything."""
+        ok = reading is not None and reading.ok
+        if ok:
+            p = reading.particles_scene_m.astype(np.float32)
+            self.tube.points = p
+            self.particles.points = p
+            self.grasp.position = tuple(float(v) for v in reading.grasp_scene_m)
+            if reading.ring_scene is not None:
+                mesh = reading.ring_scene.mesh(sections=32)
+                self.ring.vertices = mesh.vertices.astype(np.float32)
+                self.ring.faces = mesh.faces.astype(np.uint32)
+        for handle in (self.tube, self.particles, self.grasp):
+            handle.visible = ok
+        self.ring.visible = ok and reading.ring_scene is not None

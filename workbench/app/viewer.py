@@ -6,8 +6,11 @@ import gc
 import time
 from typing import Callable
 
+import numpy as np
 import viser
 
+from workbench.app.camera import IMAGE_ANCHOR_OFFSET_M, CameraMonitor
+from workbench.app.camera_panel import CameraPanel
 from workbench.app.controller import RopeController, Snapshot
 from workbench.app.flexibility import FlexibilityMonitor
 from workbench.app.flexibility_panel import FlexibilityPanel
@@ -16,7 +19,7 @@ from workbench.app.panels import ControlPanels
 from workbench.app.policy import PolicyAdvisor
 from workbench.app.policy_panel import PolicyPanel
 from workbench.app.robot import BridgeOptions, RobotLink
-from workbench.app.scene import RopeScene, SuggestionMarkers
+from workbench.app.scene import ImageRope, RopeScene, SuggestionMarkers
 from workbench.app.state import ViewerConfig, ViewerState
 
 FRAME_RATE_HZ = 60.0
@@ -46,7 +49,8 @@ class WorkbenchViewer:
     The Flexibility and Policy folders load their models (``flex_model_path``: the GNN checkpoint,
     default the shipped one; ``policy_path``: the SAC checkpoint, default
     ``models.insertion_policy.DEFAULT_POLICY_PATH``); a missing or corrupt file disables that folder
-    with the reason and nothing else.
+    with the reason and nothing else. The Camera folder perceives camera frames (default: the
+    shipped ``static/perception``) off the render loop and can feed the image's f to the policy.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig = ViewerConfig(),
@@ -76,13 +80,17 @@ class WorkbenchViewer:
 
             self.robot = RobotLink(robot)
             self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
-            self.robot_panel = RobotPanel(self.server, self.robot, self.controller)
+            self.robot_panel = RobotPanel(self.server, self.robot, self.controller,
+                                          suggestion=lambda: self.policy_panel.planned_suggestion())
         self.panels = ControlPanels(self.server, self.controller)
         self.flexibility = FlexibilityMonitor(self._flex_model_path)
         self.flex_panel = FlexibilityPanel(self.server, self.flexibility)
         self.markers = SuggestionMarkers(self.server.scene)
         self.policy = PolicyAdvisor(self._policy_path)
         self.policy_panel = PolicyPanel(self.server, self.policy, self.controller, self.flexibility, self.markers)
+        anchor = np.asarray(self.controller.config.gripper_pose[:3]) + IMAGE_ANCHOR_OFFSET_M
+        self.camera = CameraMonitor(anchor)
+        self.camera_panel = CameraPanel(self.server, self.camera, ImageRope(self.server.scene), self.policy_panel)
         self._requested_material = None
         self._frame_listeners: list[Callable[[Snapshot, float], None]] = []
         if self.robot is not None:
@@ -153,12 +161,14 @@ class WorkbenchViewer:
         gc.collect()
         gc.freeze()
         self.flexibility.start()
+        self.camera.start()
         self.loop.start()
         return self
 
     def stop(self) -> None:
         self.loop.stop()
         self.flexibility.stop()
+        self.camera.stop()
         if self.robot is not None:
             self.robot.close()
         self.server.stop()
