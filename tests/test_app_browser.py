@@ -84,9 +84,9 @@ def test_keyboard_on_the_stiffness_slider_changes_the_simulated_material(page, v
 
 
 def arm_checkbox(page):
-    """The Robot folder's Arm tick (the only checkbox on the page)."""
-    box = page.get_by_role("checkbox")
-    assert box.count() == 1, f"expected one checkbox (Arm), found {box.count()}"
+    """The Robot folder's Arm tick (found by its label: the Camera folder has a checkbox too)."""
+    box = page.get_by_role("checkbox", name="Arm (confirm motion)")
+    assert box.count() == 1, f"expected one Arm checkbox, found {box.count()}"
     return box
 
 

@@ -1,6 +1,7 @@
-"""The Flexibility and Policy folders in headless Chromium, and two browsers on one workbench: a
-stiffness change on the page changes the flexibility readout; Suggest, Preview and Preflight show
-their results; a second page sees the same scene and a control moved there reaches the first.
+"""The Flexibility, Policy and Camera folders in headless Chromium, and two browsers on one
+workbench: a stiffness change on the page changes the flexibility readout; Suggest, Preview and
+Preflight show their results; a second page sees the same scene and a control moved there reaches
+the first; Load in the Camera folder perceives a shipped frame and draws its rope.
 
 The policy is a real SB3 SAC checkpoint, untrained, written to a temporary folder (the shipped
 policy may not exist yet); its advice is meaningless but exercises every path. Screenshots are kept
@@ -18,7 +19,7 @@ from browser import colour_count, free_port, headless_page, screenshot_pixels, s
 from test_app_models import untrained_policy
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
-from workbench.app.scene import RING_COLOR, ROPE_COLOR
+from workbench.app.scene import IMAGE_ROPE_COLOR, RING_COLOR, ROPE_COLOR
 
 pytestmark = pytest.mark.browser
 
@@ -27,6 +28,7 @@ PREVIEW_SCREENSHOT_PATH = "/tmp/panels_preview.png"
 PREFLIGHT_SCREENSHOT_PATH = "/tmp/panels_preflight.png"
 TWO_PAGES_SCREENSHOT_PATH = "/tmp/panels_second_page.png"
 README_SCREENSHOT_PATH = "/tmp/workbench_panels.png"
+CAMERA_SCREENSHOT_PATH = "/tmp/panels_camera.png"
 README_CAMERA_POSITION_M = (0.25, -0.9, 0.45)
 README_CAMERA_LOOK_AT_M = (-0.08, 0.0, 0.2)
 
@@ -134,3 +136,17 @@ def test_readme_screenshot_shows_the_flexibility_and_policy_folders(page, viewer
     screenshot_pixels(page, path=README_SCREENSHOT_PATH)
     assert page.get_by_text("predicted success", exact=False).first.is_visible()
     assert page.get_by_text("GNN estimate f =", exact=False).first.is_visible()
+
+
+def test_load_in_the_camera_folder_perceives_a_shipped_frame_and_draws_its_rope(page, viewer):
+    before = colour_count(screenshot_pixels(page, scene_only=True), IMAGE_ROPE_COLOR)
+    page.get_by_role("button", name="Load").click()
+    page.get_by_text("image f =", exact=False).first.wait_for(timeout=30_000)
+    reading = viewer.camera.latest
+    assert reading.ok and reading.image.name == "frame_000.jpg", reading.error
+    assert page.get_by_text(f"image f = {reading.flexibility_per_m:.2f} 1/m", exact=False).first.is_visible()
+    page.get_by_text("ring: centre", exact=False).first.wait_for(timeout=10_000)
+    page.wait_for_timeout(1500)
+    screenshot_pixels(page, path=CAMERA_SCREENSHOT_PATH)
+    after = colour_count(screenshot_pixels(page, scene_only=True), IMAGE_ROPE_COLOR)
+    assert after > before + 200, f"the image's rope added only {after - before} cyan pixels to the scene"
