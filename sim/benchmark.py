@@ -58,7 +58,7 @@ def make_standard_batch(envs: int, device: str | None = None, threads: int | Non
     names = list(PRESETS)
     for e in range(envs):
         sim.set_material(PRESETS[names[e % len(names)]], env_ids=e)
-    sim.set_ring(Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=np.pi / 2, inner_radius_m=0.015))
+    sim.set_ring(Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=0.0, inner_radius_m=0.015))
     sim.set_grasp(10, True)
     return sim, standard_insertion(ring_centre_m=(0.15, 0.0, 0.15), rope_start_x_m=ROPE_START_M[0])
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.ring import insertion_direction
+
 STRETCH_PENALTY_RATIO = 1.2
 STRETCH_PENALTY = -2.0
 
@@ -41,7 +43,7 @@ def insertion_metrics(positions_m: np.ndarray, ring_centre_m, ring_angle_rad: fl
     """Metrics and reward terms for one rope (n, 3) and its ring."""
     p = np.asarray(positions_m, dtype=float)
     c = np.asarray(ring_centre_m, dtype=float)
-    a = np.array([np.cos(ring_angle_rad), 0.0, -np.sin(ring_angle_rad)])
+    a = insertion_direction(ring_angle_rad)
     d = p - c
     u = d @ a
     rho = np.linalg.norm(d - u[:, None] * a, axis=1)

@@ -19,6 +19,8 @@ import dataclasses
 
 import numpy as np
 
+from sim.ring import insertion_direction
+
 ACTION_DIM = 7
 
 
@@ -29,7 +31,9 @@ class PrimitiveConfig:
     p0_s_range_m: tuple[float, float] = (-0.30, -0.08)
     """p0 along the insertion direction from the ring centre (negative: before the entry face)."""
     p0_t_range_m: tuple[float, float] = (-0.10, 0.10)
-    pT_s_range_m: tuple[float, float] = (-0.12, 0.06)
+    pT_s_range_m: tuple[float, float] = (-0.12, -0.025)
+    """pT along a: at most 5 mm before the entry face (at -depth/2). The gripper cannot enter a
+    1-2.5 cm hole, so the rope must be pushed or slid through; how far depends on its flexibility."""
     pT_t_range_m: tuple[float, float] = (-0.10, 0.10)
     pitch_offset_range_rad: tuple[float, float] = (-np.pi / 2, np.pi / 2)
     lift_height_m: float = 0.30
@@ -60,9 +64,8 @@ def unit_from_range(value, bounds) -> np.ndarray:
 def ring_plane_frame(angle_rad: np.ndarray):
     """In-plane unit vectors (a, t) of rings with the given angles: a the insertion direction,
     t its normal rotated towards +z. Shapes (..., 3)."""
-    angle = np.asarray(angle_rad, dtype=float)
-    a = np.stack([np.cos(angle), np.zeros_like(angle), -np.sin(angle)], axis=-1)
-    t = np.stack([np.sin(angle), np.zeros_like(angle), np.cos(angle)], axis=-1)
+    a = insertion_direction(angle_rad)
+    t = np.stack([-a[..., 2], np.zeros_like(a[..., 0]), a[..., 0]], axis=-1)  # a turned by +90 deg towards +z
     return a, t
 
 
@@ -72,8 +75,11 @@ def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
 
 
 def head_down_pitch(angle_rad: np.ndarray) -> np.ndarray:
-    """Pitch whose clamp tangent points the rope's head (particle 0, behind the clamp) along a."""
-    return wrap_angle(np.asarray(angle_rad, dtype=float) + np.pi)
+    """Pitch whose clamp tangent points the rope's head (particle 0, behind the clamp) along a.
+
+    The clamp tangent is (cos pitch, 0, -sin pitch) and the head lies along minus it."""
+    a = insertion_direction(angle_rad)
+    return wrap_angle(np.arctan2(a[..., 2], -a[..., 0]))
 
 
 def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,

@@ -1,9 +1,10 @@
 """The target ring: a thick hollow cylinder, its pose, signed distance and mesh.
 
 Conventions (used everywhere, the policy and the bridge included):
-- The ring's axis lies in the insertion plane (world x-z, normal +y). ``angle_rad`` tilts the
-  *insertion direction* ``a = (cos angle, 0, -sin angle)`` below the horizontal: 0 inserts along
-  +x, pi/2 straight down (hole facing up), 3 pi/4 down and back.
+- The ring's axis lies in the insertion plane (world x-z, normal +y). ``angle_rad`` is the paper's
+  ring angle theta: the *insertion direction* ``a = (sin theta, 0, -cos theta)`` turns from
+  straight down (theta = 0, the hole faces up and gravity helps) through horizontal along +x
+  (pi/2, the paper's "challenging" fixed angle) to 45 degrees upwards (3 pi/4, the hardest).
 - The rope enters through the ceiling face at ``centre - a depth/2`` and leaves through the floor
   face at ``centre + a depth/2``.
 - The solid is ``inner_radius <= rho <= outer_radius, |u| <= depth / 2`` with u the coordinate
@@ -25,6 +26,18 @@ DEPTH_RANGE_M = (0.005, 0.2)
 ANGLE_RANGE_RAD = (-np.pi, np.pi)
 
 
+def insertion_direction(angle_rad) -> np.ndarray:
+    """Unit insertion direction a (..., 3) of ring angles theta (see the module docstring)."""
+    angle = np.asarray(angle_rad, dtype=float)
+    return np.stack([np.sin(angle), np.zeros_like(angle), -np.cos(angle)], axis=-1)
+
+
+def angle_of_direction(direction) -> float:
+    """The ring angle theta whose insertion direction is ``direction`` (its x-z part), in (-pi, pi]."""
+    d = np.asarray(direction, dtype=float)
+    return float(np.arctan2(d[0], -d[2]))
+
+
 @dataclasses.dataclass(frozen=True)
 class Ring:
     """Geometry and pose of one ring, SI units. Defaults follow the paper (R = 4 cm, h = 4 cm)."""
@@ -32,7 +45,7 @@ class Ring:
     centre_m: tuple[float, float, float] = (0.25, 0.0, 0.15)
     """Ring centre in the world frame [m]."""
     angle_rad: float = np.pi / 2
-    """Insertion direction below horizontal [rad] (see module docstring)."""
+    """Ring angle theta [rad]: 0 inserts straight down, pi/2 horizontally (module docstring)."""
     inner_radius_m: float = 0.015
     """Hole radius r [m]; the paper samples 1-2.5 cm."""
     outer_radius_m: float = 0.04
@@ -55,7 +68,7 @@ class Ring:
     @property
     def axis(self) -> np.ndarray:
         """Unit insertion direction a, shape (3,)."""
-        return np.array([np.cos(self.angle_rad), 0.0, -np.sin(self.angle_rad)])
+        return insertion_direction(self.angle_rad)
 
     @property
     def wall_thickness_m(self) -> float:

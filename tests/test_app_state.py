@@ -38,7 +38,7 @@ def simulated_bend_compliance(controller: RopeController) -> float:
 def test_default_scene_holds_particle_10_beside_the_ring():
     c = RopeController()
     assert c.state.ring.centre_m == (0.15, 0.0, 0.15)
-    assert math.isclose(c.state.ring.angle_rad, math.pi / 2)
+    assert math.isclose(c.state.ring.angle_rad, 0.0)
     assert math.isclose(c.state.ring.inner_radius_m, 0.015)
     snap = c.step()
     assert np.allclose(snap.positions_m[10], (0.0, 0.0, 0.45), atol=1e-4)
@@ -49,7 +49,7 @@ def test_default_scene_holds_particle_10_beside_the_ring():
 def test_ring_sliders_move_the_simulated_ring(viewer):
     p, c = viewer.panels, viewer.controller
     p.ring_angle.value = 60.0
-    assert np.allclose(simulated_ring(c)["axis"], (math.cos(math.radians(60)), 0, -math.sin(math.radians(60))),
+    assert np.allclose(simulated_ring(c)["axis"], (math.sin(math.radians(60)), 0, -math.cos(math.radians(60))),
                        atol=1e-6)
     p.ring_radius.value = 2.0
     assert math.isclose(simulated_ring(c)["inner"], 0.02, rel_tol=1e-6)
@@ -112,7 +112,7 @@ def test_out_of_range_slider_values_are_clamped_with_a_notice(viewer):
 
 def test_a_ring_over_the_gripper_is_refused_and_changes_nothing(viewer):
     p, c = viewer.panels, viewer.controller
-    p.ring_angle.value = 90.0
+    p.ring_angle.value = 0.0  # hole facing up
     p.ring_z.value = 15.0
     gx, _, gz = c.state.gripper_target[:3]
     p.ring_x.value = gx * 100 + 3.0  # the wall (1-4 cm from the axis) is now below the clamp

@@ -88,7 +88,7 @@ def test_inextensible_ropes_keep_their_length_during_the_primitive(insertion_rol
 
 def test_no_particle_ends_inside_the_ring_solid(insertion_rollout):
     result, materials = insertion_rollout
-    ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=np.pi / 2, inner_radius_m=0.015)
+    ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=0.0, inner_radius_m=0.015)
     for e, material in enumerate(materials):
         clearance = ring.signed_distance(result.record_m[e]) - material.radius_m
         assert clearance.min() > -2e-4, f"preset {e} penetrated the ring by {-clearance.min() * 1e3:.2f} mm"
@@ -97,7 +97,7 @@ def test_no_particle_ends_inside_the_ring_solid(insertion_rollout):
 
 def test_stiff_wire_goes_through_the_ring_in_the_standard_primitive(insertion_rollout):
     result, _ = insertion_rollout
-    ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=np.pi / 2, inner_radius_m=0.015)
+    ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=0.0, inner_radius_m=0.015)
     u, rho = ring.local_coordinates(result.positions_m[0, -1])
     assert u > ring.depth_m / 2, "the wire's tip should have passed the ring's floor"
 
@@ -105,7 +105,7 @@ def test_stiff_wire_goes_through_the_ring_in_the_standard_primitive(insertion_ro
 def test_fast_particle_is_not_pushed_through_the_far_side_of_the_wall():
     """A short free rope thrown from inside the hole at the 3 cm wall lands past the wall's middle
     within one substep; it must come back out on the hole's side, not the outside."""
-    ring = Ring(centre_m=(0.0, 0.0, 0.5), angle_rad=0.0, inner_radius_m=0.01, outer_radius_m=0.04)
+    ring = Ring(centre_m=(0.0, 0.0, 0.5), angle_rad=np.pi / 2, inner_radius_m=0.01, outer_radius_m=0.04)
     sim = BatchedRopeSim(1, 3, threads=1)
     sim.set_material(RopeMaterial(1e-7, 1e-3, radius_m=0.001, damping_per_s=0.0), segment_length_m=0.004)
     sim.set_ring(ring)

@@ -10,7 +10,7 @@ from sim.env import DLOInsertionEnv, TaskConfig
 from sim.insertion import insertion_metrics
 from sim.primitive import PrimitiveConfig, decode_action, head_down_pitch, pd_trajectory
 
-RING = dict(ring_centre_m=(0.2, 0.0, 0.2), ring_angle_rad=np.pi / 2, inner_radius_m=0.015, depth_m=0.04)
+RING = dict(ring_centre_m=(0.2, 0.0, 0.2), ring_angle_rad=0.0, inner_radius_m=0.015, depth_m=0.04)
 
 
 def _vertical_rope(head_z: float, x: float = 0.2) -> np.ndarray:
@@ -53,14 +53,25 @@ def test_actions_map_into_the_ring_frame_rectangles():
     centre = np.tile([0.2, 0.0, 0.2], (200, 1))
     d = decode_action(act, centre, angle, 40, cfg)
     assert d["grasp_index"].min() >= 1 and d["grasp_index"].max() <= 38
-    a = np.stack([np.cos(angle), np.zeros(200), -np.sin(angle)], axis=1)
+    a = np.stack([np.sin(angle), np.zeros(200), -np.cos(angle)], axis=1)  # the paper's theta
     s0 = np.einsum("ij,ij->i", d["start_pose"][:, :3] - centre, a)
     assert np.all((s0 >= cfg.p0_s_range_m[0] - 1e-9) & (s0 <= cfg.p0_s_range_m[1] + 1e-9))
     assert np.all(d["start_pose"][:, 1] == 0.0)
     offset = np.angle(np.exp(1j * (d["end_pose"][:, 3] - head_down_pitch(angle))))
     assert np.all(np.abs(offset) <= np.pi / 2 + 1e-9)
+    pitch = head_down_pitch(angle)  # the head (behind the clamp) then points along a
+    assert np.allclose(-np.stack([np.cos(pitch), np.zeros(200), -np.sin(pitch)], axis=1), a)
     with pytest.raises(ValueError, match="NaN"):
         decode_action(np.full((1, 7), np.nan), centre[:1], angle[:1], 40)
+
+
+def test_ring_angle_is_the_papers_theta():
+    from sim.ring import Ring, angle_of_direction
+
+    assert np.allclose(Ring(angle_rad=0.0).axis, [0.0, 0.0, -1.0])  # hole faces up: insert downwards
+    assert np.allclose(Ring(angle_rad=np.pi / 2).axis, [1.0, 0.0, 0.0])  # fix theta: horizontal
+    assert Ring(angle_rad=0.75 * np.pi).axis[2] > 0.0  # the hardest angles insert upwards
+    assert np.isclose(angle_of_direction(Ring(angle_rad=2.0).axis), 2.0)
 
 
 def test_pd_trajectory_respects_the_speed_limit_and_arrives():

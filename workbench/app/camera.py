@@ -29,7 +29,6 @@ Imports numpy, sim.ring and workbench.perception (cv2, and torch on the first pe
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 import threading
 import time
@@ -37,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.ring import Ring
+from sim.ring import Ring, angle_of_direction
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[2]
 DEFAULT_FRAMES_DIR = REPO_ROOT / "static" / "perception"
@@ -244,7 +243,7 @@ class CameraMonitor:
         if result.ring_pose is not None:
             axis = T[:3, :3] @ np.asarray(result.ring_pose.T_world_ring, float)[:3, 2]
             ring = Ring(centre_m=tuple(float(v) for v in transform_points(T, result.ring_pose.centre_m)),
-                        angle_rad=math.atan2(-axis[2], axis[0]))
+                        angle_rad=angle_of_direction(axis))
         return Reading(path, result, None, transform_points(T, result.particles_m),
                        transform_points(T, source.config.grasp.origin_m), ring, wall_ms)
 

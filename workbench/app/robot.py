@@ -87,7 +87,8 @@ def suggestion_primitive(suggestion, lift_height_m: float = PrimitiveConfig().li
 
 def ring_obstacle(ring) -> dict:
     """The protocol's ring object for a ``sim.ring.Ring``."""
-    return {"center": [float(v) for v in ring.centre_m], "axis_angle_rad": float(ring.angle_rad),
+    axis = ring.axis  # the protocol's axis angle turns +x about +y: axis = (cos, 0, -sin)
+    return {"center": [float(v) for v in ring.centre_m], "axis_angle_rad": float(math.atan2(-axis[2], axis[0])),
             "inner_radius_m": float(ring.inner_radius_m), "outer_radius_m": float(ring.outer_radius_m),
             "depth_m": float(ring.depth_m)}
 

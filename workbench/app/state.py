@@ -31,7 +31,7 @@ class ViewerConfig:
     """Initial material, a key of ``sim.materials.PRESETS``."""
     gripper_pose: tuple[float, float, float, float] = (0.0, 0.0, 0.45, 0.0)
     """Initial gripper (x, y, z [m], pitch [rad])."""
-    ring: Ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=np.pi / 2, inner_radius_m=0.015)
+    ring: Ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=0.0, inner_radius_m=0.015)
     gripper_speed_m_per_s: float = 0.3
     """How fast the gripper follows a new height: a slider jump must not teleport the clamp."""
     gripper_turn_rate_rad_per_s: float = np.pi / 2

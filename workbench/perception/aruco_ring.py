@@ -24,6 +24,7 @@ import math
 import cv2
 import numpy as np
 
+from sim.ring import angle_of_direction
 from workbench.perception.camera import Camera
 
 
@@ -150,4 +151,4 @@ def estimate_ring_pose(image_bgr: np.ndarray, camera: Camera, layout: RingMarker
     T_camera_ring[:3, :3], T_camera_ring[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
     T_world_ring = camera.T_world_camera @ T_camera_ring
     axis = T_world_ring[:3, 2]
-    return RingPose(T_world_ring[:3, 3].copy(), float(math.atan2(-axis[2], axis[0])), T_world_ring, used, rms)
+    return RingPose(T_world_ring[:3, 3].copy(), angle_of_direction(axis), T_world_ring, used, rms)
