@@ -96,9 +96,15 @@ def test_sim_pose_contract():
     assert tcp_in_sim((0, 0, 0, 0.3)).rotation[2, 0] < 0  # positive pitch: rope tilts down
 
 
-def test_default_T_base_sim_puts_sim_origin_in_front_of_base():
+def test_default_T_base_sim_lays_the_insertion_plane_in_front_of_the_base():
     T = default_T_base_sim()
-    np.testing.assert_allclose(T @ [0, 0, 0, 1], [0.45, 0, 0, 1])
+    np.testing.assert_allclose(T @ [0, 0, 0, 1], [0.5, 0.1, 0, 1])
+    np.testing.assert_allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0])  # sim x -> base y
+    np.testing.assert_allclose(T[:3, :3] @ [0, 1, 0], [-1, 0, 0])  # sim y -> base -x
+    np.testing.assert_allclose(T[:3, :3] @ [0, 0, 1], [0, 0, 1])
+    # The insertion plane (sim y = 0) is the plane base x = 0.5; the base stands beside it.
+    np.testing.assert_allclose(np.linalg.inv(T) @ [0, 0, 0, 1], [-0.1, 0.5, 0, 1], atol=1e-12)
+    assert as_transform(None).isApprox(as_transform(T))
     with pytest.raises(ValueError):
         as_transform(np.diag([1.0, 1.0, -1.0, 1.0]))  # a reflection is not a pose
 

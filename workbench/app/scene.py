@@ -25,9 +25,10 @@ MIN_DRAWN_DIAMETER_M = 0.006
 """Thin ropes (silk is 2 mm) are drawn at least this thick so they stay visible."""
 TABLE_SIZE_M = (0.9, 0.5, 0.02)
 TABLE_CENTRE_X_M = 0.05
-ROBOT_TABLE_X_RANGE_M = (-0.65, 0.5)
-"""With the arm drawn the table reaches under its base (at x = -0.45 by default): the arm is mounted
-on the same table top, z = 0, as in the bridge's default T_base_sim."""
+ROBOT_TABLE_MARGIN_M = 0.15
+"""With the arm drawn the table also reaches this far around its base, which the bridge's default
+T_base_sim puts beside the insertion plane (sim (x, y) = (-0.1, 0.5)): the arm is mounted on the same
+table top, z = 0."""
 PARTICLE_SIZE_RATIO = 1.0
 """Particle marker size relative to the tube: as wide, so the tube shows between the beads."""
 SUGGESTED_PARTICLE_COLOR = (20, 200, 60)
@@ -47,18 +48,32 @@ def pitch_quaternion(pitch_rad: float) -> tuple[float, float, float, float]:
     return (math.cos(pitch_rad / 2), 0.0, math.sin(pitch_rad / 2), 0.0)
 
 
+def robot_table_extent() -> tuple[np.ndarray, np.ndarray]:
+    """Corners (x, y) of the table drawn with the arm: the task's table and the arm's base, placed by
+    the bridge's default ``T_base_sim`` (``RobotLink`` and ``ArmScene`` use the same), plus a margin."""
+    from workbench.bridge.frames import default_T_base_sim
+
+    base_xy = np.linalg.inv(default_T_base_sim())[:2, 3]
+    half = np.array(TABLE_SIZE_M[:2]) / 2
+    task_lo, task_hi = np.array([TABLE_CENTRE_X_M, 0.0]) - half, np.array([TABLE_CENTRE_X_M, 0.0]) + half
+    m = ROBOT_TABLE_MARGIN_M
+    return np.minimum(task_lo, base_xy - m), np.maximum(task_hi, base_xy + m)
+
+
 class RopeScene:
     """Owns the scene handles; ``update(snapshot)`` moves them to the latest frame."""
 
     def __init__(self, scene, snapshot: Snapshot, with_robot: bool = False):
         scene.set_up_direction("+z")
         size, centre_x = TABLE_SIZE_M, TABLE_CENTRE_X_M
+        centre_y = 0.0
         if with_robot:
-            lo, hi = ROBOT_TABLE_X_RANGE_M
-            size, centre_x = (hi - lo, TABLE_SIZE_M[1], TABLE_SIZE_M[2]), (hi + lo) / 2
+            lo, hi = robot_table_extent()
+            size = (hi[0] - lo[0], hi[1] - lo[1], TABLE_SIZE_M[2])
+            centre_x, centre_y = (hi + lo) / 2
         # No shadows on the table: under SwiftShader they render as streaks of shadow acne.
         scene.add_box("/table", color=TABLE_COLOR, dimensions=size, receive_shadow=False,
-                      position=(centre_x, 0.0, -size[2] / 2))
+                      position=(centre_x, centre_y, -size[2] / 2))
         scene.add_grid("/table/grid", width=size[0], height=size[1], cell_size=0.05,
                        section_size=0.25, shadow_opacity=0.0, position=(0.0, 0.0, TABLE_SIZE_M[2] / 2 + 1e-3))
         ring_mesh = snapshot.ring.mesh()

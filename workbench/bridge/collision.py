@@ -58,6 +58,8 @@ class CollisionChecker:
 
     def __init__(self, kin: Kinematics, baseMsim: pin.SE3, ring: Ring | None = None):
         self.kin = kin
+        self.baseMsim = baseMsim
+        self.ring = ring
         self.model = kin.model
         self.data = kin.model.createData()
         geom = pin.GeometryModel(kin.collision_model)

@@ -8,8 +8,16 @@ R_y(pitch) (1, 0, 0) = (cos pitch, 0, -sin pitch), so positive pitch tilts the r
 horizontal. The fingers close along TCP y = world -y, across the insertion plane.
 
 ``T_base_sim`` maps simulator coordinates to robot base coordinates:
-p_base = T_base_sim @ p_sim. By default the simulator origin sits 0.45 m in front of the robot
-base along base +x, at base height 0, with the same axes.
+p_base = T_base_sim @ p_sim. By default the insertion plane is the base's y-z plane 0.5 m in
+front of the robot: sim +x -> base +y, sim +y -> base -x, sim +z -> base +z, and the simulator
+origin sits at base (0.5, 0.1, 0) (the robot is mounted on the table top, z = 0). The robot
+base thus stands at sim (x, y) = (-0.1, +0.5), beside the insertion plane and facing it, halfway
+between the rope (lying along sim +x from its head at x -0.40 +- 0.05, so x -0.45 .. 0.07) and
+the ring (x 0.20 +- 0.05). The task spans about 0.8 m along sim x; laid along base y it stays
+within the Panda's reach. The earlier default (the same axes, origin 0.45 m along base +x) put
+the grasps near the head 0.05 .. 0.13 m in front of the base, outside the workspace box or
+without IK solution, and refused every trained policy's primitive before its insertion
+(``python -m workbench.bridge.policy_reach`` measures both).
 
 The ring is an annulus of the simulator frame: centre, axis direction
 R_y(axis_angle) (1, 0, 0) in the x-z plane, inner radius, outer radius and depth.
@@ -25,7 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-DEFAULT_SIM_ORIGIN_IN_BASE_M = (0.45, 0.0, 0.0)
+DEFAULT_SIM_ORIGIN_IN_BASE_M = (0.5, 0.1, 0.0)
+DEFAULT_SIM_ROTATION_IN_BASE = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+"""Columns: the simulator's x, y, z axes in the base frame (a rotation by +90 deg about z)."""
 
 RING_OUTER_RADIUS_M = 0.04
 RING_DEPTH_M = 0.04
@@ -37,6 +47,7 @@ _R_PITCH0 = np.diag([1.0, -1.0, -1.0])
 def default_T_base_sim() -> np.ndarray:
     """The default simulator-to-base transform, shape (4, 4)."""
     T = np.eye(4)
+    T[:3, :3] = DEFAULT_SIM_ROTATION_IN_BASE
     T[:3, 3] = DEFAULT_SIM_ORIGIN_IN_BASE_M
     return T
 

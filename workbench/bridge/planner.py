@@ -315,12 +315,28 @@ class Planner:
                 f"{segment.name}: joint {j + 1} reaches {q[i, j]:.4f} rad at t = "
                 f"{i * segment.dt:.3f} s, outside [{lim.q_min[j]}, {lim.q_max[j]}]",
             )
-        hit = checker.first_collision(q[self._collision_samples(q)])
+        samples = self._collision_samples(q)
+        hit = checker.first_collision(q[samples])
         if hit is not None:
-            _, contacts = hit
+            k, contacts = hit
+            i = int(samples[k])
+            pose = sim_pose_of_tcp(checker.baseMsim.inverse() * self.kin.fk(q[i]))
+            x, y, z, pitch = (round(v, 3) + 0.0 for v in pose)  # + 0.0: no "-0.000"
+            where = (
+                f" at t = {i * segment.dt:.2f} of {segment.duration_s:.2f} s, TCP at "
+                f"[{x:.3f}, {y:.3f}, {z:.3f}] m, pitch {math.degrees(pitch):.0f} deg (simulator frame)"
+            )
+            ring = checker.ring
+            if ring is not None and any("ring" in (c.first, c.second) for c in contacts):
+                d = np.array([x, y, z]) - ring.center
+                s = float(d @ ring.axis)
+                where += (
+                    f", {100 * s:+.1f} cm along the ring axis from its centre (the ring is "
+                    f"{100 * ring.depth_m:.0f} cm deep, {100 * ring.outer_radius_m:.0f} cm in radius)"
+                )
             raise ProtocolError(
                 ErrorCode.COLLISION,
-                f"{segment.name}: collision between {', '.join(map(str, contacts))}",
+                f"{segment.name}: collision between {', '.join(map(str, contacts))}{where}",
             )
 
     def _collision_samples(self, q: np.ndarray) -> np.ndarray:
