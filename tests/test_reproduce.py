@@ -1,0 +1,31 @@
+"""`dlo reproduce --quick` end to end: the paper's whole pipeline on a tiny budget (CI runs it)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path):
+    out = tmp_path / "repro"
+    done = subprocess.run([sys.executable, "-m", "workbench.cli", "reproduce", "--quick", "--out", str(out), "--json"],
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout)
+    assert summary["quick"] and summary["wall_s"] > 0
+    methods = {(r["method"], r["theta"]) for r in summary["table_ii"]}
+    assert methods == {(m, t) for m in ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
+                       for t in ("rand", "fix")}
+    assert {r["model"] for r in summary["table_i"]} == {"analytic", "mlp", "gnn", "gnn-noaug"}
+    report = (out / "REPORT.md").read_text()
+    assert "## Table I" in report and "| rand θ | success rate (%) |" in report and "fix θ" in report
+    for name in ("policy_angles.png", "flex/table1.png", "table_ii.md"):
+        assert (out / name).stat().st_size > 0
+    assert len(list((out / "policies").glob("theta-*_flex-*_seed-0.pt"))) == 4
+    assert len(list((out / "policy").glob("*/training_curve.png"))) == 4
+    angles = json.loads((out / "policy_angles.json").read_text())["rows"]
+    assert {r["angle_range"] for r in angles} == {"low", "mid", "high"}
