@@ -124,3 +124,18 @@ def test_accuracy_bars_on_held_out_frames(tmp_path):
     assert report["passed"]
     rows = report["per_frame"]
     assert all(math.isfinite(r["flexibility_image_per_m"]) for r in rows)
+
+
+def test_a_mask_broken_by_the_opening_gets_a_second_look_with_a_finer_one(frames):
+    """An opening wider than the rope erases it; perceive retries with a 1 px opening (thin ropes)."""
+    from workbench.perception.pipeline import select_rope
+    from workbench.perception.segment import segment_rope
+
+    frame = frames[0]
+    coarse = PerceptionConfig(segment=dataclasses.replace(SegmentConfig(), open_px=41))
+    with pytest.raises(NoRopeFound):  # the first look alone finds nothing
+        select_rope(segment_rope(frame.image_bgr, coarse.segment), frame.camera, coarse)
+    result = perceive(frame.image_bgr, frame.camera, coarse)
+    assert _rms_mm(result, frame.truth) < 3.0
+    with pytest.raises(NoRopeFound):  # a frame without a rope is still refused
+        perceive(np.full_like(frame.image_bgr, 128), frame.camera, coarse)

@@ -190,6 +190,10 @@ def select_rope(mask: np.ndarray, camera: Camera, config: PerceptionConfig):
     return rope, grasp_uv
 
 
+THIN_ROPE_OPEN_PX = 1
+"""Opening kernel [px] of the second look when the configured one finds no rope."""
+
+
 def perceive(image_bgr: np.ndarray, camera: Camera, config: PerceptionConfig = PerceptionConfig(),
              background_bgr: np.ndarray | None = None) -> Perception:
     """Particles, flexibility and ring pose from one BGR uint8 frame (see the module docstring)."""
@@ -200,8 +204,17 @@ def perceive(image_bgr: np.ndarray, camera: Camera, config: PerceptionConfig = P
     plane = config.grasp
     check_plane_in_front(camera, plane)
     mask = segment_rope(image, config.segment, background_bgr)
+    try:
+        rope, grasp_uv = select_rope(mask, camera, config)
+    except NoRopeFound:
+        if config.segment.open_px <= THIN_ROPE_OPEN_PX:
+            raise
+        # a thin rope's mask can break into pieces under the opening: look again with a finer
+        # one; every later check (one rope leaving the gripper, no fork, inside the frame) still holds
+        thin = dataclasses.replace(config.segment, open_px=THIN_ROPE_OPEN_PX)
+        mask = segment_rope(image, thin, background_bgr)
+        rope, grasp_uv = select_rope(mask, camera, config)
     t1 = time.perf_counter()
-    rope, grasp_uv = select_rope(mask, camera, config)
     line = centre_line(rope, grasp_uv, config.step_px)
     if line.fork_fraction > config.max_fork_fraction:
         raise SeveralRopes(f"the rope region forks along {100 * line.fork_fraction:.0f}% of its length: two ropes touch "
