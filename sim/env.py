@@ -79,6 +79,12 @@ class TaskConfig:
     """"none", "random" or "given" (see the module docstring)."""
 
 
+def table_rope(head_x_m: float) -> np.ndarray:
+    """The rope as each episode starts: straight on the table along +x from its head, (n, 3) [m]."""
+    return straight_rope((float(head_x_m), 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0), NUM_PARTICLES,
+                         SEGMENT_LENGTH_M)
+
+
 def observation_space(with_flexibility: bool) -> gym.spaces.Box:
     """Bounds of ``observation()``: generous boxes, the task never reaches them."""
     low = [-2.0] * (2 * NUM_PARTICLES) + [-2.0, -2.0, -np.pi, 0.0]
@@ -145,8 +151,7 @@ class DLOInsertionEnv(gym.Env):
             self.sim.set_ring(Ring(centre_m=tuple(scenes["ring_centre_m"][e]),
                                    angle_rad=float(scenes["ring_angle_rad"][e]),
                                    inner_radius_m=float(scenes["ring_radius_m"][e])), env_ids=e, upload=False)
-            start[e] = straight_rope((scenes["head_x_m"][e], 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0),
-                                     NUM_PARTICLES, SEGMENT_LENGTH_M)
+            start[e] = table_rope(scenes["head_x_m"][e])
         self.sim.upload()
         return start
 

@@ -23,20 +23,19 @@ import time
 
 import numpy as np
 
-from sim.env import NUM_PARTICLES, ROPE_RADIUS_M, SEGMENT_LENGTH_M, DLOInsertionEnv, TaskConfig, observation
+from sim.env import DLOInsertionEnv, TaskConfig, observation
+from sim.env import table_rope as env_table_rope
 from sim.materials import BEND_STIFFNESS_RANGE_NM2, RopeMaterial
 from sim.primitive import primitive_trajectory
 from sim.ring import ANGLE_RANGE_RAD, Ring
-from sim.rope_sim import Timing, straight_rope
+from sim.rope_sim import Timing
 
 MISSING_PREFIX = "policy missing: "
 
 
 def table_rope(head_x_m: float = TaskConfig().rope_head_x_m) -> np.ndarray:
-    """The rope lying straight on the table along +x from ``head_x_m``, as
-    ``sim.env.DLOInsertionEnv`` poses it at reset (n = 40, 1.2 cm segments), (n, 3) [m]."""
-    return straight_rope((head_x_m, 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0), NUM_PARTICLES,
-                         SEGMENT_LENGTH_M)
+    """The rope the policy sees: ``sim.env.table_rope`` at the task's nominal head position."""
+    return env_table_rope(head_x_m)
 
 
 @dataclasses.dataclass(frozen=True)
