@@ -36,9 +36,10 @@ class PolicyLoadError(ValueError):
     """A policy checkpoint is missing, corrupt or was trained for another observation."""
 
 
-def shipped_policy_path(theta: str, flex: str, seed: int) -> pathlib.Path:
-    """Where `dlo policy export` puts the policy of one setting (flex 'true' or 'none') and seed."""
-    return SHIPPED_POLICY_DIR / f"theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
+def shipped_policy_path(theta: str, flex: str, seed: int, folder=SHIPPED_POLICY_DIR) -> pathlib.Path:
+    """The exported policy of one setting (flex 'true', or 'none' / 'false') and seed in ``folder``
+    (default: the shipped one); the one naming `dlo policy export`, eval and reproduce share."""
+    return pathlib.Path(folder) / f"theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
 
 
 def export_policy(model, path, meta: dict) -> pathlib.Path:
@@ -61,14 +62,12 @@ def _load_export(path: pathlib.Path):
     import torch
     from stable_baselines3.sac.policies import SACPolicy
 
-    from sim.env import observation_space
+    from sim.env import NUM_PARTICLES, observation_space
 
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(blob, dict) or blob.get("format") != EXPORT_FORMAT:
         raise PolicyLoadError(f"{path} is not a policy written by `dlo policy export` (format {EXPORT_FORMAT})")
     obs_dim = int(blob["observation_dim"])
-    from sim.env import NUM_PARTICLES
-
     if obs_dim not in (2 * NUM_PARTICLES + 4, 2 * NUM_PARTICLES + 5):
         raise PolicyLoadError(f"policy {path} expects observations of size {obs_dim}; this task has "
                               f"{2 * NUM_PARTICLES + 4} (+1 with f)")

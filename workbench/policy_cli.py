@@ -107,13 +107,12 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
 
 def load_shipped(folder, seeds: list[int], settings=SETTINGS) -> dict:
     """{(theta, flex): [policy per seed]} from a folder of exported policies; missing ones are skipped."""
-    from models.insertion_policy import SHIPPED_POLICY_DIR, load_policy
+    from models.insertion_policy import SHIPPED_POLICY_DIR, load_policy, shipped_policy_path
 
-    folder = pathlib.Path(folder) if folder else SHIPPED_POLICY_DIR
     policies = {}
     for theta, flex in settings:
         for seed in seeds:
-            path = folder / f"theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
+            path = shipped_policy_path(theta, flex, seed, folder or SHIPPED_POLICY_DIR)
             if path.is_file():
                 policies.setdefault((theta, flex), []).append(load_policy(path))
     return policies

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import shutil
 import subprocess
@@ -61,8 +62,6 @@ class Stage:
     def run_many(self, name: str, commands: list[list[str]], parallel: int) -> list[dict]:
         """Run commands, ``parallel`` at a time; each child gets one BLAS thread (the networks
         are small, the cores belong to the simulator)."""
-        import os
-
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         t0 = time.perf_counter()
         pending = list(enumerate(commands))
@@ -101,14 +100,16 @@ def run(args) -> int:
     table1 = stage.run("Table I", ["flex", "eval", "--make-set", "--bank-size", str(budget["eval_bank"]),
                                    "--eval-set", str(flex / "flex_eval_set.npz"), "--checkpoint-dir", str(flex),
                                    "--out-dir", str(flex), "--json"])
+    from models.insertion_policy import shipped_policy_path
+
     policies = out / "policies"
     runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]
-            if not (args.resume and (policies / f"theta-{t}_flex-{f}_seed-{s}.pt").exists())]
+            if not (args.resume and shipped_policy_path(t, f, s, policies).exists())]
     stage.run_many("SAC training", [
         ["policy", "train", "--theta", t, "--flex", f, "--seed", str(s), "--episodes", str(budget["episodes"]),
          "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
          "--eval-episodes", str(budget["train_eval_episodes"]), "--out", str(out / "policy"),
-         "--export", str(policies / f"theta-{t}_flex-{f}_seed-{s}.pt"), "--json"]
+         "--export", str(shipped_policy_path(t, f, s, policies)), "--json"]
         for t, f, s in runs], max(1, args.parallel))
     seeds = ",".join(str(s) for s in budget["seeds"])
     table2 = stage.run("Table II", ["policy", "eval", "--policies", str(policies), "--seeds", seeds,
@@ -120,14 +121,14 @@ def run(args) -> int:
     total = round(time.perf_counter() - t0, 1)
     _write_report(out, budget, args.quick, table1, table2, angles, stage.times, total)
     if args.ship:
-        _ship(out, budget["seeds"])
+        _ship(out)
     summary = {"out_dir": str(out), "report": str(out / "REPORT.md"), "wall_s": total, "stages_s": stage.times,
                "table_ii": table2["rows"], "table_i": table1["rows"], "quick": args.quick}
     print(json.dumps(summary) if args.json else f"done in {total / 60:.1f} min: {out / 'REPORT.md'}")
     return 0
 
 
-def _ship(out: pathlib.Path, seeds: list[int]) -> None:
+def _ship(out: pathlib.Path) -> None:
     from models.insertion_policy import SHIPPED_POLICY_DIR
 
     SHIPPED_POLICY_DIR.mkdir(parents=True, exist_ok=True)
