@@ -171,3 +171,28 @@ def test_cli_runs_the_franka_backend_against_an_embedded_franky_sim():
             assert np.max(np.abs(final.q - target)) < 1e-2
     finally:
         assert process.stop() == 0
+
+
+def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, client):
+    """franky's ruckig fails on an impossible waypoint velocity (its error -100; CI once saw a
+    -111 synchronisation failure on franky-sim): the backend re-sends the rest of the segment
+    from where the arm stopped, finally rest-to-rest, and the segment still ends at its target."""
+    from dataclasses import replace
+
+    from workbench.bridge.backends.franka import PLANNER_RETRIES
+    from workbench.bridge.kinematics import Kinematics, robot_spec
+    from workbench.bridge.timing import time_segment
+
+    q0 = client.status().q
+    target = q0 + np.array([0.3, -0.1, 0.1, 0.2, -0.1, 0.1, 0.3])
+    segment = time_segment("joints", np.vstack([q0, target]), Kinematics(robot_spec("fr3")).limits.scaled(0.3))
+    dq = segment.dq.copy()
+    dq[len(dq) // 200 * 100] = 50.0  # a waypoint sample (every 0.1 s), far above any joint's limit
+    backend = bridge.backend
+    retries_before = backend.planner_retries
+    with client.keepalive():
+        backend.execute([replace(segment, dq=dq)])
+        status = backend.wait(timeout=30)
+    assert status.state == "succeeded", status
+    assert backend.planner_retries - retries_before == PLANNER_RETRIES
+    assert np.max(np.abs(backend.arm_state().q - target)) < 1e-2

@@ -14,6 +14,7 @@ Must not import the server or zmq.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Callable
@@ -24,8 +25,17 @@ from ..planner import GripperAction
 from ..timing import TimedSegment
 from .base import ArmState, Backend, BackendFault, MotionStopped
 
+log = logging.getLogger(__name__)
+
 WAYPOINT_PERIOD_S = 0.1
 """Spacing of the waypoints handed to franky [s]."""
+
+PLANNER_RETRIES = 2
+"""Re-sends of a segment after franky's motion planner (ruckig) failed in it: the first from the
+arm's current state with the planned velocities, the last rest-to-rest through the remaining
+waypoints (ruckig's most robust case). Ruckig's synchronisation occasionally fails on inputs
+near a numerical edge (its error -111, seen once in CI on franky-sim); the arm has then
+stopped on the planned path, so following the rest of that path is safe."""
 
 SETTLE_TOLERANCE_RAD = 1e-3
 SETTLE_TIMEOUT_S = 1.0
@@ -33,6 +43,10 @@ STATE_PERIOD_S = 0.005
 
 DEFAULT_TORQUE_THRESHOLDS_NM = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
 DEFAULT_FORCE_THRESHOLDS_N = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
+
+
+class _PlannerFailure(Exception):
+    """franky's motion planner (ruckig) failed inside a running motion."""
 
 
 def _import_franky():
@@ -68,6 +82,8 @@ class FrankaBackend(Backend):
         self._q = np.array(self.robot.current_joint_positions, dtype=float)
         self._dq = np.zeros(7)
         self._width = float(self.gripper.width) if self.gripper is not None else 0.0
+        self.planner_retries = 0
+        """Segments re-sent after a planner failure since start (PLANNER_RETRIES)."""
         self._closed = threading.Event()
         self._poller = threading.Thread(target=self._poll, name="franka-state", daemon=True)
         self._poller.start()
@@ -115,18 +131,18 @@ class FrankaBackend(Backend):
             except Exception:
                 pass  # a gripper that is not moving may refuse a stop; the arm is what matters
 
-    def _motion(self, segment: TimedSegment):
+    def _motion(self, segment: TimedSegment, first: int = 0, at_rest: bool = False):
+        """The segment's samples after index ``first`` as a franky waypoint motion; with
+        ``at_rest`` every waypoint is a stop (no planned velocities)."""
         franky = self._franky
         stride = max(1, round(WAYPOINT_PERIOD_S / segment.dt))
-        idx = list(range(stride, len(segment.q) - 1, stride)) + [len(segment.q) - 1]
-        waypoints, prev = [], 0
+        last = len(segment.q) - 1
+        idx = list(range(first + stride, last, stride)) + [last]
+        waypoints, prev = [], first
         for i in idx:
-            at_rest = i == len(segment.q) - 1
-            state = (
-                franky.JointState(segment.q[i].tolist())
-                if at_rest
-                else franky.JointState(segment.q[i].tolist(), segment.dq[i].tolist())
-            )
+            velocity = None if (at_rest or i == last) else segment.dq[i].tolist()
+            state = (franky.JointState(segment.q[i].tolist()) if velocity is None
+                     else franky.JointState(segment.q[i].tolist(), velocity))
             ms = int(round((i - prev) * segment.dt * 1000))
             waypoints.append(franky.JointWaypoint(state, minimum_time=franky.Duration(ms)))
             prev = i
@@ -135,19 +151,41 @@ class FrankaBackend(Backend):
     def _run_segment(self, segment: TimedSegment, report: Callable[[float], None]) -> None:
         if len(segment.q) < 2:
             return
-        try:
-            self.robot.move(self._motion(segment), asynchronous=True)
-        except Exception as exc:
-            raise BackendFault(
-                f"franky refused the motion: {type(exc).__name__}: {exc}"
-            ) from None
-        t0 = time.monotonic()
+        first, t0 = 0, time.monotonic()
+        for attempt in range(PLANNER_RETRIES + 1):
+            motion = self._motion(segment, first, at_rest=attempt == PLANNER_RETRIES and attempt > 0)
+            try:
+                self.robot.move(motion, asynchronous=True)
+            except Exception as exc:
+                raise BackendFault(
+                    f"franky refused the motion: {type(exc).__name__}: {exc}"
+                ) from None
+            try:
+                self._follow(segment, report, t0)
+                break
+            except _PlannerFailure as failure:
+                if attempt == PLANNER_RETRIES:
+                    raise BackendFault(
+                        f"franky's motion planner failed {attempt + 1} times in segment "
+                        f"{segment.name!r}: {failure}"
+                    ) from None
+                self.planner_retries += 1
+                log.warning("franky's planner failed in %r (%s); re-sending the rest of the "
+                            "segment from where the arm stopped", segment.name, failure)
+                first = self._resume_index(segment, first)
+        self._settle(segment.q[-1])
+        report(1.0)
+
+    def _follow(self, segment: TimedSegment, report: Callable[[float], None], t0: float) -> None:
+        """Wait for the running motion; progress by time against the plan's duration."""
         while True:
             try:
                 running = self.robot.join_motion(timeout=0.005) is False
             except Exception as exc:
                 if self._stop_requested.is_set():
                     raise MotionStopped() from None
+                if "Motion planner failed" in str(exc):
+                    raise _PlannerFailure(f"{type(exc).__name__}: {exc}") from None
                 raise BackendFault(f"{type(exc).__name__}: {exc}") from None
             if self._stop_requested.is_set():
                 self._halt()
@@ -155,9 +193,26 @@ class FrankaBackend(Backend):
                 raise MotionStopped()
             report(min(1.0, (time.monotonic() - t0) / max(segment.duration_s, 1e-3)))
             if not running:
+                return
+
+    def _resume_index(self, segment: TimedSegment, first: int) -> int:
+        """After a planner failure: clear franky's error, let the arm come to rest and return
+        the index of the planned sample nearest to where it stopped (not before ``first``)."""
+        try:
+            self.robot.recover_from_errors()
+        except Exception as exc:
+            raise BackendFault(f"recovery after a planner failure: {type(exc).__name__}: {exc}") from None
+        deadline = time.monotonic() + SETTLE_TIMEOUT_S
+        while time.monotonic() < deadline:
+            with self._state_lock:
+                speed = float(np.max(np.abs(self._dq)))
+            if speed < 0.01:
                 break
-        self._settle(segment.q[-1])
-        report(1.0)
+            time.sleep(STATE_PERIOD_S)
+        with self._state_lock:
+            q = self._q.copy()
+        distance = np.max(np.abs(segment.q[first:] - q), axis=1)
+        return first + int(np.argmin(distance))
 
     def _join_quietly(self) -> None:
         try:
