@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.primitive import PrimitiveConfig, unit_from_range, wrap_angle
+from sim.primitive import GRASP_PITCH_RAD, PrimitiveConfig, head_down_pitch, unit_from_range
 from sim.statics import HangSpec, settle_hanging
 
 VB_GRASP_INDEX = 4
@@ -62,9 +62,11 @@ def visual_baseline_actions(env, with_flexibility: bool, config: PrimitiveConfig
     action[:, 2] = unit_from_range(0.0, config.p0_t_range_m)
     action[:, 3] = unit_from_range(config.pT_s_range_m[1], config.pT_s_range_m)
     action[:, 4] = unit_from_range(0.0, config.pT_t_range_m)
-    # held horizontally the head lies along -tangent rotated by -sag about +y; if that shape turns
-    # with the gripper (the baseline's assumption), pitching `sag` further lays the head on the axis
-    offset = wrap_angle(sag)
-    action[:, 5] = unit_from_range(offset, config.pitch_offset_range_rad)
+    # Held horizontally (the grasp pose, head towards +x) the head sags by `sag` below the tangent
+    # line; if that shape turns with the gripper (the baseline's assumption), the hand's rotation
+    # head_down - sag from the grasp lays the head on the axis (`head_sag_rad` measures the
+    # mirror image, head towards -x, hence minus).
+    rotation = head_down_pitch(theta) - GRASP_PITCH_RAD - sag
+    action[:, 5] = unit_from_range(rotation, config.rotation_range_rad)
     action[:, 6] = action[:, 5]
     return action.astype(np.float32)

@@ -64,10 +64,12 @@ def observation(rope_m: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: n
 class TaskConfig:
     """Randomisation ranges, SI units."""
 
-    ring_centre_m: tuple[float, float] = (0.20, 0.22)
-    """Nominal ring centre [x, z]; randomised within +-ring_box_half_m."""
+    ring_centre_m: tuple[float, float] = (0.20, 0.30)
+    """Nominal ring centre [x, z]; randomised within +-ring_box_half_m. High enough that a Franka
+    hand holding the rope before the ring keeps its wrist off the table at every ring angle."""
     ring_box_half_m: float = 0.05
-    rope_head_x_m: float = -0.40
+    rope_head_x_m: float = 0.0
+    """Nominal x of the rope's head on the table; the rope runs from it away from the ring (-x)."""
     rope_shift_half_m: float = 0.05
     ring_radius_range_m: tuple[float, float] = (0.01, 0.025)
     theta: str = "rand"
@@ -80,8 +82,9 @@ class TaskConfig:
 
 
 def table_rope(head_x_m: float) -> np.ndarray:
-    """The rope as each episode starts: straight on the table along +x from its head, (n, 3) [m]."""
-    return straight_rope((float(head_x_m), 0.0, ROPE_RADIUS_M + 1e-4), (1.0, 0.0, 0.0), NUM_PARTICLES,
+    """The rope as each episode starts: straight on the table from its head (towards the ring,
+    +x) along -x, (n, 3) [m]; grasped from above at ``sim.primitive.GRASP_PITCH_RAD``."""
+    return straight_rope((float(head_x_m), 0.0, ROPE_RADIUS_M + 1e-4), (-1.0, 0.0, 0.0), NUM_PARTICLES,
                          SEGMENT_LENGTH_M)
 
 

@@ -6,7 +6,14 @@ Action ``(i_p, p0_s, p0_t, pT_s, pT_t, q0, qT)``:
 - ``p0`` and ``pT`` are points in two rectangles of the ring's local frame in the insertion plane
   (the paper's action-space figure): p0 before the ring's entry face, pT around and beyond it,
   coordinates ``s`` along the insertion direction a and ``t`` along the in-plane normal of a;
-- ``q0`` and ``qT`` set the gripper pitch relative to the pitch that points the head along a.
+- ``q0`` and ``qT`` are the hand's rotations about the plane normal from the grasp pose.
+
+The rope lies on the table with its head towards the ring (``sim.env.table_rope``) and is grasped
+from above, clamp pitch ``GRASP_PITCH_RAD``. The action ranges keep every primitive within what a
+Franka arm can do (issue 6: the earlier layout, head away from the ring, needed a half turn of the
+hand and put the wrist under the fingers): the hand turns at most a quarter turn either way from
+the grasp, so the wrist stays above the fingers; the gripper stops 2 cm before the ring's entry
+face, room for the fingers; and it never goes below ``min_gripper_height_m`` above the table.
 
 The trajectory (grasp the rope on the table, lift, go to (p0, q0), then to (pT, qT), hold) comes
 from a critically damped PD controller with velocity limits tracking the waypoints, sampled at the
@@ -23,6 +30,11 @@ from sim.ring import insertion_direction
 
 ACTION_DIM = 7
 
+GRASP_PITCH_RAD = np.pi
+"""Clamp pitch of the grasp from above: tangent (cos p, 0, -sin p) = -x, along the rope lying on
+the table from its head (towards +x, the ring) to its tail. The bridge's pitch is the hand's
+rotation from this pose (``workbench.app.robot.bridge_pose``)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class PrimitiveConfig:
@@ -31,11 +43,18 @@ class PrimitiveConfig:
     p0_s_range_m: tuple[float, float] = (-0.30, -0.08)
     """p0 along the insertion direction from the ring centre (negative: before the entry face)."""
     p0_t_range_m: tuple[float, float] = (-0.10, 0.10)
-    pT_s_range_m: tuple[float, float] = (-0.12, -0.025)
-    """pT along a: at most 5 mm before the entry face (at -depth/2). The gripper cannot enter a
+    pT_s_range_m: tuple[float, float] = (-0.12, -0.04)
+    """pT along a: at most 2 cm before the entry face (at -depth/2), room for a Franka hand's
+    fingers (about 1 cm either side of the rope) and a margin. The gripper cannot enter a
     1-2.5 cm hole, so the rope must be pushed or slid through; how far depends on its flexibility."""
     pT_t_range_m: tuple[float, float] = (-0.10, 0.10)
-    pitch_offset_range_rad: tuple[float, float] = (-np.pi / 2, np.pi / 2)
+    rotation_range_rad: tuple[float, float] = (-np.pi / 2, np.pi / 2)
+    """q0, qT: the hand's rotation about +y from the grasp pose (GRASP_PITCH_RAD). Within a quarter
+    turn the wrist stays above the fingers; the pitch that points the head along the ring's axis,
+    ``head_down_pitch``, lies inside for every ring angle in [0, 3 pi / 4]."""
+    min_gripper_height_m: float = 0.06
+    """Start and end poses are raised to at least this height above the table (a hand lower than
+    this would put the fingers or the wrist into the table)."""
     lift_height_m: float = 0.30
     """Height above the table the grasped particle is lifted to before moving."""
     phase_durations_s: tuple[float, float, float, float] = (0.8, 1.2, 1.2, 0.8)
@@ -75,11 +94,13 @@ def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
 
 
 def head_down_pitch(angle_rad: np.ndarray) -> np.ndarray:
-    """Pitch whose clamp tangent points the rope's head (particle 0, behind the clamp) along a.
+    """Pitch whose clamp tangent points the rope's head (particle 0, behind the clamp) along a,
+    as the rotation from the grasp the hand makes: in GRASP_PITCH_RAD + [-pi, pi).
 
-    The clamp tangent is (cos pitch, 0, -sin pitch) and the head lies along minus it."""
+    The clamp tangent is (cos pitch, 0, -sin pitch) and the head lies along minus it. For the
+    paper's ring angles it is 3 pi / 2 - theta."""
     a = insertion_direction(angle_rad)
-    return wrap_angle(np.arctan2(a[..., 2], -a[..., 0]))
+    return GRASP_PITCH_RAD + wrap_angle(np.arctan2(a[..., 2], -a[..., 0]) - GRASP_PITCH_RAD)
 
 
 def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
@@ -94,12 +115,13 @@ def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad:
     grasp = np.rint(_lerp(act[:, 0], (1, num_particles - 2))).astype(int)
     p0 = centre + _lerp(act[:, 1], config.p0_s_range_m)[:, None] * a + _lerp(act[:, 2], config.p0_t_range_m)[:, None] * t
     pT = centre + _lerp(act[:, 3], config.pT_s_range_m)[:, None] * a + _lerp(act[:, 4], config.pT_t_range_m)[:, None] * t
-    base = head_down_pitch(angle)
-    q0 = base + _lerp(act[:, 5], config.pitch_offset_range_rad)
-    qT = base + _lerp(act[:, 6], config.pitch_offset_range_rad)
+    q0 = GRASP_PITCH_RAD + _lerp(act[:, 5], config.rotation_range_rad)
+    qT = GRASP_PITCH_RAD + _lerp(act[:, 6], config.rotation_range_rad)
     start = np.concatenate([p0, q0[:, None]], axis=1)
     end = np.concatenate([pT, qT[:, None]], axis=1)
     start[:, 1] = end[:, 1] = 0.0  # the insertion plane
+    for pose in (start, end):
+        pose[:, 2] = np.maximum(pose[:, 2], config.min_gripper_height_m)
     return {"grasp_index": grasp, "start_pose": start, "end_pose": end}
 
 
@@ -144,7 +166,7 @@ def primitive_trajectory(action: np.ndarray, rope_positions_m: np.ndarray, ring_
     decoded = decode_action(action, ring_centre_m, ring_angle_rad, rope.shape[1], config)
     g = decoded["grasp_index"]
     grasp_point = rope[np.arange(len(g)), g]
-    grasp_pose = np.concatenate([grasp_point, np.zeros((len(g), 1))], axis=1)
+    grasp_pose = np.concatenate([grasp_point, np.full((len(g), 1), GRASP_PITCH_RAD)], axis=1)
     lifted = grasp_pose.copy()
     lifted[:, 2] = grasp_point[:, 2] + config.lift_height_m
     start, end = decoded["start_pose"], decoded["end_pose"]

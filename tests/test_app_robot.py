@@ -20,17 +20,19 @@ import time
 import numpy as np
 import pytest
 
+from sim.primitive import GRASP_PITCH_RAD
 from browser import free_port, wait_until
 from workbench.app import WorkbenchViewer, cli
 from test_app_models import untrained_policy
-from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive
+from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive, task_pose
 
 FAST = BridgeOptions(speed_scale=1.0)
 """Plans at Franka's full limits: the demo primitive then takes about 4 s instead of 10."""
 REACHABLE_GRASP_X_M = -0.04
 REACHABLE_START = (0.0, 0.0, 0.3, 0.2)
 REACHABLE_END = (0.05, 0.0, 0.25, 0.3)
-"""A primitive the bridge plans from the ready pose with the default ring. The untrained policy's
+"""Bridge poses (hand pitch 0 = from above) of a primitive the bridge plans from the ready pose
+with the default ring; the suggestion carries them as task poses (clamp pitch + GRASP_PITCH_RAD). The untrained policy's
 own (grasp near the rope's middle, 0.29 m in front of the base; start pitched -87 deg) gets "no IK
 solution" from the bridge, which is what a refusal looks like, not what this test is about."""
 
@@ -85,7 +87,7 @@ def test_plan_returns_a_trajectory_and_draws_its_tcp_path(viewer):
     assert [s.get("name", s.get("action")) for s in plan.steps][-1] == "insert"
     end = viewer.state.gripper_pose
     assert np.allclose(plan.tcp_sim[-1, :3], end[:3] - [0, 0, 0.10], atol=2e-3)  # lowered by 10 cm
-    assert math.isclose(plan.tcp_sim[-1, 3], math.pi / 2, abs_tol=1e-3)  # pitch 90 degrees
+    assert math.isclose(plan.tcp_sim[-1, 3], -math.pi / 2, abs_tol=1e-3)  # the hand turned by -90 degrees
     assert wait_until(lambda: viewer.arm.plan_points is not None
                       and len(viewer.arm.plan_points) == len(plan.tcp_sim) - 1)
     assert np.allclose(viewer.arm.plan_points[-1, 1], plan.tcp_sim[-1, :3], atol=1e-5)
@@ -129,8 +131,9 @@ def test_armed_run_moves_the_arm_and_the_gripper_follows_its_tcp_to_the_end_pose
     assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
     assert "succeeded" in link.result
     assert np.allclose(link.state.q, plan.q_end, atol=1e-3)
-    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, plan.tcp_sim[-1], atol=2e-3), timeout_s=2), \
-        (viewer.state.gripper_pose, plan.tcp_sim[-1])
+    end = task_pose(plan.tcp_sim[-1])  # the bridge's TCP pose as the clamp's (pitch + GRASP_PITCH_RAD)
+    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, end, atol=2e-3), timeout_s=2), \
+        (viewer.state.gripper_pose, end)
     held = viewer.state.positions_m[viewer.state.grasp_index]
     assert np.allclose(held, plan.tcp_sim[-1, :3], atol=2e-3)  # the rope's clamp came along
     assert wait_until(lambda: not viewer.state.following, timeout_s=1)
@@ -181,8 +184,9 @@ def suggested(viewer):
     s = policy.suggest()
     assert s is not None, viewer.state.notice
     grasp = int(np.argmin(np.abs(s.rope_m[:, 0] - REACHABLE_GRASP_X_M)))
-    policy.suggestion = dataclasses.replace(s, grasp_index=grasp, start_pose=np.array(REACHABLE_START),
-                                            end_pose=np.array(REACHABLE_END))
+    to_task = np.array([0.0, 0.0, 0.0, GRASP_PITCH_RAD])
+    policy.suggestion = dataclasses.replace(s, grasp_index=grasp, start_pose=np.array(REACHABLE_START) + to_task,
+                                            end_pose=np.array(REACHABLE_END) + to_task)
     yield policy.suggestion
     policy.suggestion = None
 
@@ -230,7 +234,8 @@ def test_running_the_planned_suggestion_moves_the_arm_and_the_rope_to_its_end_po
     assert link.motion_active, link.notice
     wait_idle(link)
     assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
-    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, REACHABLE_END, atol=2e-3), timeout_s=2)
+    end = np.array(REACHABLE_END) + [0.0, 0.0, 0.0, GRASP_PITCH_RAD]  # the clamp pose of the bridge's end
+    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, end, atol=2e-3), timeout_s=2)
     held = viewer.state.positions_m[viewer.state.grasp_index]
     assert np.allclose(held, REACHABLE_END[:3], atol=2e-3)
 
@@ -303,3 +308,29 @@ def test_no_bridge_starts_disconnected_and_the_page_can_start_it():
     finally:
         v.stop()
     assert child.poll() is not None  # stopping the viewer stopped the bridge it started
+
+
+@pytest.mark.slow  # a workbench with the shipped models; three suggestions planned, one run: about 40 s
+def test_the_shipped_policys_suggestions_plan_on_the_arm_and_one_runs_to_its_end():
+    """The product's loop with nothing replaced: the shipped policy suggests for the live scene
+    at three ring angles (the default hole facing up, 45 degrees, fix theta's 90), the bridge
+    plans each (Panda, ring as obstacle), and the last runs on the simulated arm to the end."""
+    v = WorkbenchViewer(port=free_port(), robot=FAST).start()
+    try:
+        assert wait_until(lambda: v.robot.connected, timeout_s=10), v.robot.status_line()
+        link, panel = v.robot, v.robot_panel
+        for angle_deg in (0.0, 45.0, 90.0):
+            v.panels.ring_angle.value = angle_deg
+            assert wait_until(lambda: v.flexibility.latest is not None, timeout_s=15)
+            assert v.policy_panel.suggest() is not None, v.state.notice
+            press(panel.plan_button)
+            assert link.plan is not None and link.plan_source == POLICY_SOURCE, (angle_deg, link.notice)
+        panel.arm.value = True
+        press(panel.run)
+        assert link.motion_active, link.notice
+        wait_idle(link)
+        assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
+        end = task_pose(link.plan.tcp_sim[-1])
+        assert np.allclose(end, v.policy_panel.suggestion.end_pose, atol=2e-3)
+    finally:
+        v.stop()

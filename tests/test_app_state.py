@@ -37,7 +37,7 @@ def simulated_bend_compliance(controller: RopeController) -> float:
 
 def test_default_scene_holds_particle_10_beside_the_ring():
     c = RopeController()
-    assert c.state.ring.centre_m == (0.15, 0.0, 0.15)
+    assert c.state.ring.centre_m == (0.20, 0.0, 0.30)
     assert math.isclose(c.state.ring.angle_rad, 0.0)
     assert math.isclose(c.state.ring.inner_radius_m, 0.015)
     snap = c.step()
@@ -53,9 +53,9 @@ def test_ring_sliders_move_the_simulated_ring(viewer):
                        atol=1e-6)
     p.ring_radius.value = 2.0
     assert math.isclose(simulated_ring(c)["inner"], 0.02, rel_tol=1e-6)
-    p.ring_x.value = 20.0
+    p.ring_x.value = 25.0
     p.ring_z.value = 12.0
-    assert np.allclose(simulated_ring(c)["centre"], (0.20, 0.0, 0.12), atol=1e-6)
+    assert np.allclose(simulated_ring(c)["centre"], (0.25, 0.0, 0.12), atol=1e-6)
     assert viewer.state.ring_version >= 4
 
 
@@ -82,8 +82,8 @@ def test_gripper_moves_towards_its_new_height_without_jumping(viewer):
     for _ in range(60):
         c.step()
     assert math.isclose(c.state.gripper_pose[2], z0 + 0.10, abs_tol=1e-9)
-    p.pitch.value = 30.0
-    assert math.isclose(c.state.gripper_target[3], math.radians(30))
+    p.pitch.value = 30.0  # the hand's rotation from level, head towards the ring (clamp pitch pi)
+    assert math.isclose(c.state.gripper_target[3], math.pi + math.radians(30))
 
 
 @pytest.mark.parametrize("handle, bad", [("ring_angle", float("nan")), ("stiffness", float("inf")),

@@ -8,7 +8,7 @@ import pytest
 
 from sim.env import DLOInsertionEnv, TaskConfig
 from sim.insertion import insertion_metrics
-from sim.primitive import PrimitiveConfig, decode_action, head_down_pitch, pd_trajectory
+from sim.primitive import GRASP_PITCH_RAD, PrimitiveConfig, decode_action, head_down_pitch, pd_trajectory
 
 RING = dict(ring_centre_m=(0.2, 0.0, 0.2), ring_angle_rad=0.0, inner_radius_m=0.015, depth_m=0.04)
 
@@ -57,10 +57,19 @@ def test_actions_map_into_the_ring_frame_rectangles():
     s0 = np.einsum("ij,ij->i", d["start_pose"][:, :3] - centre, a)
     assert np.all((s0 >= cfg.p0_s_range_m[0] - 1e-9) & (s0 <= cfg.p0_s_range_m[1] + 1e-9))
     assert np.all(d["start_pose"][:, 1] == 0.0)
-    offset = np.angle(np.exp(1j * (d["end_pose"][:, 3] - head_down_pitch(angle))))
-    assert np.all(np.abs(offset) <= np.pi / 2 + 1e-9)
-    pitch = head_down_pitch(angle)  # the head (behind the clamp) then points along a
+    for pose in (d["start_pose"], d["end_pose"]):
+        rotation = pose[:, 3] - GRASP_PITCH_RAD  # the hand never turns past level: wrist above the fingers
+        assert np.all(np.abs(rotation) <= np.pi / 2 + 1e-9)
+        assert np.all(pose[:, 2] >= cfg.min_gripper_height_m - 1e-12)
+    pitch = head_down_pitch(angle)  # the head (behind the clamp) then points along a, within reach
     assert np.allclose(-np.stack([np.cos(pitch), np.zeros(200), -np.sin(pitch)], axis=1), a)
+    assert np.all(np.abs(pitch - GRASP_PITCH_RAD) <= np.pi / 2 + 1e-9)
+    corners = decode_action(np.array([[1, 1, 1, 1, 1, 1, 1], [-1, -1, -1, -1, -1, -1, -1.0]]),
+                            centre[:2], np.full(2, np.pi / 2), 40, cfg)
+    assert corners["grasp_index"].tolist() == [38, 1]
+    assert np.allclose(corners["end_pose"][:, 0] - 0.2, [cfg.pT_s_range_m[1], cfg.pT_s_range_m[0]])
+    assert cfg.pT_s_range_m[1] <= -0.02 - 0.015  # the fingers stay out of the 4 cm deep ring
+    assert np.allclose(corners["end_pose"][:, 3] - GRASP_PITCH_RAD, [np.pi / 2, -np.pi / 2])
     with pytest.raises(ValueError, match="NaN"):
         decode_action(np.full((1, 7), np.nan), centre[:1], angle[:1], 40)
 
@@ -108,12 +117,14 @@ def test_env_is_deterministic_for_a_seed_and_logs_its_reward_terms():
 
 
 def test_a_sensible_primitive_inserts_most_ropes_into_a_wide_ring():
-    """Grasp near the head, start above the ring with the head pointing along the axis, push
-    through: a hand-written policy must succeed often, or the task is broken."""
+    """Grasp 10 cm behind the head, start before the ring with the hand level (at fix theta the
+    head then points along the axis), push up to the gripper's stop 2 cm before the entry face:
+    the head reaches 4 cm past the exit face. A hand-written policy must succeed often, or the
+    task is broken."""
     env = DLOInsertionEnv(num_envs=16, task=TaskConfig(theta="fix"))
     env.reset_batch(seed=1, options={"ring_radius_m": 0.025})
     action = np.zeros((16, 7))
-    action[:, 0], action[:, 3] = -0.8, 1.0
+    action[:, 0], action[:, 3] = -0.55, 1.0
     _, infos = env.step_batch(action)
     assert sum(i["success"] for i in infos) >= 8
     assert not any(i["diverged"] for i in infos)

@@ -18,6 +18,7 @@ import numpy as np
 
 from sim.insertion import insertion_metrics
 from sim.materials import PRESETS, RopeMaterial
+from sim.primitive import GRASP_PITCH_RAD
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, SimulationDiverged, Timing, straight_rope
 from workbench.app import params
@@ -38,6 +39,12 @@ class Snapshot:
     rope_radius_m: float
     grasp_index: int
     frame: int
+
+
+def hand_pitch_deg(pitch_rad: float) -> float:
+    """The pitch slider's value: the hand's rotation from level with the head towards +x (clamp
+    pitch ``GRASP_PITCH_RAD``, the task's grasp from above) [deg]; also the bridge's pitch."""
+    return math.degrees(math.remainder(pitch_rad - GRASP_PITCH_RAD, 2 * math.pi))
 
 
 def tangent(pitch_rad: float) -> np.ndarray:
@@ -206,8 +213,8 @@ class RopeController:
         with self._lock:
             v = self._accept(params.GRIPPER_PITCH_DEG, value)
             if v is not None:
-                self.state.gripper_target[3] = math.radians(v)
-            return math.degrees(self.state.gripper_target[3])
+                self.state.gripper_target[3] = GRASP_PITCH_RAD + math.radians(v)
+            return hand_pitch_deg(self.state.gripper_target[3])
 
     def follow_gripper(self, pose) -> None:
         """Drive the gripper towards ``pose`` (x, y, z, pitch; the arm's TCP) at the follow speed,

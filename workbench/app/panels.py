@@ -12,7 +12,7 @@ import threading
 
 from sim.materials import PRESETS
 from workbench.app import params
-from workbench.app.controller import RopeController
+from workbench.app.controller import RopeController, hand_pitch_deg
 from workbench.app.state import CUSTOM_PRESET
 
 NOTICE_SECONDS = 8.0
@@ -70,7 +70,7 @@ class ControlPanels:
             (self.stiffness, params.BEND_STIFFNESS_LOG10, math.log10(s.material.bend_stiffness_nm2)),
             (self.density, params.LINEAR_DENSITY_G_PER_M, s.material.linear_density_kg_per_m * 1000.0),
             (self.height, params.GRIPPER_HEIGHT_CM, s.gripper_target[2] * 100.0),
-            (self.pitch, params.GRIPPER_PITCH_DEG, math.degrees(s.gripper_target[3])),
+            (self.pitch, params.GRIPPER_PITCH_DEG, hand_pitch_deg(s.gripper_target[3])),
         ]
         self._local.syncing = True
         try:

@@ -45,5 +45,6 @@ BEND_STIFFNESS_LOG10 = Range("bending stiffness", "log10 N m^2", -7.0, -2.0, 0.0
 LINEAR_DENSITY_G_PER_M = Range("linear density", "g/m", 0.5, 50.0, 0.5)
 GRIPPER_HEIGHT_CM = Range("gripper height", "cm", 5.0, 80.0, 0.5)
 GRIPPER_PITCH_DEG = Range("gripper pitch", "deg", -90.0, 90.0, 1.0)
+"""The hand's rotation from level (head towards the ring), as the task's actions q0, qT."""
 PREFLIGHT_SCENES = Range("preflight scenes", "scenes", 1, 256, 1)
 """How many perturbed scenes a Preflight runs (64 by default)."""

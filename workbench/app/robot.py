@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.primitive import PrimitiveConfig
+from sim.primitive import GRASP_PITCH_RAD, PrimitiveConfig
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeState, PlanPreview, StateSubscriber
 from workbench.bridge.frames import default_T_base_sim
 from workbench.bridge.local import BridgeProcess, spawn_bridge
@@ -30,8 +30,9 @@ STATE_STALE_S = 1.0
 LIFT_HEIGHT_M = 0.1
 END_DROP_M = 0.10
 """The demo primitive, planned while the Policy panel has no suggestion: end = start lowered by
-10 cm, pitch 90 deg."""
-END_PITCH_RAD = math.pi / 2
+10 cm, bridge pitch -90 deg (the hand turned a quarter turn from its grasp from above)."""
+END_PITCH_RAD = -math.pi / 2
+"""Negative: the head goes down and the wrist away from the ring (towards -x)."""
 POLICY_SOURCE = "policy suggestion"
 DEMO_SOURCE = "demo primitive"
 SIM_HEARTBEAT_TIMEOUT_S = 0.5
@@ -66,23 +67,39 @@ class BridgeOptions:
 
 def demo_primitive(held_position_m, gripper_pose) -> dict:
     """The primitive the Robot panel plans while there is no policy suggestion (module constants):
-    pick the held particle where it is, start at the gripper's pose, end lower and pitched down."""
-    start = [float(v) for v in gripper_pose]
+    pick the held particle where it is, start at the gripper's pose (``bridge_pose``), end lower
+    and pitched down."""
+    start = bridge_pose(gripper_pose)
     end = [start[0], start[1], start[2] - END_DROP_M, END_PITCH_RAD]
     return {"grasp": [float(v) for v in held_position_m], "lift_height_m": LIFT_HEIGHT_M,
             "start": start, "end": end}
 
 
+def bridge_pose(task_pose) -> list[float]:
+    """A gripper pose of the insertion task (x, y, z [m], clamp pitch p: held tangent
+    (cos p, 0, -sin p)) as the bridge's TCP pose (PROTOCOL.md: pitch 0 is the hand from above
+    with TCP x along +x). The task grasps from above at ``GRASP_PITCH_RAD`` (tangent -x); a
+    parallel gripper holds the same line either way, so the bridge's pitch is the hand's rotation
+    from that grasp, p - GRASP_PITCH_RAD, and the hand stays above the rope."""
+    x, y, z, pitch = (float(v) for v in task_pose)
+    return [x, y, z, math.remainder(pitch - GRASP_PITCH_RAD, 2 * math.pi)]
+
+
+def task_pose(bridge_tcp_pose) -> np.ndarray:
+    """Inverse of ``bridge_pose``: the bridge's TCP pose (simulator frame) as a clamp pose."""
+    x, y, z, pitch = (float(v) for v in bridge_tcp_pose)
+    return np.array([x, y, z, pitch + GRASP_PITCH_RAD])
+
+
 def suggestion_primitive(suggestion, lift_height_m: float = PrimitiveConfig().lift_height_m) -> dict:
     """The policy's primitive (a ``workbench.app.policy.Suggestion``) as the bridge's ``plan``
-    message (PROTOCOL.md). Both use the simulator frame and the same gripper pose (x, y, z [m],
-    pitch [rad] about +y, the held tangent (cos p, 0, -sin p)), so the poses go over unchanged:
-    grasp = the suggested particle of the rope on the table, start / end = the suggestion's poses,
-    lift = ``sim.primitive``'s lift (the bridge lifts that far above the grasp point, as the
-    simulated primitive does); the bridge maps them to its base with ``T_base_sim``."""
+    message (PROTOCOL.md), in the simulator frame: grasp = the suggested particle of the rope on
+    the table, start / end = the suggestion's poses (``bridge_pose``), lift = ``sim.primitive``'s
+    lift (the bridge lifts that far above the grasp point, as the simulated primitive does); the
+    bridge maps them to its base with ``T_base_sim``."""
     return {"grasp": [float(v) for v in suggestion.rope_m[suggestion.grasp_index]],
             "lift_height_m": float(lift_height_m),
-            "start": [float(v) for v in suggestion.start_pose], "end": [float(v) for v in suggestion.end_pose]}
+            "start": bridge_pose(suggestion.start_pose), "end": bridge_pose(suggestion.end_pose)}
 
 
 def ring_obstacle(ring) -> dict:
@@ -268,7 +285,7 @@ class RobotLink:
         if self.backend != "sim" or s is None or not self.connected:
             return None
         if self.motion_active or s.mode == "moving":
-            return np.array(s.tcp_sim, dtype=float)
+            return task_pose(s.tcp_sim)
         return None
 
     def status_line(self) -> str:

@@ -44,8 +44,14 @@ IMAGE_ROPE_DIAMETER_M = 0.006
 
 
 def pitch_quaternion(pitch_rad: float) -> tuple[float, float, float, float]:
-    """wxyz of a rotation by ``pitch`` about +y: it maps +x onto the held tangent (cos p, 0, -sin p)."""
-    return (math.cos(pitch_rad / 2), 0.0, math.sin(pitch_rad / 2), 0.0)
+    """wxyz of the drawn hand for a clamp pitch: +x onto the held line (cos p, 0, -sin p), palm
+    (+z) on the upper side. A parallel gripper holds the line either way; the hand above it is
+    the one the bridge plans (R_y(p) for cos p >= 0, as the live view's pitches; R_y(p) R_x(pi)
+    for the task's, which are around ``sim.primitive.GRASP_PITCH_RAD`` = pi)."""
+    c, s = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    if math.cos(pitch_rad) >= 0.0:
+        return (c, 0.0, s, 0.0)
+    return (0.0, c, 0.0, -s)  # (c, 0, s, 0) * (0, 1, 0, 0)
 
 
 def robot_table_extent() -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,7 @@ import dataclasses
 import numpy as np
 
 from sim.materials import RopeMaterial
+from sim.primitive import GRASP_PITCH_RAD
 from sim.ring import Ring
 
 CUSTOM_PRESET = "custom"
@@ -29,9 +30,12 @@ class ViewerConfig:
     under 0.5 ms per frame on one CPU core."""
     preset: str = "medium_nylon"
     """Initial material, a key of ``sim.materials.PRESETS``."""
-    gripper_pose: tuple[float, float, float, float] = (0.0, 0.0, 0.45, 0.0)
-    """Initial gripper (x, y, z [m], pitch [rad])."""
-    ring: Ring = Ring(centre_m=(0.15, 0.0, 0.15), angle_rad=0.0, inner_radius_m=0.015)
+    gripper_pose: tuple[float, float, float, float] = (0.0, 0.0, 0.45, GRASP_PITCH_RAD)
+    """Initial gripper (x, y, z [m], clamp pitch [rad]): held level with the head towards the ring
+    (+x), as the insertion task holds it after its grasp from above (``sim.primitive``)."""
+    ring: Ring = Ring(centre_m=(0.20, 0.0, 0.30), angle_rad=0.0, inner_radius_m=0.015)
+    """At the insertion task's nominal ring centre (``sim.env.TaskConfig``), where the policy was
+    trained."""
     gripper_speed_m_per_s: float = 0.3
     """How fast the gripper follows a new height: a slider jump must not teleport the clamp."""
     gripper_turn_rate_rad_per_s: float = np.pi / 2

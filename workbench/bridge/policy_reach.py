@@ -9,7 +9,8 @@ or ``--T old`` for the earlier default: same axes, origin 0.45 m along base +x).
 planned and the refusals grouped by code, segment and colliding pair.
 
 A policy decodes correctly only with the sim/ conventions it was trained with (the ring angle
-changed in commit 966e403). Not used by the bridge itself; imports sim/, models/ and the app.
+changed in commit 966e403, the task's layout - rope head towards the ring, hand rotations from
+the grasp - for the arm). Not used by the bridge itself; imports sim/, models/ and the app.
 """
 
 from __future__ import annotations
