@@ -87,3 +87,13 @@ def test_scene_primitives_are_what_the_workbench_sends():
     assert set(drawn[0][1]) >= {"center", "axis_angle_rad", "inner_radius_m"}
     # bridge pitches are the hand's rotation from its grasp from above: within a quarter turn
     assert all(abs(msg[key][3]) <= np.pi / 2 + 1e-9 for msg, _ in drawn for key in ("start", "end"))
+
+
+def test_policy_reach_prints_planned_and_refusals(capsys):
+    import json
+
+    from workbench.bridge.policy_reach import main
+
+    assert main(["--uniform", "--scenes", "3", "--seed", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["scenes"] == 3 and result["planned"] + sum(result["refusals"].values()) == 3

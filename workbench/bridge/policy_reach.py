@@ -4,9 +4,8 @@ Draws scenes of the insertion task (``sim.env.DLOInsertionEnv(N, TaskConfig(thet
 ``reset_batch(seed)``), takes the policy's deterministic actions (or, with ``--uniform``, actions
 drawn uniformly in [-1, 1]^7), decodes them (``sim.primitive.decode_action``), builds the bridge's
 primitive and ring exactly as the workbench does (``workbench.app.robot.suggestion_primitive`` and
-``ring_obstacle``) and plans each in-process from the ready pose with ``T_base_sim`` (the default,
-or ``--T old`` for the earlier default: same axes, origin 0.45 m along base +x). Prints the number
-planned and the refusals grouped by code, segment and colliding pair.
+``ring_obstacle``) and plans each in-process from the ready pose with the default ``T_base_sim``.
+Prints the number planned and the refusals grouped by code, segment and colliding pair.
 
 A policy decodes correctly only with the sim/ conventions it was trained with (the ring angle
 changed in commit 966e403, the task's layout - rope head towards the ring, hand rotations from
@@ -28,13 +27,6 @@ from .frames import default_T_base_sim
 from .kinematics import READY_Q, Kinematics, robot_spec
 from .planner import Planner, Primitive, ring_from_message
 from .protocol import ProtocolError
-
-
-def old_T_base_sim() -> np.ndarray:
-    """The earlier default ``T_base_sim``: same axes, simulator origin 0.45 m along base +x."""
-    T = np.eye(4)
-    T[0, 3] = 0.45
-    return T
 
 
 def refusal_reason(err: ProtocolError) -> str:
@@ -108,26 +100,20 @@ def main(argv=None) -> int:
     parser.add_argument("--theta", choices=("rand", "fix"), default="rand")
     parser.add_argument("--scenes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=123)
-    parser.add_argument("--T", choices=("default", "old", "both"), default="both", dest="which")
     parser.add_argument("--no-ring", action="store_true", help="plan without the ring obstacle")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if not args.uniform and not args.policy:
         parser.error("give --policy PATH or --uniform")
     cases = scene_primitives(args.policy, args.theta, args.scenes, args.seed, args.uniform)
-    planner = Planner(Kinematics(robot_spec("panda")))
-    results = {}
-    for name, T in (("old", old_T_base_sim()), ("default", default_T_base_sim())):
-        if args.which in (name, "both"):
-            ok, reasons = plan_all(cases, T, not args.no_ring, planner)
-            results[name] = {"planned": ok, "scenes": len(cases), "refusals": dict(reasons.most_common())}
+    ok, reasons = plan_all(cases, default_T_base_sim(), not args.no_ring, Planner(Kinematics(robot_spec("panda"))))
+    result = {"planned": ok, "scenes": len(cases), "refusals": dict(reasons.most_common())}
     if args.json:
-        print(json.dumps(results, indent=2))
+        print(json.dumps(result, indent=2))
     else:
-        for name, r in results.items():
-            print(f"T_base_sim {name}: {r['planned']}/{r['scenes']} planned")
-            for reason, n in r["refusals"].items():
-                print(f"  {n:4d}  {reason}")
+        print(f"{ok}/{len(cases)} planned")
+        for reason, n in result["refusals"].items():
+            print(f"  {n:4d}  {reason}")
     return 0
 
 
