@@ -43,6 +43,28 @@ def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius
             "avg_distance_cm": float(np.mean(distances[:episodes])), "episodes": episodes}
 
 
+def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: int, bins: int = 5,
+                           ring_radius_m: float | None = 0.01) -> list[dict]:
+    """Success rate per quantile bin of the scenes' true flexibility f [1/m]: where a policy fails
+    (the same scenes as ``evaluate`` with the same seed)."""
+    from models.insertion_policy import true_flexibility
+
+    options = {"ring_radius_m": ring_radius_m} if ring_radius_m is not None else None
+    venv = InsertionVecEnv(min(64, episodes), theta, flex, seed=seed, reset_options=options)
+    obs = venv.reset()
+    f, successes = [], []
+    while len(successes) < episodes:
+        f += list(true_flexibility(venv.env.scenes["materials"]))  # the scenes this step runs
+        obs, _, _, infos = venv.step(model.predict(obs, deterministic=True)[0])
+        successes += [bool(i["success"]) for i in infos]
+    f, successes = np.asarray(f[:episodes]), np.asarray(successes[:episodes])
+    edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
+    which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
+    return [{"f_min_per_m": float(edges[b]), "f_max_per_m": float(edges[b + 1]),
+             "success_rate": float(successes[which == b].mean()), "episodes": int((which == b).sum())}
+            for b in range(bins) if np.any(which == b)]
+
+
 def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed: int,
                     ring_radius_m: float = 0.01, angle_range_rad=None) -> dict:
     """One Table II cell: mean and std over the training seeds of ``policies[(theta, flex)]``."""

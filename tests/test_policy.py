@@ -107,3 +107,17 @@ def test_policy_eval_json_schema_on_a_visual_baseline():
     row = json.loads(out.stdout)["rows"][0]
     assert {"method", "theta", "success_rate", "avg_distance_cm", "success_rate_std", "seeds"} <= set(row)
     assert row["method"] == "VB w/o f" and row["theta"] == "fix" and 0.0 <= row["success_rate"] <= 1.0
+
+
+def test_success_by_flexibility_bins_the_scenes_by_their_true_f():
+    from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy
+    from models.policy_eval import evaluate, success_by_flexibility
+
+    policy = load_policy(DEFAULT_POLICY_PATH)
+    rows = success_by_flexibility(policy, "rand", "true", episodes=24, seed=5, bins=3)
+    assert sum(r["episodes"] for r in rows) == 24 and len(rows) == 3
+    assert all(r["f_min_per_m"] <= r["f_max_per_m"] for r in rows)
+    assert [r["f_max_per_m"] for r in rows] == sorted(r["f_max_per_m"] for r in rows)
+    # the same scenes as evaluate(): the bins add up to its success rate
+    overall = evaluate(policy, "rand", "true", 24, seed=5)["success_rate"]
+    assert sum(r["success_rate"] * r["episodes"] for r in rows) / 24 == pytest.approx(overall)

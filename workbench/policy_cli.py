@@ -102,6 +102,8 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flex", choices=["true", "false", "random"], default="true",
                    help="with --model: flexibility shown to the policy (random = the Random f baseline)")
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
+    p.add_argument("--by-flex", type=int, metavar="BINS", default=0,
+                   help="with one --model: success per quantile bin of the scenes' true f (where it fails)")
     p.add_argument("--table", default="runs/table_ii.md", help="where the full Table II markdown goes")
 
 
@@ -129,6 +131,23 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
               f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)")
 
 
+def _print_by_flex(models, thetas, flex: str, args) -> int:
+    from models.policy_eval import success_by_flexibility
+
+    if len(models) != 1:
+        print("dlo policy eval: error: --by-flex takes exactly one --model", file=sys.stderr)
+        return 2
+    rows = [{"theta": t, **r} for t in thetas
+            for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex, args.ring_radius)]
+    if args.json:
+        print(json.dumps({"by_flexibility": rows}))
+    else:
+        for r in rows:
+            print(f"{r['theta']:4s} f {r['f_min_per_m']:7.2f} .. {r['f_max_per_m']:7.2f} 1/m: "
+                  f"success {100 * r['success_rate']:5.1f} % ({r['episodes']} episodes)")
+    return 0
+
+
 def run_eval(args) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
     from models.policy_eval import METHODS, evaluate_method, table_markdown
@@ -147,6 +166,8 @@ def run_eval(args) -> int:
             return 2
         method = {"true": "Ours w/ f", "false": "Ours w/o f", "random": "Random f"}[args.flex]
         trained = "none" if args.flex == "false" else "true"
+        if args.by_flex:
+            return _print_by_flex(models, thetas, trained if args.flex != "random" else "random", args)
         rows = [evaluate_method(method, {(t, trained): models}, t, args.episodes, args.seed, args.ring_radius)
                 for t in thetas]
         _print_rows(rows, args.json)
