@@ -23,6 +23,7 @@ simulator's frame rate; every episode has the same length so episodes batch.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -34,6 +35,12 @@ GRASP_PITCH_RAD = np.pi
 """Clamp pitch of the grasp from above: tangent (cos p, 0, -sin p) = -x, along the rope lying on
 the table from its head (towards +x, the ring) to its tail. The bridge's pitch is the hand's
 rotation from this pose (``workbench.app.robot.bridge_pose``)."""
+
+
+def hand_rotation_rad(pitch_rad: float) -> float:
+    """The hand's rotation about +y from the grasp from above for a clamp pitch, in [-pi, pi]: the
+    actions q0 and qT, the workbench's pitch slider and the bridge's pitch."""
+    return math.remainder(float(pitch_rad) - GRASP_PITCH_RAD, 2 * math.pi)
 
 
 @dataclasses.dataclass(frozen=True)

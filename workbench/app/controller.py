@@ -18,7 +18,7 @@ import numpy as np
 
 from sim.insertion import insertion_metrics
 from sim.materials import PRESETS, RopeMaterial
-from sim.primitive import GRASP_PITCH_RAD
+from sim.primitive import GRASP_PITCH_RAD, hand_rotation_rad
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, SimulationDiverged, Timing, straight_rope
 from workbench.app import params
@@ -44,7 +44,7 @@ class Snapshot:
 def hand_pitch_deg(pitch_rad: float) -> float:
     """The pitch slider's value: the hand's rotation from level with the head towards +x (clamp
     pitch ``GRASP_PITCH_RAD``, the task's grasp from above) [deg]; also the bridge's pitch."""
-    return math.degrees(math.remainder(pitch_rad - GRASP_PITCH_RAD, 2 * math.pi))
+    return math.degrees(hand_rotation_rad(pitch_rad))
 
 
 def tangent(pitch_rad: float) -> np.ndarray:

@@ -9,13 +9,11 @@ with ``use_flexibility`` (the Camera panel's "use image f for policy": f from a 
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 import threading
 
-from sim.primitive import GRASP_PITCH_RAD
 from workbench.app import params
-from workbench.app.controller import RopeController
+from workbench.app.controller import RopeController, hand_pitch_deg
 from workbench.app.flexibility import FlexibilityMonitor
 from workbench.app.policy import PolicyAdvisor, PreflightResult, Suggestion
 from workbench.app.scene import SuggestionMarkers
@@ -133,8 +131,8 @@ class PolicyPanel:
         f_text = "" if f is None else f" · f = {f:.2f} 1/m ({'GNN' if source is None else source.label})"
         self.suggestion_info.content = (
             f"grasp particle **{suggestion.grasp_index}** (of {len(suggestion.rope_m)}){f_text}  \n"
-            f"start x {100 * s[0]:.1f} z {100 * s[2]:.1f} cm, hand {_hand_deg(s[3]):.0f}°  \n"
-            f"end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, hand {_hand_deg(e[3]):.0f}° "
+            f"start x {100 * s[0]:.1f} z {100 * s[2]:.1f} cm, hand {hand_pitch_deg(s[3]):.0f}°  \n"
+            f"end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, hand {hand_pitch_deg(e[3]):.0f}° "
             "(rotation from the grasp from above)")
         self.preflight_info.content = ""
         self._enable()
@@ -204,8 +202,3 @@ class PolicyPanel:
         finally:
             self._enable()
             self._busy.release()
-
-
-def _hand_deg(task_pitch_rad: float) -> float:
-    """The hand's rotation from the task's grasp from above [deg] (the bridge's pitch)."""
-    return math.degrees(math.remainder(task_pitch_rad - GRASP_PITCH_RAD, 2 * math.pi))

@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.primitive import GRASP_PITCH_RAD, PrimitiveConfig
+from sim.primitive import GRASP_PITCH_RAD, PrimitiveConfig, hand_rotation_rad
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeState, PlanPreview, StateSubscriber
 from workbench.bridge.frames import default_T_base_sim
 from workbench.bridge.local import BridgeProcess, spawn_bridge
@@ -82,7 +82,7 @@ def bridge_pose(task_pose) -> list[float]:
     parallel gripper holds the same line either way, so the bridge's pitch is the hand's rotation
     from that grasp, p - GRASP_PITCH_RAD, and the hand stays above the rope."""
     x, y, z, pitch = (float(v) for v in task_pose)
-    return [x, y, z, math.remainder(pitch - GRASP_PITCH_RAD, 2 * math.pi)]
+    return [x, y, z, hand_rotation_rad(pitch)]
 
 
 def task_pose(bridge_tcp_pose) -> np.ndarray:
