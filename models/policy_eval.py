@@ -26,6 +26,14 @@ def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius
     ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
     baselines read the env's scenes, as a camera would see them).
     """
+    successes, distances, _ = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy,
+                                            angle_range_rad)
+    return {"success_rate": float(np.mean(successes)), "avg_distance_cm": float(np.mean(distances)),
+            "episodes": episodes}
+
+
+def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad):
+    """Success, distance [cm] and material of each of ``episodes`` fresh scenes."""
     options = {}
     if ring_radius_m is not None:
         options["ring_radius_m"] = ring_radius_m
@@ -33,14 +41,14 @@ def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
     venv = InsertionVecEnv(min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None)
     obs = venv.reset()
-    successes, distances = [], []
+    successes, distances, materials = [], [], []
     while len(successes) < episodes:
+        materials += list(venv.env.scenes["materials"])  # the scenes this step runs
         actions = policy(obs, venv.env) if policy is not None else model.predict(obs, deterministic=True)[0]
         obs, _, _, infos = venv.step(actions)
         successes += [bool(i["success"]) for i in infos]
         distances += [float(i["avg_distance_cm"]) for i in infos]
-    return {"success_rate": float(np.mean(successes[:episodes])),
-            "avg_distance_cm": float(np.mean(distances[:episodes])), "episodes": episodes}
+    return successes[:episodes], distances[:episodes], materials[:episodes]
 
 
 def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: int, bins: int = 5,
@@ -49,15 +57,8 @@ def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: in
     (the same scenes as ``evaluate`` with the same seed)."""
     from models.insertion_policy import true_flexibility
 
-    options = {"ring_radius_m": ring_radius_m} if ring_radius_m is not None else None
-    venv = InsertionVecEnv(min(64, episodes), theta, flex, seed=seed, reset_options=options)
-    obs = venv.reset()
-    f, successes = [], []
-    while len(successes) < episodes:
-        f += list(true_flexibility(venv.env.scenes["materials"]))  # the scenes this step runs
-        obs, _, _, infos = venv.step(model.predict(obs, deterministic=True)[0])
-        successes += [bool(i["success"]) for i in infos]
-    f, successes = np.asarray(f[:episodes]), np.asarray(successes[:episodes])
+    successes, _, materials = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, 64, None, None)
+    f, successes = true_flexibility(materials), np.asarray(successes)
     edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
     return [{"f_min_per_m": float(edges[b]), "f_max_per_m": float(edges[b + 1]),
