@@ -121,3 +121,12 @@ def test_success_by_flexibility_bins_the_scenes_by_their_true_f():
     # the same scenes as evaluate(): the bins add up to its success rate
     overall = evaluate(policy, "rand", "true", 24, seed=5)["success_rate"]
     assert sum(r["success_rate"] * r["episodes"] for r in rows) / 24 == pytest.approx(overall)
+
+
+@pytest.mark.parametrize("extra", [["--by-flex", "-2", "--model", "x.pt"], ["--by-flex", "3"],
+                                   ["--by-flex", "3", "--model", "a.pt", "--model", "b.pt"]])
+def test_policy_eval_by_flex_needs_one_model_and_positive_bins(extra, capsys):
+    from workbench.cli import main
+
+    assert main(["policy", "eval", "--theta", "rand", "--episodes", "4", *extra]) == 2
+    assert "--by-flex BINS needs BINS >= 1" in capsys.readouterr().err

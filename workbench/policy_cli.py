@@ -134,9 +134,6 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
 def _print_by_flex(models, thetas, flex: str, args) -> int:
     from models.policy_eval import success_by_flexibility
 
-    if len(models) != 1:
-        print("dlo policy eval: error: --by-flex takes exactly one --model", file=sys.stderr)
-        return 2
     rows = [{"theta": t, **r} for t in thetas
             for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex, args.ring_radius)]
     if args.json:
@@ -153,6 +150,10 @@ def run_eval(args) -> int:
     from models.policy_eval import METHODS, evaluate_method, table_markdown
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
+    if args.by_flex and (args.by_flex < 1 or not args.model or len(args.model) != 1):
+        print(f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
+              "--model PATH", file=sys.stderr)
+        return 2
     if args.baseline:
         method = "VB w/ f" if args.baseline == "vb-w-f" else "VB w/o f"
         rows = [evaluate_method(method, {}, t, args.episodes, args.seed, args.ring_radius) for t in thetas]
