@@ -119,7 +119,7 @@ class BatchedRopeSim:
         self.num_particles = int(num_particles)
         self.timing = timing
         E, n = self.num_envs, self.num_particles
-        rows = K.ROWS_PER_BLOCK * (n - 1)
+        blocks = n - 1  # one 3x3 block of constraint rows (stretch, bend_1, bend_2) per segment
         dev = self.device
         self.model = K.RopeModel()
         for names, dtype in ((FLOAT_FIELDS, float), (INT_FIELDS, int), (VEC3_FIELDS, wp.vec3)):
@@ -137,12 +137,16 @@ class BatchedRopeSim:
             _alloc((E, n), wp.vec3, dev),  # normal_2
             _alloc((E, n), float, dev),  # depth
             _alloc((E, n), wp.vec3, dev),  # force
-            _alloc((E, 3 * rows), wp.vec3, dev),  # jac
-            _alloc((E, 3 * rows), wp.vec3, dev),  # wjac
-            _alloc((E, (rows + K.BAND) * (K.BAND + 1)), float, dev),  # band
-            _alloc((E, rows + K.BAND), float, dev),  # rhs
-            _alloc((E, rows), float, dev),  # comp
-            _alloc((E, rows), float, dev),  # mu (warm-start multipliers)
+            _alloc((E, blocks), wp.vec3, dev),  # tangent (per segment)
+            _alloc((E, blocks), wp.vec2, dev),  # lengths: (length, 1 / length) per segment
+            _alloc((E, 3 * blocks), wp.mat33, dev),  # jac (one gradient block per block and particle slot)
+            _alloc((E, blocks), wp.vec3, dev),  # cval (-C)
+            _alloc((E, blocks), wp.mat33, dev),  # lower_1 (block Cholesky factor)
+            _alloc((E, blocks), wp.mat33, dev),  # lower_2
+            _alloc((E, blocks), wp.mat33, dev),  # diag_inv
+            _alloc((E, blocks), wp.vec3, dev),  # rhs (then lambda)
+            _alloc((E, blocks), wp.vec3, dev),  # comp
+            _alloc((E, blocks), wp.vec3, dev),  # mu (warm-start multipliers)
             _alloc((E, n), wp.vec3, dev),  # warm (J^T mu)
             _alloc((E, n), int, dev),  # lifting (active-set guess from the last substep)
             _alloc((E, n), wp.vec3, dev),  # lift_normal

@@ -6,10 +6,11 @@ substep takes one exact Newton step of the XPBD dual system (Macklin et al. 2016
 
     (J W J^T + alpha / dt^2) dlambda = -C(x*) - alpha / dt^2 lambda_0,   dx = W J^T dlambda
 
-on *all* stretch and bending constraints of the chain at once. Ordering the rows outward from the
-clamp gives a band matrix of half-bandwidth 7 that a banded Cholesky factors in O(n). Because the
-solve is exact, the static shape is the discrete rod's equilibrium whatever dt is
-(C = -alpha * force at the fixed point).
+on *all* stretch and bending constraints of the chain at once. Grouping each segment's three rows
+(stretch, bend_1, bend_2) into one block makes J W J^T block banded (3x3 blocks, each coupled to
+the two before it), and a block Cholesky factors it in O(n) in one pass over the blocks, its
+working blocks in registers. Because the solve is exact, the static shape is the discrete rod's
+equilibrium whatever dt is (C = -alpha * force at the fixed point).
 
 Three things make one linearisation per substep enough:
 - warm start: lambda_0 is the previous step's multipliers (kept as forces, mu = lambda / dt^2)
@@ -17,7 +18,10 @@ Three things make one linearisation per substep enough:
 - two nonlinear Gauss-Seidel sweeps over the stretch rows, continuing from the Newton multipliers
   (same fixed point), remove what the linearisation leaves when segments rotate quickly;
 - error control: a substep whose stretch residual stays above RESIDUAL_TOLERANCE (fast folds of
-  a soft rope) is undone and retaken as two halves, recursively up to MAX_SPLIT.
+  a soft rope) is undone and retaken as two halves, recursively up to MAX_SPLIT. At MAX_SPLIT, a
+  step that the trust region shortened (a stiff rope released far from equilibrium) is put back
+  on its segment lengths by Newton iterations on the stretch rows alone before it is accepted,
+  so that the stretch it would keep cannot turn into spurious velocity.
 
 Contacts live inside the solve: a particle touching the table or the ring is projected to the
 surface first, and its inverse mass in W loses the normal direction (W_p = w (I - n n^T)), so the
@@ -27,12 +31,13 @@ Coulomb friction acts on the tangential travel with the normal load from the sol
 collides through its exact signed distance (rounded edges); a particle whose centre ends inside
 the wall leaves through the face its path entered by, never the far side.
 
-Row layout: block i (segment i -> i+1) holds rows [bend_1, bend_2, stretch] right of the clamp
-and [stretch, bend_1, bend_2] left of it. Segments on the clamp's right (i >= g, or every segment
-when unclamped) bend against their predecessor (joint i), segments on the left (i < g) against
-their successor (joint i+1); the two segments touching the clamped particle bend against the
-clamp's tangent with half a joint's length (compliance l / (2 EI)). Each block touches three
-consecutive particles starting at ``block_base(i)``.
+Block layout: block i (segment i -> i+1) holds rows (stretch, bend_1, bend_2). Segments on the
+clamp's right (i >= g, or every segment when unclamped) bend against their predecessor (joint i),
+segments on the left (i < g) against their successor (joint i+1); the two segments touching the
+clamped particle bend against the clamp's tangent with half a joint's length (compliance
+l / (2 EI)). Each block touches three consecutive particles starting at ``block_base(i)``, so
+blocks i and i - 3 share at most the clamped particle (which does not move): the block band has
+half-width 2.
 
 Imports nothing from models/ or workbench/.
 """
@@ -43,15 +48,12 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})  # forward-only physics
 
-BAND = wp.constant(7)
-"""Half-bandwidth of J W J^T: rows [bend_1, bend_2, stretch] per segment, outward from the clamp."""
-BAND1 = wp.constant(8)
-"""BAND + 1, as a name so that Warp unrolls the loops over it."""
-ROWS_PER_BLOCK = wp.constant(3)
-BandRow = wp.types.vector(length=8, dtype=float)
-"""One row of the band, entries (i, i - k) for k = 0..BAND."""
+ROWS_PER_BLOCK = 3
+"""Constraint rows per segment (stretch, bend_1, bend_2): one 3x3 block of J W J^T."""
 STRETCH_SWEEPS = wp.constant(2)
 """Nonlinear Gauss-Seidel sweeps on the stretch rows after each exact Newton step."""
+REPAIR_ITERATIONS = wp.constant(8)
+"""Newton iterations on the stretch rows alone at most after a step the trust region shortened."""
 RESIDUAL_TOLERANCE = wp.constant(0.005)
 """Largest stretch residual accepted after a substep, as a fraction of the segment length."""
 MAX_SPLIT = wp.constant(32)
@@ -104,25 +106,9 @@ def block_base(i: int, g: int, clamped: int) -> int:
 
 
 @wp.func
-def stretch_row(i: int, g: int, clamped: int) -> int:
-    """Row of segment i's stretch constraint: last in a right block, first in a left one, so that
-    the rows sharing a particle with block i + 2 stay within BAND of it."""
-    if clamped == 0 or i >= g:
-        return 3 * i + 2
-    return 3 * i
-
-
-@wp.func
-def bend_row(i: int, g: int, clamped: int) -> int:
-    """First of segment i's two bending rows."""
-    if clamped == 0 or i >= g:
-        return 3 * i
-    return 3 * i + 1
-
-
-@wp.func
-def bend_frame_1(ta: wp.vec3, tb: wp.vec3) -> wp.vec3:
-    """First direction perpendicular to the mean tangent: in the x-z plane when the rope is."""
+def bend_frames(ta: wp.vec3, tb: wp.vec3):
+    """Two unit directions perpendicular to the mean tangent (the first in the x-z plane when the
+    rope is) and to each other: the axes of a joint's two bending rows."""
     m = ta + tb
     if wp.length(m) < 1.0e-6:
         m = wp.vec3(-ta[2], 0.0, ta[0])
@@ -130,7 +116,8 @@ def bend_frame_1(ta: wp.vec3, tb: wp.vec3) -> wp.vec3:
     d = wp.cross(wp.vec3(0.0, 1.0, 0.0), m)
     if wp.length(d) < 1.0e-4:
         d = wp.cross(wp.vec3(1.0, 0.0, 0.0), m)
-    return wp.normalize(d)
+    d1 = wp.normalize(d)
+    return d1, wp.cross(m, d1)
 
 
 @wp.func
@@ -152,12 +139,6 @@ def particle_inv_mass(w_interior: float, g: int, clamped: int, p: int, n: int) -
     if p == 0 or p == n - 1:
         return 2.0 * w_interior  # end particles carry half a segment
     return w_interior
-
-
-@wp.func
-def band_at(row: int, k: int) -> int:
-    """Flat index of entry (row, row - k) in an environment's band storage (BAND padding rows first)."""
-    return (BAND + row) * (BAND + 1) + k
 
 
 @wp.struct
@@ -210,13 +191,17 @@ def ring_contact(ring: RingGeom, x: wp.vec3, x_start: wp.vec3, radius: float):
     c = ring.centre
     a = ring.axis
     d = x - c
+    half = 0.5 * ring.depth
+    reach_rho = ring.outer + radius
+    reach_u = half + radius
+    if wp.dot(d, d) > reach_rho * reach_rho + reach_u * reach_u:  # outside the ring's bounding sphere
+        return x, wp.vec3(0.0), 0.0
     u = wp.dot(d, a)
     radial = d - a * u
     rho = wp.length(radial)
-    radial_dir = wp.normalize(wp.cross(a, wp.vec3(0.0, 1.0, 0.0)))
-    if rho > 1.0e-9:
-        radial_dir = radial / rho
-    half = 0.5 * ring.depth
+    radial_dir = radial / wp.max(rho, 1.0e-9)
+    if rho <= 1.0e-9:
+        radial_dir = wp.normalize(wp.cross(a, wp.vec3(0.0, 1.0, 0.0)))
     mid = 0.5 * (ring.inner + ring.outer)
     half_wall = 0.5 * (ring.outer - ring.inner)
     # 2D box distance in (rho, u)
@@ -269,28 +254,27 @@ def ring_contact(ring: RingGeom, x: wp.vec3, x_start: wp.vec3, radius: float):
 
 
 @wp.func
-def build_block(x: wp.array2d(dtype=wp.vec3), jac: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=float),
-                comp: wp.array2d(dtype=float), e: int, i: int, g: int, clamped: int, rest_length: float,
-                stretch_alpha: float, bend_alpha: float, tangent_clamp: wp.vec3):
-    """Evaluate the three rows of block i: write -C, gradients (3 slots per row) and alpha / dt^2."""
-    r0 = ROWS_PER_BLOCK * i
+def build_block(tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp.vec2),
+                jac: wp.array2d(dtype=wp.mat33), cval: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
+                e: int, i: int, g: int, clamped: int, rest_length: float, stretch_alpha: float,
+                bend_alpha: float, tangent_clamp: wp.vec3):
+    """Evaluate block i's rows (stretch, bend_1, bend_2) from the segments' unit tangents and
+    (length, 1 / length): -C into cval, alpha / dt^2 into comp, and one gradient matrix per
+    particle slot into jac (row r = dC_r / dx of particle base + slot)."""
     zero = wp.vec3(0.0)
-    for slot in range(9):
-        jac[e, 3 * r0 + slot] = zero
     # stretch row: C = |x_{i+1} - x_i| - l
-    seg = x[e, i + 1] - x[e, i]
-    seg_len = wp.length(seg)
-    t = seg / wp.max(seg_len, 1.0e-12)
-    first = i - block_base(i, g, clamped)  # slot of particle i
-    rs = stretch_row(i, g, clamped)
-    rb = bend_row(i, g, clamped)
-    jac[e, 3 * rs + first] = -t
-    jac[e, 3 * rs + first + 1] = t
-    rhs[e, BAND + rs] = -(seg_len - rest_length)
-    comp[e, rs] = stretch_alpha
+    t = tangent[e, i]
+    length = lengths[e, i]
+    s0 = zero
+    s1 = -t
+    s2 = t
+    if block_base(i, g, clamped) == i:  # particle i sits in slot 0 left of the clamp, slot 1 right of it
+        s0 = -t
+        s1 = t
+        s2 = zero
     # bending rows: C_k = d_k . (t_b - t_a) for the two directions d_k normal to the mean tangent
     kind = 0  # 0 inactive, 1 full joint, 2 half joint with the clamp behind, 3 half joint ahead
-    j = i  # middle particle of a full joint
+    j = i  # the joint's second segment (a full joint bends segment j - 1 against segment j)
     if clamped != 0 and i == g:
         kind = 2
     elif clamped != 0 and i == g - 1:
@@ -301,9 +285,11 @@ def build_block(x: wp.array2d(dtype=wp.vec3), jac: wp.array2d(dtype=wp.vec3), rh
     elif i >= 1:
         kind = 1
     if kind == 0:
-        for row in range(2):
-            rhs[e, BAND + rb + row] = 0.0
-            comp[e, rb + row] = 1.0
+        jac[e, 3 * i] = wp.matrix_from_rows(s0, zero, zero)
+        jac[e, 3 * i + 1] = wp.matrix_from_rows(s1, zero, zero)
+        jac[e, 3 * i + 2] = wp.matrix_from_rows(s2, zero, zero)
+        cval[e, i] = wp.vec3(-(length[0] - rest_length), 0.0, 0.0)
+        comp[e, i] = wp.vec3(stretch_alpha, 1.0, 1.0)
         return
     ta = tangent_clamp
     tb = tangent_clamp
@@ -311,148 +297,240 @@ def build_block(x: wp.array2d(dtype=wp.vec3), jac: wp.array2d(dtype=wp.vec3), rh
     inv_b = 0.0
     alpha = bend_alpha
     if kind == 1:
-        ea = x[e, j] - x[e, j - 1]
-        eb = x[e, j + 1] - x[e, j]
-        inv_a = 1.0 / wp.max(wp.length(ea), 1.0e-12)
-        inv_b = 1.0 / wp.max(wp.length(eb), 1.0e-12)
-        ta = ea * inv_a
-        tb = eb * inv_b
+        ta = tangent[e, j - 1]
+        tb = tangent[e, j]
+        inv_a = lengths[e, j - 1][1]
+        inv_b = lengths[e, j][1]
     elif kind == 2:
-        inv_b = 1.0 / wp.max(seg_len, 1.0e-12)
+        inv_b = length[1]
         tb = t
         alpha = 0.5 * bend_alpha
     else:
-        inv_a = 1.0 / wp.max(seg_len, 1.0e-12)
+        inv_a = length[1]
         ta = t
         alpha = 0.5 * bend_alpha
-    d1 = bend_frame_1(ta, tb)
-    d2 = wp.normalize(wp.cross(wp.normalize(ta + tb + wp.vec3(1.0e-9)), d1))
-    for row in range(2):
-        d = d1
-        if row == 1:
-            d = d2
-        ga = project_tangent(ta, d, inv_a)  # derivative of d . t_a wrt its segment's end
-        gb = project_tangent(tb, d, inv_b)
-        k0 = 3 * (rb + row)
-        if kind == 1:
-            jac[e, k0] = ga
-            jac[e, k0 + 1] = -ga - gb
-            jac[e, k0 + 2] = gb
-        elif kind == 2:
-            jac[e, k0 + 2] = gb
-        else:
-            jac[e, k0] = ga
-        rhs[e, BAND + rb + row] = -wp.dot(d, tb - ta)
-        comp[e, rb + row] = alpha
+    d1, d2 = bend_frames(ta, tb)
+    ga1 = project_tangent(ta, d1, inv_a)  # derivative of d . t_a wrt its segment's end
+    gb1 = project_tangent(tb, d1, inv_b)
+    ga2 = project_tangent(ta, d2, inv_a)
+    gb2 = project_tangent(tb, d2, inv_b)
+    b11 = -ga1 - gb1
+    b12 = -ga2 - gb2
+    if kind != 1:  # a half joint moves only its free end (slot 2 ahead of the clamp, 0 behind it)
+        b11 = zero
+        b12 = zero
+    jac[e, 3 * i] = wp.matrix_from_rows(s0, ga1, ga2)
+    jac[e, 3 * i + 1] = wp.matrix_from_rows(s1, b11, b12)
+    jac[e, 3 * i + 2] = wp.matrix_from_rows(s2, gb1, gb2)
+    cval[e, i] = wp.vec3(-(length[0] - rest_length), -wp.dot(d1, tb - ta), -wp.dot(d2, tb - ta))
+    comp[e, i] = wp.vec3(stretch_alpha, alpha, alpha)
 
 
 @wp.func
-def jacobian_transpose_times(jac: wp.array2d(dtype=wp.vec3), values: wp.array2d(dtype=float), offset: int,
+def build_jacobian(x: wp.array2d(dtype=wp.vec3), tangent: wp.array2d(dtype=wp.vec3),
+                   lengths: wp.array2d(dtype=wp.vec2), jac: wp.array2d(dtype=wp.mat33),
+                   cval: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int,
+                   clamped: int, rest_length: float, stretch_alpha: float, bend_alpha: float,
+                   tangent_clamp: wp.vec3):
+    """All blocks' rows at positions x; each segment's tangent and length are computed once."""
+    for i in range(n - 1):
+        seg = x[e, i + 1] - x[e, i]
+        length = wp.length(seg)
+        inv = 1.0 / wp.max(length, 1.0e-12)
+        tangent[e, i] = seg * inv
+        lengths[e, i] = wp.vec2(length, inv)
+    for i in range(n - 1):
+        build_block(tangent, lengths, jac, cval, comp, e, i, g, clamped, rest_length, stretch_alpha,
+                    bend_alpha, tangent_clamp)
+
+
+@wp.func
+def jacobian_transpose_times(jac: wp.array2d(dtype=wp.mat33), values: wp.array2d(dtype=wp.vec3),
                              out: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int, clamped: int):
-    """out[p] = sum over rows r of J[r, p] * values[offset + r]: per-particle J^T v."""
+    """out[p] = sum over blocks i of J_i(p)^T values[i]: per-particle J^T v."""
     for p in range(n):
         out[e, p] = wp.vec3(0.0)
     for i in range(n - 1):
         base = block_base(i, g, clamped)
-        for row in range(3):
-            value = values[e, offset + 3 * i + row]
-            for slot in range(3):
-                p = base + slot
-                if p >= 0 and p < n:
-                    out[e, p] = out[e, p] + jac[e, 9 * i + 3 * row + slot] * value
+        value = values[e, i]
+        for slot in range(3):
+            p = base + slot
+            if p >= 0 and p < n:
+                out[e, p] = out[e, p] + wp.transpose(jac[e, 3 * i + slot]) @ value
 
 
 @wp.func
-def solve_constraints(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
-                      normal_2: wp.array2d(dtype=wp.vec3), force: wp.array2d(dtype=wp.vec3),
-                      jac: wp.array2d(dtype=wp.vec3), wjac: wp.array2d(dtype=wp.vec3),
-                      band: wp.array2d(dtype=float), rhs: wp.array2d(dtype=float),
-                      comp: wp.array2d(dtype=float), mu: wp.array2d(dtype=float), e: int, n: int, g: int,
-                      clamped: int, w_interior: float, rest_length: float, stretch_alpha: float,
-                      bend_alpha: float, tangent_clamp: wp.vec3, dt2: float):
-    """One exact Newton step on all constraints of env e, starting from the warm multipliers
-    lambda_0 = mu dt^2 (already applied in the prediction). Writes J^T dlambda into ``force`` and
-    leaves the total multipliers lambda_0 + dlambda in ``rhs``."""
-    m = ROWS_PER_BLOCK * (n - 1)
-    for i in range(n - 1):
-        build_block(x, jac, rhs, comp, e, i, g, clamped, rest_length, stretch_alpha, bend_alpha,
-                    tangent_clamp)
-    for r in range(m):
-        rhs[e, BAND + r] = rhs[e, BAND + r] - comp[e, r] * mu[e, r] * dt2  # -C - alpha~ lambda_0
-    # W J per row slot
-    for i in range(n - 1):
+def weighted_rows(m: wp.mat33, w: float, n1: wp.vec3, n2: wp.vec3) -> wp.mat33:
+    """Each row of m times W_p = w (I - n1 n1^T - n2 n2^T): gradients with contact normals removed."""
+    return (m - wp.outer(m @ n1, n1) - wp.outer(m @ n2, n2)) * w
+
+
+@wp.func
+def lower_cholesky_inverse(s: wp.mat33, floor: float) -> wp.mat33:
+    """L^-1 for the lower Cholesky factor L of the symmetric 3x3 block s (pivots at least floor)."""
+    l00 = wp.sqrt(wp.max(s[0, 0], floor))
+    i00 = 1.0 / l00
+    l10 = s[1, 0] * i00
+    l20 = s[2, 0] * i00
+    l11 = wp.sqrt(wp.max(s[1, 1] - l10 * l10, floor))
+    i11 = 1.0 / l11
+    l21 = (s[2, 1] - l20 * l10) * i11
+    l22 = wp.sqrt(wp.max(s[2, 2] - l20 * l20 - l21 * l21, floor))
+    i22 = 1.0 / l22
+    i10 = -l10 * i00 * i11
+    i21 = -l21 * i11 * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    return wp.mat33(i00, 0.0, 0.0, i10, i11, 0.0, i20, i21, i22)
+
+
+@wp.func
+def solve_constraints(normal_1: wp.array2d(dtype=wp.vec3), normal_2: wp.array2d(dtype=wp.vec3),
+                      force: wp.array2d(dtype=wp.vec3), jac: wp.array2d(dtype=wp.mat33),
+                      cval: wp.array2d(dtype=wp.vec3), lower_1: wp.array2d(dtype=wp.mat33),
+                      lower_2: wp.array2d(dtype=wp.mat33), diag_inv: wp.array2d(dtype=wp.mat33),
+                      rhs: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
+                      mu: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int, clamped: int, w_interior: float,
+                      dt2: float):
+    """One exact Newton step on all constraints of env e (rows from ``build_jacobian``, contacts
+    from the normals), starting from the warm multipliers lambda_0 = mu dt^2 (already applied in
+    the prediction). Writes J^T dlambda into ``force`` and leaves the total multipliers
+    lambda_0 + dlambda in ``rhs``.
+
+    J W J^T + alpha / dt^2 is block banded: 3x3 blocks (one per segment), block i coupled to
+    i - 1 and i - 2 only. One pass over the blocks assembles block row i, factors it (block
+    Cholesky, L_ii kept as its inverse) and runs the forward substitution; the factor blocks of the
+    two previous rows ride along in registers, and only what the back substitution needs is
+    stored (lower_1 = L_{i,i-1}, lower_2 = L_{i,i-2}, diag_inv = L_ii^-1).
+    """
+    nb = n - 1
+    floor = 1.0e-6 * w_interior  # keeps a row solvable when a contact removes its only free direction
+    zero3 = wp.mat33(0.0)
+    y_1 = wp.vec3(0.0)  # forward-substitution values of blocks i - 1 and i - 2
+    y_2 = wp.vec3(0.0)
+    lower_prev = zero3  # L_{i-1, i-2}
+    inv_1 = zero3  # L_{i-1, i-1}^-1 and L_{i-2, i-2}^-1
+    inv_2 = zero3
+    for i in range(nb):
         base = block_base(i, g, clamped)
+        base_1 = block_base(i - 1, g, clamped)
+        base_2 = block_base(i - 2, g, clamped)
+        c = comp[e, i]
+        a0 = wp.mat33(c[0], 0.0, 0.0, 0.0, c[1], 0.0, 0.0, 0.0, c[2])  # block (i, i)
+        a1 = zero3  # block (i, i - 1)
+        a2 = zero3  # block (i, i - 2)
         for slot in range(3):
             p = base + slot
             if p >= 0 and p < n:
                 w = particle_inv_mass(w_interior, g, clamped, p, n)
-                n1 = normal_1[e, p]
-                n2 = normal_2[e, p]
-                for row in range(3):
-                    wjac[e, 9 * i + 3 * row + slot] = apply_inverse_mass(w, n1, n2, jac[e, 9 * i + 3 * row + slot])
-            else:
-                for row in range(3):
-                    wjac[e, 9 * i + 3 * row + slot] = wp.vec3(0.0)
-    # assemble the lower band of J W J^T + alpha / dt^2, block pair by block pair
-    floor = 1.0e-6 * w_interior  # keeps a row solvable when a contact removes its only free direction
-    for i2 in range(n - 1):
-        base2 = block_base(i2, g, clamped)
-        for di in range(4):
-            i1 = i2 - di
-            if i1 >= 0:
-                off = block_base(i1, g, clamped) - base2  # slot a of block i1 is slot a + off of i2
-                for row2 in range(3):
-                    for row1 in range(3):
-                        k = 3 * di + row2 - row1
-                        if k >= 0 and k <= BAND:
-                            value = float(0.0)
-                            if di < 3:
-                                for a in range(3):
-                                    bslot = a + off
-                                    if bslot >= 0 and bslot <= 2:
-                                        value += wp.dot(jac[e, 9 * i1 + 3 * row1 + a],
-                                                        wjac[e, 9 * i2 + 3 * row2 + bslot])
-                            if k == 0:
-                                value = wp.max(value + comp[e, 3 * i2 + row2], floor)
-                            band[e, band_at(3 * i2 + row2, k)] = value
-    # banded Cholesky, row by row (left-looking): row i's band lives in registers, earlier rows
-    # are read back; the BAND rows above the matrix are zero padding
-    for i in range(m):
-        lrow = BandRow()
-        for k in range(BAND1):
-            lrow[k] = band[e, band_at(i, k)]
-        for kk in range(BAND):
-            k = BAND - kk  # column c = i - k, oldest first
-            c = i - k
-            if c >= 0:
-                acc = lrow[k]
-                for t in range(1, BAND1):
-                    if t > k:
-                        acc -= lrow[t] * band[e, band_at(c, t - k)]
-                lrow[k] = acc / band[e, band_at(c, 0)]
-        diag = lrow[0]
-        for t in range(1, BAND1):
-            diag -= lrow[t] * lrow[t]
-        lrow[0] = wp.sqrt(wp.max(diag, 1.0e-30))
-        for k in range(BAND1):
-            band[e, band_at(i, k)] = lrow[k]
-    # forward and back substitution, in place in rhs (its first BAND entries are zero padding)
-    for j in range(m):
-        s = rhs[e, BAND + j]
-        for k in range(1, BAND1):
-            s -= band[e, band_at(j, k)] * rhs[e, BAND + j - k]
-        rhs[e, BAND + j] = s / band[e, band_at(j, 0)]
-    for jj in range(m):
-        j = m - 1 - jj
-        s = rhs[e, BAND + j]
-        for k in range(1, BAND1):
-            if j + k < m:
-                s -= band[e, band_at(j + k, k)] * rhs[e, BAND + j + k]
-        rhs[e, BAND + j] = s / band[e, band_at(j, 0)]
+                if w > 0.0:
+                    jp = jac[e, 3 * i + slot]
+                    wj = weighted_rows(jp, w, normal_1[e, p], normal_2[e, p])
+                    a0 = a0 + wj @ wp.transpose(jp)
+                    s1 = p - base_1
+                    if i >= 1 and s1 >= 0 and s1 <= 2:
+                        a1 = a1 + wj @ wp.transpose(jac[e, 3 * (i - 1) + s1])
+                    s2 = p - base_2
+                    if i >= 2 and s2 >= 0 and s2 <= 2:
+                        a2 = a2 + wj @ wp.transpose(jac[e, 3 * (i - 2) + s2])
+        for k in range(3):
+            a0[k, k] = wp.max(a0[k, k], floor)
+        l2 = a2 @ wp.transpose(inv_2)  # L_{i, i-2}
+        l1 = (a1 - l2 @ wp.transpose(lower_prev)) @ wp.transpose(inv_1)  # L_{i, i-1}
+        schur = a0 - l2 @ wp.transpose(l2) - l1 @ wp.transpose(l1)
+        inv_0 = lower_cholesky_inverse(schur, 1.0e-30)
+        b = cval[e, i] - wp.cw_mul(c, mu[e, i]) * dt2  # -C - alpha~ lambda_0
+        y = inv_0 @ (b - l1 @ y_1 - l2 @ y_2)
+        lower_1[e, i] = l1
+        lower_2[e, i] = l2
+        diag_inv[e, i] = inv_0
+        rhs[e, i] = y
+        lower_prev = l1
+        inv_2 = inv_1
+        inv_1 = inv_0
+        y_2 = y_1
+        y_1 = y
+    # back substitution: dlambda_i = L_ii^-T (y_i - L_{i+1,i}^T dlambda_{i+1} - L_{i+2,i}^T dlambda_{i+2})
+    d_1 = wp.vec3(0.0)
+    d_2 = wp.vec3(0.0)
+    for ii in range(nb):
+        i = nb - 1 - ii
+        y = rhs[e, i]
+        if i + 1 < nb:
+            y = y - wp.transpose(lower_1[e, i + 1]) @ d_1
+        if i + 2 < nb:
+            y = y - wp.transpose(lower_2[e, i + 2]) @ d_2
+        d_0 = wp.transpose(diag_inv[e, i]) @ y
+        rhs[e, i] = d_0
+        d_2 = d_1
+        d_1 = d_0
     # J^T dlambda per particle
-    jacobian_transpose_times(jac, rhs, BAND, force, e, n, g, clamped)
-    for r in range(m):
-        rhs[e, BAND + r] = rhs[e, BAND + r] + mu[e, r] * dt2
+    jacobian_transpose_times(jac, rhs, force, e, n, g, clamped)
+    for i in range(nb):
+        rhs[e, i] = rhs[e, i] + mu[e, i] * dt2
+
+
+@wp.func
+def stretch_residual(x: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3), e: int, n: int,
+                     rest_length: float, stretch_alpha: float) -> float:
+    """Largest |C + alpha lambda| of the stretch rows [m]."""
+    residual = float(0.0)
+    for i in range(n - 1):
+        gap = rest_length - wp.length(x[e, i + 1] - x[e, i]) - stretch_alpha * rhs[e, i][0]
+        residual = wp.max(residual, wp.abs(gap))
+    return residual
+
+
+@wp.func
+def stretch_newton(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
+                   normal_2: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3),
+                   tangent: wp.array2d(dtype=wp.vec3), tridiag: wp.array2d(dtype=wp.vec2), e: int, n: int,
+                   g: int, clamped: int, w_interior: float, rest_length: float, stretch_alpha: float,
+                   floor_gs: float):
+    """One Newton iteration on the stretch rows alone: their J W J^T is tridiagonal (segments
+    share one particle), solved exactly by the Thomas algorithm; the multipliers continue in rhs."""
+    for i in range(n - 1):
+        seg = x[e, i + 1] - x[e, i]
+        length = wp.length(seg)
+        tangent[e, i] = seg / wp.max(length, 1.0e-12)
+        tridiag[e, i] = wp.vec2(length, 0.0)
+    # forward elimination, tridiag[i] = (c'_i, d'_i)
+    prev_c = float(0.0)
+    prev_d = float(0.0)
+    for i in range(n - 1):
+        wa = particle_inv_mass(w_interior, g, clamped, i, n)
+        wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
+        t = tangent[e, i]
+        wta = apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t)
+        wtb = apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t)
+        diag = wp.dot(t, wta) + wp.dot(t, wtb) + stretch_alpha + floor_gs
+        sub = float(0.0)  # coupling with segment i - 1 through particle i
+        if i > 0:
+            sub = -wp.dot(tangent[e, i - 1], wta)
+        sup = float(0.0)  # coupling with segment i + 1 through particle i + 1
+        if i + 1 < n - 1:
+            sup = -wp.dot(tangent[e, i + 1], wtb)
+        gap = rest_length - tridiag[e, i][0] - stretch_alpha * rhs[e, i][0]
+        pivot = diag - sub * prev_c
+        prev_c = sup / pivot
+        prev_d = (gap - sub * prev_d) / pivot
+        tridiag[e, i] = wp.vec2(prev_c, prev_d)
+    # back substitution (dlambda into tridiag[i][1]), then x_i -= W_i t_i dlambda_i and
+    # x_{i+1} += W_{i+1} t_i dlambda_i with the tangents the system was built from
+    dlam_next = float(0.0)
+    for ii in range(n - 1):
+        i = n - 2 - ii
+        cd = tridiag[e, i]
+        dlam_next = cd[1] - cd[0] * dlam_next
+        tridiag[e, i] = wp.vec2(0.0, dlam_next)
+    for i in range(n - 1):
+        dlam = tridiag[e, i][1]
+        t = tangent[e, i]
+        wa = particle_inv_mass(w_interior, g, clamped, i, n)
+        wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
+        lam_block = rhs[e, i]
+        rhs[e, i] = wp.vec3(lam_block[0] + dlam, lam_block[1], lam_block[2])
+        x[e, i] = x[e, i] - apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t) * dlam
+        x[e, i + 1] = x[e, i + 1] + apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t) * dlam
 
 
 @wp.func
@@ -465,12 +543,14 @@ def take_step(
     x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), x_prev: wp.array2d(dtype=wp.vec3),
     v_prev: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
     normal_2: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float), force: wp.array2d(dtype=wp.vec3),
-    jac: wp.array2d(dtype=wp.vec3), wjac: wp.array2d(dtype=wp.vec3), band: wp.array2d(dtype=float),
-    rhs: wp.array2d(dtype=float), comp: wp.array2d(dtype=float), mu: wp.array2d(dtype=float),
+    tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp.vec2), jac: wp.array2d(dtype=wp.mat33),
+    cval: wp.array2d(dtype=wp.vec3), lower_1: wp.array2d(dtype=wp.mat33), lower_2: wp.array2d(dtype=wp.mat33),
+    diag_inv: wp.array2d(dtype=wp.mat33), rhs: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
+    mu: wp.array2d(dtype=wp.vec3),
     warm: wp.array2d(dtype=wp.vec3), lifting: wp.array2d(dtype=int), lift_normal: wp.array2d(dtype=wp.vec3),
     solves: wp.array(dtype=int), ring: RingGeom, e: int, n: int, g: int,
     clamped: int, pose: wp.vec4, dt: float, model: RopeModel, w_interior: float, rest_length: float,
-    radius: float, friction: float, wall_step: float,
+    radius: float, friction: float, wall_step: float, last_resort: int,
 ) -> float:
     """One XPBD substep of length dt: predict, contacts, exact solve, stretch sweeps, friction.
 
@@ -492,10 +572,9 @@ def take_step(
     residual = float(0.0)
     # warm start: last step's constraint forces J(x)^T mu, with J at the current positions, are
     # part of the prediction, so a rope at rest predicts itself and the Newton step is tiny
-    for i in range(n - 1):
-        build_block(x, jac, rhs, comp, e, i, g, clamped, rest_length, stretch_alpha, bend_alpha,
-                    tangent_clamp)
-    jacobian_transpose_times(jac, mu, 0, warm, e, n, g, clamped)
+    build_jacobian(x, tangent, lengths, jac, cval, comp, e, n, g, clamped, rest_length, stretch_alpha,
+                   bend_alpha, tangent_clamp)
+    jacobian_transpose_times(jac, mu, warm, e, n, g, clamped)
     # the warm start obeys the same trust region as the Newton step: far from equilibrium it is
     # shortened, so last step's large impulse is not replayed at full strength
     warm_largest = float(0.0)
@@ -506,8 +585,8 @@ def take_step(
         shrink_warm = TRUST_REGION * rest_length / warm_largest
         for p in range(n):
             warm[e, p] = warm[e, p] * shrink_warm
-        for r in range(ROWS_PER_BLOCK * (n - 1)):
-            mu[e, r] = mu[e, r] * shrink_warm
+        for i in range(n - 1):
+            mu[e, i] = mu[e, i] * shrink_warm
     touching = int(0)  # 1 once a particle touched a surface this step
     # predict, then project contacts (the projection is part of x*)
     for p in range(n):
@@ -559,8 +638,8 @@ def take_step(
             # the step's residual is too large: one more Newton iteration from here, continuing
             # from the multipliers reached (same fixed point), before the caller splits the step;
             # the iterate is kept (x in warm, lambda in mu) in case the iteration does not improve it
-            for r in range(ROWS_PER_BLOCK * (n - 1)):
-                mu[e, r] = rhs[e, BAND + r] * inv_dt2
+            for i in range(n - 1):
+                mu[e, i] = rhs[e, i] * inv_dt2
             for p in range(n):
                 depth[e, p] = 0.0
                 warm[e, p] = x[e, p]
@@ -569,9 +648,12 @@ def take_step(
         attempt = int(0)
         if newton > 0:
             attempt = ACTIVE_SET_PASSES - 1  # a correction iteration keeps the contacts it starts with
+        # the rows are linearised once at x; the active-set passes change only W
+        build_jacobian(x, tangent, lengths, jac, cval, comp, e, n, g, clamped, rest_length, stretch_alpha,
+                       bend_alpha, tangent_clamp)
         while attempt < ACTIVE_SET_PASSES:
-            solve_constraints(x, normal_1, normal_2, force, jac, wjac, band, rhs, comp, mu, e, n, g, clamped,
-                              w_interior, rest_length, stretch_alpha, bend_alpha, tangent_clamp, dt * dt)
+            solve_constraints(normal_1, normal_2, force, jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, e, n, g,
+                              clamped, w_interior, dt * dt)
             released = int(0)
             for p in range(n):
                 n1 = normal_1[e, p]
@@ -611,14 +693,16 @@ def take_step(
             w = particle_inv_mass(w_interior, g, clamped, p, n)
             largest = wp.max(largest, wp.length(apply_inverse_mass(w, normal_1[e, p], normal_2[e, p], force[e, p])))
         limit = TRUST_REGION * rest_length
+        shortened = int(0)
         if largest > limit:
+            shortened = 1
             shrink = limit / largest
             for p in range(n):
                 force[e, p] = force[e, p] * shrink
             dt2 = dt * dt
-            for r in range(ROWS_PER_BLOCK * (n - 1)):
-                warm_lambda = mu[e, r] * dt2
-                rhs[e, BAND + r] = warm_lambda + (rhs[e, BAND + r] - warm_lambda) * shrink
+            for i in range(n - 1):
+                warm_lambda = mu[e, i] * dt2
+                rhs[e, i] = warm_lambda + (rhs[e, i] - warm_lambda) * shrink
         # apply W J^T dlambda; the normal load each contact carries feeds friction
         for p in range(n):
             w = particle_inv_mass(w_interior, g, clamped, p, n)
@@ -679,27 +763,35 @@ def take_step(
                 t = seg / wp.max(seg_len, 1.0e-12)
                 wta = apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t)
                 wtb = apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t)
-                lam = rhs[e, BAND + stretch_row(i, g, clamped)]
+                lam_block = rhs[e, i]
+                lam = lam_block[0]
                 gap = rest_length - seg_len - stretch_alpha * lam
                 dlam = gap / (wp.dot(t, wta) + wp.dot(t, wtb) + stretch_alpha + floor_gs)
-                rhs[e, BAND + stretch_row(i, g, clamped)] = lam + dlam
+                rhs[e, i] = wp.vec3(lam + dlam, lam_block[1], lam_block[2])
                 x[e, i] = x[e, i] - wta * dlam
                 x[e, i + 1] = x[e, i + 1] + wtb * dlam
-        residual = float(0.0)
-        for i in range(n - 1):
-            gap = rest_length - wp.length(x[e, i + 1] - x[e, i]) - stretch_alpha * rhs[e, BAND + stretch_row(i, g, clamped)]
-            residual = wp.max(residual, wp.abs(gap))
+        residual = stretch_residual(x, rhs, e, n, rest_length, stretch_alpha)
+        # A step the trust region shortened is a linearised rotation cut short, which stretches
+        # the rope: Newton iterations on the stretch rows alone put it back on its lengths, so it
+        # is accepted as the partial progress it is (instead of being split into steps that the
+        # trust region would shorten again, whose corrections would become spurious velocity)
+        repair = int(0)
+        while shortened != 0 and last_resort != 0 and repair < REPAIR_ITERATIONS and residual > RESIDUAL_TOLERANCE * rest_length:
+            stretch_newton(x, normal_1, normal_2, rhs, tangent, lengths, e, n, g, clamped, w_interior,
+                           rest_length, stretch_alpha, floor_gs)
+            residual = stretch_residual(x, rhs, e, n, rest_length, stretch_alpha)
+            repair = repair + 1
         if newton > 0:
             finite = int(1)
             for p in range(n):
-                if not (wp.length(x[e, p]) < 100.0):  # also true for NaN
+                if not (wp.dot(x[e, p], x[e, p]) < 1.0e4):  # |x| < 100 m; also false for NaN
                     finite = 0
             if finite == 0 or not (residual < previous_residual):
                 # no improvement (or float32 breakdown of a near-singular system): keep the iterate
                 for p in range(n):
                     x[e, p] = warm[e, p]
-                for r in range(ROWS_PER_BLOCK * (n - 1)):
-                    rhs[e, BAND + r] = mu[e, r] * dt * dt
+                for i in range(n - 1):
+                    rhs[e, i] = mu[e, i] * dt * dt
                 residual = previous_residual
                 newton = NEWTON_ITERATIONS
         newton = newton + 1
@@ -711,9 +803,8 @@ def take_step(
     for p in range(n):
         v[e, p] = (x[e, p] - x_prev[e, p]) * inv_dt
     # keep the multipliers as forces for the next step's warm start
-    m = ROWS_PER_BLOCK * (n - 1)
-    for r in range(m):
-        mu[e, r] = rhs[e, BAND + r] * inv_dt2
+    for i in range(n - 1):
+        mu[e, i] = rhs[e, i] * inv_dt2
     return residual
 
 
@@ -735,12 +826,17 @@ def simulate_frames(
     normal_2: wp.array2d(dtype=wp.vec3),
     depth: wp.array2d(dtype=float),  # contact projection depth, then normal load [m]
     force: wp.array2d(dtype=wp.vec3),  # J^T dlambda
-    jac: wp.array2d(dtype=wp.vec3),  # [env, 3 * row + slot] constraint gradients
-    wjac: wp.array2d(dtype=wp.vec3),  # W times jac
-    band: wp.array2d(dtype=float),  # [env, band_at(row, k)] entry (row, row - k), Cholesky in place
-    rhs: wp.array2d(dtype=float),  # [env, BAND + row] -C, then lambda
-    comp: wp.array2d(dtype=float),  # [env, row] alpha / dt^2
-    mu: wp.array2d(dtype=float),  # [env, row] last step's multipliers / dt^2 (warm start)
+    tangent: wp.array2d(dtype=wp.vec3),  # [env, segment] unit tangent and (length, 1 / length); also
+    # stretch_newton's scratch (tangent, elimination coefficients) once the solve no longer needs them
+    lengths: wp.array2d(dtype=wp.vec2),
+    jac: wp.array2d(dtype=wp.mat33),  # [env, 3 * block + slot] gradients of the block's rows
+    cval: wp.array2d(dtype=wp.vec3),  # [env, block] -C of the block's rows
+    lower_1: wp.array2d(dtype=wp.mat33),  # [env, block] factor blocks L_{i,i-1}, L_{i,i-2}, L_ii^-1
+    lower_2: wp.array2d(dtype=wp.mat33),
+    diag_inv: wp.array2d(dtype=wp.mat33),
+    rhs: wp.array2d(dtype=wp.vec3),  # [env, block] -C, then lambda, per row (stretch, bend_1, bend_2)
+    comp: wp.array2d(dtype=wp.vec3),  # [env, block] alpha / dt^2
+    mu: wp.array2d(dtype=wp.vec3),  # [env, block] last step's multipliers / dt^2 (warm start)
     warm: wp.array2d(dtype=wp.vec3),  # [env, particle] J^T mu
     lifting: wp.array2d(dtype=int),  # [env, particle] 1 if the last solve pulled it off a surface
     lift_normal: wp.array2d(dtype=wp.vec3),  # that surface's normal while it starts a solve free
@@ -774,26 +870,28 @@ def simulate_frames(
                 h = dt / float(split)
                 alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
                 pose = gripper_pose(gripper, e, frame, alpha)
-                residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, jac, wjac, band,
+                residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, tangent, lengths, jac, cval,
+                                     lower_1, lower_2, diag_inv,
                                      rhs, comp, mu, warm, lifting, lift_normal, solves, ring, e, n, g, clamped, pose, h, model, w_interior,
-                                     rest_length, radius, friction, wall_step)
+                                     rest_length, radius, friction, wall_step, int(split >= MAX_SPLIT))
                 if residual > tolerance and split < MAX_SPLIT:
                     for p in range(n):
                         x[e, p] = x_prev[e, p]
                         v[e, p] = v_prev[e, p]
-                    for r in range(ROWS_PER_BLOCK * (n - 1)):
-                        mu[e, r] = 0.0  # the rejected step's multipliers are no warm start
+                    for i in range(n - 1):
+                        mu[e, i] = wp.vec3(0.0)  # the rejected step's multipliers are no warm start
                     split = split * 2
                     k = k * 2
                     splits[e] = splits[e] + 1
                 else:
                     k = k + 1
-                    worst = float(0.0)
+                    worst = float(0.0)  # longest segment, squared
                     for i in range(n - 1):
-                        worst = wp.max(worst, wp.length(x[e, i + 1] - x[e, i]))
-                    max_stretch[e] = wp.max(max_stretch[e], worst / rest_length)
+                        seg = x[e, i + 1] - x[e, i]
+                        worst = wp.max(worst, wp.dot(seg, seg))
+                    max_stretch[e] = wp.max(max_stretch[e], wp.sqrt(worst) / rest_length)
                     for p in range(n):
-                        if not (wp.length(x[e, p]) < 100.0):  # also true for NaN
+                        if not (wp.dot(x[e, p], x[e, p]) < 1.0e4):  # |x| < 100 m; also false for NaN
                             diverged[e] = 1
         if record_every > 0:
             done = frame + 1

@@ -3,6 +3,8 @@ the ring's solid, and what happens to bad input."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -199,6 +201,26 @@ def test_switching_a_hanging_silk_thread_to_steel_wire_does_not_diverge():
     tip = result.positions_m[0, -1]
     assert tip[2] > 0.40, "the wire should have sprung back up towards the horizontal clamp"
     assert np.abs(sim.velocities()).max() < 0.05
+
+
+def test_a_wire_switched_from_a_settled_hanging_thread_springs_back_and_settles():
+    """The worst case of the switch above, without the chaos of a swinging thread: both ends hang
+    straight down at rest when the wire replaces the thread. Each Newton step then wants the whole
+    90-degree spring-back, the trust region shortens it, and the shortened (linearised) rotation
+    stretches the rope; before the stretch repair at the last split level the wire kept that
+    stretch and rattled at metres per second indefinitely."""
+    sim = BatchedRopeSim(1, 40, threads=1)
+    sim.set_material(dataclasses.replace(PRESETS["silk"], damping_per_s=20.0))
+    sim.set_grasp(10, True)
+    sim.set_positions(straight_rope((-0.12, 0.0, 0.45), (1.0, 0.0, 0.0), 40, 0.012))
+    hold = np.tile([0.0, 0.0, 0.45, 0.0], (241, 1))
+    sim.simulate(hold)
+    assert np.abs(sim.velocities()).max() < 1e-3, "the thread should hang at rest before the switch"
+    sim.set_material(PRESETS["wire_rope"])
+    result = sim.simulate(hold[:121])
+    assert result.positions_m[0, -1, 2] > 0.43, "the wire should have sprung back up towards the horizontal clamp"
+    assert np.abs(sim.velocities()).max() < 0.01
+    assert result.max_stretch_ratio[0] < 1.05, "the spring-back may stretch the wire briefly, never far"
 
 
 def test_insertion_workload_benchmark_reports_solver_work():
