@@ -362,6 +362,8 @@ def jacobian_transpose_times(jac: wp.array2d(dtype=wp.mat33), values: wp.array2d
 @wp.func
 def weighted_rows(m: wp.mat33, w: float, n1: wp.vec3, n2: wp.vec3) -> wp.mat33:
     """Each row of m times W_p = w (I - n1 n1^T - n2 n2^T): gradients with contact normals removed."""
+    if n1[0] == 0.0 and n1[1] == 0.0 and n1[2] == 0.0:  # a free particle (n2 is set only with n1)
+        return m * w
     return (m - wp.outer(m @ n1, n1) - wp.outer(m @ n2, n2)) * w
 
 
