@@ -48,8 +48,6 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})  # forward-only physics
 
-ROWS_PER_BLOCK = 3
-"""Constraint rows per segment (stretch, bend_1, bend_2): one 3x3 block of J W J^T."""
 STRETCH_SWEEPS = wp.constant(2)
 """Nonlinear Gauss-Seidel sweeps on the stretch rows after each exact Newton step."""
 REPAIR_ITERATIONS = wp.constant(8)
@@ -778,7 +776,8 @@ def take_step(
         # is accepted as the partial progress it is (instead of being split into steps that the
         # trust region would shorten again, whose corrections would become spurious velocity)
         repair = int(0)
-        while shortened != 0 and last_resort != 0 and repair < REPAIR_ITERATIONS and residual > RESIDUAL_TOLERANCE * rest_length:
+        while (shortened != 0 and last_resort != 0 and repair < REPAIR_ITERATIONS
+               and residual > RESIDUAL_TOLERANCE * rest_length):
             stretch_newton(x, normal_1, normal_2, rhs, tangent, lengths, e, n, g, clamped, w_interior,
                            rest_length, stretch_alpha, floor_gs)
             residual = stretch_residual(x, rhs, e, n, rest_length, stretch_alpha)
@@ -872,9 +871,9 @@ def simulate_frames(
                 h = dt / float(split)
                 alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
                 pose = gripper_pose(gripper, e, frame, alpha)
-                residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, tangent, lengths, jac, cval,
-                                     lower_1, lower_2, diag_inv,
-                                     rhs, comp, mu, warm, lifting, lift_normal, solves, ring, e, n, g, clamped, pose, h, model, w_interior,
+                residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, tangent, lengths,
+                                     jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, warm, lifting,
+                                     lift_normal, solves, ring, e, n, g, clamped, pose, h, model, w_interior,
                                      rest_length, radius, friction, wall_step, int(split >= MAX_SPLIT))
                 if residual > tolerance and split < MAX_SPLIT:
                     for p in range(n):
