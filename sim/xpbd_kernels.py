@@ -555,7 +555,8 @@ def take_step(
     """One XPBD substep of length dt: predict, contacts, exact solve, stretch sweeps, friction.
 
     Returns the largest remaining stretch-constraint residual |C + alpha lambda| [m] so that the
-    caller can reject the step and retry with a shorter one.
+    caller can reject the step and retry with a shorter one. ``last_resort`` is 1 when the caller
+    cannot split any further: a step the trust region shortened then gets the stretch repair.
     """
     inv_dt = 1.0 / dt
     inv_dt2 = inv_dt * inv_dt
