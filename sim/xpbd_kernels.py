@@ -470,6 +470,15 @@ def solve_constraints(normal_1: wp.array2d(dtype=wp.vec3), normal_2: wp.array2d(
 
 
 @wp.func
+def positions_finite(x: wp.array2d(dtype=wp.vec3), e: int, n: int) -> int:
+    """1 while every particle is finite and within 100 m of the origin (the world's bound)."""
+    for p in range(n):
+        if not (wp.dot(x[e, p], x[e, p]) < 1.0e4):  # also true for NaN
+            return 0
+    return 1
+
+
+@wp.func
 def stretch_residual(x: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3), e: int, n: int,
                      rest_length: float, stretch_alpha: float) -> float:
     """Largest |C + alpha lambda| of the stretch rows [m]."""
@@ -784,11 +793,7 @@ def take_step(
             residual = stretch_residual(x, rhs, e, n, rest_length, stretch_alpha)
             repair = repair + 1
         if newton > 0:
-            finite = int(1)
-            for p in range(n):
-                if not (wp.dot(x[e, p], x[e, p]) < 1.0e4):  # |x| < 100 m; also false for NaN
-                    finite = 0
-            if finite == 0 or not (residual < previous_residual):
+            if positions_finite(x, e, n) == 0 or not (residual < previous_residual):
                 # no improvement (or float32 breakdown of a near-singular system): keep the iterate
                 for p in range(n):
                     x[e, p] = warm[e, p]
@@ -892,9 +897,8 @@ def simulate_frames(
                         seg = x[e, i + 1] - x[e, i]
                         worst = wp.max(worst, wp.dot(seg, seg))
                     max_stretch[e] = wp.max(max_stretch[e], wp.sqrt(worst) / rest_length)
-                    for p in range(n):
-                        if not (wp.dot(x[e, p], x[e, p]) < 1.0e4):  # |x| < 100 m; also false for NaN
-                            diverged[e] = 1
+                    if positions_finite(x, e, n) == 0:
+                        diverged[e] = 1
         if record_every > 0:
             done = frame + 1
             if done % record_every == 0:
