@@ -1,8 +1,9 @@
 """Training SAC (stable-baselines3) on the batched insertion task, with evaluation, logs and curve.
 
 Every episode is one decision (an open-loop primitive), so SAC here learns a contextual bandit:
-the discount never matters (every transition is terminal). SB3's defaults stand except the
-update-to-data ratio, see ``TrainConfig.updates_per_episode``.
+the discount never matters (every transition is terminal). SB3's defaults stand except three,
+each argued at its field of ``TrainConfig``: the update-to-data ratio, the initial entropy
+coefficient and a learning rate that decays to zero.
 """
 
 from __future__ import annotations
@@ -39,6 +40,14 @@ class TrainConfig:
     outweighs it for thousands of updates and the deterministic policy gets worse while it
     decays (measured: 46 % -> 19 % success over 4096 episodes). Auto-tuning stays on."""
 
+    learning_rate: float = 3e-4
+    """SB3's SAC default, decayed linearly to zero over the run (``learning_rate_decay``)."""
+    learning_rate_decay: bool = True
+    """At a constant rate the deterministic policy of this bandit swings between consecutive
+    batches of updates: one run's policy scored 81 % on the 512 Table II scenes before the last 64
+    gradient steps and 39 % after them. A linear decay to zero (rl-zoo's ``lin_`` schedules) lets
+    the last updates settle the policy instead of throwing it."""
+
     def run_name(self) -> str:
         return f"sac_theta-{self.theta}_flex-{self.flex}_seed-{self.seed}"
 
@@ -56,7 +65,8 @@ def train(config: TrainConfig, progress=None) -> dict:
     venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed)
     model = SAC("MlpPolicy", venv, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"),
                 gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
-                ent_coef=f"auto_{config.initial_entropy_coefficient}")
+                ent_coef=f"auto_{config.initial_entropy_coefficient}",
+                learning_rate=_learning_rate_schedule(config))
     history = []
 
     class EvalCallback(BaseCallback):
@@ -94,6 +104,14 @@ def train(config: TrainConfig, progress=None) -> dict:
                                                  "wall_s": wall_s}, indent=1))
     plot_curve(history, out / "training_curve.png", f"theta {config.theta}, flex {config.flex}")
     return {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
+
+
+def _learning_rate_schedule(config: TrainConfig):
+    """SB3 learning-rate schedule of the progress remaining (1 at the start, 0 at the end)."""
+    rate = float(config.learning_rate)
+    if not config.learning_rate_decay:
+        return rate
+    return lambda progress_remaining: rate * progress_remaining
 
 
 def plot_curve(history: list[dict], path: pathlib.Path, title: str) -> None:

@@ -38,6 +38,10 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     assert [h["episodes_trained"] for h in history] == [64, 128]
     assert all(0.0 <= h["success_rate"] <= 1.0 for h in history)
     assert any(p.name.startswith("events") for p in (out / "tb").rglob("*"))
+    # the learning rate decays linearly to zero: the last updates settle the policy
+    model = result["model"]
+    assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.lr_schedule(0.0) == 0.0
+    assert model.actor.optimizer.param_groups[0]["lr"] <= 3e-4 * 16 / 128 + 1e-12
 
 
 def test_policy_eval_names_a_missing_or_corrupt_checkpoint(tmp_path):
