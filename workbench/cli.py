@@ -167,6 +167,7 @@ POLICY_COMMANDS = {
     "export": "write the small actor-only file of a trained SAC (what ships and what eval loads)",
     "eval": "Table II: success rate and average distance of the policies and baselines",
     "angles": "the ring-angle figure: rand-theta methods on low, mid and high angles",
+    "ceiling": "how many scenes of a flexibility band any hand-built primitive inserts, per ring angle",
 }
 
 

@@ -1,6 +1,7 @@
-"""`dlo policy train|export|eval|angles`: SAC on the insertion task and Table II.
+"""`dlo policy train|export|eval|angles|ceiling`: SAC on the insertion task and Table II.
 
-Implementations live in models.policy_train / models.policy_eval / models.insertion_policy.
+Implementations live in models.policy_train / models.policy_eval / models.insertion_policy /
+models.policy_ceiling.
 """
 
 from __future__ import annotations
@@ -216,4 +217,56 @@ def run_angles(args) -> int:
     plot_angles(rows, out)
     out.with_suffix(".json").write_text(json.dumps({"rows": rows}, indent=1))
     _print_rows(rows, args.json, {"figure": str(out)})
+    return 0
+
+
+def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--theta", choices=["fix", "rand"], default="rand")
+    p.add_argument("--scenes", type=int, default=512, help="scenes sampled before the band is cut out")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the scenes (Table II's by default)")
+    p.add_argument("--band", default="0.8,1.0",
+                   help="quantiles of the scenes' true f to keep (default: the floppiest fifth)")
+    p.add_argument("--model", metavar="PATH", help="also run this policy (trained with f) on the same scenes")
+    p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
+    p.add_argument("--json", action="store_true")
+
+
+def run_ceiling(args) -> int:
+    from tqdm import tqdm
+
+    from models.insertion_policy import PolicyLoadError, load_policy
+    from models.policy_ceiling import ceiling
+
+    try:
+        band = tuple(float(x) for x in args.band.split(","))
+        if len(band) != 2:
+            raise ValueError
+    except ValueError:
+        print(f"dlo policy ceiling: error: --band {args.band!r}: give two quantiles, e.g. 0.8,1.0", file=sys.stderr)
+        return 2
+    model = None
+    if args.model:
+        try:
+            model = load_policy(args.model, expect_flexibility=True)
+        except PolicyLoadError as exc:
+            print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
+            return 2
+    with tqdm(total=1, desc="primitives", disable=args.json) as bar:
+        def progress(done, total):
+            bar.total = total
+            bar.update(done - bar.n)
+
+        result = ceiling(args.theta, args.scenes, args.seed, band, args.ring_radius, model, progress=progress)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    lo, hi = result["f_range_per_m"]
+    print(f"theta {result['theta']}, f {lo:.1f} .. {hi:.1f} 1/m (quantiles {args.band}), "
+          f"{result['family_size']} hand-built primitives per scene:")
+    for r in result["rows"]:
+        extra = (f", policy {100 * r['policy_success_rate']:5.1f} %, policy or family "
+                 f"{100 * r['policy_or_family_success_rate']:5.1f} %") if "policy_success_rate" in r else ""
+        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): any primitive {100 * r['any_family_success_rate']:5.1f} %{extra}")
+    print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every other scene "
+          "succeeded")
     return 0
