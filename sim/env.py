@@ -33,8 +33,9 @@ from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
 NUM_PARTICLES = 40
 SEGMENT_LENGTH_M = 0.012
 ROPE_RADIUS_M = 0.002
-F_RANGE_PER_M = (0.0, 60.0)
-"""Flexibility range used by the Random f baseline (wire rope to silk, eq. (2) labels)."""
+F_RANGE_PER_M = (0.0, 200.0)
+"""Flexibility range the Random f baseline draws from, uniformly: the presets' eq. (2) labels run
+from 0.05 (wire rope) to 192 1/m (silk) (``models.flex_data``; a test checks that they lie inside)."""
 THETA_RANGE_RAD = (0.0, 0.75 * np.pi)
 """Ring angles of rand theta; reset option ``ring_angle_range_rad`` narrows it (the angle figure)."""
 F_REF_PER_M = 30.0

@@ -18,6 +18,17 @@ def test_true_flexibility_orders_the_presets_from_wire_to_silk():
     assert f[0] < f[1] < f[2]
 
 
+def test_random_f_draws_over_the_whole_range_of_the_presets_labels():
+    from sim.env import F_RANGE_PER_M, F_REF_PER_M
+
+    f = true_flexibility(list(PRESETS.values()))
+    assert F_RANGE_PER_M[0] <= f.min() and f.max() <= F_RANGE_PER_M[1]
+    assert f.max() >= 0.9 * F_RANGE_PER_M[1]  # the range is the presets', not a narrower one
+    venv = InsertionVecEnv(256, theta="rand", flex="random", seed=0)
+    shown = venv.reset()[:, -1] * F_REF_PER_M  # the observation carries f / F_REF_PER_M
+    assert shown.min() < 20.0 and shown.max() > 180.0
+
+
 def test_vec_env_ends_every_episode_and_resamples_scenes():
     venv = InsertionVecEnv(4, theta="rand", flex="true", seed=0)
     obs = venv.reset()
