@@ -11,12 +11,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import shutil
 import time
 
 import numpy as np
 
 from models.insertion_policy import InsertionVecEnv
 from models.policy_eval import evaluate
+
+VALIDATION_SEED = 10_000
+"""Seed of the scenes of the periodic evaluations (the validation set); Table II and the angle
+figure evaluate on other scenes (seed 12345 by default), so selecting a checkpoint on these does
+not touch the reported figures."""
 
 
 @dataclasses.dataclass
@@ -88,7 +94,7 @@ def train(config: TrainConfig, progress=None) -> dict:
                 self.logger.record("train/avg_distance_cm", float(np.mean([i["avg_distance_cm"] for i in infos])))
             if episodes >= self.next_eval:
                 self.next_eval += config.eval_every_episodes
-                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=10_000)
+                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=VALIDATION_SEED)
                 r["episodes_trained"] = episodes
                 history.append(r)
                 self.logger.record("eval/success_rate", r["success_rate"])
@@ -103,7 +109,32 @@ def train(config: TrainConfig, progress=None) -> dict:
     (out / "history.json").write_text(json.dumps({"config": dataclasses.asdict(config), "history": history,
                                                  "wall_s": wall_s}, indent=1))
     plot_curve(history, out / "training_curve.png", f"theta {config.theta}, flex {config.flex}")
-    return {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
+    result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
+    if history:
+        best_path, best = best_checkpoint(out)
+        shutil.copyfile(best_path, out / "best.zip")
+        result["best_episodes"] = best["episodes_trained"]
+    return result
+
+
+def best_checkpoint(run_dir) -> tuple[pathlib.Path, dict]:
+    """The checkpoint of a run with the highest validation success rate (the later one on a tie)
+    and its history entry: what ``dlo policy train --export`` ships (SB3's EvalCallback keeps its
+    best model the same way). Why: a run's policy drifts between evaluations by more than the
+    seeds differ (one rand-theta run: 79 % on the Table II scenes at 3,072 episodes, 70 % at the
+    end), so the last one is not the one to ship."""
+    run_dir = pathlib.Path(run_dir)
+    try:
+        history = json.loads((run_dir / "history.json").read_text())["history"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"{run_dir}/history.json (written by `dlo policy train`) is missing or unreadable: {exc}")
+    if not history:
+        raise ValueError(f"{run_dir}/history.json has no evaluations; train with --eval-every below --episodes")
+    best = max(reversed(history), key=lambda h: h["success_rate"])
+    path = run_dir / f"checkpoint_{best['episodes_trained']}.zip"
+    if not path.is_file():
+        raise ValueError(f"{path} (the best validation checkpoint) is missing; re-run `dlo policy train`")
+    return path, best
 
 
 def _learning_rate_schedule(config: TrainConfig):

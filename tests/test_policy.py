@@ -49,10 +49,30 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     assert [h["episodes_trained"] for h in history] == [64, 128]
     assert all(0.0 <= h["success_rate"] <= 1.0 for h in history)
     assert any(p.name.startswith("events") for p in (out / "tb").rglob("*"))
+    # the best validation checkpoint is kept and is what --export ships
+    best = max(reversed(history), key=lambda h: h["success_rate"])
+    assert result["best_episodes"] == best["episodes_trained"]
+    assert (out / "best.zip").read_bytes() == (out / f"checkpoint_{best['episodes_trained']}.zip").read_bytes()
+    from workbench.cli import main as dlo
+
+    assert dlo(["policy", "export", str(out / "final.zip"), "--best", "--out", str(tmp_path / "best.pt")]) == 0
+    from models.insertion_policy import load_policy
+
+    assert load_policy(tmp_path / "best.pt").meta == {"episodes_selected": best["episodes_trained"]}
     # the learning rate decays linearly to zero: the last updates settle the policy
     model = result["model"]
     assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.lr_schedule(0.0) == 0.0
     assert model.actor.optimizer.param_groups[0]["lr"] <= 3e-4 * 16 / 128 + 1e-12
+
+
+def test_best_checkpoint_says_what_is_missing(tmp_path):
+    from models.policy_train import best_checkpoint
+
+    with pytest.raises(ValueError, match="history.json"):
+        best_checkpoint(tmp_path)
+    (tmp_path / "history.json").write_text(json.dumps({"history": [{"episodes_trained": 64, "success_rate": 0.5}]}))
+    with pytest.raises(ValueError, match="checkpoint_64.zip"):
+        best_checkpoint(tmp_path)
 
 
 def test_policy_eval_names_a_missing_or_corrupt_checkpoint(tmp_path):

@@ -38,7 +38,7 @@ def _flex_name(flag: str) -> str:
 def run_train(args) -> int:
     from tqdm import tqdm
 
-    from models.insertion_policy import export_policy, shipped_policy_path
+    from models.insertion_policy import export_policy, load_policy, shipped_policy_path
     from models.policy_train import TrainConfig, train
 
     config = TrainConfig(theta=args.theta, flex=_flex_name(args.flex), seed=args.seed, episodes=args.episodes,
@@ -47,10 +47,14 @@ def run_train(args) -> int:
     with tqdm(total=args.episodes, desc="SAC episodes", disable=args.json) as bar:
         result = train(config, progress=lambda k: bar.update(k - bar.n))
     model = result.pop("model")
-    if args.export:
+    if args.export:  # the best validation checkpoint (models.policy_train.best_checkpoint)
         path = shipped_policy_path(config.theta, config.flex, config.seed) if args.export == "shipped" else args.export
+        best = pathlib.Path(result["out_dir"]) / "best.zip"
+        if best.is_file():
+            model = load_policy(best)
         result["exported"] = str(export_policy(model, path, {"theta": config.theta, "flex": config.flex,
-                                                              "seed": config.seed, "episodes": config.episodes}))
+                                                              "seed": config.seed, "episodes": config.episodes,
+                                                              "episodes_selected": result.get("best_episodes")}))
     if args.json:
         print(json.dumps(result))
     else:
@@ -64,12 +68,18 @@ def run_train(args) -> int:
 def add_arguments_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="a final.zip / checkpoint_*.zip written by `dlo policy train`")
     p.add_argument("--out", help="output .pt (default: the shipped path for the run's setting and seed)")
+    p.add_argument("--best", action="store_true",
+                   help="export the run's best validation checkpoint instead (what `policy train --export` ships)")
 
 
 def run_export(args) -> int:
     from models.insertion_policy import export_policy, load_policy, shipped_policy_path
+    from models.policy_train import best_checkpoint
 
-    path = pathlib.Path(args.model)
+    path, selected = pathlib.Path(args.model), {}
+    if args.best:
+        path, entry = best_checkpoint(path.parent if path.suffix else path)
+        selected = {"episodes_selected": entry["episodes_trained"]}
     model = load_policy(path)
     if args.out:
         out = pathlib.Path(args.out)
@@ -81,7 +91,7 @@ def run_export(args) -> int:
             raise ValueError(f"{path.parent}/history.json names the run's setting; without it give --out ({exc})")
         out = shipped_policy_path(config["theta"], config["flex"], config["seed"])
         meta = {k: config[k] for k in ("theta", "flex", "seed", "episodes")}
-    print(export_policy(model, out, meta))
+    print(export_policy(model, out, {**meta, **selected}))
     return 0
 
 

@@ -3,7 +3,8 @@
 Stages (each one `dlo` command, so the report shows exactly what a person would type):
 1. flexibility data, the three trained estimators and Table I (`dlo flex collect|train|eval`);
 2. SAC for the four settings (rand/fix theta x with/without f), three seeds each, two runs at a
-   time on the two cores (`dlo policy train --export`);
+   time on the two cores (`dlo policy train --export`, which ships each run's best validation
+   checkpoint);
 3. Table II over all methods (`dlo policy eval`) and the ring-angle figure (`dlo policy angles`);
 4. REPORT.md: both tables, the figures, the training curves and the wall time of every stage.
 `--quick` is the same pipeline on a tiny budget (CI runs it; its numbers mean nothing).
