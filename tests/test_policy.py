@@ -58,7 +58,8 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     assert dlo(["policy", "export", str(out / "final.zip"), "--best", "--out", str(tmp_path / "best.pt")]) == 0
     from models.insertion_policy import load_policy
 
-    assert load_policy(tmp_path / "best.pt").meta == {"episodes_selected": best["episodes_trained"]}
+    assert load_policy(tmp_path / "best.pt").meta == {"theta": "fix", "flex": "true", "seed": 0, "episodes": 128,
+                                                      "episodes_selected": best["episodes_trained"]}
     # the learning rate decays linearly to zero: the last updates settle the policy
     model = result["model"]
     assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.lr_schedule(0.0) == 0.0

@@ -81,16 +81,15 @@ def run_export(args) -> int:
         path, entry = best_checkpoint(path.parent if path.suffix else path)
         selected = {"episodes_selected": entry["episodes_trained"]}
     model = load_policy(path)
-    if args.out:
-        out = pathlib.Path(args.out)
-        meta = {}
-    else:
-        try:
-            config = json.loads((path.parent / "history.json").read_text())["config"]
-        except (OSError, KeyError, ValueError) as exc:
+    try:
+        config = json.loads((path.parent / "history.json").read_text())["config"]
+    except (OSError, KeyError, ValueError) as exc:
+        if not args.out:
             raise ValueError(f"{path.parent}/history.json names the run's setting; without it give --out ({exc})")
-        out = shipped_policy_path(config["theta"], config["flex"], config["seed"])
-        meta = {k: config[k] for k in ("theta", "flex", "seed", "episodes")}
+        config = {}
+    out = (pathlib.Path(args.out) if args.out
+           else shipped_policy_path(config["theta"], config["flex"], config["seed"]))
+    meta = {k: config[k] for k in ("theta", "flex", "seed", "episodes") if k in config}
     print(export_policy(model, out, {**meta, **selected}))
     return 0
 
