@@ -27,8 +27,10 @@ _F_TABLE: dict | None = None
 
 SHIPPED_POLICY_DIR = pathlib.Path(__file__).resolve().parent.parent / "static" / "models" / "policies"
 """Small actor-only exports of the trained policies (`dlo policy export`), one per setting and seed."""
-DEFAULT_POLICY_PATH = SHIPPED_POLICY_DIR / "theta-rand_flex-true_seed-0.pt"
-"""The shipped "Ours w/ f, rand theta" policy the workbench loads."""
+DEFAULT_POLICY_PATH = SHIPPED_POLICY_DIR / "theta-rand_flex-true_seed-1.pt"
+"""The shipped "Ours w/ f, rand theta" policy the workbench loads: of the three seeds, the one with
+the best validation success (83 % of 128 validation scenes, `dlo reproduce`'s history.json), chosen
+on the validation scenes, never on Table II's."""
 EXPORT_FORMAT = "dlo-sac-actor/1"
 
 

@@ -156,7 +156,12 @@ def plot_curve(history: list[dict], path: pathlib.Path, title: str) -> None:
         return
     x = [h["episodes_trained"] for h in history]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    axes[0].plot(x, [100 * h["success_rate"] for h in history], marker="o")
+    best = max(reversed(history), key=lambda h: h["success_rate"])  # as best_checkpoint picks it
+    axes[0].plot(x, [100 * h["success_rate"] for h in history], marker="o",
+                 label=f"validation ({history[0].get('episodes', '?')} scenes, seed {VALIDATION_SEED})")
+    axes[0].plot([best["episodes_trained"]], [100 * best["success_rate"]], "r*", markersize=14,
+                 label="best: what --export ships")
+    axes[0].legend(fontsize=7, loc="lower right")
     axes[0].set(xlabel="episodes", ylabel="success rate [%]", title=title)
     axes[1].plot(x, [h["avg_distance_cm"] for h in history], marker="o", color="tab:orange")
     axes[1].set(xlabel="episodes", ylabel="avg. distance [cm]")
