@@ -275,7 +275,8 @@ def run_ceiling(args) -> int:
     for r in result["rows"]:
         extra = (f", policy {100 * r['policy_success_rate']:5.1f} %, policy or family "
                  f"{100 * r['policy_or_family_success_rate']:5.1f} %") if "policy_success_rate" in r else ""
-        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): any primitive {100 * r['any_family_success_rate']:5.1f} %{extra}")
-    print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every other scene "
-          "succeeded")
+        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): "
+              f"any primitive {100 * r['any_family_success_rate']:5.1f} %{extra}")
+    print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every "
+          "other scene succeeded")
     return 0
