@@ -1,14 +1,17 @@
-"""Which scenes any primitive of a hand-built family inserts: how far the floppy ropes can go.
+"""Which scenes of a flexibility band any of a set of tried primitives inserts, per ring angle.
 
 Table II asks how often a policy succeeds. This asks, for the scenes of one flexibility band (by
-default the floppiest fifth of f in the Table II distribution), how often at least one primitive
-of a family a person would try succeeds, per ring angle. The family is the quasi-static strategy
-for silk-like ropes, which cannot be pushed: grasp the rope 7-11 cm behind its head, turn the hand
-a quarter turn so the head hangs down, and stop over the entry face's centre (or 1-2 cm beside it,
-so the rope slides down the hole's wall), 2 or 4 cm before the face. Where the face turns sideways
-or down (theta >= pi/2) the same recipe, clipped to the action rectangle, hangs the rope in front
-of it. A scene that no member inserts is evidence, not proof, that no open-loop primitive will;
-the fraction that one inserts shows what a policy could reach there.
+default the floppiest fifth of f, on the same scenes as `dlo policy eval --by-flex` for the same
+seed), how often at least one tried primitive succeeds, per ring angle. Two sets are tried:
+- a hand-built family, the quasi-static recipe for a silk-like rope that cannot be pushed: grasp
+  it 7-11 cm behind its head, turn the hand a quarter turn so the head hangs down, and stop
+  straight above the entry face's centre (or 1-2 cm from there along the plane's normal t, so the
+  rope slides down the hole's wall), 2 or 4 cm before the face. That point lies inside the action
+  rectangle only while the face looks up enough (theta below about 1.2 rad, 0.38 pi); beyond, the
+  members are clipped to the rectangle, collapse onto fewer distinct actions and say nothing;
+- uniformly random actions in [-1, 1]^7, which cover every angle without a recipe.
+A scene that nothing inserts is evidence, not proof, that no open-loop primitive will; the
+fraction that something inserts shows what a policy could reach there.
 """
 
 from __future__ import annotations
@@ -29,12 +32,13 @@ HANG_ROTATION_RAD = np.pi / 2
 
 
 def hang_and_lower_actions(ring_angle_rad: np.ndarray, grasp_index: int, lateral_offset_m: float,
-                           stop_m: float, depth_m: float = 0.04) -> np.ndarray:
+                           stop_m: float) -> np.ndarray:
     """Actions (E, 7) of one family member for rings with the given angles."""
     from sim.env import NUM_PARTICLES
     from sim.primitive import PrimitiveConfig, unit_from_range
+    from sim.ring import Ring
 
-    config = PrimitiveConfig()
+    config, depth_m = PrimitiveConfig(), Ring().depth_m
     theta = np.asarray(ring_angle_rad, dtype=float)
     # the point straight above the entry face's centre, c - a h/2 + mu z, at s = stop: a_z = -cos theta
     a_z = -np.cos(theta)
@@ -55,54 +59,87 @@ def family():
     return list(itertools.product(GRASP_INDICES, LATERAL_OFFSETS_M, STOPS_M))
 
 
-def ceiling(theta: str = "rand", scenes: int = 512, seed: int = 12345, band=(0.8, 1.0),
-            ring_radius_m: float = 0.01, model=None, angle_range_rad=None, progress=None) -> dict:
-    """Per angle range: scenes of the band, the fraction any family member inserts, and (with
-    ``model``, a policy trained with f) the fraction the policy inserts."""
+def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, angle_range_rad=None) -> dict:
+    """The scenes of a flexibility band among ``scenes`` drawn as `dlo policy eval` draws them
+    (batches of 64 from one seeded stream), and the band's f range [1/m]."""
     from models.insertion_policy import true_flexibility
     from sim.env import DLOInsertionEnv, TaskConfig
 
     low, high = float(band[0]), float(band[1])
     if not 0.0 <= low < high <= 1.0:
         raise ValueError(f"band = {band}: give quantiles 0 <= low < high <= 1 of f, e.g. 0.8,1.0 (floppiest fifth)")
+    if scenes < 1:
+        raise ValueError(f"scenes = {scenes}: sample at least one scene")
     options = {"ring_radius_m": ring_radius_m}
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    probe = DLOInsertionEnv(scenes, TaskConfig(theta=theta, flexibility="given"), flexibility_fn=true_flexibility)
-    probe.reset_batch(seed=seed, options=options)
-    all_scenes = probe.scenes
-    f = all_scenes["flexibility"]
-    f_low, f_high = np.quantile(f, [low, high])
-    keep = np.flatnonzero((f >= f_low) & (f <= f_high))
-    picked = {k: ([v[i] for i in keep] if k == "materials" else np.asarray(v)[keep]) for k, v in all_scenes.items()}
-    env = DLOInsertionEnv(len(keep), TaskConfig(theta=theta, flexibility="given"), flexibility_fn=true_flexibility)
-    any_success = np.zeros(len(keep), dtype=bool)
-    members = family()
-    for k, (grasp, offset, stop) in enumerate(members):
+    probe = DLOInsertionEnv(min(64, scenes), TaskConfig(theta=theta, flexibility="given"),
+                            flexibility_fn=true_flexibility)
+    drawn: dict = {}
+    while not drawn or len(drawn["materials"]) < scenes:
+        probe.reset_batch(seed=seed if not drawn else None, options=options)
+        for key, value in probe.scenes.items():
+            drawn.setdefault(key, []).extend(list(value))
+    drawn = {k: (v[:scenes] if k == "materials" else np.asarray(v[:scenes])) for k, v in drawn.items()}
+    f_low, f_high = np.quantile(drawn["flexibility"], [low, high])
+    keep = np.flatnonzero((drawn["flexibility"] >= f_low) & (drawn["flexibility"] <= f_high))
+    picked = {k: ([v[i] for i in keep] if k == "materials" else v[keep]) for k, v in drawn.items()}
+    return {"scenes": picked, "f_range_per_m": [float(f_low), float(f_high)], "band_width": high - low}
+
+
+def ceiling(theta: str = "rand", scenes: int = 512, seed: int = 12345, band=(0.8, 1.0),
+            ring_radius_m: float = 0.01, model=None, random_actions: int = 64, angle_range_rad=None,
+            progress=None) -> dict:
+    """Per angle range: scenes of the band, the fraction a family member inserts, the fraction one
+    of ``random_actions`` uniform actions inserts, and (with ``model``, a policy trained with f) the
+    fraction the policy inserts."""
+    from models.insertion_policy import true_flexibility
+    from sim.env import DLOInsertionEnv, TaskConfig
+
+    cut = band_scenes(theta, scenes, seed, band, ring_radius_m, angle_range_rad)
+    picked = cut["scenes"]
+    E = len(picked["materials"])
+    env = DLOInsertionEnv(E, TaskConfig(theta=theta, flexibility="given"), flexibility_fn=true_flexibility)
+    members = [hang_and_lower_actions(picked["ring_angle_rad"], *m) for m in family()]
+    rng = np.random.default_rng(seed)
+    randoms = [rng.uniform(-1.0, 1.0, (E, 7)).astype(np.float32) for _ in range(int(random_actions))]
+    total = len(members) + len(randoms) + (model is not None)
+    done = 0
+
+    def run(actions) -> np.ndarray:
+        nonlocal done
         env.set_scenes(picked)
-        _, infos = env.step_batch(hang_and_lower_actions(picked["ring_angle_rad"], grasp, offset, stop))
-        any_success |= np.array([i["success"] for i in infos])
+        _, infos = env.step_batch(actions)
+        done += 1
         if progress is not None:
-            progress(k + 1, len(members) + (model is not None))
+            progress(done, total)
+        return np.array([i["success"] for i in infos])
+
+    family_success = np.zeros(E, dtype=bool)
+    for actions in members:
+        family_success |= run(actions)
+    random_success = np.zeros(E, dtype=bool)
+    for actions in randoms:
+        random_success |= run(actions)
+    distinct = np.array([len(np.unique(np.round(np.stack([m[e] for m in members]), 4), axis=0)) for e in range(E)])
     policy_success = None
     if model is not None:
-        obs = env.set_scenes(picked)
-        _, infos = env.step_batch(model.predict(obs, deterministic=True)[0])
-        policy_success = np.array([i["success"] for i in infos])
-        if progress is not None:
-            progress(len(members) + 1, len(members) + 1)
+        policy_success = run(model.predict(env.set_scenes(picked), deterministic=True)[0])
     angle = picked["ring_angle_rad"]
     rows = []
     for name, (a0, a1) in [*ANGLE_RANGES_RAD.items(), ("all", (-np.inf, np.inf))]:
-        m = (angle >= a0) & (angle < a1) if name != "all" else np.ones(len(keep), bool)
+        m = (angle >= a0) & (angle < a1)
         if not m.any():
             continue
-        row = {"angle_range": name, "scenes": int(m.sum()), "any_family_success_rate": float(any_success[m].mean())}
+        row = {"angle_range": name, "scenes": int(m.sum()), "distinct_family_members": float(distinct[m].mean()),
+               "any_family_success_rate": float(family_success[m].mean()),
+               "any_random_success_rate": float(random_success[m].mean()),
+               "any_tried_success_rate": float((family_success | random_success)[m].mean())}
         if policy_success is not None:
             row["policy_success_rate"] = float(policy_success[m].mean())
-            row["policy_or_family_success_rate"] = float((policy_success | any_success)[m].mean())
+            row["policy_or_tried_success_rate"] = float((policy_success | family_success | random_success)[m].mean())
         rows.append(row)
-    width = high - low
-    return {"theta": theta, "band_quantiles": [low, high], "f_range_per_m": [float(f_low), float(f_high)],
-            "family_size": len(members), "rows": rows,
+    width = cut["band_width"]
+    return {"theta": theta, "band_quantiles": [float(band[0]), float(band[1])], "f_range_per_m": cut["f_range_per_m"],
+            "family_size": len(members), "random_actions": len(randoms), "rows": rows,
             "band_rate_needed_for_85_6": float(max(0.0, (0.856 - (1.0 - width)) / width))}

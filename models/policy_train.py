@@ -102,6 +102,7 @@ def train(config: TrainConfig, progress=None) -> dict:
                 self.model.save(out / f"checkpoint_{episodes}")
             return True
 
+    (out / "best.zip").unlink(missing_ok=True)  # an earlier run's in a reused folder must not ship
     t0 = time.time()
     model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
     model.save(out / "final")
@@ -118,11 +119,10 @@ def train(config: TrainConfig, progress=None) -> dict:
 
 
 def best_checkpoint(run_dir) -> tuple[pathlib.Path, dict]:
-    """The checkpoint of a run with the highest validation success rate (the later one on a tie)
-    and its history entry: what ``dlo policy train --export`` ships (SB3's EvalCallback keeps its
-    best model the same way). Why: a run's policy drifts between evaluations by more than the
-    seeds differ (one rand-theta run: 79 % on the Table II scenes at 3,072 episodes, 70 % at the
-    end), so the last one is not the one to ship."""
+    """The checkpoint of a run with the highest validation success rate and its history entry:
+    what ``dlo policy train --export`` ships. Why: a run's policy drifts between evaluations by more
+    than the seeds differ (one rand-theta run: 79 % on the Table II scenes at 3,072 episodes, 70 %
+    at the end), so the last one is not the one to ship."""
     run_dir = pathlib.Path(run_dir)
     try:
         history = json.loads((run_dir / "history.json").read_text())["history"]
@@ -130,11 +130,16 @@ def best_checkpoint(run_dir) -> tuple[pathlib.Path, dict]:
         raise ValueError(f"{run_dir}/history.json (written by `dlo policy train`) is missing or unreadable: {exc}")
     if not history:
         raise ValueError(f"{run_dir}/history.json has no evaluations; train with --eval-every below --episodes")
-    best = max(reversed(history), key=lambda h: h["success_rate"])
+    best = best_entry(history)
     path = run_dir / f"checkpoint_{best['episodes_trained']}.zip"
     if not path.is_file():
         raise ValueError(f"{path} (the best validation checkpoint) is missing; re-run `dlo policy train`")
     return path, best
+
+
+def best_entry(history: list[dict]) -> dict:
+    """The evaluation with the highest success rate; the later one on a tie (more training)."""
+    return max(reversed(history), key=lambda h: h["success_rate"])
 
 
 def _learning_rate_schedule(config: TrainConfig):
@@ -156,7 +161,7 @@ def plot_curve(history: list[dict], path: pathlib.Path, title: str) -> None:
         return
     x = [h["episodes_trained"] for h in history]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    best = max(reversed(history), key=lambda h: h["success_rate"])  # as best_checkpoint picks it
+    best = best_entry(history)
     axes[0].plot(x, [100 * h["success_rate"] for h in history], marker="o",
                  label=f"validation ({history[0].get('episodes', '?')} scenes, seed {VALIDATION_SEED})")
     axes[0].plot([best["episodes_trained"]], [100 * best["success_rate"]], "r*", markersize=14,

@@ -60,10 +60,26 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
 
     assert load_policy(tmp_path / "best.pt").meta == {"theta": "fix", "flex": "true", "seed": 0, "episodes": 128,
                                                       "episodes_selected": best["episodes_trained"]}
+    # a later run in the same folder without evaluations ships its own final model, not the old best
+    again = train(TrainConfig(theta="fix", flex="true", episodes=32, num_envs=16, eval_every_episodes=64,
+                              eval_episodes=16, out_dir=str(tmp_path)))
+    assert "best_episodes" not in again and not (out / "best.zip").exists()
     # the learning rate decays linearly to zero: the last updates settle the policy
     model = result["model"]
     assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.lr_schedule(0.0) == 0.0
     assert model.actor.optimizer.param_groups[0]["lr"] <= 3e-4 * 16 / 128 + 1e-12
+
+
+def test_best_checkpoint_is_the_peak_of_the_validation_curve_and_the_later_one_on_a_tie(tmp_path):
+    from models.policy_train import best_checkpoint
+
+    rates = {64: 0.2, 128: 0.7, 192: 0.4, 256: 0.7, 320: 0.5}
+    (tmp_path / "history.json").write_text(json.dumps(
+        {"history": [{"episodes_trained": k, "success_rate": v} for k, v in rates.items()]}))
+    for k in rates:
+        (tmp_path / f"checkpoint_{k}.zip").write_bytes(b"")
+    path, entry = best_checkpoint(tmp_path)
+    assert path == tmp_path / "checkpoint_256.zip" and entry["success_rate"] == 0.7
 
 
 def test_best_checkpoint_says_what_is_missing(tmp_path):

@@ -8,16 +8,26 @@ import pytest
 from models.policy_ceiling import ceiling, family, hang_and_lower_actions
 
 
-def test_family_actions_lie_in_the_action_box_for_every_ring_angle():
-    theta = np.linspace(0.0, 0.75 * np.pi, 7)
+def test_family_ends_straight_above_the_entry_face_where_that_is_inside_the_action_box():
+    from sim.env import NUM_PARTICLES
+    from sim.primitive import decode_action
+    from sim.ring import Ring, insertion_direction
+
+    theta = np.linspace(0.0, 1.1, 6)
+    centre = np.tile([0.2, 0.0, 0.3], (len(theta), 1))
+    face = centre - 0.5 * Ring().depth_m * insertion_direction(theta)
     for grasp, offset, stop in family():
-        a = hang_and_lower_actions(theta, grasp, offset, stop)
-        assert a.shape == (7, 7) and np.all(np.abs(a) <= 1.0)
+        if offset:
+            continue
+        end = decode_action(hang_and_lower_actions(theta, grasp, offset, stop), centre, theta, NUM_PARTICLES)
+        np.testing.assert_allclose(end["end_pose"][:, 0], face[:, 0], atol=1e-6)  # same x: straight above
+        assert np.all(end["end_pose"][:, 2] > face[:, 2])
+        assert np.all(end["grasp_index"] == grasp)
 
 
 def test_silk_like_ropes_hung_over_a_hole_that_faces_up_go_in():
     """The quasi-static recipe works where gravity helps: the floppiest fifth, theta < 0.3 rad."""
-    result = ceiling("rand", scenes=30, seed=3, band=(0.8, 1.0), angle_range_rad=(0.0, 0.3))
+    result = ceiling("rand", scenes=30, seed=3, band=(0.8, 1.0), random_actions=0, angle_range_rad=(0.0, 0.3))
     everything = next(r for r in result["rows"] if r["angle_range"] == "all")
     assert everything["scenes"] == 6
     assert everything["any_family_success_rate"] >= 5 / 6
@@ -28,3 +38,18 @@ def test_silk_like_ropes_hung_over_a_hole_that_faces_up_go_in():
 def test_a_band_outside_the_quantiles_is_refused_with_the_fix():
     with pytest.raises(ValueError, match="0 <= low < high <= 1"):
         ceiling(band=(0.8, 1.2))
+
+
+def test_ceiling_command_prints_one_json_object_per_angle_range(capsys):
+    import json
+
+    from workbench.cli import main as dlo
+
+    assert dlo(["policy", "ceiling", "--scenes", "20", "--random-actions", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["family_size"] == len(family()) and result["random_actions"] == 2
+    rows = {r["angle_range"]: r for r in result["rows"]}
+    assert rows["all"]["scenes"] == 4  # the floppiest fifth of 20
+    for r in rows.values():
+        assert 0.0 <= r["any_family_success_rate"] <= r["any_tried_success_rate"] <= 1.0
+        assert 1 <= r["distinct_family_members"] <= len(family())

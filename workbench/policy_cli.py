@@ -49,9 +49,8 @@ def run_train(args) -> int:
     model = result.pop("model")
     if args.export:  # the best validation checkpoint (models.policy_train.best_checkpoint)
         path = shipped_policy_path(config.theta, config.flex, config.seed) if args.export == "shipped" else args.export
-        best = pathlib.Path(result["out_dir"]) / "best.zip"
-        if best.is_file():
-            model = load_policy(best)
+        if "best_episodes" in result:  # the run evaluated: ship its best checkpoint, not the last
+            model = load_policy(pathlib.Path(result["out_dir"]) / "best.zip")
         result["exported"] = str(export_policy(model, path, {"theta": config.theta, "flex": config.flex,
                                                               "seed": config.seed, "episodes": config.episodes,
                                                               "episodes_selected": result.get("best_episodes")}))
@@ -78,7 +77,7 @@ def run_export(args) -> int:
 
     path, selected = pathlib.Path(args.model), {}
     if args.best:
-        path, entry = best_checkpoint(path.parent if path.suffix else path)
+        path, entry = best_checkpoint(path if path.is_dir() else path.parent)
         selected = {"episodes_selected": entry["episodes_trained"]}
     model = load_policy(path)
     try:
@@ -236,6 +235,8 @@ def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
     p.add_argument("--band", default="0.8,1.0",
                    help="quantiles of the scenes' true f to keep (default: the floppiest fifth)")
     p.add_argument("--model", metavar="PATH", help="also run this policy (trained with f) on the same scenes")
+    p.add_argument("--random-actions", type=int, default=64,
+                   help="uniformly random actions also tried on every scene (0: the hand-built family only)")
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
     p.add_argument("--json", action="store_true")
 
@@ -265,18 +266,20 @@ def run_ceiling(args) -> int:
             bar.total = total
             bar.update(done - bar.n)
 
-        result = ceiling(args.theta, args.scenes, args.seed, band, args.ring_radius, model, progress=progress)
+        result = ceiling(args.theta, args.scenes, args.seed, band, args.ring_radius, model, args.random_actions,
+                         progress=progress)
     if args.json:
         print(json.dumps(result))
         return 0
     lo, hi = result["f_range_per_m"]
-    print(f"theta {result['theta']}, f {lo:.1f} .. {hi:.1f} 1/m (quantiles {args.band}), "
-          f"{result['family_size']} hand-built primitives per scene:")
+    print(f"theta {result['theta']}, f {lo:.1f} .. {hi:.1f} 1/m (quantiles {args.band}); tried per scene: "
+          f"{result['family_size']} hand-built primitives and {result['random_actions']} random actions")
     for r in result["rows"]:
-        extra = (f", policy {100 * r['policy_success_rate']:5.1f} %, policy or family "
-                 f"{100 * r['policy_or_family_success_rate']:5.1f} %") if "policy_success_rate" in r else ""
-        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): "
-              f"any primitive {100 * r['any_family_success_rate']:5.1f} %{extra}")
+        extra = (f", policy {100 * r['policy_success_rate']:5.1f} %, any of these "
+                 f"{100 * r['policy_or_tried_success_rate']:5.1f} %") if "policy_success_rate" in r else ""
+        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): hand-built {100 * r['any_family_success_rate']:5.1f} % "
+              f"({r['distinct_family_members']:.0f} distinct), random {100 * r['any_random_success_rate']:5.1f} %"
+              f"{extra}")
     print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every "
           "other scene succeeded")
     return 0
