@@ -277,9 +277,9 @@ def run_ceiling(args) -> int:
     for r in result["rows"]:
         extra = (f", policy {100 * r['policy_success_rate']:5.1f} %, any of these "
                  f"{100 * r['policy_or_tried_success_rate']:5.1f} %") if "policy_success_rate" in r else ""
-        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): hand-built {100 * r['any_family_success_rate']:5.1f} % "
-              f"({r['distinct_family_members']:.0f} distinct), random {100 * r['any_random_success_rate']:5.1f} %"
-              f"{extra}")
+        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): "
+              f"hand-built {100 * r['any_family_success_rate']:5.1f} % ({r['distinct_family_members']:.0f} distinct), "
+              f"random {100 * r['any_random_success_rate']:5.1f} %{extra}")
     print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every "
           "other scene succeeded")
     return 0
