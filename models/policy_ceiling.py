@@ -20,7 +20,7 @@ import itertools
 
 import numpy as np
 
-from models.policy_eval import ANGLE_RANGES_RAD
+from models.policy_eval import ANGLE_RANGES_RAD, EVAL_BATCH_SCENES
 
 GRASP_INDICES = (6, 7, 8, 9)
 """Particles behind the head (1.2 cm apart): 7.2-10.8 cm of rope hangs below the hand."""
@@ -61,7 +61,7 @@ def family():
 
 def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, angle_range_rad=None) -> dict:
     """The scenes of a flexibility band among ``scenes`` drawn as `dlo policy eval` draws them
-    (batches of 64 from one seeded stream), and the band's f range [1/m]."""
+    (batches of EVAL_BATCH_SCENES from one seeded stream), and the band's f range [1/m]."""
     from models.insertion_policy import true_flexibility
     from sim.env import DLOInsertionEnv, TaskConfig
 
@@ -73,7 +73,7 @@ def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, 
     options = {"ring_radius_m": ring_radius_m}
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    probe = DLOInsertionEnv(min(64, scenes), TaskConfig(theta=theta, flexibility="given"),
+    probe = DLOInsertionEnv(min(EVAL_BATCH_SCENES, scenes), TaskConfig(theta=theta, flexibility="given"),
                             flexibility_fn=true_flexibility)
     drawn: dict = {}
     while not drawn or len(drawn["materials"]) < scenes:

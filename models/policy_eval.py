@@ -17,10 +17,13 @@ from models.insertion_policy import InsertionVecEnv
 METHODS = ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
 ANGLE_RANGES_RAD = {"low": (0.0, np.pi / 4), "mid": (np.pi / 4, np.pi / 2), "high": (np.pi / 2, 0.75 * np.pi)}
 """The paper's angle figure: low, mid and high ring angles within rand theta."""
+EVAL_BATCH_SCENES = 64
+"""Scenes per batched rollout of an evaluation; with the seed it fixes which scenes are drawn (one
+seeded stream, a batch at a time), so whatever must see the same scenes draws them in these batches."""
 
 
 def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
-             num_envs: int = 64, policy=None, angle_range_rad=None) -> dict:
+             num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None) -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
 
     ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
@@ -57,7 +60,8 @@ def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: in
     (the same scenes as ``evaluate`` with the same seed)."""
     from models.insertion_policy import true_flexibility
 
-    successes, _, materials = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, 64, None, None)
+    successes, _, materials = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, EVAL_BATCH_SCENES,
+                                            None, None)
     f, successes = true_flexibility(materials), np.asarray(successes)
     edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)

@@ -111,9 +111,9 @@ def train(config: TrainConfig, progress=None) -> dict:
                                                  "wall_s": wall_s}, indent=1))
     plot_curve(history, out / "training_curve.png", f"theta {config.theta}, flex {config.flex}")
     result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
-    if history:
-        best_path, best = best_checkpoint(out)
-        shutil.copyfile(best_path, out / "best.zip")
+    if history:  # the checkpoint best_checkpoint(out) would read back from history.json
+        best = best_entry(history)
+        shutil.copyfile(out / f"checkpoint_{best['episodes_trained']}.zip", out / "best.zip")
         result["best_episodes"] = best["episodes_trained"]
     return result
 

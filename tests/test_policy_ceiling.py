@@ -53,3 +53,18 @@ def test_ceiling_command_prints_one_json_object_per_angle_range(capsys):
     for r in rows.values():
         assert 0.0 <= r["any_family_success_rate"] <= r["any_tried_success_rate"] <= 1.0
         assert 1 <= r["distinct_family_members"] <= len(family())
+
+
+def test_the_band_is_cut_from_the_same_scenes_as_policy_eval_by_flex():
+    """The README compares the two on one seed; the scene streams must agree (two batches here)."""
+    from models.policy_ceiling import band_scenes
+    from models.policy_eval import success_by_flexibility
+
+    class StandStill:
+        def predict(self, obs, deterministic=True):
+            return np.zeros((len(obs), 7), dtype=np.float32), None
+
+    bins = success_by_flexibility(StandStill(), "rand", "true", episodes=80, seed=7, bins=5)
+    cut = band_scenes("rand", 80, 7, (0.8, 1.0), 0.01)
+    assert cut["f_range_per_m"] == pytest.approx([bins[-1]["f_min_per_m"], bins[-1]["f_max_per_m"]])
+    assert len(cut["scenes"]["materials"]) == bins[-1]["episodes"]
