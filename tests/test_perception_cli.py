@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from workbench.cli import main
 
@@ -55,3 +56,50 @@ def test_render_then_eval_reports_the_bars(capsys, tmp_path):
     assert code == (0 if report["passed"] else 1)
     assert report["frames"] == 2 and set(report["bars"]) >= {"particle_rms_le_3mm", "ring_position_le_2mm"}
     assert report["particle_rms_mm"]["max"] < 3.0
+
+
+def test_perceive_names_a_missing_image_or_background_in_one_line(tmp_path):
+    """A path that does not exist is one error line and exit 2, never a traceback."""
+    camera = str(STATIC / "camera.yml")
+    for extra in (["--image", str(tmp_path / "missing.png")],
+                  ["--image", str(STATIC / "frame_000.jpg"), "--method", "background",
+                   "--background", str(tmp_path / "nobg.jpg")]):
+        out = subprocess.run(DLO + ["perceive", "--camera", camera, *extra], capture_output=True, text=True,
+                             timeout=300)
+        assert out.returncode == 2 and "does not exist" in out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+
+def _huge_png(path, width: int, height: int) -> None:
+    """A valid PNG header (and first chunk) of any size, a few bytes long: decoding it would take GBs."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+
+
+def test_an_oversized_image_is_refused_from_its_header_before_decoding(tmp_path, capsys, monkeypatch):
+    """A 20000 x 20000 frame (2.7 GB decoded), or one not of the calibration's size, is refused unread."""
+    import cv2
+
+    from workbench.perception.pipeline import read_image
+
+    decoded = []
+    monkeypatch.setattr(cv2, "imread", lambda *a, **k: decoded.append(a) or None)
+    huge, small = tmp_path / "huge.png", tmp_path / "small.png"
+    _huge_png(huge, 20000, 20000)
+    _huge_png(small, 640, 480)
+    camera = STATIC / "camera.yml"
+    background = ["--method", "background", "--background", str(huge)]
+    for image, flags, words in ((huge, [], "20000 x 20000 px"), (small, [], "640 x 480 px"),
+                                (STATIC / "frame_000.jpg", background, "20000 x 20000 px")):
+        assert main(["perceive", "--image", str(image), "--camera", str(camera), *flags]) == 2
+        err = capsys.readouterr().err
+        assert words in err and "calibration" in err and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(ValueError, match="megapixels"):
+        read_image(huge)  # without a camera too (the workbench's Camera panel)
+    assert decoded == []

@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:  # invalid parameters: the message names the parameter and its range
+    except (ValueError, FileNotFoundError) as exc:  # invalid parameters or paths: the message names them
         print(f"dlo {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -106,12 +106,12 @@ def _run_perceive(args) -> int:
     t0 = time.perf_counter()
     warm_up(config)
     load_ms = 1e3 * (time.perf_counter() - t0)
-    background = read_image(args.background) if args.background else None
+    background = read_image(args.background, camera) if args.background else None
     results, lines, failed = [], [], 0
     for path in images:
         t0 = time.perf_counter()
         try:
-            result = perceive(read_image(path), camera, config, background)
+            result = perceive(read_image(path, camera), camera, config, background)
         except ValueError as exc:
             if len(images) == 1:
                 raise

@@ -117,9 +117,14 @@ class Camera:
     def check_image(self, image) -> None:
         """Raise CalibrationError unless the image has this camera's size."""
         h, w = np.asarray(image).shape[:2]
-        if (w, h) != (self.width, self.height):
-            raise CalibrationError(f"image is {w} x {h} px but the calibration is for {self.width} x {self.height} px; "
-                                   "use the calibration of the camera (and resolution) that took the image")
+        self.check_size(w, h)
+
+    def check_size(self, width: int, height: int, what: str = "image") -> None:
+        """Raise CalibrationError unless ``width`` x ``height`` [px] is this camera's size."""
+        if (width, height) != (self.width, self.height):
+            raise CalibrationError(f"{what} is {width} x {height} px but the calibration is for {self.width} x "
+                                   f"{self.height} px; use the calibration of the camera (and resolution) that took "
+                                   "the image")
 
 
 def _read_matrix(fs, name: str, path) -> np.ndarray | None:

@@ -47,6 +47,8 @@ from workbench.perception.unproject import (PARTICLE_SPACING_M, GripperPlane, ch
 PARTICLES_FROM_GRASP = INPUT_PARTICLES - INPUT_GRASP
 """Particles from the grasp to the tip, both included (paper p_10..p_40): 31."""
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+MAX_IMAGE_PIXELS = 50_000_000
+"""Largest frame ``read_image`` decodes (150 MB as BGR; a RealSense colour frame is 0.9 MP)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,11 +251,46 @@ class Frame:
     """Empty-scene frame for ``SegmentConfig(method="background")``, None if absent."""
 
 
-def read_image(path) -> np.ndarray:
-    """BGR uint8 image, with an error that names the file."""
+def image_size(path) -> tuple[int, int]:
+    """(width, height) [px] of an image file as cv2.imread orients it, from its header alone."""
+    import warnings
+
+    # PIL (a matplotlib dependency) parses headers and decodes nothing until asked. PNG and JPEG are
+    # opened by their plugins directly, which (unlike Image.open) know the size of any image.
+    from PIL import Image, JpegImagePlugin, PngImagePlugin
+
+    try:
+        with open(path, "rb") as fp:
+            head = fp.read(8)
+        opener = (PngImagePlugin.PngImageFile if head.startswith(b"\x89PNG") else
+                  JpegImagePlugin.JpegImageFile if head.startswith(b"\xff\xd8\xff") else Image.open)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with opener(path) as im:
+                w, h = im.size
+                exif = Image.Exif()  # from the header's bytes: PNG's getexif() would decode the image
+                exif.load(im.info.get("exif") or b"")
+                orientation = exif.get(0x0112, 1)
+    except Image.DecompressionBombError as exc:
+        raise ValueError(f"image {path} is too large ({exc}); at most {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels "
+                         "are decoded: downscale it (and its calibration)") from None
+    except (OSError, SyntaxError, ValueError) as exc:  # PIL's UnidentifiedImageError is an OSError
+        raise ValueError(f"image {path} could not be decoded ({exc}); use PNG or JPEG") from None
+    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)  # EXIF rotations by 90 degrees
+
+
+def read_image(path, camera: Camera | None = None) -> np.ndarray:
+    """BGR uint8 image, with an error that names the file. The size is read from the header first:
+    an image over MAX_IMAGE_PIXELS, or not of ``camera``'s size, is refused before it is decoded."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image {path} does not exist")
+    w, h = image_size(path)
+    if camera is not None:
+        camera.check_size(w, h, f"image {path}")
+    if w * h > MAX_IMAGE_PIXELS:
+        raise ValueError(f"image {path} is {w} x {h} px ({w * h / 1e6:.0f} megapixels), more than the "
+                         f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels read_image decodes; downscale it (and its calibration)")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError(f"image {path} could not be decoded; use PNG or JPEG")
@@ -275,7 +312,8 @@ def load_frames(folder, camera_file: str = "camera.yml") -> list[Frame]:
         truth = json.loads(truth_path.read_text()) if truth_path.is_file() else None
         bg_path = next((path.with_name(f"{path.stem}_background{s}") for s in IMAGE_SUFFIXES
                         if path.with_name(f"{path.stem}_background{s}").is_file()), None)
-        frames.append(Frame(path, read_image(path), camera, truth, read_image(bg_path) if bg_path else None))
+        frames.append(Frame(path, read_image(path, camera), camera, truth,
+                            read_image(bg_path, camera) if bg_path else None))
     if not frames:
         raise FileNotFoundError(f"frame folder {folder} has no images ({', '.join(IMAGE_SUFFIXES)})")
     return frames
