@@ -38,6 +38,11 @@ def shipped_checkpoint(kind: str) -> pathlib.Path:
     return SHIPPED_DIR / f"flex_{kind}.pt"
 
 
+POINT_RANGE_M = 1.0
+"""Largest |x| or |z| of an observed point [m]. p_21..p_40 lie 11 to 30 segments of 1.2 cm (at most
+0.36 m) from the grasp, so anything beyond a metre is not this rope (millimetres, say)."""
+
+
 def validate_points(points_m) -> np.ndarray:
     """Return the points as a (B, 20, 2) float array, or raise ValueError saying what is wrong."""
     p = np.asarray(points_m, dtype=float)
@@ -50,6 +55,9 @@ def validate_points(points_m) -> np.ndarray:
                          f"got {p.shape[1]}")
     if not np.all(np.isfinite(p)):
         raise ValueError("points contain NaN or infinite coordinates")
+    if np.abs(p).max() > POINT_RANGE_M:
+        raise ValueError(f"a point has a coordinate of {np.abs(p).max():.4g} m; give [x, z] in metres from the "
+                         f"grasp, each within +-{POINT_RANGE_M:g} m (the observed rope reaches 0.36 m)")
     return p
 
 

@@ -128,6 +128,27 @@ def test_estimate_command_reports_bad_files(tmp_path, capsys):
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
+def test_estimate_refuses_points_outside_a_physical_range_and_too_deep_json(tmp_path, capsys):
+    """Coordinates beyond +-1 m (1e30 gave -Infinity, 1e308 NaN, both with exit 0) and a 100,000-deep
+    array (a RecursionError) are one error line and exit 2; what is printed is strict JSON."""
+    for name, text in {"far.json": json.dumps({"points": [[1e30, -1e30]] * 20}),
+                       "farther.json": json.dumps({"points": [[1e308, -1e308]] * 20}),
+                       "mm.json": json.dumps({"points": [[120.0, -40.0]] * 20}),
+                       "deep.json": '{"points": ' + "[" * 100_000 + "]" * 100_000 + "}"}.items():
+        (tmp_path / name).write_text(text)
+        for model in ("gnn", "analytic"):
+            rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
+                                             ["--points", str(tmp_path / name), "--model", model, "--json"]))
+            out = capsys.readouterr()
+            assert rc == 2 and out.out == "", (name, model, out.out)
+            assert name in out.err and len(out.err.strip().splitlines()) == 1
+            assert "1 m" in out.err or "too deeply" in out.err
+    (tmp_path / "ok.json").write_text(json.dumps({"points": [[0.01 * k, -0.001 * k * k] for k in range(11, 31)]}))
+    assert flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
+                                       ["--points", str(tmp_path / "ok.json"), "--model", "analytic", "--json"])) == 0
+    json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
+
+
 def test_shipped_gnn_estimates_a_settled_rope(tmp_path, capsys):
     from models.flex_estimators import shipped_checkpoint
 

@@ -8,6 +8,7 @@ are hidden).
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import sys
 import time
@@ -18,7 +19,7 @@ DEFAULT_EVAL_SET = DEFAULT_DIR / "flex_eval_set.npz"
 
 
 def _emit(obj: dict, as_json: bool, lines: list[str]) -> None:
-    print(json.dumps(obj) if as_json else "\n".join(lines))
+    print(json.dumps(obj, allow_nan=False) if as_json else "\n".join(lines))  # strict JSON: no NaN/Infinity
 
 
 def _fail(message: str) -> int:
@@ -149,7 +150,8 @@ def run_eval(args) -> int:
 def add_arguments_estimate(p) -> None:
     p.add_argument("--points", type=pathlib.Path, required=True,
                    help='JSON file {"points": [[x, z], ...]}: paper p_21..p_40 (20 points) in the gripper '
-                        "plane [m], origin at the grasp, x along the clamp, z up")
+                        "plane [m], origin at the grasp, x along the clamp, z up; finite, each coordinate within "
+                        "+-1 m")
     p.add_argument("--model", choices=["gnn", "mlp", "analytic", "gnn-noaug"], default="gnn")
     p.add_argument("--checkpoint", type=pathlib.Path, default=None, help="default: the shipped one")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -164,13 +166,18 @@ def run_estimate(args) -> int:
         return _fail(f"points file {args.points} does not exist")
     except (OSError, json.JSONDecodeError) as exc:
         return _fail(f"points file {args.points} is not valid JSON ({exc})")
+    except RecursionError:
+        return _fail(f'points file {args.points} nests JSON arrays too deeply; give {{"points": [[x, z], ...]}}')
     if not isinstance(obj, dict) or "points" not in obj:
         return _fail(f'points file {args.points} must hold a JSON object with a "points" list')
     try:
         points = validate_points(obj["points"])
         f = float(load_estimator(args.model, args.checkpoint).predict(points)[0])
-    except (FileNotFoundError, ValueError, TypeError) as exc:
+    except (FileNotFoundError, ValueError, TypeError, RecursionError) as exc:
         return _fail(f"{args.points}: {exc}")
+    if not math.isfinite(f):
+        return _fail(f"{args.points}: the {args.model} estimator gave f = {f} for these points; check that they "
+                     "are p_21..p_40 of a hanging rope")
     _emit({"flexibility": f, "model": args.model}, args.json, [f"flexibility f = {f:.4f} 1/m ({args.model})"])
     return 0
 
