@@ -137,6 +137,37 @@ def test_exported_policy_acts_like_the_trained_one_and_bad_files_are_named(tmp_p
             load_policy(path)
 
 
+def test_policy_export_writes_into_static_only_with_ship(tmp_path, monkeypatch, capsys):
+    """Without --out, `policy export` and `policy train --export` overwrote the shipped
+    static/models/policies/*.pt; now that needs --ship, and without either they refuse in one line."""
+    from stable_baselines3 import SAC
+
+    import models.insertion_policy as ip
+    import models.policy_train as pt
+    from workbench.cli import main
+
+    shipped_dir = tmp_path / "static"
+    real = ip.shipped_policy_path
+    monkeypatch.setattr(ip, "shipped_policy_path", lambda t, f, s, folder=shipped_dir: real(t, f, s, folder))
+    monkeypatch.setattr(pt, "train", lambda *a, **k: pytest.fail("trained before refusing"))
+    run = tmp_path / "run"
+    run.mkdir()
+    SAC("MlpPolicy", InsertionVecEnv(2, theta="rand", flex="true", seed=1), seed=0).save(run / "final.zip")
+    (run / "history.json").write_text(json.dumps({"config": {"theta": "rand", "flex": "true", "seed": 4}}))
+    shipped = real("rand", "true", 4, shipped_dir)
+    for argv in (["policy", "export", str(run / "final.zip")], ["policy", "train", "--export"],
+                 ["policy", "export", str(run / "final.zip"), "--ship", "--out", str(tmp_path / "p.pt")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "--ship" in err and ("--out" in err or "--export" in err) and len(err.strip().splitlines()) == 1
+        assert not shipped_dir.exists()
+    assert main(["policy", "export", str(run / "final.zip"), "--out", str(tmp_path / "p.pt")]) == 0
+    assert (tmp_path / "p.pt").is_file() and not shipped_dir.exists()
+    assert main(["policy", "export", str(run / "final.zip"), "--ship"]) == 0
+    assert shipped.is_file() and str(shipped) in capsys.readouterr().out
+    assert ip.load_policy(shipped).meta["seed"] == 4
+
+
 def test_table_ii_markdown_has_the_papers_columns_and_std_over_seeds():
     from models.policy_eval import METHODS, table_markdown
 

@@ -25,14 +25,26 @@ def add_arguments_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=int, default=2048, help="episodes between evaluations")
     p.add_argument("--eval-episodes", type=int, default=256)
     p.add_argument("--out", default="runs/policy", help="output folder (model, TensorBoard logs, curve)")
-    p.add_argument("--export", metavar="PATH", nargs="?", const="shipped",
-                   help="also write the small actor-only file the workbench and `dlo policy eval` load "
-                        "(default: static/models/policies/theta-*_flex-*_seed-*.pt)")
+    p.add_argument("--export", metavar="PATH", nargs="?", const="",
+                   help="also write the small actor-only file the workbench and `dlo policy eval` load to PATH")
+    p.add_argument("--ship", action="store_true",
+                   help="export to static/models/policies/theta-*_flex-*_seed-*.pt instead, replacing the shipped "
+                        "policy the workbench and `dlo policy eval` load (as `dlo reproduce --ship`)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def _flex_name(flag: str) -> str:
     return "true" if flag == "true" else "none"
+
+
+def _export_target(out: str | None, ship: bool, shipped: str, out_flag: str) -> pathlib.Path:
+    """Where an export goes: ``out``, or the shipped file with ``ship``; never static/ by default."""
+    if out and ship:
+        raise ValueError(f"give {out_flag} PATH or --ship, not both")
+    if not out and not ship:
+        raise ValueError(f"give {out_flag} PATH.pt to write the exported policy there, or --ship to replace the "
+                         f"shipped {shipped}")
+    return pathlib.Path(out) if out else pathlib.Path(shipped)
 
 
 def run_train(args) -> int:
@@ -44,14 +56,17 @@ def run_train(args) -> int:
     config = TrainConfig(theta=args.theta, flex=_flex_name(args.flex), seed=args.seed, episodes=args.episodes,
                          num_envs=args.envs, eval_every_episodes=args.eval_every, eval_episodes=args.eval_episodes,
                          out_dir=args.out, updates_per_episode=args.updates_per_episode)
+    export = None
+    if args.export is not None or args.ship:  # checked before hours of training, not after
+        export = _export_target(args.export, args.ship, str(shipped_policy_path(config.theta, config.flex, config.seed)),
+                                "--export")
     with tqdm(total=args.episodes, desc="SAC episodes", disable=args.json) as bar:
         result = train(config, progress=lambda k: bar.update(k - bar.n))
     model = result.pop("model")
-    if args.export:  # the best validation checkpoint (models.policy_train.best_checkpoint)
-        path = shipped_policy_path(config.theta, config.flex, config.seed) if args.export == "shipped" else args.export
+    if export is not None:  # the best validation checkpoint (models.policy_train.best_checkpoint)
         if "best_episodes" in result:  # the run evaluated: ship its best checkpoint, not the last
             model = load_policy(pathlib.Path(result["out_dir"]) / "best.zip")
-        result["exported"] = str(export_policy(model, path, {"theta": config.theta, "flex": config.flex,
+        result["exported"] = str(export_policy(model, export, {"theta": config.theta, "flex": config.flex,
                                                               "seed": config.seed, "episodes": config.episodes,
                                                               "episodes_selected": result.get("best_episodes")}))
     if args.json:
@@ -66,9 +81,12 @@ def run_train(args) -> int:
 
 def add_arguments_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="a final.zip / checkpoint_*.zip written by `dlo policy train`")
-    p.add_argument("--out", help="output .pt (default: the shipped path for the run's setting and seed)")
+    p.add_argument("--out", help="output .pt")
+    p.add_argument("--ship", action="store_true",
+                   help="write to static/models/policies/theta-*_flex-*_seed-*.pt for the run's setting and seed "
+                        "instead, replacing the shipped policy (as `dlo reproduce --ship`)")
     p.add_argument("--best", action="store_true",
-                   help="export the run's best validation checkpoint instead (what `policy train --export` ships)")
+                   help="export the run's best validation checkpoint instead (what `policy train --export` writes)")
 
 
 def run_export(args) -> int:
@@ -82,12 +100,13 @@ def run_export(args) -> int:
     model = load_policy(path)
     try:
         config = json.loads((path.parent / "history.json").read_text())["config"]
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, RecursionError) as exc:
         if not args.out:
             raise ValueError(f"{path.parent}/history.json names the run's setting; without it give --out ({exc})")
         config = {}
-    out = (pathlib.Path(args.out) if args.out
-           else shipped_policy_path(config["theta"], config["flex"], config["seed"]))
+    shipped = ("static/models/policies/theta-*_flex-*_seed-*.pt" if not config
+               else str(shipped_policy_path(config["theta"], config["flex"], config["seed"])))
+    out = _export_target(args.out, args.ship, shipped, "--out")
     meta = {k: config[k] for k in ("theta", "flex", "seed", "episodes") if k in config}
     print(export_policy(model, out, {**meta, **selected}))
     return 0
