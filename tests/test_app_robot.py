@@ -209,10 +209,12 @@ def test_plan_sends_the_policy_suggestion_and_says_which_primitive_is_planned(vi
     assert sent["start"] == pytest.approx(list(REACHABLE_START)) and sent["end"] == pytest.approx(list(REACHABLE_END))
     assert sent["lift_height_m"] == pytest.approx(0.30)  # sim.primitive's lift
     # The bridge planned exactly these poses (simulator frame, through T_base_sim and back): the
-    # descent ends on the grasp particle, the insertion starts at the start pose and ends at the end.
+    # descent ends above the grasp particle, where the finger pads clear the table (10.5 mm), the
+    # insertion starts at the start pose and ends at the end.
     starts = {s["name"]: s["t_start_s"] for s in plan.steps if s["type"] == "segment"}
     at = lambda t: plan.tcp_sim[int(np.argmin(np.abs(plan.t - t)))]  # noqa: E731
-    assert np.allclose(at(starts["lift"])[:3], sent["grasp"], atol=2e-3)
+    grasp_tcp = [sent["grasp"][0], sent["grasp"][1], max(sent["grasp"][2], 0.0105)]
+    assert np.allclose(at(starts["lift"])[:3], grasp_tcp, atol=2e-3)
     assert np.allclose(at(starts["insert"]), REACHABLE_START, atol=2e-3)
     assert np.allclose(plan.tcp_sim[-1], REACHABLE_END, atol=2e-3)
 

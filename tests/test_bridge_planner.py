@@ -70,7 +70,7 @@ def test_every_planned_primitive_respects_the_joint_limits(kin, planner):
 def test_full_speed_joint_plans_respect_the_unscaled_limits(kin, planner):
     rng = np.random.default_rng(3)
     done = 0
-    for _ in range(30):
+    for _ in range(45):  # the path, not only the target, must stay in the box: some are refused
         target = np.clip(READY_Q + rng.uniform(-0.7, 0.7, 7), kin.limits.q_min + 0.02,
                          kin.limits.q_max - 0.02)
         try:
@@ -117,9 +117,13 @@ def test_out_of_workspace_targets_are_refused(planner):
     prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.1, 0.0),
                      (0.7, 0.0, 0.1, 0.0), None)
     assert refusal(planner.plan_primitive, prim, READY_Q).code == ErrorCode.OUT_OF_WORKSPACE
-    below = Primitive(np.array([0.0, 0.0, -0.1]), 0.1, (0.0, 0.0, 0.1, 0.0),
-                      (0.1, 0.0, 0.1, 0.0), None)
+    below = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.0, 0.0, 0.1, 0.0),
+                      (0.1, 0.0, -0.1, 0.0), None)
     assert refusal(planner.plan_primitive, below, READY_Q).code == ErrorCode.OUT_OF_WORKSPACE
+    under_table = Primitive(np.array([0.0, 0.0, -0.1]), 0.1, (0.0, 0.0, 0.1, 0.0),
+                            (0.1, 0.0, 0.1, 0.0), None)
+    err = refusal(planner.plan_primitive, under_table, READY_Q)
+    assert err.code == ErrorCode.COLLISION and "below the table top" in err.message
 
 
 def test_out_of_limit_joint_targets_are_refused(kin, planner):
@@ -155,12 +159,16 @@ def test_self_colliding_joint_targets_are_refused(kin):
     assert err.code == ErrorCode.COLLISION and "link" in err.message
 
 
-def test_T_base_sim_moves_the_whole_primitive(kin, planner):
+def test_the_cells_T_base_sim_moves_the_whole_primitive_and_a_request_cannot(kin, planner):
     prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (-0.1, 0.0, 0.15, 0.1),
                      (0.0, 0.0, 0.15, 0.1), None)
     T = np.eye(4)
     T[:3, 3] = (0.5, 0.1, 0.0)
-    shifted = Primitive(prim.grasp, prim.lift_height_m, prim.start, prim.end, T)
-    plan = planner.plan_primitive(shifted, READY_Q)
+    cell = Planner(kin, PlannerConfig(T_base_sim=tuple(map(tuple, T))))
+    plan = cell.plan_primitive(prim, READY_Q)
     np.testing.assert_allclose(kin.fk(plan.q_end).translation, [0.5, 0.1, 0.15], atol=1e-4)
     assert plan.baseMsim.isApprox(as_transform(T))
+    repeated = Primitive(prim.grasp, prim.lift_height_m, prim.start, prim.end, T)
+    assert cell.plan_primitive(repeated, READY_Q).baseMsim.isApprox(as_transform(T))
+    err = refusal(planner.plan_primitive, repeated, READY_Q)  # not this planner's cell
+    assert err.code == ErrorCode.INVALID_REQUEST and "cell" in err.message

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 from .protocol import (
     DEFAULT_HEARTBEAT_TIMEOUT_S,
@@ -55,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="box every TCP target must lie in, robot base frame [m]")
     parser.add_argument("--no-realtime", action="store_true",
                         help="franka backend: do not require a realtime kernel")
+    parser.add_argument("--parent-pid", type=int, default=None,
+                        help="stop the arm and exit when this process is gone (the workbench "
+                        "passes its own PID, so that a killed workbench leaves no bridge)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: server.shutdown())
+        if args.parent_pid is not None:
+            threading.Thread(target=_watch_parent, args=(args.parent_pid, server),
+                             name="bridge-parent", daemon=True).start()
         print(
             f"dlo bridge: ready on {server.endpoint} (state {server.state_endpoint}), "
             f"backend {backend.name}, robot {model}",
@@ -125,6 +132,33 @@ def run(args: argparse.Namespace) -> int:
         )
         server.serve_forever()
     return 0
+
+
+PARENT_POLL_S = 0.05
+
+
+def _watch_parent(pid: int, server) -> None:
+    """Stop the arm and shut the bridge down once process ``pid`` is gone (or this process was
+    handed to another parent, which is what a parent's death does): a parent-death signal
+    alone would fire when the parent's spawning *thread* ends, not the parent."""
+    while True:
+        if os.getppid() != pid or not _alive(pid):
+            logging.getLogger(__name__).warning(
+                "parent process %d is gone: stopping the arm and exiting", pid)
+            server.backend.stop()
+            server.shutdown()
+            return
+        time.sleep(PARENT_POLL_S)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # exists, owned by someone else
+    return True
 
 
 @contextlib.contextmanager

@@ -25,6 +25,7 @@ import numpy as np
 import zmq
 
 from .protocol import PROTOCOL_VERSION
+from .security import connect_curve
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5755"
 
@@ -280,11 +281,15 @@ class BridgeClient:
 class StateSubscriber:
     """Receives the bridge's published state messages."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, token: str | None = None):
+        """``token``: the bridge's, when it has one (its state stream is then CURVE-encrypted
+        with keys derived from it, security.py); without it nothing is received."""
         self._ctx = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.SUB)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.SUBSCRIBE, b"")
+        if token:
+            connect_curve(self._sock, token)
         self._sock.connect(endpoint)
 
     def recv(self, timeout_s: float = 1.0) -> BridgeState | None:

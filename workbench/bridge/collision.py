@@ -5,9 +5,11 @@ disables (for the FR3 the same pairs with ``fr3_`` link names) and minus pairs r
 to the same joint (the locked fingers and the hand). The environment, given in the simulator's
 frame and placed in the base frame through ``T_base_sim``:
 
-- the table: a slab whose top face is the plane z = 0 of the simulator frame. The base links
-  (link0, link1) stand on it and the fingers must touch it to pick a rope lying on it, so those
-  are not checked against it; every other link is.
+- the table: a slab whose top face is the plane z = 0 of the simulator frame, placed by the
+  cell's ``T_base_sim`` (the planner's configuration, never a request's). The base links
+  (link0, link1) stand on it and are not checked against it; every other link is, the fingers
+  included (the planner grasps with the TCP high enough for the pads to clear it:
+  ``finger_depth_below_tcp_m``).
 - the ring: conservatively a solid cylinder of the ring's outer radius and depth on its axis
   (the gripper never goes through the hole; the rope does), checked against every link but the
   base.
@@ -30,7 +32,7 @@ from .kinematics import Kinematics
 TABLE_HALF_EXTENT_M = 2.0
 TABLE_THICKNESS_M = 0.2
 
-_NOT_AGAINST_TABLE = ("link0", "link1", "leftfinger", "rightfinger")
+_NOT_AGAINST_TABLE = ("link0", "link1")
 _NOT_AGAINST_RING = ("link0",)
 
 
@@ -42,6 +44,27 @@ def srdf_disabled_pairs(srdf_path, link_prefix: str) -> set[frozenset[str]]:
         a, b = (elem.attrib[k].replace("panda_", link_prefix, 1) for k in ("link1", "link2"))
         pairs.add(frozenset((a, b)))
     return pairs
+
+
+def _depth_below_tcp(kin: Kinematics, geom: pin.GeometryModel, n_robot: int) -> float:
+    """Largest TCP-z coordinate (the approach axis) of the geometry rigidly attached to the
+    TCP's joint: how far below the TCP the finger pads reach when grasping from above [m]."""
+    tcp = kin.model.frames[kin.tcp_id]
+    tcpMjoint = tcp.placement.inverse()
+    depth = -np.inf
+    for g in geom.geometryObjects[:n_robot]:
+        if g.parentJoint != tcp.parentJoint:
+            continue
+        shape = g.geometry
+        if isinstance(shape, coal.Box):
+            h = np.asarray(shape.halfSide)
+            points = np.array([[a * h[0], b * h[1], c * h[2]]
+                               for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
+        else:
+            points = np.array([shape.vertex(i) for i in range(shape.num_vertices)])
+        M = tcpMjoint * g.placement
+        depth = max(depth, float(np.max((points @ M.rotation.T + M.translation)[:, 2])))
+    return depth
 
 
 @dataclass(frozen=True)
@@ -103,6 +126,8 @@ class CollisionChecker:
                 if not any(link_of[i] == prefix + s for s in _NOT_AGAINST_RING):
                     geom.addCollisionPair(pin.CollisionPair(i, ring_id))
 
+        self.finger_depth_below_tcp_m = _depth_below_tcp(kin, geom, n_robot)
+        """How far the hand's geometry reaches beyond the TCP along its approach axis [m]."""
         self.geom = geom
         self.geom_data = geom.createData()
         self._names = [

@@ -195,6 +195,58 @@ class Kinematics:
         pin.framesForwardKinematics(self.model, data, np.asarray(q, dtype=float))
         return data.oMf[self.tcp_id].copy()
 
+    def frame_positions(self, qs: np.ndarray, frame_ids: list[int]) -> np.ndarray:
+        """Positions of frames in the base frame for every row of ``qs`` (N, 7): (N, F, 3) [m].
+
+        The same forward kinematics as Pinocchio's, vectorised over samples (the arm's joints are
+        all revolute about their local z), so that a plan's 1 kHz samples can be checked. Each
+        rotation is kept as nine arrays of N, which numpy combines fastest."""
+        qs = np.atleast_2d(np.asarray(qs, dtype=float))
+        model = self.model
+        if any(model.joints[j].shortname() != "JointModelRZ" for j in range(1, model.njoints)):
+            out = np.empty((len(qs), len(frame_ids), 3))
+            data = self.data
+            for i, q in enumerate(qs):
+                pin.framesForwardKinematics(model, data, q)
+                out[i] = [data.oMf[f].translation for f in frame_ids]
+            return out
+        n = len(qs)
+        cos, sin = np.cos(qs.T), np.sin(qs.T)
+        one, zero = np.ones(n), np.zeros(n)
+        R = [[[one, zero, zero], [zero, one, zero], [zero, zero, one]]]
+        p = [[zero, zero, zero]]
+        for j in range(1, model.njoints):
+            M = model.jointPlacements[j]
+            Rp, pp = R[model.parents[j]], p[model.parents[j]]
+            t, Mr = M.translation, M.rotation
+            p.append([pp[i] + Rp[i][0] * t[0] + Rp[i][1] * t[1] + Rp[i][2] * t[2] for i in range(3)])
+            A = [[Rp[i][0] * Mr[0, k] + Rp[i][1] * Mr[1, k] + Rp[i][2] * Mr[2, k] for k in range(3)]
+                 for i in range(3)]
+            c, s_ = cos[j - 1], sin[j - 1]  # times Rz(q): only the first two columns turn
+            R.append([[c * a[0] + s_ * a[1], c * a[1] - s_ * a[0], a[2]] for a in A])
+        out = np.empty((n, len(frame_ids), 3))
+        for k, f in enumerate(frame_ids):
+            frame = model.frames[f]
+            Rj, pj, t = R[frame.parentJoint], p[frame.parentJoint], frame.placement.translation
+            for i in range(3):
+                out[:, k, i] = pj[i] + Rj[i][0] * t[0] + Rj[i][1] * t[1] + Rj[i][2] * t[2]
+        return out
+
+    def reach_bounds_m(self, frame_ids: list[int]) -> np.ndarray:
+        """Per arm joint, an upper bound on the distance from its axis to any of the frames'
+        origins (the chain's link lengths summed), shape (7,) [m]: turning joint j by dq moves
+        such a point by at most reach[j] |dq|."""
+        model = self.model
+        reach = np.zeros(model.nq)
+        for f in frame_ids:
+            frame = model.frames[f]
+            length, j = float(np.linalg.norm(frame.placement.translation)), frame.parentJoint
+            while j > 0:
+                reach[j - 1] = max(reach[j - 1], length)
+                length += float(np.linalg.norm(model.jointPlacements[j].translation))
+                j = model.parents[j]
+        return reach
+
     def within_limits(self, q: np.ndarray, margin: float = 0.0) -> bool:
         q = np.asarray(q)
         return bool(

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import collections
+import os
 import re
 import subprocess
 import sys
@@ -49,7 +50,7 @@ class LocalBridge:
         return BridgeClient(self.endpoint, **kwargs)
 
     def subscriber(self) -> StateSubscriber:
-        return StateSubscriber(self.state_endpoint)
+        return StateSubscriber(self.state_endpoint, token=self.server.config.token)
 
     def __enter__(self) -> "LocalBridge":
         self._thread = self.server.start_background()
@@ -79,12 +80,14 @@ class BridgeProcess:
 
 
 def spawn_bridge(args: list[str], python: str = sys.executable) -> BridgeProcess:
-    """Start ``python -m workbench.bridge ARGS`` and wait for its ready line.
+    """Start ``python -m workbench.bridge ARGS`` and wait for its ready line. The child watches
+    this process (``--parent-pid``): if this process dies, even by SIGKILL, the bridge stops its
+    arm and exits.
 
     Raises RuntimeError with the process's output if it exits before it is ready.
     """
     proc = subprocess.Popen(
-        [python, "-m", "workbench.bridge", *args],
+        [python, "-m", "workbench.bridge", *args, "--parent-pid", str(os.getpid())],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

@@ -10,9 +10,18 @@ robot base. Its steps:
 
 Each Cartesian segment is cut into waypoints at most ``cartesian_step_m`` and
 ``angular_step_rad`` apart, solved by CLIK seeded from the previous waypoint (so the joint path
-is continuous and stays on one IK branch), checked against joint limits, the workspace box,
-self-collision, the table and the ring, and timed rest-to-rest within the joint limits
-(timing.py). Nothing here moves the robot: the server stores the plan and a backend runs it.
+is continuous and stays on one IK branch), timed rest-to-rest within the joint limits
+(timing.py) and checked: every 1 kHz sample against the joint limits and, for the TCP and the
+hand's links, the workspace box (grown by ``hand_margin_m`` for the links); samples at most ``collision_step_rad`` of joint motion apart
+against self-collision, the table and the ring. Nothing here moves the robot: the server
+stores the plan and a backend runs it.
+
+The cell is the bridge's, not a request's (issue 13): the simulator-to-base transform and the
+table come from ``PlannerConfig``; a request may add the ring, never move the table. The
+fingers are checked against the table too, so the grasp's TCP height is raised to where the
+finger pads clear the table top (a particle lying on the table is then between the pads).
+
+Every plan is bounded (protocol.py): its duration, and the time it takes to compute.
 
 Must not import the server or the backends.
 """
@@ -21,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Union
 
@@ -28,10 +38,16 @@ import numpy as np
 import pinocchio as pin
 
 from .collision import CollisionChecker
-from .frames import Ring, as_transform, sim_pose_of_tcp, tcp_in_sim
+from .frames import Ring, as_transform, default_T_base_sim, sim_pose_of_tcp, tcp_in_sim
 from .kinematics import Kinematics
-from .protocol import ErrorCode, ProtocolError
-from .timing import TimedSegment, time_segment
+from .protocol import (
+    MAX_PLAN_DURATION_S,
+    MAX_PLANNING_TIME_S,
+    MAX_PREVIEW_SAMPLES,
+    ErrorCode,
+    ProtocolError,
+)
+from .timing import TimedSegment, TooLong, time_segment
 
 
 @dataclass(frozen=True)
@@ -42,6 +58,10 @@ class PlannerConfig:
     """Lower corner of the box every TCP target must lie in, robot base frame [m]."""
     workspace_max_m: tuple[float, float, float] = (0.85, 0.5, 0.8)
     """Upper corner of that box, robot base frame [m]."""
+    hand_margin_m: float = 0.1
+    """The origins of link7, link8, the hand and the fingers must stay within the workspace box
+    grown by this much on every side, at every sample; the TCP within the box itself [m]. (Half
+    the hand's length: a TCP at a face of the box may turn its hand across the face.)"""
     speed_scale: float = 0.25
     """Default fraction of Franka's velocity, acceleration and jerk limits a plan may use."""
     cartesian_step_m: float = 0.01
@@ -64,6 +84,18 @@ class PlannerConfig:
     gripper_speed_mps: float = 0.05
     gripper_dwell_s: float = 0.5
     """Time the preview reserves for each gripper action [s]."""
+    T_base_sim: tuple[tuple[float, ...], ...] = tuple(map(tuple, default_T_base_sim()))
+    """The cell's simulator-to-base transform (4x4, row-major): where the table and the task's
+    frame are for this robot. A fact of the cell, configured on the bridge; a request may
+    repeat it but never change it."""
+    finger_table_clearance_m: float = 0.001
+    """Gap kept between the finger pads and the table top when grasping [m]."""
+    max_plan_duration_s: float = MAX_PLAN_DURATION_S
+    max_planning_time_s: float = MAX_PLANNING_TIME_S
+
+
+BOX_SCREEN_STRIDE = 16
+"""Samples between the workspace check's forward kinematics where nothing is near a face."""
 
 
 @dataclass(frozen=True)
@@ -116,8 +148,9 @@ class Primitive:
     start: tuple[float, float, float, float]
     """Gripper pose (x, y, z, pitch) where the insertion starts, simulator frame [m, rad]."""
     end: tuple[float, float, float, float]
-    T_base_sim: np.ndarray
-    """Simulator-to-base transform, shape (4, 4)."""
+    T_base_sim: np.ndarray | None
+    """Simulator-to-base transform, shape (4, 4), if the request named one (it must be the
+    cell's: ``PlannerConfig.T_base_sim``)."""
 
     @classmethod
     def from_message(cls, msg: dict[str, Any]) -> "Primitive":
@@ -152,8 +185,24 @@ class Planner:
     def __init__(self, kin: Kinematics, config: PlannerConfig = PlannerConfig()):
         self.kin = kin
         self.config = config
+        self.baseMsim = as_transform(np.array(config.T_base_sim))
+        """The cell's simulator-to-base transform (the table is its z = 0 plane)."""
         self._ids = itertools.count(1)
         self._checkers: dict[bytes, CollisionChecker] = {}
+        prefix = kin.spec.link_prefix
+        self._box_frames = [kin.model.getFrameId(prefix + n) for n in (
+            "link7", "link8", "hand", "leftfinger", "rightfinger")] + [kin.tcp_id]
+        self._box_frame_names = [kin.model.frames[f].name for f in self._box_frames]
+        self._box_reach_m = kin.reach_bounds_m(self._box_frames)
+        margin = np.full((len(self._box_frames), 1), config.hand_margin_m)
+        margin[-1] = 0.0  # the TCP (last) in the box itself
+        self._box_lo = np.array(config.workspace_min_m) - margin
+        self._box_hi = np.array(config.workspace_max_m) + margin
+        self.grasp_tcp_min_z_m = (
+            self._checker(None).finger_depth_below_tcp_m + config.finger_table_clearance_m
+        )
+        """Lowest TCP height above the table top for a grasp from above: the finger pads reach
+        this much below the TCP [m]."""
 
     # --- public entry points ------------------------------------------------------------
 
@@ -165,15 +214,21 @@ class Planner:
         speed_scale: float | None = None,
     ) -> Plan:
         cfg = self.config
-        try:
-            baseMsim = as_transform(primitive.T_base_sim)
-        except ValueError as exc:
-            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"primitive: {exc}") from None
+        budget = _Budget(cfg.max_plan_duration_s, cfg.max_planning_time_s)
+        self._check_cell(primitive.T_base_sim)
+        baseMsim = self.baseMsim
         gx, gy, gz = primitive.grasp
+        if gz < 0.0:
+            raise ProtocolError(
+                ErrorCode.COLLISION,
+                f"grasp: the point {np.round(primitive.grasp, 4).tolist()} m (simulator frame) is "
+                f"{-100 * gz:.1f} cm below the table top; a rope on the table lies above z = 0",
+            )
+        grasp_z = max(gz, self.grasp_tcp_min_z_m)
         lift = primitive.lift_height_m
         targets_sim = {
             "above grasp": (gx, gy, gz + lift, 0.0),
-            "grasp": (gx, gy, gz, 0.0),
+            "grasp": (gx, gy, grasp_z, 0.0),
             "start": primitive.start,
             "end": primitive.end,
         }
@@ -193,12 +248,12 @@ class Planner:
         ]
         steps: list[Step] = [open_gripper]
         q, oM = q0, self.kin.fk(q0)
-        checker = self._checker(baseMsim, ring)
+        checker = self._checker(ring)
         limits = self.kin.limits.scaled(self._speed(speed_scale))
         for name, oMtarget in cartesian:
-            qs = self._cartesian_waypoints(name, q, oM, oMtarget)
-            segment = time_segment(name, qs, limits, cfg.dt)
-            self._check_segment(segment, checker)
+            qs = self._cartesian_waypoints(name, q, oM, oMtarget, budget)
+            segment = self._time(name, qs, limits, budget)
+            self._check_segment(segment, checker, budget)
             steps.append(segment)
             if name == "descend":
                 steps.append(grasp)
@@ -210,10 +265,10 @@ class Planner:
         q_target: np.ndarray,
         q_current: np.ndarray,
         speed_scale: float | None = None,
-        baseMsim: pin.SE3 | None = None,
         ring: Ring | None = None,
     ) -> Plan:
         q_target = np.asarray(q_target, dtype=float)
+        budget = _Budget(self.config.max_plan_duration_s, self.config.max_planning_time_s)
         if not self.kin.within_limits(q_target, self.config.limit_margin_rad):
             raise ProtocolError(
                 ErrorCode.OUT_OF_LIMITS,
@@ -222,12 +277,11 @@ class Planner:
                 f"q_min {self.kin.limits.q_min.tolist()}, q_max {self.kin.limits.q_max.tolist()}",
             )
         q0 = self._check_current(q_current)
-        baseMsim = baseMsim if baseMsim is not None else as_transform(None)
         self._check_workspace("joint target", self.kin.fk(q_target).translation)
         limits = self.kin.limits.scaled(self._speed(speed_scale))
-        segment = time_segment("joints", np.vstack([q0, q_target]), limits, self.config.dt)
-        self._check_segment(segment, self._checker(baseMsim, ring))
-        return Plan(self._next_id(), "joints", [segment], q0, q_target.copy(), baseMsim)
+        segment = self._time("joints", np.vstack([q0, q_target]), limits, budget)
+        self._check_segment(segment, self._checker(ring), budget)
+        return Plan(self._next_id(), "joints", [segment], q0, q_target.copy(), self.baseMsim)
 
     # --- steps --------------------------------------------------------------------------
 
@@ -256,19 +310,51 @@ class Planner:
                 f"outside the workspace box {lo.tolist()} .. {hi.tolist()} m",
             )
 
-    def _checker(self, baseMsim: pin.SE3, ring: Ring | None) -> CollisionChecker:
-        key = baseMsim.homogeneous.tobytes() + (
-            b"" if ring is None else repr(ring).encode()
-        )
+    def _check_cell(self, T_base_sim: np.ndarray | None) -> None:
+        """A request may repeat the cell's transform; a different one would move the table."""
+        if T_base_sim is None:
+            return
+        try:
+            requested = as_transform(T_base_sim)
+        except ValueError as exc:
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"primitive: {exc}") from None
+        gap = float(np.max(np.abs(requested.homogeneous - self.baseMsim.homogeneous)))
+        if gap > 1e-9:
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST,
+                f"primitive.T_base_sim differs from this cell's by up to {gap:.3g}; the table and "
+                "the mounting are the cell's, configured on the bridge "
+                f"({np.round(self.baseMsim.homogeneous, 4).tolist()}); omit the field or send "
+                "that one",
+            )
+
+    def _checker(self, ring: Ring | None) -> CollisionChecker:
+        key = b"" if ring is None else repr(ring).encode()
         checker = self._checkers.get(key)
         if checker is None:
             if len(self._checkers) >= 8:
                 self._checkers.pop(next(iter(self._checkers)))
-            checker = self._checkers[key] = CollisionChecker(self.kin, baseMsim, ring)
+            checker = self._checkers[key] = CollisionChecker(self.kin, self.baseMsim, ring)
         return checker
 
+    def _time(
+        self, name: str, qs: np.ndarray, limits, budget: "_Budget"
+    ) -> TimedSegment:
+        try:
+            segment = time_segment(name, qs, limits, self.config.dt, budget.duration_left_s)
+        except TooLong as exc:
+            raise ProtocolError(
+                ErrorCode.PLAN_TOO_LONG,
+                f"{name}: the plan would last over {self.config.max_plan_duration_s:.0f} s "
+                f"(this segment alone {exc.duration_s:.1f} s at this speed_scale); the bound is "
+                f"{self.config.max_plan_duration_s:.0f} s: raise speed_scale or split the motion",
+            ) from None
+        budget.spend(segment.duration_s)
+        return segment
+
     def _cartesian_waypoints(
-        self, name: str, q_start: np.ndarray, oMstart: pin.SE3, oMend: pin.SE3
+        self, name: str, q_start: np.ndarray, oMstart: pin.SE3, oMend: pin.SE3,
+        budget: "_Budget",
     ) -> np.ndarray:
         cfg = self.config
         delta = pin.log6(oMstart.actInv(oMend))  # body twist carrying start onto end
@@ -281,6 +367,7 @@ class Planner:
         q = q_start
         dp = oMend.translation - oMstart.translation
         for i in range(1, n + 1):
+            budget.check_time(name)
             s = i / n
             # Straight line for the position, geodesic for the orientation.
             R = oMstart.rotation @ pin.exp3(s * delta.angular)
@@ -305,7 +392,9 @@ class Planner:
             qs.append(q)
         return np.array(qs)
 
-    def _check_segment(self, segment: TimedSegment, checker: CollisionChecker) -> None:
+    def _check_segment(
+        self, segment: TimedSegment, checker: CollisionChecker, budget: "_Budget"
+    ) -> None:
         lim = self.kin.limits
         q = segment.q
         if np.any(q < lim.q_min) or np.any(q > lim.q_max):
@@ -315,8 +404,16 @@ class Planner:
                 f"{segment.name}: joint {j + 1} reaches {q[i, j]:.4f} rad at t = "
                 f"{i * segment.dt:.3f} s, outside [{lim.q_min[j]}, {lim.q_max[j]}]",
             )
+        self._check_path_in_workspace(segment)
+        budget.check_time(segment.name)
         samples = self._collision_samples(q)
-        hit = checker.first_collision(q[samples])
+        hit = None
+        for chunk in np.array_split(samples, max(1, len(samples) // 64)):
+            budget.check_time(segment.name)
+            hit = checker.first_collision(q[chunk])
+            if hit is not None:
+                hit = (int(np.searchsorted(samples, chunk[hit[0]])), hit[1])
+                break
         if hit is not None:
             k, contacts = hit
             i = int(samples[k])
@@ -339,6 +436,45 @@ class Planner:
                 f"{segment.name}: collision between {', '.join(map(str, contacts))}{where}",
             )
 
+    def _check_path_in_workspace(self, segment: TimedSegment) -> None:
+        """Every sample's TCP and hand-link origins inside the box, not only the targets'.
+
+        Exact for every sample, computed cheaply: forward kinematics at every
+        ``BOX_SCREEN_STRIDE``-th sample, and at every sample of a stretch only where the
+        points of its first sample are nearer the box's faces than the joints' travel over the
+        stretch could move them (``Kinematics.reach_bounds_m``)."""
+        lo, hi = self._box_lo, self._box_hi  # (F, 3): per checked frame
+        q = segment.q
+        n = len(q)
+        coarse = np.unique(np.concatenate([np.arange(0, n, BOX_SCREEN_STRIDE), [n - 1]]))
+        p = self.kin.frame_positions(q[coarse], self._box_frames)  # (C, F, 3)
+        margin = np.minimum(p - lo, hi - p).min(axis=(1, 2))  # < 0: outside
+        travel = np.concatenate([np.zeros((1, q.shape[1])),
+                                 np.cumsum(np.abs(np.diff(q, axis=0)), axis=0)])
+        moved = (travel[coarse[1:]] - travel[coarse[:-1]]) @ self._box_reach_m  # bound [m]
+        doubtful = np.flatnonzero(margin[:-1] <= moved)
+        if margin[-1] <= 0.0:
+            doubtful = np.append(doubtful, len(coarse) - 1)
+        if len(doubtful) == 0:
+            return
+        idx = np.unique(np.concatenate([
+            np.arange(coarse[k], coarse[min(k + 1, len(coarse) - 1)] + 1) for k in doubtful]))
+        p = self.kin.frame_positions(q[idx], self._box_frames)
+        outside = np.any((p < lo) | (p > hi), axis=2)
+        if not outside.any():
+            return
+        row, k = np.argwhere(outside)[0]
+        i = idx[row]
+        box = "the workspace box" if k == len(self._box_frames) - 1 else (
+            f"the workspace box grown by {self.config.hand_margin_m} m")
+        raise ProtocolError(
+            ErrorCode.OUT_OF_WORKSPACE,
+            f"{segment.name}: {self._box_frame_names[k]} leaves {box} at t = "
+            f"{i * segment.dt:.3f} of {segment.duration_s:.3f} s, at "
+            f"{np.round(p[row, k], 4).tolist()} m (robot base frame); that box is "
+            f"{np.round(lo[k], 4).tolist()} .. {np.round(hi[k], 4).tolist()} m",
+        )
+
     def _collision_samples(self, q: np.ndarray) -> np.ndarray:
         """Indices of samples spaced by at most ``collision_step_rad`` of joint motion."""
         step = np.max(np.abs(np.diff(q, axis=0)), axis=1) if len(q) > 1 else np.zeros(0)
@@ -346,6 +482,49 @@ class Planner:
         marks = np.floor(travelled / self.config.collision_step_rad)
         idx = np.flatnonzero(np.diff(marks, prepend=-1.0) > 0)
         return np.unique(np.concatenate([idx, [len(q) - 1]]))
+
+
+class _Budget:
+    """What is left of one plan's bounds: motion duration and computing time."""
+
+    def __init__(self, max_duration_s: float, max_planning_time_s: float):
+        self.duration_left_s = max_duration_s
+        self.max_planning_time_s = max_planning_time_s
+        self.deadline = time.monotonic() + max_planning_time_s
+
+    def spend(self, duration_s: float) -> None:
+        self.duration_left_s -= duration_s
+
+    def check_time(self, where: str) -> None:
+        if time.monotonic() > self.deadline:
+            raise ProtocolError(
+                ErrorCode.PLANNING_TIMEOUT,
+                f"{where}: planning took over {self.max_planning_time_s:.1f} s, the bound per "
+                "plan; plan shorter motions",
+            )
+
+
+def preview_samples(plan: Plan, sample_dt: float) -> int:
+    """How many trajectory samples ``preview`` gives the plan at ``sample_dt`` (bounded by
+    MAX_PREVIEW_SAMPLES before it is computed)."""
+    n = 0
+    for step in plan.steps:
+        if isinstance(step, GripperAction):
+            n += 2
+        else:
+            stride = max(1, round(sample_dt / step.dt))
+            n += (len(step.q) - 1) // stride + 2
+    return n
+
+
+def check_preview_size(plan: Plan, sample_dt: float, bound: int = MAX_PREVIEW_SAMPLES) -> None:
+    n = preview_samples(plan, sample_dt)
+    if n > bound:
+        raise ProtocolError(
+            ErrorCode.TOO_MANY_SAMPLES,
+            f"the preview of this {plan.duration_s:.1f} s plan at sample_dt {sample_dt:g} s "
+            f"would hold {n} samples; the bound is {bound}: raise sample_dt",
+        )
 
 
 def preview(plan: Plan, kin: Kinematics, sample_dt: float, dwell_s: float) -> dict[str, Any]:

@@ -33,7 +33,7 @@ def refusal_reason(err: ProtocolError) -> str:
     """``code: segment[ | pair]`` of a refusal, without its numbers."""
     msg = err.message
     if err.code.value == "out_of_workspace":
-        return f"{err.code.value}: {msg.split(' TCP position')[0]}"
+        return f"{err.code.value}: {msg.split(' TCP position')[0].split(' at t = ')[0]}"
     segment = msg.split(":")[0]
     if "collision between " in msg:
         return f"{err.code.value}: {segment} | {msg.split('collision between ')[1].split(' at t = ')[0]}"

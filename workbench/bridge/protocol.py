@@ -31,6 +31,31 @@ MAX_REQUEST_BYTES = 64 * 1024
 MAX_STRING_CHARS = 256
 """Longest string field accepted (tokens, ids, names) [characters]."""
 
+SOCKET_MAX_MESSAGE_BYTES = 2 * MAX_REQUEST_BYTES
+"""ZeroMQ's ZMQ_MAXMSGSIZE on the command socket: a larger frame is dropped at the socket, with
+the connection that sent it, before it is read whole (a frame between MAX_REQUEST_BYTES and this
+still gets a ``too_large`` reply)."""
+
+MAX_NUMBER_DIGITS = 300
+"""Longest integer literal accepted [digits]: anything longer does not fit a double."""
+
+# Bounds of one plan, and of the plans kept: what the slowest, largest plan a client may ask for
+# costs the bridge (PROTOCOL.md "Bounds").
+MAX_PLAN_DURATION_S = 60.0
+"""Longest motion a plan may last (all segments together) [s]; at the 1 kHz of the backends a
+plan holds at most 60,000 samples per joint."""
+MAX_PREVIEW_SAMPLES = 10_000
+"""Most trajectory samples a ``plan`` reply may carry (duration / ``sample_dt``)."""
+MAX_PLANNING_TIME_S = 2.0
+"""Longest a plan may take to compute [s]; a plan that would take longer is refused."""
+MAX_STORED_PLANS = 16
+"""Plans kept for ``execute``; older ones are forgotten."""
+MAX_STORED_SAMPLES = 240_000
+"""Joint samples of all kept plans together (about 27 MB of positions and velocities); the oldest
+plans are forgotten first."""
+MAX_PENDING_PLANS = 4
+"""Planning requests that may wait while one is computed; more are refused (``planner_busy``)."""
+
 DEFAULT_PORT = 5755
 """Command (REQ/REP) port."""
 DEFAULT_STATE_PORT = 5756
@@ -73,6 +98,10 @@ class ErrorCode(str, Enum):
     ESTOPPED = "estopped"
     FAULT = "fault"
     HEARTBEAT_LOST = "heartbeat_lost"
+    PLAN_TOO_LONG = "plan_too_long"
+    TOO_MANY_SAMPLES = "too_many_samples"
+    PLANNING_TIMEOUT = "planning_timeout"
+    PLANNER_BUSY = "planner_busy"
     INTERNAL = "internal"
 
 
@@ -139,6 +168,7 @@ class String:
     def check(self, value: Any, path: str) -> str:
         if not isinstance(value, str):
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected a string")
+        _require_utf8(value, path)
         if len(value) > self.max_chars:
             raise ProtocolError(
                 ErrorCode.INVALID_REQUEST, f"{path}: longer than {self.max_chars} characters"
@@ -282,6 +312,37 @@ class Request:
     token: str | None
 
 
+def _require_utf8(text: str, path: str) -> None:
+    # JSON's \\u escapes can spell a lone surrogate, which no UTF-8 text (and no token) holds.
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ProtocolError(
+            ErrorCode.MALFORMED, f"{path}: a string holds a lone surrogate (not Unicode text)"
+        ) from None
+
+
+def _parse_int(literal: str) -> int:
+    # Python's ints are unbounded; a double is not: 10**400 would overflow in every check.
+    if len(literal.lstrip("-")) > MAX_NUMBER_DIGITS:
+        raise ProtocolError(
+            ErrorCode.MALFORMED,
+            f"an integer of {len(literal)} digits does not fit a number of this protocol",
+        )
+    return int(literal)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json keeps the last of duplicate keys silently; {"cmd":"stop","cmd":"hello"} is ambiguous.
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        _require_utf8(key, "a field name")
+        if key in out:
+            raise ProtocolError(ErrorCode.MALFORMED, f"duplicate field {key[:40]!r}")
+        out[key] = value
+    return out
+
+
 def _refuse_constant(name: str) -> float:
     # json accepts NaN and Infinity literals by default; the protocol does not.
     raise ProtocolError(ErrorCode.NOT_FINITE, f"{name} is not a valid number in this protocol")
@@ -294,7 +355,12 @@ def parse_request(raw: bytes) -> Request:
             ErrorCode.TOO_LARGE, f"request is {len(raw)} bytes; the limit is {MAX_REQUEST_BYTES}"
         )
     try:
-        message = json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
+        message = json.loads(
+            raw.decode("utf-8"),
+            parse_constant=_refuse_constant,
+            parse_int=_parse_int,
+            object_pairs_hook=_unique_keys,
+        )
     except ProtocolError:
         raise
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:

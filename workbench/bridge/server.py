@@ -7,8 +7,16 @@ Safety is enforced here whatever the client asks (issue 5): every request is val
 ``heartbeat_timeout_s`` gets the arm stopped (``heartbeat_lost``). Off loopback, every request
 must carry the token.
 
-Threads: the caller's thread serves requests; one thread publishes state at
-``state_rate_hz``; one watchdog thread checks the heartbeat every 2 ms. The backend runs
+Nothing a client sends can make ``stop`` wait (issue 13): the command socket is a ROUTER, so
+the request thread answers every quick command (``stop``, ``status``, ``heartbeat``, ...) at
+once, while planning (``plan``, ``plan_joints``, ``home``) runs on a planner thread whose
+replies come back to the request thread over an inproc socket. Every plan is bounded in
+duration, samples and computing time, and the plans kept in count and samples (protocol.py).
+A client whose request is being planned is waiting for its reply, not silent: its heartbeat
+clock restarts when the reply is sent.
+
+Threads: the caller's thread serves requests; one planner thread; one thread publishes state
+at ``state_rate_hz``; one watchdog thread checks the heartbeat every 2 ms. The backend runs
 motions on its own thread.
 """
 
@@ -16,6 +24,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+import queue
 import threading
 import time
 from collections import OrderedDict
@@ -27,24 +36,38 @@ import pinocchio as pin
 import zmq
 
 from .backends.base import Backend, BackendFault
-from .frames import as_transform, sim_pose_of_tcp
+from .frames import sim_pose_of_tcp
 from .kinematics import Kinematics
-from .planner import GripperAction, Plan, Planner, Primitive, preview, ring_from_message
+from .planner import (
+    GripperAction,
+    Plan,
+    Planner,
+    Primitive,
+    check_preview_size,
+    preview,
+    ring_from_message,
+)
 from .protocol import (
     DEFAULT_HEARTBEAT_TIMEOUT_S,
     DEFAULT_PORT,
     DEFAULT_STATE_PORT,
     DEFAULT_STATE_RATE_HZ,
+    MAX_PENDING_PLANS,
+    MAX_STORED_PLANS,
+    MAX_STORED_SAMPLES,
     PROTOCOL_VERSION,
+    SOCKET_MAX_MESSAGE_BYTES,
     TOKEN_ENV,
     ErrorCode,
     ProtocolError,
+    Request,
     encode,
     is_loopback,
     parse_request,
     reply_error,
     reply_ok,
 )
+from .security import serve_curve
 
 log = logging.getLogger(__name__)
 
@@ -62,8 +85,12 @@ class ServerConfig:
     state_rate_hz: float = DEFAULT_STATE_RATE_HZ
     preview_dt_s: float = 0.02
     """Default sample period of the trajectory in a ``plan`` reply [s]."""
-    max_plans: int = 16
+    max_plans: int = MAX_STORED_PLANS
     """Plans kept for ``execute``; older ones are forgotten."""
+    max_stored_samples: int = MAX_STORED_SAMPLES
+    """Joint samples of all kept plans together; the oldest plans are forgotten first."""
+    max_pending_plans: int = MAX_PENDING_PLANS
+    """Planning requests that may wait for the planner thread; more are ``planner_busy``."""
 
 
 class BridgeServer:
@@ -85,26 +112,41 @@ class BridgeServer:
         self.config = config
         self._plans: OrderedDict[str, Plan] = OrderedDict()
         self._lock = threading.RLock()
+        """Guards the bridge's state (plans, e-stop, errors); never held while planning."""
         self._estopped = False
+        self._stops = 0
+        """Stops served so far: a recovery clears the e-stop only if none came during it."""
         self._last_error: dict[str, Any] | None = None
         self._last_request = time.monotonic()
-        self._baseMsim = as_transform(None)
+        self._in_flight = 0
+        """Requests queued for or being planned: their clients are waiting, not silent."""
         self._shutdown = threading.Event()
         self._seq = 0
         self._failure_reported = 0
+        self._planning: queue.Queue = queue.Queue(maxsize=config.max_pending_plans)
         self.ctx = zmq.Context()
-        self.rep = self.ctx.socket(zmq.REP)
+        self.rep = self.ctx.socket(zmq.ROUTER)
         self.pub = self.ctx.socket(zmq.PUB)
-        for s in (self.rep, self.pub):
-            s.setsockopt(zmq.LINGER, 0)
+        for sock in (self.rep, self.pub):
+            sock.setsockopt(zmq.LINGER, 0)
+        # A frame over this is dropped with its connection before it is read whole.
+        self.rep.setsockopt(zmq.MAXMSGSIZE, SOCKET_MAX_MESSAGE_BYTES)
+        self.rep.setsockopt(zmq.RCVHWM, 64)
+        if config.token:
+            self._auth = serve_curve(self.ctx, self.pub, config.token)
+        else:
+            self._auth = None
         host = f"[{config.bind}]" if ":" in config.bind else config.bind
         if ":" in config.bind:
-            for s in (self.rep, self.pub):
-                s.setsockopt(zmq.IPV6, 1)
+            for sock in (self.rep, self.pub):
+                sock.setsockopt(zmq.IPV6, 1)
         self.port = self._bind(self.rep, host, config.port)
         self.state_port = self._bind(self.pub, host, config.state_port)
         self.endpoint = f"tcp://{host}:{self.port}"
         self.state_endpoint = f"tcp://{host}:{self.state_port}"
+        self._replies_endpoint = f"inproc://bridge-replies-{id(self)}"
+        self._replies = self.ctx.socket(zmq.PULL)
+        self._replies.bind(self._replies_endpoint)
         self._threads: list[threading.Thread] = []
 
     @staticmethod
@@ -118,33 +160,94 @@ class BridgeServer:
 
     def serve_forever(self) -> None:
         """Serve until :meth:`shutdown`; closes the sockets and the backend at the end."""
-        for target, name in ((self._publish_loop, "bridge-pub"), (self._watchdog, "bridge-dog")):
+        for target, name in (
+            (self._publish_loop, "bridge-pub"),
+            (self._watchdog, "bridge-dog"),
+            (self._planner_loop, "bridge-planner"),
+        ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
         poller = zmq.Poller()
         poller.register(self.rep, zmq.POLLIN)
+        poller.register(self._replies, zmq.POLLIN)
         try:
             while not self._shutdown.is_set():
-                if not poller.poll(20):
-                    continue
-                frames = self.rep.recv_multipart()
-                if len(frames) == 1:
-                    reply = self.handle(frames[0])
-                else:
-                    reply = reply_error(ProtocolError(
-                        ErrorCode.MALFORMED,
-                        f"a request is one frame; this one had {len(frames)}",
-                    ))
-                self.rep.send(encode(reply))
+                ready = dict(poller.poll(20))
+                if self._replies in ready:
+                    while self._replies.poll(0):
+                        self._send(*self._replies.recv_multipart())
+                        self._last_request = time.monotonic()  # sent: now its client may be silent
+                if self.rep in ready:
+                    while self.rep.poll(0):
+                        self._receive(self.rep.recv_multipart())
         finally:
             self._shutdown.set()
             self.backend.close()
             for t in self._threads:
                 t.join(timeout=1.0)
-            self.rep.close()
-            self.pub.close()
+            for sock in (self.rep, self.pub, self._replies):
+                sock.close()
+            if self._auth is not None:
+                self._auth.stop()
             self.ctx.term()
+
+    def _receive(self, frames: list[bytes]) -> None:
+        """One request from a REQ peer: [peer, b"", body]. Planning goes to the planner thread;
+        everything else is answered here and now."""
+        if len(frames) < 3 or frames[1] != b"":
+            return  # not a REQ peer's envelope: nobody to answer
+        peer, body = frames[0], frames[2:]
+        if len(body) != 1:
+            self._send(peer, encode(reply_error(ProtocolError(
+                ErrorCode.MALFORMED, f"a request is one frame; this one had {len(body)}"))))
+            return
+        request, refusal = self._admit(body[0])
+        if refusal is not None:
+            self._send(peer, encode(refusal))
+        elif request.cmd in PLANNING_COMMANDS:
+            with self._lock:
+                self._in_flight += 1
+            try:
+                self._planning.put_nowait((peer, request))
+            except queue.Full:
+                with self._lock:
+                    self._in_flight -= 1
+                self._send(peer, encode(reply_error(ProtocolError(
+                    ErrorCode.PLANNER_BUSY,
+                    f"{self.config.max_pending_plans} planning requests are already waiting; "
+                    "retry when one is answered",
+                ), request.id)))
+        else:
+            self._send(peer, encode(self._answer(request)))
+
+    def _send(self, peer: bytes, reply: bytes) -> None:
+        try:
+            self.rep.send_multipart([peer, b"", reply], zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass  # the peer is gone (ROUTER drops unroutable replies)
+
+    def _planner_loop(self) -> None:
+        push = self.ctx.socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 0)
+        push.connect(self._replies_endpoint)
+        try:
+            while not self._shutdown.is_set():
+                try:
+                    peer, request = self._planning.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                try:
+                    reply = encode(self._answer(request))
+                finally:
+                    with self._lock:
+                        # Its client waited for this reply; its silence starts now (set before
+                        # the count drops: the watchdog reads both without the lock).
+                        self._last_request = time.monotonic()
+                        self._in_flight -= 1
+                push.send_multipart([peer, reply])
+        finally:
+            push.close()
 
     def start_background(self) -> threading.Thread:
         """Serve on a daemon thread (tests, benchmarks); stop with :meth:`shutdown`."""
@@ -158,24 +261,37 @@ class BridgeServer:
     # --- requests -----------------------------------------------------------------------
 
     def handle(self, raw: bytes) -> dict[str, Any]:
-        """Reply to one raw request; never raises."""
+        """Reply to one raw request on the calling thread (planning included); never raises."""
+        request, refusal = self._admit(raw)
+        return refusal if refusal is not None else self._answer(request)
+
+    def _admit(self, raw: bytes) -> tuple[Request | None, dict[str, Any] | None]:
+        """Parse and authorize; a valid, authorized request is the client's heartbeat."""
         request_id = None
         try:
             request = parse_request(raw)
             request_id = request.id
             self._authorize(request.token)
-            with self._lock:
-                self._last_request = time.monotonic()
-                fields = getattr(self, f"_cmd_{request.cmd}")(request.args)
-                # A slow request (planning) must not count as the client's silence.
-                self._last_request = time.monotonic()
-                return reply_ok(request_id, **fields)
         except ProtocolError as exc:
-            return reply_error(exc, request_id)
+            return None, reply_error(exc, request_id)
+        except Exception as exc:  # a bug must not kill the bridge; the client still hears
+            log.exception("internal error parsing a request")
+            return None, reply_error(
+                ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request_id
+            )
+        self._last_request = time.monotonic()
+        return request, None
+
+    def _answer(self, request: Request) -> dict[str, Any]:
+        try:
+            fields = getattr(self, f"_cmd_{request.cmd}")(request.args)
+            return reply_ok(request.id, **fields)
+        except ProtocolError as exc:
+            return reply_error(exc, request.id)
         except Exception as exc:  # a bug must not kill the bridge; the client still hears
             log.exception("internal error handling a request")
             return reply_error(
-                ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request_id
+                ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request.id
             )
 
     def _authorize(self, token: str | None) -> None:
@@ -201,26 +317,32 @@ class BridgeServer:
             )
 
     def _start(self, plan: Plan) -> dict[str, Any]:
-        self._require_can_move()
-        q = self.backend.arm_state().q
-        deviation = float(np.max(np.abs(q - plan.q_start)))
-        if deviation > self.planner.config.stale_tolerance_rad:
-            raise ProtocolError(
-                ErrorCode.STALE_PLAN,
-                f"plan {plan.id} starts {deviation:.3f} rad from where the arm is; plan again",
-            )
-        try:
-            motion_id = self.backend.execute(plan.steps, plan.id)
-        except BackendFault as exc:
-            raise ProtocolError(ErrorCode.FAULT, str(exc)) from None
-        self._baseMsim = plan.baseMsim
-        self._last_request = time.monotonic()
+        with self._lock:  # e-stop, fault and busy are decided with the motion's start
+            self._require_can_move()
+            q = self.backend.arm_state().q
+            deviation = float(np.max(np.abs(q - plan.q_start)))
+            if deviation > self.planner.config.stale_tolerance_rad:
+                raise ProtocolError(
+                    ErrorCode.STALE_PLAN,
+                    f"plan {plan.id} starts {deviation:.3f} rad from where the arm is; plan again",
+                )
+            try:
+                motion_id = self.backend.execute(plan.steps, plan.id)
+            except BackendFault as exc:
+                raise ProtocolError(ErrorCode.FAULT, str(exc)) from None
+            self._last_request = time.monotonic()
         return {"motion_id": motion_id, "plan_id": plan.id, "duration_s": plan.duration_s}
 
     def _store(self, plan: Plan) -> None:
-        self._plans[plan.id] = plan
-        while len(self._plans) > self.config.max_plans:
-            self._plans.popitem(last=False)
+        with self._lock:
+            self._plans[plan.id] = plan
+            while len(self._plans) > self.config.max_plans or (
+                len(self._plans) > 1 and self._stored_samples() > self.config.max_stored_samples
+            ):
+                self._plans.popitem(last=False)
+
+    def _stored_samples(self) -> int:
+        return sum(len(s.q) for p in self._plans.values() for s in p.segments)
 
     def _cmd_hello(self, args) -> dict[str, Any]:
         return {
@@ -253,28 +375,21 @@ class BridgeServer:
             primitive, self.backend.arm_state().q, ring, args.get("speed_scale")
         )
         plan.planning_time_s = time.perf_counter() - t0
-        self._store(plan)
-        return self._preview(plan, args)
+        return self._store_and_preview(plan, args)
 
     def _cmd_plan_joints(self, args) -> dict[str, Any]:
         t0 = time.perf_counter()
         plan = self.planner.plan_joints(
-            np.array(args["q"]),
-            self.backend.arm_state().q,
-            args.get("speed_scale"),
-            baseMsim=self._baseMsim,
+            np.array(args["q"]), self.backend.arm_state().q, args.get("speed_scale")
         )
         plan.planning_time_s = time.perf_counter() - t0
-        self._store(plan)
-        return self._preview(plan, args)
+        return self._store_and_preview(plan, args)
 
-    def _preview(self, plan: Plan, args) -> dict[str, Any]:
-        out = preview(
-            plan,
-            self.kin,
-            args.get("sample_dt", self.config.preview_dt_s),
-            self.planner.config.gripper_dwell_s,
-        )
+    def _store_and_preview(self, plan: Plan, args) -> dict[str, Any]:
+        sample_dt = args.get("sample_dt", self.config.preview_dt_s)
+        check_preview_size(plan, sample_dt)  # refused before anything is kept
+        self._store(plan)
+        out = preview(plan, self.kin, sample_dt, self.planner.config.gripper_dwell_s)
         out["planning_time_s"] = plan.planning_time_s
         return out
 
@@ -287,15 +402,13 @@ class BridgeServer:
         return self._start(plan)
 
     def _cmd_home(self, args) -> dict[str, Any]:
-        self._require_can_move()
+        with self._lock:
+            self._require_can_move()
         plan = self.planner.plan_joints(
-            self.kin.spec.ready_q,
-            self.backend.arm_state().q,
-            args.get("speed_scale"),
-            baseMsim=self._baseMsim,
+            self.kin.spec.ready_q, self.backend.arm_state().q, args.get("speed_scale")
         )
         self._store(plan)
-        return self._start(plan)
+        return self._start(plan)  # checks again: a stop may have come while this planned
 
     def _cmd_gripper(self, args) -> dict[str, Any]:
         cfg = self.planner.config
@@ -308,29 +421,37 @@ class BridgeServer:
             args.get("speed_mps", cfg.gripper_speed_mps),
             args.get("force_n", cfg.grasp_force_n),
         )
-        self._require_can_move()
-        try:
-            motion_id = self.backend.execute([step], None)
-        except BackendFault as exc:
-            raise ProtocolError(ErrorCode.FAULT, str(exc)) from None
+        with self._lock:
+            self._require_can_move()
+            try:
+                motion_id = self.backend.execute([step], None)
+            except BackendFault as exc:
+                raise ProtocolError(ErrorCode.FAULT, str(exc)) from None
         return {"motion_id": motion_id}
 
     def _cmd_stop(self, args) -> dict[str, Any]:
-        was_moving = self.backend.busy
-        self.backend.stop()
-        self._estopped = True
+        # Under the lock, which no one holds for longer than starting a motion: a motion that a
+        # planner-thread ``home`` starts at this instant is either refused (estopped) or stopped.
+        with self._lock:
+            was_moving = self.backend.busy
+            self._estopped = True
+            self._stops += 1
+            self.backend.stop()
         return {"was_moving": was_moving, "estopped": True}
 
     def _cmd_recover(self, args) -> dict[str, Any]:
         if self.backend.busy:
             raise ProtocolError(ErrorCode.BUSY, "the arm is still stopping; recover again shortly")
+        stops = self._stops
         try:
-            self.backend.recover()
+            self.backend.recover()  # may take a while on a real arm: not under the lock
         except BackendFault as exc:
             raise ProtocolError(ErrorCode.FAULT, f"recovery failed: {exc}") from None
-        self._estopped = False
-        self._last_error = None
-        return {"mode": self._mode()}
+        with self._lock:
+            if self._stops == stops:  # a stop during the recovery stays latched
+                self._estopped = False
+                self._last_error = None
+            return {"mode": self._mode()}
 
     # --- state --------------------------------------------------------------------------
 
@@ -344,7 +465,7 @@ class BridgeServer:
     def state_message(self) -> dict[str, Any]:
         arm = self.backend.arm_state()
         oMtcp = self.kin.fk(arm.q)
-        baseMsim = self._baseMsim
+        baseMsim = self.planner.baseMsim
         status = self.backend.status()
         if status.state == "failed" and status.id != self._failure_reported:
             self._failure_reported = status.id
@@ -383,7 +504,7 @@ class BridgeServer:
         stopped_motion = 0
         while not self._shutdown.is_set():
             motion = self.backend.status().id
-            silence = time.monotonic() - self._last_request
+            silence = 0.0 if self._in_flight else time.monotonic() - self._last_request
             if self.backend.busy and motion != stopped_motion and silence > timeout:
                 self.backend.stop()
                 stopped_motion = motion
@@ -394,6 +515,10 @@ class BridgeServer:
                 }
                 log.warning("heartbeat lost after %.0f ms; motion stopped", silence * 1000)
             time.sleep(0.002)
+
+
+PLANNING_COMMANDS = frozenset({"plan", "plan_joints", "home"})
+"""Commands served by the planner thread; all others are answered on the request thread."""
 
 
 def _quaternion_xyzw(R: np.ndarray) -> list[float]:

@@ -36,6 +36,15 @@ SAFETY = 0.95
 """Fraction of each limit the sampled maxima may reach (margin for the grid's resolution)."""
 
 
+class TooLong(ValueError):
+    """The segment would last longer than the duration it was allowed."""
+
+    def __init__(self, duration_s: float, max_duration_s: float):
+        super().__init__(f"{duration_s:.1f} s is longer than the allowed {max_duration_s:.1f} s")
+        self.duration_s = duration_s
+        self.max_duration_s = max_duration_s
+
+
 @dataclass(frozen=True)
 class TimedSegment:
     """A rest-to-rest joint trajectory sampled every ``dt`` seconds."""
@@ -73,9 +82,16 @@ def _path(waypoints: np.ndarray) -> tuple[CubicSpline, float]:
 
 
 def time_segment(
-    name: str, waypoints: np.ndarray, limits: JointLimits, dt: float = 0.001
+    name: str,
+    waypoints: np.ndarray,
+    limits: JointLimits,
+    dt: float = 0.001,
+    max_duration_s: float = math.inf,
 ) -> TimedSegment:
-    """The shortest quintic-scaled traversal of the waypoints (shape (M, 7)) within limits."""
+    """The shortest quintic-scaled traversal of the waypoints (shape (M, 7)) within limits.
+
+    Raises :class:`TooLong` before sampling anything when it would last over ``max_duration_s``
+    (a very slow plan would otherwise take its samples' memory and time first)."""
     waypoints = np.asarray(waypoints, dtype=float)
     path, length = _path(waypoints)
     if length == 0.0:
@@ -93,6 +109,8 @@ def time_segment(
         math.cbrt(float(np.max(np.abs(j1).max(axis=0) / (SAFETY * limits.j_max)))),
     )
     while True:
+        if duration > max_duration_s:
+            raise TooLong(duration, max_duration_s)
         # Round up to whole samples: a longer duration only lowers every derivative.
         n = max(2, math.ceil(duration / dt - 1e-9))
         duration = n * dt
