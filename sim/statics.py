@@ -11,11 +11,26 @@ import dataclasses
 
 import numpy as np
 
-from sim.materials import RopeMaterial, check_range
-from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
+from sim.materials import PARTICLE_COUNT_RANGE, SEGMENT_LENGTH_RANGE_M, RopeMaterial, check_range
+from sim.rope_sim import GRAVITY_M_PER_S2, BatchedRopeSim, Timing, straight_rope
 
 SETTLE_DAMPING_PER_S = 8.0
 """Velocity drag while settling [1/s]; statics do not depend on it."""
+MAX_STATIC_STRAIN = 0.1
+"""Largest stretch of the clamp's segment under the hanging rope's weight (compliance x weight /
+segment length) that ``settle_hanging`` accepts: a rope, not a spring (the rubber preset: 0.1 %).
+At strains of about 3 and more the solver did not settle."""
+TABLE_CLEARANCE_M = 0.1
+"""Gap kept between the table and the lowest the rope can reach [m]."""
+
+
+class NotSettled(RuntimeError):
+    """A rope still moved when ``settle_hanging`` ran out of simulated time."""
+
+    def __init__(self, speed_m_per_s: float, max_time_s: float):
+        self.speed_m_per_s, self.max_time_s = float(speed_m_per_s), float(max_time_s)
+        super().__init__(f"rope still moving at {speed_m_per_s:.2e} m/s after {max_time_s} s of simulated time; "
+                         "raise max_time_s or loosen speed_tol_m_per_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,7 +43,31 @@ class HangSpec:
     clamp_angle_rad: float = 0.0
     segment_length_m: float = 0.012
     clamp_height_m: float = 1.0
-    """Clamp height above the table [m]; high enough that the rope does not touch it."""
+    """Clamp height above the table [m]; ``settle_hanging`` raises it for a rope long enough to reach
+    the table (a rope lying on the table slides on for minutes and is not hanging)."""
+
+    def reach_m(self) -> float:
+        """Rest length of the longer side of the rope from the clamp [m]."""
+        return max(self.grasp_index, self.num_particles - 1 - self.grasp_index) * self.segment_length_m
+
+    def validated(self) -> "HangSpec":
+        """Return self after checking every field (before any simulation starts); raise ValueError
+        naming the bad one. A rope that would stretch more than MAX_STATIC_STRAIN under its own
+        weight is refused, naming stretch_compliance_m_per_n."""
+        check_range("num_particles", self.num_particles, *PARTICLE_COUNT_RANGE, "")
+        check_range("grasp_index", self.grasp_index, 0, self.num_particles - 1, "")
+        check_range("clamp_angle_rad", self.clamp_angle_rad, -np.pi / 2, np.pi / 2, "rad")
+        check_range("segment_length_m", self.segment_length_m, *SEGMENT_LENGTH_RANGE_M, "m")
+        m = self.material.validated()
+        weight_n = m.linear_density_kg_per_m * -GRAVITY_M_PER_S2[2] * self.reach_m()
+        strain = m.stretch_compliance_m_per_n * weight_n / self.segment_length_m
+        if strain > MAX_STATIC_STRAIN:
+            limit = MAX_STATIC_STRAIN * self.segment_length_m / weight_n
+            raise ValueError(
+                f"stretch_compliance_m_per_n = {m.stretch_compliance_m_per_n:g} m/N would stretch this rope by "
+                f"{100 * strain:.3g} % under its own weight; at most {100 * MAX_STATIC_STRAIN:g} % is a rope: give "
+                f"at most {limit:.3g} m/N (or a lower linear density)")
+        return self
 
 
 def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time_s: float = 60.0,
@@ -36,24 +75,26 @@ def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time
                    progress=None) -> np.ndarray:
     """Settle every spec (one environment each, batched) and return positions (E, n, 3) [m].
 
-    Raises RuntimeError if a rope is still moving after ``max_time_s`` of simulated time.
+    Raises ValueError naming a bad field of a spec (``HangSpec.validated``) before simulating, and
+    NotSettled if a rope is still moving after ``max_time_s`` of simulated time.
     """
     if not specs:
         raise ValueError("settle_hanging needs at least one HangSpec")
     n = specs[0].num_particles
     if any(s.num_particles != n for s in specs):
         raise ValueError("all HangSpecs of one batch must have the same num_particles")
+    for s in specs:
+        s.validated()
     sim = BatchedRopeSim(len(specs), n, device=device, timing=timing)
     start = np.zeros((len(specs), n, 3))
     poses = np.zeros((len(specs), 4))
     for e, s in enumerate(specs):
-        check_range("clamp_angle_rad", s.clamp_angle_rad, -np.pi / 2, np.pi / 2, "rad")
-        check_range("grasp_index", s.grasp_index, 0, n - 1, "")
         settle_material = dataclasses.replace(s.material, damping_per_s=SETTLE_DAMPING_PER_S)
         sim.set_material(settle_material, s.segment_length_m, env_ids=e)
         sim.set_grasp(s.grasp_index, True, env_ids=e)
         tangent = np.array([np.cos(s.clamp_angle_rad), 0.0, -np.sin(s.clamp_angle_rad)])
-        clamp = np.array([0.0, 0.0, s.clamp_height_m])
+        height = max(s.clamp_height_m, (1 + MAX_STATIC_STRAIN) * s.reach_m() + TABLE_CLEARANCE_M)
+        clamp = np.array([0.0, 0.0, height])
         start[e] = straight_rope(clamp - s.grasp_index * s.segment_length_m * tangent, tangent, n,
                                  s.segment_length_m)
         poses[e] = (*clamp, s.clamp_angle_rad)
@@ -76,8 +117,7 @@ def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time
         calm_chunks = calm_chunks + 1 if speed < speed_tol_m_per_s else 0
         if calm_chunks >= 2:
             return result.positions_m
-    raise RuntimeError(f"rope still moving at {speed:.2e} m/s after {max_time_s} s of simulated time; "
-                       "raise max_time_s or loosen speed_tol_m_per_s")
+    raise NotSettled(speed, max_time_s)
 
 
 def clamp_plane_points(positions_m: np.ndarray, spec: HangSpec) -> np.ndarray:

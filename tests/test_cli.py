@@ -36,6 +36,27 @@ def test_sim_hang_refuses_bad_parameters_with_the_range():
     assert out.stdout == ""
 
 
+@pytest.mark.parametrize("args, words", [
+    (["--particles", "400"], "particles = 400 is outside the valid range [3, 80]"),
+    (["--substeps", "1000000000"], "substeps = 1000000000 is outside the valid range [1, 32]"),
+    (["--linear-density", "1", "--stretch-compliance", "1"], "stretch_compliance_m_per_n = 1 m/N would stretch"),
+])
+def test_sim_hang_refuses_what_cannot_settle_in_one_line_at_once(args, words):
+    """400 particles and a rubber band of 1 m/N gave RuntimeError tracebacks, 1e9 substeps ran forever."""
+    out = subprocess.run(DLO + ["sim", "hang", "--bend-stiffness", "1e-9", "--linear-density", "0.01", *args],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and words in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and out.stdout == ""
+
+
+def test_sim_hang_settles_a_chain_like_rope_by_default():
+    """EI 1e-9 N m^2 on 1 kg/m never came to rest at the former default of 2 substeps."""
+    out = _dlo("sim", "hang", "--bend-stiffness", "1e-9", "--linear-density", "1", "--json")
+    assert out.returncode == 0, out.stderr
+    points = np.array(json.loads(out.stdout)["points"])
+    assert np.abs(points[-1, 0]) < 0.02 and points[-1, 1] < -0.3  # hangs straight down from the clamp
+
+
 @pytest.mark.slow
 def test_bench_sim_reports_one_entry_per_configuration():
     out = _dlo("bench", "sim", "--envs", "1,2", "--device", "cpu", "--repeats", "1", "--json")

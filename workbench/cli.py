@@ -13,12 +13,20 @@ import sys
 
 def _print_json_or_table(obj: dict, as_json: bool, lines: list[str]) -> None:
     if as_json:
-        print(json.dumps(obj))
+        print(json.dumps(obj, allow_nan=False))  # strict JSON
     else:
         print("\n".join(lines))
 
 
 # ---- dlo sim hang ---------------------------------------------------------------------------
+HANG_PARTICLES = (3, 80)
+"""--particles of `dlo sim hang`: up to 80 every material of the valid ranges settles (default
+segment length and substeps); 120 and more did not always, 400 hardly ever."""
+HANG_SUBSTEPS = (1, 32)
+"""--substeps of `dlo sim hang`: the settling runs at most 60 s of simulated time, so this bounds a run
+(about half a minute for 80 particles at 32)."""
+
+
 def _add_sim(sub) -> None:
     sim_p = sub.add_parser("sim", help="physics commands (the Warp XPBD rope)")
     sim_sub = sim_p.add_subparsers(dest="sim_command", required=True)
@@ -34,13 +42,18 @@ def _add_sim(sub) -> None:
                       help="mass per length [kg/m]")
     hang.add_argument("--segment-length", type=float, default=0.012, metavar="L",
                       help="segment rest length [m] (default 0.012, the paper's 1.2 cm)")
-    hang.add_argument("--particles", type=int, default=40, metavar="N", help="particle count (default 40)")
+    hang.add_argument("--particles", type=int, default=40, metavar="N",
+                      help=f"particle count, {HANG_PARTICLES[0]} to {HANG_PARTICLES[1]} (longer ropes do not "
+                           "reliably settle; default 40)")
     hang.add_argument("--grasp-index", type=int, default=10, metavar="I", help="clamped particle (default 10)")
     hang.add_argument("--clamp-angle", type=float, default=0.0, metavar="RAD",
                       help="clamp tangent below the horizontal [rad] (default 0)")
     hang.add_argument("--stretch-compliance", type=float, default=0.0, metavar="M_PER_N",
-                      help="segment stretch compliance l/EA [m/N] (default 0: inextensible)")
-    hang.add_argument("--substeps", type=int, default=2, help="solver substeps per 1/60 s frame (default 2)")
+                      help="segment stretch compliance l/EA [m/N] (default 0: inextensible); refused if the rope "
+                           "would stretch more than 10 %% under its own weight")
+    hang.add_argument("--substeps", type=int, default=8,
+                      help=f"solver substeps per 1/60 s frame, {HANG_SUBSTEPS[0]} to {HANG_SUBSTEPS[1]} (default 8: "
+                           "at 2, ropes with EI / rho below about 1e-6 m^3/s^2 never come to rest)")
     hang.add_argument("--device", default=None, help="Warp device (default cpu)")
     hang.add_argument("--json", action="store_true", help="print one JSON object")
     hang.set_defaults(func=_run_sim_hang)
@@ -49,23 +62,32 @@ def _add_sim(sub) -> None:
 def _run_sim_hang(args) -> int:
     from tqdm import tqdm
 
-    from sim.materials import RopeMaterial
-    from sim.rope_sim import Timing
-    from sim.statics import HangSpec, clamp_plane_points, settle_hanging
+    from sim.materials import RopeMaterial, check_range
+    from sim.rope_sim import SimulationDiverged, Timing
+    from sim.statics import HangSpec, NotSettled, clamp_plane_points, settle_hanging
 
+    check_range("particles", args.particles, *HANG_PARTICLES, "")
+    check_range("substeps", args.substeps, *HANG_SUBSTEPS, "")
     spec = HangSpec(
         RopeMaterial(args.bend_stiffness, args.linear_density,
                      stretch_compliance_m_per_n=args.stretch_compliance),
         num_particles=args.particles, grasp_index=args.grasp_index,
-        clamp_angle_rad=args.clamp_angle, segment_length_m=args.segment_length)
+        clamp_angle_rad=args.clamp_angle, segment_length_m=args.segment_length).validated()
     with tqdm(desc="settling", unit="sim s", disable=args.json, leave=False) as bar:
         def progress(elapsed_s, speed):
             bar.n = round(elapsed_s, 2)
             bar.set_postfix(max_speed=f"{speed:.1e} m/s")
             bar.refresh()
 
-        positions = settle_hanging([spec], timing=Timing(substeps=args.substeps), device=args.device,
-                                   progress=progress)[0]
+        try:
+            positions = settle_hanging([spec], timing=Timing(substeps=args.substeps), device=args.device,
+                                       progress=progress)[0]
+        except (NotSettled, SimulationDiverged) as exc:
+            what = (f"did not come to rest in {exc.max_time_s:g} s of simulated time (still moving at "
+                    f"{exc.speed_m_per_s:.1e} m/s)" if isinstance(exc, NotSettled) else "diverged")
+            other = 16 if args.substeps <= 8 else 8
+            raise ValueError(f"this rope {what} at --substeps {args.substeps}: the solver cannot settle it; try "
+                             f"--substeps {other}, fewer --particles or a shorter --segment-length") from None
     points = clamp_plane_points(positions, spec)
     obj = {"points": points.round(7).tolist(), "grasp_index": spec.grasp_index,
            "segment_length_m": spec.segment_length_m, "bend_stiffness_nm2": args.bend_stiffness,
