@@ -58,8 +58,10 @@ def test_render_then_eval_reports_the_bars(capsys, tmp_path):
     assert report["particle_rms_mm"]["max"] < 3.0
 
 
-def test_perceive_names_a_missing_image_or_background_in_one_line(tmp_path):
+def test_perceive_names_a_missing_image_or_background_in_one_line(tmp_path, capsys):
     """A path that does not exist is one error line and exit 2, never a traceback."""
+    assert main(["perceive", "eval", "--frames", str(tmp_path / "none")]) == 2
+    assert "does not exist" in capsys.readouterr().err
     camera = str(STATIC / "camera.yml")
     for extra in (["--image", str(tmp_path / "missing.png")],
                   ["--image", str(STATIC / "frame_000.jpg"), "--method", "background",
