@@ -62,6 +62,8 @@ def test_perceive_names_a_missing_image_or_background_in_one_line(tmp_path, caps
     """A path that does not exist is one error line and exit 2, never a traceback."""
     assert main(["perceive", "eval", "--frames", str(tmp_path / "none")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    assert main(["perceive", "--image", str(tmp_path / "missing.png")]) == 2  # not "camera.yml does not exist"
+    assert f"image {tmp_path / 'missing.png'} does not exist" in capsys.readouterr().err
     camera = str(STATIC / "camera.yml")
     for extra in (["--image", str(tmp_path / "missing.png")],
                   ["--image", str(STATIC / "frame_000.jpg"), "--method", "background",

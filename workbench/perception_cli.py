@@ -92,6 +92,8 @@ def _run_perceive(args) -> int:
     from workbench.perception.pipeline import IMAGE_SUFFIXES, perceive, read_image, warm_up
     from workbench.perception.camera import load_camera
 
+    if not args.image.exists():  # before the calibration beside it is looked for
+        raise FileNotFoundError(f"image {args.image} does not exist; give a PNG/JPEG frame or a folder of frames")
     if args.image.is_dir():
         images = sorted(p for p in args.image.iterdir()
                         if p.suffix.lower() in IMAGE_SUFFIXES and not p.stem.endswith("_background"))
