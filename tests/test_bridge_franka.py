@@ -1,5 +1,9 @@
 """The franka backend driving franky-sim (a MuJoCo FR3 speaking libfranka's protocol) on
-loopback, through the bridge's server and client, with the FR3 model franky-sim ships."""
+loopback, through the bridge's server and client, with the FR3 model franky-sim ships.
+
+franky-sim runs in a child process (workbench/bridge/franky_sim_process.py), as the real arm is
+a machine of its own: its 1 kHz Python loop then shares no GIL with the bridge, and the bridge
+runs with the default heartbeat timeout."""
 
 import time
 
@@ -9,37 +13,29 @@ import pytest
 franky = pytest.importorskip("franky")
 franky_sim = pytest.importorskip("franky_sim")
 
-from franky_sim import SimulationServer  # noqa: E402
-from franky_sim.mujoco_simulator import MujocoSimulator  # noqa: E402
-
 from workbench.bridge.backends.franka import FrankaBackend  # noqa: E402
 from workbench.bridge.bench import REFERENCE_PRIMITIVE  # noqa: E402
 from workbench.bridge.client import BridgeClient, BridgeError  # noqa: E402
+from workbench.bridge.franky_sim_process import FrankySimProcess  # noqa: E402
 from workbench.bridge.kinematics import READY_Q  # noqa: E402
 from workbench.bridge.local import LocalBridge, spawn_bridge  # noqa: E402
+from workbench.bridge.protocol import DEFAULT_HEARTBEAT_TIMEOUT_S  # noqa: E402
 from workbench.bridge.server import ServerConfig  # noqa: E402
 
 pytestmark = [pytest.mark.robot, pytest.mark.slow]
 
-HEARTBEAT_TIMEOUT_S = 0.25
+HEARTBEAT_TIMEOUT_S = DEFAULT_HEARTBEAT_TIMEOUT_S
 
 
 @pytest.fixture(scope="module")
-def franky_sim_server():
-    with MujocoSimulator(enable_visualization=False) as sim:
-        robot = sim.add_robot()
-        with SimulationServer(sim) as server:
-            server.run_async()
-            yield server, robot.hostname
+def franky_sim():
+    with FrankySimProcess() as sim:
+        yield sim
 
 
 @pytest.fixture(scope="module")
-def bridge(franky_sim_server):
-    _, hostname = franky_sim_server
-    backend = FrankaBackend(hostname, robot_model="fr3", realtime=False)
-    # franky-sim's 1 kHz Python loop shares this process's GIL with the bridge and the client,
-    # which on a loaded machine can delay a poll past 0.1 s; the heartbeat bar itself is
-    # tested with the default timeout on the sim backend.
+def bridge(franky_sim):
+    backend = FrankaBackend(franky_sim.hostname, robot_model="fr3", realtime=False)
     config = ServerConfig(port=0, state_port=0, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
     with LocalBridge(backend=backend, robot_model="fr3", server_config=config) as b:
         yield b
@@ -87,14 +83,13 @@ def test_a_primitive_is_planned_executed_and_reaches_the_plans_end(client):
     np.testing.assert_allclose(final.tcp_sim[:3], REFERENCE_PRIMITIVE["end"][:3], atol=5e-3)
 
 
-def test_a_franky_fault_is_reported_and_recovered(franky_sim_server, client):
-    server, _ = franky_sim_server
+def test_a_franky_fault_is_reported_and_recovered(franky_sim, client):
     plan = client.plan_joints(client.status().q + 0.3 * np.array([1, 0, 0, 0, 0, 0, 1.0]))
     motion = client.execute(plan.plan_id)
     with client.keepalive():
         time.sleep(0.3)
         # What a reflex looks like to franky: the robot aborts the running motion.
-        server.robot_servers[0].stop_motion()
+        franky_sim.stop_motion()
         state = client.wait_motion(motion, timeout_s=5)
     assert state.mode == "fault" and state.motion["state"] == "failed"
     assert "ControlException" in state.last_error["message"]
@@ -159,7 +154,7 @@ def test_estop_halts_the_arm_and_latches(bridge, client):
 
 def test_cli_runs_the_franka_backend_against_an_embedded_franky_sim():
     process = spawn_bridge(["--backend", "franka", "--franky-sim", "--port", "0",
-                            "--state-port", "0", "--heartbeat-timeout", str(HEARTBEAT_TIMEOUT_S)])
+                            "--state-port", "0"])
     try:
         with BridgeClient(process.endpoint, timeout_s=5.0) as client:
             hello = client.hello()

@@ -163,12 +163,9 @@ def _alive(pid: int) -> bool:
 
 @contextlib.contextmanager
 def _franky_sim():
-    """An embedded franky-sim FR3 server; yields the hostname to connect franky to."""
-    from franky_sim import SimulationServer
-    from franky_sim.mujoco_simulator import MujocoSimulator
+    """franky-sim's FR3 server in a child process (franky_sim_process.py: its 1 kHz Python loop
+    then shares no GIL with the bridge); yields the hostname to connect franky to."""
+    from .franky_sim_process import FrankySimProcess
 
-    with MujocoSimulator(enable_visualization=False) as sim:
-        robot = sim.add_robot()
-        with SimulationServer(sim) as server:
-            server.run_async()
-            yield robot.hostname
+    with FrankySimProcess() as sim:
+        yield sim.hostname
