@@ -13,7 +13,7 @@ import pytest
 franky = pytest.importorskip("franky")
 franky_sim = pytest.importorskip("franky_sim")
 
-from workbench.bridge.backends.franka import FrankaBackend  # noqa: E402
+from workbench.bridge.backends.franka import FrankaBackend, braking_distance  # noqa: E402
 from workbench.bridge.bench import REFERENCE_PRIMITIVE  # noqa: E402
 from workbench.bridge.client import BridgeClient, BridgeError  # noqa: E402
 from workbench.bridge.franky_sim_process import FrankySimProcess  # noqa: E402
@@ -24,7 +24,8 @@ from workbench.bridge.server import ServerConfig  # noqa: E402
 
 pytestmark = [pytest.mark.robot, pytest.mark.slow]
 
-HEARTBEAT_TIMEOUT_S = DEFAULT_HEARTBEAT_TIMEOUT_S
+REST_SPEED_RAD_S = 0.05
+"""At rest: joint speed, measured on positions over 20 ms windows, below this from then on."""
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def franky_sim():
 @pytest.fixture(scope="module")
 def bridge(franky_sim):
     backend = FrankaBackend(franky_sim.hostname, robot_model="fr3", realtime=False)
-    config = ServerConfig(port=0, state_port=0, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+    config = ServerConfig(port=0, state_port=0, heartbeat_timeout_s=DEFAULT_HEARTBEAT_TIMEOUT_S)
     with LocalBridge(backend=backend, robot_model="fr3", server_config=config) as b:
         yield b
 
@@ -101,37 +102,124 @@ def test_a_franky_fault_is_reported_and_recovered(franky_sim, client):
     assert final.motion["state"] == "succeeded"
 
 
-def test_heartbeat_loss_stops_the_real_arm_backend(bridge, client):
-    """Measured on positions: franky-sim's joint velocities carry a small vibration."""
-    q0 = client.status().q
-    plan = client.plan_joints(q0 + np.array([0.6, 0, 0, 0, 0, 0, 0.6]), speed_scale=0.3)
-    motion = client.execute(plan.plan_id)
-    deadline = time.monotonic() + 0.5 * plan.duration_s
-    while time.monotonic() < deadline:
-        last_request = time.monotonic()
-        client.heartbeat()
-        time.sleep(0.02)
-    speed = np.max(np.abs(bridge.backend.arm_state().dq))
-    samples = []
-    while time.monotonic() - last_request < 1.0:
-        samples.append((time.monotonic(), bridge.backend.arm_state().q))
-        time.sleep(0.001)
-    t = np.array([s[0] for s in samples])
-    q = np.array([s[1] for s in samples])
-    # Joint speed over 20 ms windows; "at rest" once it stays below 0.05 rad/s.
+def _rest_time(t: np.ndarray, q: np.ndarray) -> float:
+    """When the joints came to rest: joint speed over 20 ms windows, measured on positions
+    (franky-sim's joint velocities carry a small vibration), below REST_SPEED_RAD_S from then
+    on."""
     lag = np.searchsorted(t, t - 0.02)
     window_speed = np.max(np.abs(q - q[lag]), axis=1) / np.maximum(t - t[lag], 1e-3)
-    moving = (window_speed > 0.05) & (t - t[lag] > 0.015)
-    at_rest = t[np.flatnonzero(moving)[-1] + 1] if moving.any() else t[0]
-    latency = at_rest - last_request
-    print(f"franky-sim heartbeat loss: joint speeds below 0.05 rad/s {latency * 1000:.0f} ms "
-          f"after the last request (joint speed {speed:.2f} rad/s before)")
+    moving = (window_speed > REST_SPEED_RAD_S) & (t - t[lag] > 0.015)
+    return float(t[np.flatnonzero(moving)[-1] + 1]) if moving.any() else float(t[0])
+
+
+def _lose_the_heartbeat(bridge, client, monkeypatch, sign: float) -> dict:
+    """Moves joints 1 and 7 by 0.6 rad at 0.3 of FR3's limits (about 0.75 rad/s at the peak),
+    heartbeating every 20 ms until franky's commanded speed reaches the plan's peak, and samples
+    the arm (q) and franky's command (q_d) until 1 s after the last request.
+
+    Each latency is the bridge's part, from the last request to the stop it sends, on the wall
+    clock, plus the arm's part, from that stop to rest, on franky-sim's clock: franky-sim's
+    1 kHz Python loop runs slower than wall time on a loaded machine (the figures print by how
+    much), and its arm with it, which a real arm does not. The wall-clock figures print too."""
+    backend, robot = bridge.backend, bridge.backend.robot
+    halts = []
+    halt = backend._halt
+    monkeypatch.setattr(backend, "_halt", lambda: (halts.append(time.monotonic()), halt()))
+    q0 = client.status().q
+    plan = client.plan_joints(q0 + sign * np.array([0.6, 0, 0, 0, 0, 0, 0.6]), speed_scale=0.3)
+    peak = np.max(np.abs(np.diff(plan.q, axis=0)) / np.diff(plan.t)[:, None])
+    motion = client.execute(plan.plan_id)
+    last_request = time.monotonic()
+    client.heartbeat()
+    samples = []  # wall time, franky-sim time, q, q_d, dq_d
+
+    def sample() -> None:
+        state = robot.state
+        samples.append((time.monotonic(), state.time.to_sec(), state.q, state.q_d, state.dq_d))
+
+    deadline = time.monotonic() + plan.duration_s
+    while time.monotonic() < deadline:
+        sample()
+        if np.max(np.abs(samples[-1][4])) >= 0.97 * peak:
+            break
+        if time.monotonic() - last_request >= 0.02:
+            last_request = time.monotonic()
+            client.heartbeat()
+        time.sleep(0.001)
+    before = len(samples)
+    while time.monotonic() - last_request < 1.0:
+        sample()
+        time.sleep(0.001)
     state = client.wait_motion(motion, timeout_s=5)
+    monkeypatch.undo()
     assert state.motion["state"] == "stopped"
     assert state.last_error["code"] == "heartbeat_lost"
-    # franky-sim's MuJoCo arm lags its command by ~0.07 rad at 0.7 rad/s and rings down
-    # slowly: about 0.3 s from the stop to rest, measured, on top of the timeout.
-    assert speed > 0.3 and latency < HEARTBEAT_TIMEOUT_S + 0.4
+    wall, sim = np.array([s[0] for s in samples]), np.array([s[1] for s in samples])
+    q, q_d = np.array([s[2] for s in samples]), np.array([s[3] for s in samples])
+    # The arm's speed as the heartbeat stopped, over the last 20 ms, on positions.
+    i = int(np.searchsorted(sim, sim[before - 1] - 0.02))
+    speed = np.max(np.abs(q[before - 1] - q[i])) / max(sim[before - 1] - sim[i], 1e-3)
+    after = slice(before, None)
+    stopped = halts[0] - last_request
+    sim_at_stop = float(np.interp(halts[0], wall, sim))
+    sim_rate = (sim[-1] - sim[before]) / (wall[-1] - wall[before])
+    moved = np.array([0, 6])
+    run = {"speed": speed, "commanded": float(np.max(np.abs(samples[before - 1][4]))),
+           "stopped": stopped, "sim_rate": sim_rate,
+           # how far the command went back after passing where it stopped
+           "reversal": float(np.max(sign * (q_d[after][:, moved] - q_d[-1, moved])))}
+    for name, values in (("command", q_d), ("arm", q)):
+        run[name] = stopped + _rest_time(sim[after], values[after]) - sim_at_stop
+        run[name + "_wall"] = _rest_time(wall[after], values[after]) - last_request
+    print(f"franky-sim heartbeat loss ({DEFAULT_HEARTBEAT_TIMEOUT_S:.2f} s timeout, arm at "
+          f"{speed:.2f} rad/s): stop sent {stopped * 1000:.0f} ms after the last request; "
+          f"then at rest: command {run['command'] * 1000:.0f} ms (going back "
+          f"{max(run['reversal'], 0.0) * 1000 + 0.0:.1f} mrad), arm {run['arm'] * 1000:.0f} ms "
+          f"(wall clock: {run['command_wall'] * 1000:.0f}, {run['arm_wall'] * 1000:.0f} ms; "
+          f"franky-sim ran at {sim_rate:.2f} of wall time)")
+    return run
+
+
+def test_braking_distance_is_the_shortest_jerk_limited_stop():
+    a_max, j_max = np.full(4, 15.0), np.full(4, 7500.0)
+    v = np.array([0.7, -0.7, 0.01, 0.0])
+    d = braking_distance(v, np.zeros(4), a_max, j_max)
+    # at 0.7 rad/s: jerk to -15 rad/s^2, hold, jerk back; at 0.01 rad/s the peak stays below it
+    trapezoid = 0.7**2 / (2 * 15.0) + 0.7 * 15.0 / (2 * 7500.0)
+    np.testing.assert_allclose(d, [trapezoid, -trapezoid, 0.01 * np.sqrt(0.01 / 7500.0), 0.0])
+    # already braking at the limit: hold it, then jerk back to zero
+    held = (0.7 - 15.0**2 / (2 * 7500.0)) / 15.0
+    v_end, t3 = 15.0**2 / (2 * 7500.0), 15.0 / 7500.0
+    expected = 0.7 * held - 15.0 * held**2 / 2 + v_end * t3 - 15.0 * t3**2 / 2 + 7500.0 * t3**3 / 6
+    got = braking_distance(np.array([0.7]), np.array([-15.0]), a_max[:1], j_max[:1])
+    np.testing.assert_allclose(got, [expected])
+    # still accelerating: longer than from the same speed at constant velocity
+    assert braking_distance(np.array([0.7]), np.array([5.0]), a_max[:1], j_max[:1]) > trapezoid
+
+
+def test_heartbeat_loss_brings_the_commanded_motion_to_rest_within_200_ms(
+        bridge, client, monkeypatch):
+    """The bar on what the backend commands: franky's q_d (what a real Franka's joint
+    controller tracks) at rest within 200 ms of the last request, with the default 0.1 s
+    heartbeat timeout. franky's JointStopMotion returns to where the stop began: 0.1 s + about
+    0.14 s here; braking on the spot takes about 0.05 s."""
+    for sign in (1.0, -1.0):
+        run = _lose_the_heartbeat(bridge, client, monkeypatch, sign)
+        assert run["commanded"] > 0.6 and run["speed"] > 0.5
+        assert run["stopped"] < DEFAULT_HEARTBEAT_TIMEOUT_S + 0.02
+        assert run["command"] < 0.2
+        assert run["reversal"] < 1e-3  # braked to a halt, not overshot and brought back
+
+
+def test_heartbeat_loss_stops_the_real_arm_backend(bridge, client, monkeypatch):
+    """franky-sim's simulated arm lags its command by kv/kp = 0.1 s of travel (0.07 rad at
+    0.7 rad/s) and rings down from that lag with the same time constant: from any stop within
+    FR3's acceleration limits it is at rest no sooner than about 0.12 to 0.14 s after the stop
+    at that speed, about 0.3 s in practice (tests/franky_sim_stop_ceiling.py). So the 200 ms bar
+    is out of its reach; this bounds what it does."""
+    run = _lose_the_heartbeat(bridge, client, monkeypatch, 1.0)
+    assert run["commanded"] > 0.6 and run["speed"] > 0.5
+    assert run["arm"] < DEFAULT_HEARTBEAT_TIMEOUT_S + 0.45
 
 
 def test_estop_halts_the_arm_and_latches(bridge, client):

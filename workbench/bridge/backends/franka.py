@@ -41,8 +41,37 @@ SETTLE_TOLERANCE_RAD = 1e-3
 SETTLE_TIMEOUT_S = 1.0
 STATE_PERIOD_S = 0.005
 
+BRAKE_LATENCY_S = 0.005
+"""Travel at the commanded speed added to each joint's braking distance: the time between
+reading the commanded state and franky's control loop taking the braking motion over [s]."""
+
 DEFAULT_TORQUE_THRESHOLDS_NM = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
 DEFAULT_FORCE_THRESHOLDS_N = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
+
+
+def braking_distance(v: np.ndarray, a: np.ndarray, a_max: np.ndarray,
+                     j_max: np.ndarray) -> np.ndarray:
+    """Per joint, the signed distance covered braking from velocity ``v`` and acceleration
+    ``a`` to rest (zero velocity and acceleration) in the shortest time with |acceleration| <=
+    ``a_max`` and |jerk| <= ``j_max``: jerk towards the peak deceleration, hold it, jerk back
+    to zero as the velocity reaches zero (the peak is lower when the speed is small)."""
+    v, a = np.asarray(v, dtype=float), np.asarray(a, dtype=float)
+    sign = np.where(v < 0, -1.0, 1.0)
+    v, a = v * sign, a * sign  # brake a forward motion
+    # Reaching zero velocity and acceleration needs v + (a^2 - 2 a1^2) / (2 j) + a1 t2 = 0 at
+    # peak deceleration a1 held for t2 >= 0; a1 is a_max unless v is too small for it.
+    a1 = -np.minimum(a_max, np.sqrt(j_max * v + 0.5 * a * a))
+    a1 = np.minimum(a1, np.minimum(a, 0.0))  # already braking harder: keep that deceleration
+    t1 = (a - a1) / j_max
+    t3 = -a1 / j_max
+    v_at_peak = v + (a * a - 2.0 * a1 * a1) / (2.0 * j_max)
+    t2 = np.where(a1 < 0, np.maximum(v_at_peak, 0.0) / np.maximum(-a1, 1e-12), 0.0)
+    p = np.zeros_like(v)
+    for jerk, t in ((-j_max, t1), (0.0, t2), (j_max, t3)):
+        p = p + v * t + a * t * t / 2.0 + jerk * t**3 / 6.0
+        v = v + a * t + jerk * t * t / 2.0
+        a = a + jerk * t
+    return sign * p
 
 
 class _PlannerFailure(Exception):
@@ -82,6 +111,8 @@ class FrankaBackend(Backend):
         self._q = np.array(self.robot.current_joint_positions, dtype=float)
         self._dq = np.zeros(7)
         self._width = float(self.gripper.width) if self.gripper is not None else 0.0
+        self._a_max = np.array(self.robot.joint_acceleration_limit.get(), dtype=float)
+        self._j_max = np.array(self.robot.joint_jerk_limit.get(), dtype=float)
         self.planner_retries = 0
         """Segments re-sent after a planner failure since start (PLANNER_RETRIES)."""
         self._closed = threading.Event()
@@ -113,13 +144,16 @@ class FrankaBackend(Backend):
     # --- motions ------------------------------------------------------------------------
 
     def _halt(self) -> None:
-        # A JointStopMotion preempts the running joint motion and decelerates within Franka's
-        # limits (franky's ruckig at full dynamics); robot.stop() would cut the motion
-        # generator off at speed. It is the fallback if franky refuses the stop motion.
+        # Brake on the spot: one joint waypoint, at rest, where each joint comes to rest when
+        # it decelerates at once within Franka's acceleration and jerk limits (franky's ruckig
+        # plans the way there from the commanded state, within those limits). franky's own
+        # JointStopMotion is a relative zero target, resolved against the position commanded
+        # when the stop began: the arm overshoots, reverses and comes back, at rest about 0.14 s
+        # after the stop at 0.7 rad/s against 0.05 s braking (tests/franky_sim_stop_ceiling.py).
+        # robot.stop() would cut the motion generator off at speed; it is the fallback if
+        # franky refuses the braking motion.
         try:
-            self.robot.move(
-                self._franky.JointStopMotion(relative_dynamics_factor=1.0), asynchronous=True
-            )
+            self.robot.move(self._braking_motion(), asynchronous=True)
         except Exception:
             try:
                 self.robot.stop()
@@ -130,6 +164,25 @@ class FrankaBackend(Backend):
                 self.gripper.stop_async()
             except Exception:
                 pass  # a gripper that is not moving may refuse a stop; the arm is what matters
+
+    def _braking_motion(self):
+        """A waypoint motion to where the arm comes to rest braking at once from its commanded
+        state (what franky plans from) within Franka's limits."""
+        franky = self._franky
+        state = self.robot.state
+        q, dq, ddq = (np.array(v, dtype=float) for v in (state.q_d, state.dq_d, state.ddq_d))
+        factor = self.robot.relative_dynamics_factor
+        distance = braking_distance(dq, ddq, self._a_max * factor.acceleration,
+                                    self._j_max * factor.jerk)
+        # The motion takes over a control cycle or two after this state was read; a target
+        # that little further keeps braking from overshooting (and reversing) for it.
+        target = q + distance + BRAKE_LATENCY_S * dq
+        if not np.all(np.isfinite(target)):
+            raise ValueError(f"no braking target from the commanded state {q}, {dq}, {ddq}")
+        return franky.JointWaypointMotion(
+            [franky.JointWaypoint(franky.JointState(target.tolist()))],
+            relative_dynamics_factor=1.0,
+        )
 
     def _motion(self, segment: TimedSegment, first: int = 0, at_rest: bool = False):
         """The segment's samples after index ``first`` as a franky waypoint motion; with
