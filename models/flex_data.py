@@ -12,6 +12,16 @@ Choices where the paper is open (used everywhere in models/ and by ``dlo flex``)
 * Input: the same material as an n = 40 rope grasped at 0-based 9 (paper i_p = 10), same clamp
   pose; the input is paper p_21..p_40 = 0-based particles 20..39 as [x, z] in the gripper plane
   (world x-z plane, origin at the grasped particle, x along the clamp, z up) [m], shape (20, 2).
+  The learned estimators read these 20. The grasp side of the same rope, paper p_10..p_40 =
+  0-based 9..39, shape (31, 2), grasp first (at the origin), is what the analytic estimator reads
+  (eq. (2) at the grasp: p_10, p_11, p_13, i.e. rows 0, 1, 3); its rows 11..30 are p_21..p_40.
+* Reference bank (``reference_bank``): clean n = 40 ropes whose EI / rho is log-spaced over the
+  presets' range, each with its grasp side and its label. An estimate becomes a rope through it
+  (the one with the closest label, for d_pp), and eq. (2) at the grasp of an observed n = 40 rope
+  becomes a label through it (the label of the rope with the closest eq. (2) at its grasp,
+  interpolated between the two bracketing ropes). That value is not comparable with the labels on
+  its own: the n = 40 rope's longer free side bends it more at the grasp than the n = 20 label
+  rope (about 284 vs 192 1/m for silk, 0.52 vs 0.048 1/m for wire rope).
 * Materials: a rope's static shape depends only on EI / rho (inextensible rope), so a sample is a
   ratio ``EI / rho`` [m^3/s^2] with a density drawn log-uniformly in [1e-3, 2e-2] kg/m. Ratios span
   the presets (silk 1e-4 to wire rope 1.67). The flexibilities are sampled *linearly* between
@@ -41,6 +51,11 @@ INPUT_PARTICLES, INPUT_GRASP = 40, 9
 INPUT_FIRST = 20
 """0-based index of paper p_21, the first input particle; inputs are INPUT_FIRST..INPUT_PARTICLES-1."""
 NUM_INPUT_POINTS = INPUT_PARTICLES - INPUT_FIRST
+NUM_GRASP_SIDE_POINTS = INPUT_PARTICLES - INPUT_GRASP
+"""Paper p_10..p_40 (0-based 9..39), grasp first: 31 points."""
+OBSERVED_OFFSET = INPUT_FIRST - INPUT_GRASP
+"""Row of paper p_21 in the grasp-side points: rows OBSERVED_OFFSET.. are the learned estimators' input."""
+DEFAULT_BANK_SIZE = 400
 AUG_SCALE_RANGE = (0.85, 1.0)
 AUG_NOISE_STD_M = 0.003
 DENSITY_RANGE_KG_PER_M = SAMPLED_DENSITY_RANGE_KG_PER_M
@@ -91,11 +106,44 @@ def label_flexibility(materials: list[RopeMaterial], batch_size: int = 256, prog
     return flexibility(pts, LABEL_GRASP)
 
 
-def observed_points(materials: list[RopeMaterial], batch_size: int = 256, progress=None) -> np.ndarray:
-    """Input (E, 20, 2) [m]: p_21..p_40 of each material's n = 40 rope grasped at particle 9."""
+def grasp_side_points(materials: list[RopeMaterial], batch_size: int = 256, progress=None) -> np.ndarray:
+    """(E, 31, 2) [m]: p_10..p_40 of each material's n = 40 rope grasped at particle 9, grasp first."""
     specs = [HangSpec(m, INPUT_PARTICLES, INPUT_GRASP, 0.0, SEGMENT_LENGTH_M) for m in materials]
     pts = clamp_points(settle_batched(specs, batch_size, progress), INPUT_GRASP)
-    return pts[:, INPUT_FIRST:]
+    return pts[:, INPUT_GRASP:]
+
+
+def observed_points(materials: list[RopeMaterial], batch_size: int = 256, progress=None) -> np.ndarray:
+    """Input (E, 20, 2) [m]: p_21..p_40 of each material's n = 40 rope grasped at particle 9."""
+    return grasp_side_points(materials, batch_size, progress)[:, OBSERVED_OFFSET:]
+
+
+@dataclasses.dataclass
+class ReferenceBank:
+    """Clean simulated n = 40 ropes and their labels (see the module docstring for its two uses)."""
+
+    grasp_side_m: np.ndarray
+    """(N, 31, 2) p_10..p_40 [m], gripper frame, grasp first, EI / rho increasing with the row."""
+    flexibility: np.ndarray
+    """(N,) label f [1/m] of eq. (2) on the n = 20 rope of the same material."""
+
+    @property
+    def points_m(self) -> np.ndarray:
+        """(N, 20, 2) p_21..p_40 [m]: what the learned estimators read and d_pp compares."""
+        return self.grasp_side_m[:, OBSERVED_OFFSET:]
+
+    @property
+    def grasp_flexibility(self) -> np.ndarray:
+        """(N,) eq. (2) at the grasp of the n = 40 rope (p_10, p_11, p_13) [1/m]."""
+        return flexibility(self.grasp_side_m, 0)
+
+
+def reference_bank(size: int = DEFAULT_BANK_SIZE) -> ReferenceBank:
+    """Clean n = 40 ropes with EI / rho log-spaced over the presets' range, and their labels."""
+    if size < 2:
+        raise ValueError(f"a reference bank of {size} ropes is too small; use at least 2")
+    mats = [_material(r, 1e-2) for r in np.geomspace(*RATIO_RANGE, size)]
+    return ReferenceBank(grasp_side_points(mats), label_flexibility(mats))
 
 
 def flexibility_table(grid_size: int = 48) -> dict:

@@ -1,12 +1,21 @@
 """The four flexibility estimators of Table I, their checkpoints, and ``load_estimator``.
 
-Imports sim, torch and numpy; never workbench. Every estimator takes the observed paper p_21..p_40
-(0-based particles 20..39 of the n = 40 rope grasped at particle 9) as [x, z] in the gripper plane
-[m], origin at the grasp, shape (20, 2) or (B, 20, 2), and returns f [1/m] (``models.flex_data``
-documents the frame and indices).
+Imports sim, torch and numpy; never workbench. Every estimator takes the observed rope as [x, z]
+in the gripper plane [m], origin at the grasp (``models.flex_data`` documents the frame and
+indices), in one of two forms, and returns f [1/m]:
 
-* ``analytic``: eq. (2) applied to the observed points themselves, at their first particle
-  (p_21, p_22, p_24): the "local DLO state only" baseline of the paper; no training.
+* the 20 points paper p_21..p_40 (0-based particles 20..39 of the n = 40 rope grasped at particle
+  9), shape (20, 2) or (B, 20, 2): what the learned estimators read;
+* the 31 points paper p_10..p_40 with the grasp first (at the origin), shape (31, 2) or
+  (B, 31, 2): the learned estimators read its last 20; the analytic estimator needs this form.
+
+* ``analytic``: the paper's "theoretical flexibility using Eq. (2) and the state extracted from
+  real images": eq. (2) at the grasp of the observed n = 40 rope (p_10, p_11, p_13). That number
+  is not the label's quantity (the label rope is n = 20, grasped in the middle), so it is mapped to
+  a label through the reference bank (``models.flex_data.reference_bank``): the label of the
+  simulated n = 40 rope whose eq. (2) at the grasp is closest (interpolated between the two that
+  bracket it), as the learned rows' estimates pick their closest simulated rope by label. No
+  training; the bank is simulated on first use.
 * ``mlp``: two linear layers, hidden size 8, ReLU between, on the 40 flattened coordinates.
 * ``gnn``: four message-passing layers over the chain graph (edges |i - j| = 1), then mean pooling
   and a linear readout; trained with the augmentation. ``gnn-noaug``: the same, without it.
@@ -15,6 +24,7 @@ documents the frame and indices).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
 
 import numpy as np
@@ -22,7 +32,8 @@ import torch
 from torch import nn
 
 from sim.flexibility import flexibility
-from models.flex_data import DATASET_VERSION, NUM_INPUT_POINTS
+from models.flex_data import (DATASET_VERSION, NUM_GRASP_SIDE_POINTS, NUM_INPUT_POINTS, SEGMENT_LENGTH_M,
+                              ReferenceBank, reference_bank)
 
 KINDS = ("analytic", "mlp", "gnn", "gnn-noaug")
 TRAINED_KINDS = ("mlp", "gnn", "gnn-noaug")
@@ -39,26 +50,41 @@ def shipped_checkpoint(kind: str) -> pathlib.Path:
 
 
 POINT_RANGE_M = 1.0
-"""Largest |x| or |z| of an observed point [m]. p_21..p_40 lie 11 to 30 segments of 1.2 cm (at most
-0.36 m) from the grasp, so anything beyond a metre is not this rope (millimetres, say)."""
+"""Largest |x| or |z| of an observed point [m]. p_10..p_40 lie at most 30 segments of 1.2 cm (0.36 m)
+from the grasp, so anything beyond a metre is not this rope (millimetres, say)."""
+GRASP_TOLERANCE_M = SEGMENT_LENGTH_M / 2
+"""Largest distance of the first of 31 points from the origin [m]: farther than half a segment, it is
+not the grasp p_10 (the points are tip first, or not in the frame whose origin is the grasp)."""
 
 
 def validate_points(points_m) -> np.ndarray:
-    """Return the points as a (B, 20, 2) float array, or raise ValueError saying what is wrong."""
+    """Return the points as a (B, 20, 2) or (B, 31, 2) float array, or raise ValueError saying what is wrong."""
     p = np.asarray(points_m, dtype=float)
     if p.ndim == 2:
         p = p[None]
     if p.ndim != 3 or p.shape[-1] != 2:
-        raise ValueError(f"points must be [x, z] pairs of shape (20, 2) or (B, 20, 2), got shape {p.shape}")
-    if p.shape[1] != NUM_INPUT_POINTS:
-        raise ValueError(f"need exactly {NUM_INPUT_POINTS} points (paper p_21..p_40, 1.2 cm apart), "
-                         f"got {p.shape[1]}")
+        raise ValueError(f"points must be [x, z] pairs of shape (n, 2) or (B, n, 2), n = {NUM_INPUT_POINTS} "
+                         f"or {NUM_GRASP_SIDE_POINTS}, got shape {p.shape}")
+    if p.shape[1] not in (NUM_INPUT_POINTS, NUM_GRASP_SIDE_POINTS):
+        raise ValueError(f"need {NUM_INPUT_POINTS} points (paper p_21..p_40) or {NUM_GRASP_SIDE_POINTS} "
+                         f"(p_10..p_40, grasp first), 1.2 cm apart, got {p.shape[1]}")
     if not np.all(np.isfinite(p)):
         raise ValueError("points contain NaN or infinite coordinates")
     if np.abs(p).max() > POINT_RANGE_M:
         raise ValueError(f"a point has a coordinate of {np.abs(p).max():.4g} m; give [x, z] in metres from the "
                          f"grasp, each within +-{POINT_RANGE_M:g} m (the observed rope reaches 0.36 m)")
+    if p.shape[1] == NUM_GRASP_SIDE_POINTS:
+        off = np.linalg.norm(p[:, 0], axis=-1).max()
+        if off > GRASP_TOLERANCE_M:
+            raise ValueError(f"the first of {NUM_GRASP_SIDE_POINTS} points must be the grasp p_10 at the origin "
+                             f"(0, 0), but it is {1e3 * off:.1f} mm from it; give p_10..p_40 with the grasp first "
+                             "in the frame whose origin is the grasp")
     return p
+
+
+def learned_input(points_m) -> np.ndarray:
+    """The learned estimators' (B, 20, 2) p_21..p_40 from either form of ``validate_points``."""
+    return validate_points(points_m)[:, -NUM_INPUT_POINTS:]
 
 
 class ChainGNN(nn.Module):
@@ -142,7 +168,7 @@ class NetworkEstimator:
         return self.net((points - self._mean) / self._std)
 
     def predict(self, points_m) -> np.ndarray:
-        p = torch.as_tensor(validate_points(points_m), dtype=torch.float32)
+        p = torch.as_tensor(learned_input(points_m), dtype=torch.float32)
         with torch.inference_mode():
             z = self.forward_normalised(p)
         return self.norm.decode(z.numpy())
@@ -156,14 +182,61 @@ class NetworkEstimator:
         return path
 
 
+ANALYTIC_BANK_SIZE = 48
+"""Ropes of the bank the analytic estimator simulates when given none (about 2 s once per process);
+between ropes it interpolates, so 48 ropes over four decades of EI / rho recover clean labels to
+within 1 % (``tests/test_flex_pipeline.py``). ``dlo flex eval`` passes the evaluation set's bank."""
+
+
+@functools.lru_cache(maxsize=2)
+def _default_bank(size: int) -> ReferenceBank:
+    return reference_bank(size)
+
+
 class AnalyticEstimator:
-    """Eq. (2) on the observed points at their first particle (paper p_21, p_22, p_24)."""
+    """Eq. (2) at the grasp (paper p_10, p_11, p_13) of the observed n = 40 rope, mapped to a label
+    through ``bank`` (default: ``reference_bank(bank_size)``, simulated on first use, once per process).
+
+    The mapping: the bank's ropes, ordered by EI / rho, have eq. (2) at their grasp and their label
+    both decreasing; the observed value is placed between the two bank ropes that bracket it and
+    the label interpolated there (log label linear in log eq. (2)), i.e. the label of the closest
+    simulated rope refined between its neighbours. Beyond the bank's ends (eq. (2) above the
+    floppiest rope's, or below the stiffest's, zero and negative included) it is the end rope's label.
+    """
 
     kind = "analytic"
-    meta: dict = {}
+
+    def __init__(self, bank: ReferenceBank | None = None, bank_size: int = ANALYTIC_BANK_SIZE):
+        self._bank, self.bank_size = bank, len(bank.flexibility) if bank is not None else bank_size
+        self.meta = {"bank_size": self.bank_size}
+
+    @property
+    def bank(self) -> ReferenceBank:
+        if self._bank is None:
+            self._bank = _default_bank(self.bank_size)
+        return self._bank
+
+    @staticmethod
+    def grasp_flexibility(points_m) -> np.ndarray:
+        """Eq. (2) at the grasp of the observed rope [1/m] (before the mapping to a label)."""
+        p = validate_points(points_m)
+        if p.shape[1] != NUM_GRASP_SIDE_POINTS:
+            raise ValueError(f"the analytic estimator needs the {NUM_GRASP_SIDE_POINTS} points p_10..p_40 with the "
+                             f"grasp first (eq. (2) at the grasp reads p_10, p_11, p_13); got {p.shape[1]} "
+                             f"(p_21..p_40, the learned estimators' input)")
+        return flexibility(p, 0)
 
     def predict(self, points_m) -> np.ndarray:
-        return flexibility(validate_points(points_m), 0)
+        """Label f [1/m] of the observed rope through the bank; NaN where eq. (2) is not finite."""
+        f_grasp = self.grasp_flexibility(points_m)
+        g, label = self.bank.grasp_flexibility[::-1], self.bank.flexibility[::-1].astype(float)
+        if not (np.all(np.diff(g) > 0) and np.all(np.diff(label) > 0) and g[0] > 0):
+            raise RuntimeError("the reference bank's eq. (2) at the grasp and its labels are not both positive and "
+                               "monotone in EI / rho; re-simulate it (`dlo flex eval --make-set`)")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x = np.log(np.clip(f_grasp, g[0], None))
+        f = np.exp(np.interp(x, np.log(g), np.log(label)))
+        return np.where(np.isfinite(f_grasp), f, np.nan)
 
 
 def load_checkpoint(path, expected_kind: str | None = None) -> NetworkEstimator:

@@ -9,7 +9,8 @@ import torch
 
 from models import flex_data
 from models.flex_data import augment, collect, load_dataset, save_dataset
-from models.flex_estimators import (NetworkEstimator, load_checkpoint, load_estimator, validate_points)
+from models.flex_estimators import (AnalyticEstimator, NetworkEstimator, load_checkpoint, load_estimator,
+                                    validate_points)
 from models.flex_train import TrainConfig, train
 from workbench import flex_cli
 
@@ -105,8 +106,12 @@ def test_checkpoint_errors_name_file_and_problem(tiny_dataset, tmp_path):
 
 
 def test_point_validation_says_what_is_wrong():
-    with pytest.raises(ValueError, match="exactly 20 points"):
+    with pytest.raises(ValueError, match=r"need 20 points \(paper p_21..p_40\) or 31 \(p_10..p_40, grasp first\)"):
         validate_points(np.zeros((12, 2)))
+    tip_first = np.zeros((31, 2))
+    tip_first[0] = [0.05, -0.3]  # the 31 points given tip first: the first is not the grasp
+    with pytest.raises(ValueError, match="first of 31 points must be the grasp p_10 at the origin"):
+        validate_points(tip_first)
     with pytest.raises(ValueError, match="shape"):
         validate_points(np.zeros((20, 3)))
     bad = np.zeros((20, 2))
@@ -143,7 +148,7 @@ def test_estimate_refuses_points_outside_a_physical_range_and_too_deep_json(tmp_
             assert rc == 2 and out.out == "", (name, model, out.out)
             assert name in out.err and len(out.err.strip().splitlines()) == 1
             assert "1 m" in out.err or "too deeply" in out.err
-    (tmp_path / "ok.json").write_text(json.dumps({"points": [[0.01 * k, -0.001 * k * k] for k in range(11, 31)]}))
+    (tmp_path / "ok.json").write_text(json.dumps({"points": [[0.01 * k, -0.001 * k * k] for k in range(31)]}))
     assert flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
                                        ["--points", str(tmp_path / "ok.json"), "--model", "analytic", "--json"])) == 0
     json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
@@ -164,6 +169,105 @@ def test_shipped_gnn_estimates_a_settled_rope(tmp_path, capsys):
     assert rc == 0 and out["model"] == "gnn" and out["flexibility"] == pytest.approx(true_f, rel=0.15)
 
 
+def test_analytic_estimator_on_clean_simulated_points_recovers_the_label_of_their_rope_within_5_percent():
+    """Eq. (2) at the grasp of the clean n = 40 rope, mapped through the default bank (48 ropes of
+    density 1e-2 kg/m), gives the n = 20 rope's label; these ratios lie between the bank's ropes and
+    the density differs, so the test would fail on a lookup that ignored the grasp (eq. (2) at p_21
+    was 194 mm of d_pp off on clean points) or on a bank that confused n = 40 with n = 20."""
+    from sim.materials import PRESETS, RopeMaterial
+
+    density = 3.3e-3
+    ratios = [1.3e-4, 7e-4, 4.1e-3, 3.3e-2, 0.27, 1.4]
+    mats = [RopeMaterial(r * density, density) for r in ratios] + [PRESETS["thin_nylon"], PRESETS["wire_rope"]]
+    est = load_estimator("analytic")
+    bank = est.bank
+    assert np.all(np.diff(bank.grasp_flexibility) < 0) and np.all(np.diff(bank.flexibility) < 0)
+    f = est.predict(flex_data.grasp_side_points(mats))
+    label = flex_data.label_flexibility(mats)
+    np.testing.assert_allclose(f, label, rtol=0.05)
+    assert np.all(est.grasp_flexibility(flex_data.grasp_side_points(mats[:1])) > 1.3 * label[:1])  # n = 40 != n = 20
+
+
+def test_the_learned_estimators_read_p21_to_p40_of_the_31_points():
+    from models.flex_estimators import shipped_checkpoint
+
+    if not shipped_checkpoint("gnn").exists():
+        pytest.skip("no shipped checkpoint yet")
+    from sim.materials import PRESETS
+
+    side = flex_data.grasp_side_points([PRESETS["thin_nylon"], PRESETS["wire_rope"]])
+    assert side.shape == (2, 31, 2) and np.allclose(side[:, 0], 0.0)
+    np.testing.assert_array_equal(side[:, flex_data.OBSERVED_OFFSET:],
+                                  flex_data.observed_points([PRESETS["thin_nylon"], PRESETS["wire_rope"]]))
+    for kind in ("gnn", "mlp"):
+        est = load_estimator(kind)
+        np.testing.assert_array_equal(est.predict(side), est.predict(side[:, flex_data.OBSERVED_OFFSET:]))
+
+
+def test_estimate_analytic_given_20_points_says_it_needs_the_31_with_the_grasp_first(tmp_path, capsys):
+    from sim.materials import PRESETS
+
+    side = flex_data.grasp_side_points([PRESETS["thin_nylon"]])[0]
+    (tmp_path / "p20.json").write_text(json.dumps({"points": side[flex_data.OBSERVED_OFFSET:].tolist()}))
+    rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
+                                     ["--points", str(tmp_path / "p20.json"), "--model", "analytic", "--json"]))
+    out = capsys.readouterr()
+    assert rc == 2 and out.out == "" and len(out.err.strip().splitlines()) == 1
+    assert "p20.json" in out.err and "needs the 31 points p_10..p_40 with the grasp first" in out.err
+    (tmp_path / "p31.json").write_text(json.dumps({"points": side.tolist()}))
+    rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
+                                     ["--points", str(tmp_path / "p31.json"), "--model", "analytic", "--json"]))
+    obj = json.loads(capsys.readouterr().out)
+    label = float(flex_data.label_flexibility([PRESETS["thin_nylon"]])[0])
+    assert rc == 0 and obj["points"] == "p_10..p_40" and obj["flexibility"] == pytest.approx(label, rel=0.05)
+    assert obj["grasp_flexibility_per_m"] > obj["flexibility"]
+
+
+def test_analytic_maps_noise_beyond_the_bank_to_its_end_ropes_and_undefined_eq2_to_nan():
+    est = AnalyticEstimator()
+    bank = est.bank
+    pts = np.repeat(bank.grasp_side_m[20:21], 3, axis=0).copy()
+    pts[0, 1], pts[0, 3] = [0.012, 0.004], [0.014, -0.02]  # a kink sharper than the floppiest rope's
+    pts[1, 1], pts[1, 3] = [0.012, -0.004], [0.036, 0.0]  # bending up after p_11: f < 0, stiffer than any
+    pts[2, 1] = [0.0, -0.012]    # p_11 straight below the grasp: a vertical chord, eq. (2) undefined
+    pts[2, 3] = [0.0, -0.036]
+    f = est.predict(pts)
+    g = est.grasp_flexibility(pts)
+    assert g[0] > bank.grasp_flexibility.max() and g[1] < 0
+    assert f[0] == pytest.approx(bank.flexibility.max()) and f[1] == pytest.approx(bank.flexibility.min())
+    assert np.isnan(f[2])
+
+
+def test_eval_set_keeps_the_grasp_side_and_its_noise_sweep_rescales_the_same_draws(tmp_path):
+    from models.flex_eval import load_eval_set, make_eval_set, save_eval_set, table_one
+
+    es = make_eval_set(seed=1, bank_size=24)
+    back = load_eval_set(save_eval_set(tmp_path / "e.npz", es))
+    assert back.grasp_side_m.shape == (31, 31, 2) and back.bank.grasp_side_m.shape == (24, 31, 2)
+    np.testing.assert_array_equal(back.grasp_side_m[:, 0], 0.0)  # the grasp is the gripper's position
+    np.testing.assert_allclose(back.with_noise(0.002), back.grasp_side_m)
+    np.testing.assert_allclose(back.with_noise(0.0), back.clean_grasp_side_m)
+    noise = back.with_noise(0.0005) - back.clean_grasp_side_m
+    assert noise[:, 1:].std() == pytest.approx(0.0005, rel=0.1)
+    est = {"analytic": AnalyticEstimator(back.bank)}
+    res = table_one(est, back, [0.0, 0.002])
+    clean, noisy = (s["rows"][0]["d_pp_mm_mean"] for s in res["noise_sweep"])
+    assert res["noise_sweep"][1]["rows"][0]["d_pp_mm_mean"] == res["rows"][0]["d_pp_mm_mean"]
+    assert clean < noisy and res["rows"][0]["paper_d_pp_mm_mean"] == 11.80
+    old = tmp_path / "old.npz"
+    np.savez(old, meta=np.array(json.dumps({"version": 1})))
+    with pytest.raises(ValueError, match="version 1.*dlo flex eval --make-set"):
+        load_eval_set(old)
+
+
+def test_closest_reference_sends_minus_infinity_to_the_stiffest_rope():
+    from models.flex_data import ReferenceBank
+    from models.flex_eval import closest_reference
+
+    bank = ReferenceBank(np.zeros((3, 31, 2)), np.array([9.0, 3.0, 1.0]))
+    assert closest_reference(np.array([-np.inf, np.inf, np.nan, 2.9]), bank).tolist() == [2, 0, 0, 1]
+
+
 @pytest.mark.slow
 def test_collect_train_eval_end_to_end(tmp_path, capsys):
     data = tmp_path / "d.npz"
@@ -182,4 +286,5 @@ def test_collect_train_eval_end_to_end(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert [r["model"] for r in out["rows"]] == ["analytic", "mlp", "gnn", "gnn-noaug"]
     assert all(np.isfinite(r["d_pp_mm_mean"]) for r in out["rows"]) and out["frames"] == 31
+    assert [s["noise_mm"] for s in out["noise_sweep"]] == [0.0, 0.5, 2.0] and out["noise_mm"] == 2.0
     assert (tmp_path / "table1.md").exists() and (tmp_path / "table1.png").exists()

@@ -118,30 +118,50 @@ def add_arguments_eval(p) -> None:
                    help="simulated reference ropes for the closest-f lookup (with --make-set; default 400)")
     p.add_argument("--checkpoint-dir", type=pathlib.Path, default=None,
                    help="read flex_<model>.pt from here (default: the shipped static/models/)")
+    p.add_argument("--noise-levels-mm", default="0,0.5,2",
+                   help="observation noise levels of the sweep [mm]: the set's noise draws rescaled (default 0,0.5,2)")
     p.add_argument("--out-dir", type=pathlib.Path, default=DEFAULT_DIR, help="table (.md) and figure (.png)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+def _noise_levels_m(text: str) -> list[float]:
+    try:
+        levels = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"--noise-levels-mm {text!r} is not a comma-separated list of numbers "
+                         "(e.g. 0,0.5,2)") from None
+    if not all(math.isfinite(v) and 0 <= v <= 20 for v in levels):
+        raise ValueError(f"--noise-levels-mm {text!r}: each level must be within 0..20 mm")
+    return [1e-3 * v for v in levels]
+
+
 def run_eval(args) -> int:
-    from models.flex_estimators import KINDS, load_estimator
+    from models.flex_estimators import KINDS, AnalyticEstimator, load_estimator
     from models.flex_eval import (load_eval_set, make_eval_set, markdown_table, plot_table_one,
                                   save_eval_set, table_one)
 
+    try:
+        levels = _noise_levels_m(args.noise_levels_mm)
+    except ValueError as exc:
+        return _fail(str(exc))
     if args.make_set or not args.eval_set.exists():
         save_eval_set(args.eval_set, make_eval_set(args.seed, args.bank_size))
     try:
         es = load_eval_set(args.eval_set)
-        estimators = {k: load_estimator(k, None if args.checkpoint_dir is None or k == "analytic"
-                                        else args.checkpoint_dir / f"flex_{k}.pt") for k in KINDS}
+        # the analytic estimator maps eq. (2) at the grasp to a label through the set's own bank
+        estimators = {k: AnalyticEstimator(es.bank) if k == "analytic" else
+                      load_estimator(k, None if args.checkpoint_dir is None else args.checkpoint_dir / f"flex_{k}.pt")
+                      for k in KINDS}
     except (FileNotFoundError, ValueError) as exc:
         return _fail(str(exc))
-    result = table_one(estimators, es)
+    result = table_one(estimators, es, levels)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     md = args.out_dir / "table1.md"
     md.write_text(markdown_table(result))
     fig = plot_table_one(result, es, args.out_dir / "table1.png")
-    obj = {"rows": result["rows"], "oracle_true_f": result["oracle_true_f"], "frames": result["frames"],
-           "materials": result["materials"], "eval_set": str(args.eval_set), "table": str(md), "figure": str(fig)}
+    obj = {"rows": result["rows"], "oracle_true_f": result["oracle_true_f"], "noise_mm": result["noise_mm"],
+           "noise_sweep": result["noise_sweep"], "frames": result["frames"], "materials": result["materials"],
+           "bank_size": len(es.bank.flexibility), "eval_set": str(args.eval_set), "table": str(md), "figure": str(fig)}
     _emit(obj, args.json, [markdown_table(result), f"wrote {md} and {fig}"])
     return 0
 
@@ -149,9 +169,10 @@ def run_eval(args) -> int:
 # ---- estimate --------------------------------------------------------------------------------
 def add_arguments_estimate(p) -> None:
     p.add_argument("--points", type=pathlib.Path, required=True,
-                   help='JSON file {"points": [[x, z], ...]}: paper p_21..p_40 (20 points) in the gripper '
-                        "plane [m], origin at the grasp, x along the clamp, z up; finite, each coordinate within "
-                        "+-1 m")
+                   help='JSON file {"points": [[x, z], ...]} in the gripper plane [m], origin at the grasp, x along '
+                        "the clamp, z up; finite, each coordinate within +-1 m: either paper p_21..p_40 (20 points, "
+                        "enough for the learned models) or p_10..p_40 (31 points, the grasp first at (0, 0); "
+                        "the analytic model needs these)")
     p.add_argument("--model", choices=["gnn", "mlp", "analytic", "gnn-noaug"], default="gnn")
     p.add_argument("--checkpoint", type=pathlib.Path, default=None, help="default: the shipped one")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -172,13 +193,22 @@ def run_estimate(args) -> int:
         return _fail(f'points file {args.points} must hold a JSON object with a "points" list')
     try:
         points = validate_points(obj["points"])
-        f = float(load_estimator(args.model, args.checkpoint).predict(points)[0])
+        estimator = load_estimator(args.model, args.checkpoint)
+        extra = {}
+        if args.model == "analytic":  # before the bank is simulated: 20 points are refused at once
+            extra["grasp_flexibility_per_m"] = float(estimator.grasp_flexibility(points)[0])
+        f = float(estimator.predict(points)[0])
     except (FileNotFoundError, ValueError, TypeError, RecursionError) as exc:
         return _fail(f"{args.points}: {exc}")
+    given = "p_21..p_40" if points.shape[1] == 20 else "p_10..p_40"
     if not math.isfinite(f):
         return _fail(f"{args.points}: the {args.model} estimator gave f = {f} for these points; check that they "
-                     "are p_21..p_40 of a hanging rope")
-    _emit({"flexibility": f, "model": args.model}, args.json, [f"flexibility f = {f:.4f} 1/m ({args.model})"])
+                     f"are {given} of a hanging rope")
+    lines = [f"flexibility f = {f:.4f} 1/m ({args.model}, from {given})"]
+    if extra:
+        lines.append(f"(eq. (2) at the grasp of the observed n = 40 rope: {extra['grasp_flexibility_per_m']:.4f} 1/m, "
+                     "mapped to the label through the simulated reference bank)")
+    _emit({"flexibility": f, "model": args.model, "points": given, **extra}, args.json, lines)
     return 0
 
 
