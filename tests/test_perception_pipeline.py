@@ -45,6 +45,16 @@ def test_load_frames_pairs_images_with_truth_and_backgrounds(frames):
         load_frames(STATIC / "missing")
 
 
+def test_the_analytic_estimator_reads_eq2_at_the_grasp_of_the_perceived_rope(frames):
+    from models.flex_estimators import load_estimator
+
+    frame = frames[0]
+    result = perceive(frame.image_bgr, frame.camera, PerceptionConfig(estimator="analytic"), frame.background_bgr)
+    assert np.allclose(result.particles_plane_m[0], 0.0)
+    expected = float(load_estimator("analytic").predict(result.particles_plane_m)[0])
+    assert result.flexibility_per_m == pytest.approx(expected)
+
+
 @pytest.mark.parametrize("method", ["color", "background"])
 def test_shipped_frames_give_particles_flexibility_and_ring(frames, method):
     config = PerceptionConfig(segment=SegmentConfig(method=method))

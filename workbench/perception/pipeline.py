@@ -7,7 +7,7 @@ The interface for scripts and the workbench's Camera panel::
         result = perceive(frame.image_bgr, frame.camera)  # raises a PerceptionError if unsure
         result.particles_m           # (31, 3) world particles p_10..p_40, 1.2 cm apart, from the grasp [m]
         result.particles_plane_m     # (31, 2) the same as [x, z] in the gripper plane, origin at the grasp [m]
-        result.observed_points_m     # (20, 2) p_21..p_40: what the estimators take (models.flex_data)
+        result.observed_points_m     # (20, 2) p_21..p_40: what the learned estimators read (models.flex_data)
         result.flexibility_per_m     # f [1/m] from the shipped GNN (static/models/flex_gnn.pt)
         result.ring_pose             # RingPose(centre_m (3,), angle_rad, ...) or None without markers
 
@@ -92,7 +92,8 @@ class Perception:
     observed_points_m: np.ndarray
     """(20, 2) p_21..p_40 in the plane: the estimator input (models.flex_data format) [m]."""
     flexibility_per_m: float
-    """f [1/m] estimated by ``config.estimator`` from ``observed_points_m``."""
+    """f [1/m] estimated by ``config.estimator`` from ``particles_plane_m`` (learned: its p_21..p_40;
+    analytic: eq. (2) at the grasp p_10)."""
     ring_pose: RingPose | None
     """Ring pose from ArUco markers, None if no layout marker is seen."""
     centre_line_px: np.ndarray
@@ -121,8 +122,8 @@ def _estimator(kind: str, path: str | None):
     return load_estimator(kind, path)
 
 
-def _predict(kind: str, path: str | None, observed: np.ndarray) -> float:
-    """f of one rope, on one torch thread: 20 points need no parallelism, and a second worker
+def _predict(kind: str, path: str | None, particles_plane: np.ndarray) -> float:
+    """f of one rope (p_10..p_40, grasp first), on one torch thread: 31 points need no parallelism, and a second worker
     thread on a busy CPU costs up to 100 ms of waiting (measured on this machine's 2 cores)."""
     import torch
 
@@ -130,7 +131,7 @@ def _predict(kind: str, path: str | None, observed: np.ndarray) -> float:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return float(estimator.predict(observed)[0])
+        return float(estimator.predict(particles_plane)[0])
     finally:
         torch.set_num_threads(threads)
 
@@ -227,7 +228,7 @@ def perceive(image_bgr: np.ndarray, camera: Camera, config: PerceptionConfig = P
     particles_plane = resample_polyline(polyline, PARTICLE_SPACING_M, PARTICLES_FROM_GRASP, config.end_tolerance_m)
     observed = particles_plane[INPUT_FIRST - INPUT_GRASP:]
     t3 = time.perf_counter()
-    f = _predict(config.estimator, config.estimator_path, observed)
+    f = _predict(config.estimator, config.estimator_path, particles_plane)  # the learned ones read p_21..p_40 of it
     t4 = time.perf_counter()
     ring = estimate_ring_pose(image, camera, config.layout, _detector(config.layout))
     t5 = time.perf_counter()
