@@ -194,9 +194,11 @@ def _score(estimators: dict, observed_m: np.ndarray, true_f: np.ndarray, bank: R
                      "d_pp_mm_by_material": by_material})
         details[name] = {"f": [v if np.isfinite(v) else None for v in f.tolist()], "bank_index": idx.tolist(),
                          "d_pp_mm": d.tolist()}
-        if hasattr(est, "grasp_flexibility"):
+        if hasattr(est, "grasp_flexibility"):  # the analytic row: eq. (2) at the grasp before the mapping
             g = est.grasp_flexibility(observed_m)
             details[name]["grasp_f"] = [v if np.isfinite(v) else None for v in g.tolist()]
+            rows[-1]["grasp_flexibility_per_m_median_by_material"] = {
+                m: round(float(np.nanmedian(g[names == m])), 2) for m in dict.fromkeys(material)}
     oracle = d_pp_m(points, bank.points_m[closest_reference(true_f, bank)]) * 1e3
     return rows, details, {"d_pp_mm_mean": round(float(oracle.mean()), 3), "d_pp_mm_std": round(float(oracle.std()), 3)}
 
@@ -213,8 +215,12 @@ def table_one(estimators: dict, es: EvalSet, noise_levels_m=NOISE_LEVELS_M) -> d
     for std in noise_levels_m:
         r, _, o = _score(estimators, es.with_noise(std), es.true_flexibility, es.bank, es.material)
         sweep.append({"noise_mm": round(1e3 * std, 4), "rows": r, "oracle_true_f": o})
+    g = es.bank.grasp_flexibility
+    bank = {"size": len(g), "grasp_flexibility_per_m_floppiest_stiffest": [round(float(g[0]), 3), round(float(g[-1]), 3)],
+            "label_per_m_floppiest_stiffest": [round(float(es.bank.flexibility[0]), 3),
+                                               round(float(es.bank.flexibility[-1]), 3)]}
     return {"rows": rows, "oracle_true_f": oracle, "noise_mm": round(1e3 * float(es.meta["obs_noise_std_m"]), 4),
-            "noise_sweep": sweep, "frames": len(es.material), "materials": sorted(set(es.material)),
+            "noise_sweep": sweep, "bank": bank, "frames": len(es.material), "materials": sorted(set(es.material)),
             "details": details}
 
 

@@ -161,7 +161,7 @@ def run_eval(args) -> int:
     fig = plot_table_one(result, es, args.out_dir / "table1.png")
     obj = {"rows": result["rows"], "oracle_true_f": result["oracle_true_f"], "noise_mm": result["noise_mm"],
            "noise_sweep": result["noise_sweep"], "frames": result["frames"], "materials": result["materials"],
-           "bank_size": len(es.bank.flexibility), "eval_set": str(args.eval_set), "table": str(md), "figure": str(fig)}
+           "bank": result["bank"], "eval_set": str(args.eval_set), "table": str(md), "figure": str(fig)}
     _emit(obj, args.json, [markdown_table(result), f"wrote {md} and {fig}"])
     return 0
 
