@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -85,7 +86,7 @@ def test_keyboard_on_the_stiffness_slider_changes_the_simulated_material(page, v
 
 def arm_checkbox(page):
     """The Robot folder's Arm tick (found by its label: the Camera folder has a checkbox too)."""
-    box = page.get_by_role("checkbox", name="Arm (confirm motion)")
+    box = page.get_by_role("checkbox", name=re.compile(r"^Arm \(this browser"))
     assert box.count() == 1, f"expected one Arm checkbox, found {box.count()}"
     return box
 

@@ -25,6 +25,7 @@ from browser import free_port, wait_until
 from workbench.app import WorkbenchViewer, cli
 from test_app_models import untrained_policy
 from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive, task_pose
+import workbench.app.robot as robot_module
 
 FAST = BridgeOptions(speed_scale=1.0)
 """Plans at Franka's full limits: the demo primitive then takes about 4 s instead of 10."""
@@ -98,7 +99,7 @@ def test_run_without_arming_is_refused_with_a_notice(viewer):
     link, panel = viewer.robot, viewer.robot_panel
     press(panel.plan_button)
     q0 = link.state.q.copy()
-    panel.arm.value = False
+    link.set_armed(False)
     count = link.notice_count
     press(panel.run)
     assert link.notice_count == count + 1 and "Arm" in link.notice
@@ -114,10 +115,10 @@ def test_armed_run_moves_the_arm_and_the_gripper_follows_its_tcp_to_the_end_pose
     press(panel.plan_button)
     plan = link.plan
     q0 = link.state.q.copy()
-    panel.arm.value = True
+    link.set_armed(True)  # a caller without a browser (the page: each browser its own tick)
     press(panel.run)
     assert link.motion_active, link.notice
-    assert not link.armed and not panel.arm.value  # one confirmation, one motion
+    assert not link.armed  # one confirmation, one motion
     assert wait_until(lambda: np.abs(link.state.q - q0).max() > 0.05, timeout_s=5)
     # Mid-motion (after the first catch-up) the simulated gripper is where the arm's TCP is.
     assert wait_until(lambda: link.state.motion["progress"] > 0.3, timeout_s=10)
@@ -129,7 +130,7 @@ def test_armed_run_moves_the_arm_and_the_gripper_follows_its_tcp_to_the_end_pose
     assert np.median(gaps) < 0.03, gaps  # within a few frames of TCP travel
     wait_idle(link)
     assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
-    assert "succeeded" in link.result
+    assert "finished" in link.result
     assert np.allclose(link.state.q, plan.q_end, atol=1e-3)
     end = task_pose(plan.tcp_sim[-1])  # the bridge's TCP pose as the clamp's (pitch + GRASP_PITCH_RAD)
     assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, end, atol=2e-3), timeout_s=2), \
@@ -143,7 +144,7 @@ def test_stop_halts_a_running_motion_and_latches_until_recover(viewer):
     link, panel = viewer.robot, viewer.robot_panel
     press(panel.plan_button)
     assert link.plan is not None, link.notice
-    panel.arm.value = True
+    link.set_armed(True)  # a caller without a browser (the page: each browser its own tick)
     press(panel.run)
     assert wait_until(lambda: link.state.mode == "moving", timeout_s=3)
     time.sleep(0.5)
@@ -231,7 +232,7 @@ def test_running_the_planned_suggestion_moves_the_arm_and_the_rope_to_its_end_po
         link.recover()
     press(panel.plan_button)
     assert link.plan_source == POLICY_SOURCE, link.notice
-    panel.arm.value = True
+    link.set_armed(True)  # a caller without a browser (the page: each browser its own tick)
     press(panel.run)
     assert link.motion_active, link.notice
     wait_idle(link)
@@ -327,7 +328,7 @@ def test_the_shipped_policys_suggestions_plan_on_the_arm_and_one_runs_to_its_end
             assert v.policy_panel.suggest() is not None, v.state.notice
             press(panel.plan_button)
             assert link.plan is not None and link.plan_source == POLICY_SOURCE, (angle_deg, link.notice)
-        panel.arm.value = True
+        link.set_armed(True)  # a caller without a browser (the page: each browser its own tick)
         press(panel.run)
         assert link.motion_active, link.notice
         wait_idle(link)
@@ -336,3 +337,18 @@ def test_the_shipped_policys_suggestions_plan_on_the_arm_and_one_runs_to_its_end
         assert np.allclose(end, v.policy_panel.suggestion.end_pose, atol=2e-3)
     finally:
         v.stop()
+
+
+def test_an_arm_tick_expires_and_belongs_to_the_browser_that_ticked_it(viewer, monkeypatch):
+    link, panel = viewer.robot, viewer.robot_panel
+    press(panel.plan_button)
+    assert link.plan is not None, link.notice
+    link.set_armed(True, client_id=7)
+    assert link.armed and link.control_by == 7 and "control: browser #7" in link.status_line()
+    assert not link.run(client_id=8, scene_key=panel.scene_key())  # another browser's Run
+    assert "browser #7, not this one" in link.notice and not link.armed
+    monkeypatch.setattr(robot_module, "ARM_EXPIRY_S", 0.0)
+    link.set_armed(True, client_id=7)
+    time.sleep(0.01)
+    assert not link.run(client_id=7, scene_key=panel.scene_key())
+    assert "older than" in link.notice and not link.armed and not link.motion_active

@@ -72,6 +72,10 @@ class RopeController:
         self.step_seconds = 0.0
         """Wall time of the last frame's physics [s]."""
         self._preview: _Preview | None = None
+        self._scene_lock: str | None = None
+        """Why the scene may not change now (a robot motion runs), or None."""
+        self._run_max_stretch: float | None = None
+        """Largest stretch since ``lock_scene`` (the run being judged), None when none is."""
         self._restart_rope()
 
     # ---- notices -----------------------------------------------------------------------------
@@ -100,6 +104,36 @@ class RopeController:
         if notice:
             self._notify(notice)
         return accepted
+
+    # ---- scene lock and the run's verdict -----------------------------------------------------
+    def lock_scene(self, reason: str) -> None:
+        """Refuse ring, rope and gripper changes (with ``reason`` as the notice) until
+        ``unlock_scene``; start recording the run that ``judge_run`` judges."""
+        with self._lock:
+            self._scene_lock = reason
+            self._run_max_stretch = 1.0
+
+    def unlock_scene(self) -> None:
+        with self._lock:
+            self._scene_lock = None
+
+    def _locked(self) -> bool:
+        if self._scene_lock is not None:
+            self._notify(f"refused: {self._scene_lock}")
+            return True
+        return False
+
+    def judge_run(self) -> dict | None:
+        """Table II's verdict on the rope as it is now, with the largest stretch since the run
+        began (``sim.insertion.insertion_metrics``); None if no run was recorded."""
+        with self._lock:
+            if self._run_max_stretch is None:
+                return None
+            s = self.state
+            metrics = insertion_metrics(s.positions_m, np.array(s.ring.centre_m), s.ring.angle_rad,
+                                        s.ring.inner_radius_m, s.ring.depth_m, self._run_max_stretch)
+            self._run_max_stretch = None
+            return metrics
 
     # ---- ring --------------------------------------------------------------------------------
     def set_ring_angle_deg(self, value) -> float:
@@ -137,6 +171,8 @@ class RopeController:
             return self._try_ring(ring)
 
     def _try_ring(self, ring: Ring) -> bool:
+        if self._locked():
+            return False
         gripper = [self.state.gripper_pose[:3], self.state.gripper_target[:3]]
         if np.min(ring.signed_distance(np.array(gripper))) < GRIPPER_CLEARANCE_M:
             self._notify("refused: that ring would overlap the gripper; move the gripper first")
@@ -184,6 +220,8 @@ class RopeController:
             return self._try_material(material, preset)
 
     def _try_material(self, material: RopeMaterial, preset: str) -> bool:
+        if self._locked():
+            return False
         try:
             material.validated()
             self.state.ring.validated(rope_radius_m=material.radius_m)  # the hole must fit the rope
@@ -200,6 +238,8 @@ class RopeController:
         with self._lock:
             v = self._accept(params.GRIPPER_HEIGHT_CM, value)
             if v is not None:
+                if self._locked():
+                    return self.state.gripper_target[2] * 100.0
                 target = self.state.gripper_target.copy()
                 target[2] = v / 100.0
                 path = np.linspace(self.state.gripper_pose[:3], target[:3], 32)
@@ -212,7 +252,7 @@ class RopeController:
     def set_gripper_pitch_deg(self, value) -> float:
         with self._lock:
             v = self._accept(params.GRIPPER_PITCH_DEG, value)
-            if v is not None:
+            if v is not None and not self._locked():
                 self.state.gripper_target[3] = GRASP_PITCH_RAD + math.radians(v)
             return hand_pitch_deg(self.state.gripper_target[3])
 
@@ -252,6 +292,8 @@ class RopeController:
             try:
                 result = self.sim.simulate(np.stack([start, end]))
                 s.positions_m = result.positions_m[0]
+                if self._run_max_stretch is not None:
+                    self._run_max_stretch = max(self._run_max_stretch, float(result.max_stretch_ratio[0]))
                 if preview is not None:
                     if preview.frame <= preview.trajectory_frames:  # the linger is not the primitive's
                         preview.max_stretch = max(preview.max_stretch, float(result.max_stretch_ratio[0]))
@@ -289,6 +331,8 @@ class RopeController:
             n = self.config.num_particles
             if self._preview is not None:
                 self._notify("refused: a preview is already playing")
+                return False
+            if self._locked():
                 return False
             if (poses.ndim != 2 or poses.shape[1] != 4 or len(poses) < 2 or rope.shape != (n, 3)
                     or not 0 <= int(grasp_index) < n or not (np.all(np.isfinite(poses)) and np.all(np.isfinite(rope)))):

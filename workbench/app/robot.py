@@ -4,10 +4,17 @@
 ports), a command client, a state subscriber thread and the motion thread. It holds no GUI: the
 Robot panel and the arm in the scene read its fields, and tests drive it directly.
 
-Safety lives in the bridge; this class adds only the page's own rules: a motion needs a plan and an
-explicit arm step (disarmed again when a motion starts or a new plan arrives), and the e-stop is
-always sent, whatever the page believes about the bridge. While a motion runs, the motion thread
-polls ``status`` through ``BridgeClient.wait_motion``, which is the client's heartbeat.
+Safety lives in the bridge; this class adds only the page's own rules (issue 17):
+- a motion needs a plan and an explicit arm step by the browser that runs it: arming belongs to one
+  browser session (``client_id``), is cleared when a motion starts, a new plan arrives, another
+  browser acts or ``ARM_EXPIRY_S`` passes; the last browser to plan or arm has control, and the
+  page says which;
+- a plan is bound to the scene it was made for (``scene_key``): Run refuses a plan whose ring,
+  rope or suggestion changed since Plan;
+- the e-stop is always sent, whatever the page believes about the bridge.
+While a motion runs, the motion thread polls ``status`` through ``BridgeClient.wait_motion``, which
+is the client's heartbeat. The motion's state says only whether the arm finished its motion; the
+insertion's verdict (``verdict``) is the viewer's, from the simulated rope.
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ END_PITCH_RAD = -math.pi / 2
 POLICY_SOURCE = "policy suggestion"
 DEMO_SOURCE = "demo primitive"
 SIM_HEARTBEAT_TIMEOUT_S = 0.5
+ARM_EXPIRY_S = 30.0
+"""An Arm tick older than this no longer lets Run move the arm [s]."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,6 +119,23 @@ def ring_obstacle(ring) -> dict:
             "depth_m": float(ring.depth_m)}
 
 
+def scene_changes(planned: dict | None, now: dict | None) -> str:
+    """What differs between two ``scene_key`` dicts, in words ("" when nothing, or when a caller
+    gave none)."""
+    if planned is None or now is None:
+        return ""
+    return ", ".join(f"{k} changed" for k in planned if not _same(planned[k], now.get(k)))
+
+
+def _same(a, b) -> bool:
+    if a is b:
+        return True
+    try:
+        return bool(a == b)
+    except (ValueError, TypeError):  # objects holding arrays: only the same object is the same
+        return False
+
+
 class RobotLink:
     """One bridge process and the page's view of it; ``start()`` spawns it, ``close()`` stops it."""
 
@@ -138,9 +164,20 @@ class RobotLink:
         self.plan_source = ""
         """``POLICY_SOURCE`` or ``DEMO_SOURCE``: which primitive ``plan`` is."""
         self.plan_version = 0
-        self.armed = False
+        self.plan_scene: dict | None = None
+        """The scene (``scene_key``) the plan was made for; Run refuses another."""
+        self.armed_by: int | None = None
+        """The browser session (viser client id; None for a caller without one) whose Arm tick
+        stands, or None when disarmed (see ``armed``)."""
+        self._armed_at = 0.0
+        self.control_by: int | None = None
+        """The browser that planned or armed last: the one in control, shown on the page."""
         self.disarms = 0
-        """Counts every time the link cleared ``armed`` itself (a run, a new plan, STOP, a restart)."""
+        """Counts every time the link cleared ``armed`` itself (a run, a new plan, STOP, a restart,
+        another browser acting, the expiry)."""
+        self._motion_start_listeners: list[Callable[[], None]] = []
+        self.verdict = ""
+        """The last run's insertion verdict, set by the viewer from the simulated rope."""
         self.motion_active = False
         """True from ``run()`` until the motion thread saw the motion end."""
         self.result = "no motion yet"
@@ -300,8 +337,9 @@ class RobotLink:
         h, s = self.hello, self.state
         err = s.last_error
         err_text = "none" if err is None else f"{err['code']}: {err['message']}"
+        control = "" if self.control_by is None else f" · control: browser #{self.control_by}"
         return (f"**connected** · backend {h['backend']} · robot {h['robot_model']} · mode {s.mode} · "
-                f"last error: {err_text}")
+                f"last error: {err_text}{control}")
 
     def motion_line(self) -> tuple[str, float]:
         s = self.state
@@ -323,9 +361,11 @@ class RobotLink:
         with self._lock:
             return self._cmd
 
-    def make_plan(self, primitive: dict, ring: dict | None = None, source: str = DEMO_SOURCE) -> PlanPreview | None:
+    def make_plan(self, primitive: dict, ring: dict | None = None, source: str = DEMO_SOURCE,
+                  scene_key: dict | None = None, client_id: int | None = None) -> PlanPreview | None:
         """Ask the bridge to plan ``primitive`` (protocol fields; ``source`` says where it came from,
-        for the page); None, with a notice, if refused."""
+        for the page) for the scene ``scene_key`` describes; None, with a notice, if refused."""
+        self._acting(client_id)
         cmd = self._client()
         if cmd is None or not self.alive:
             self._notify("cannot plan: the robot bridge is disconnected; press Restart bridge")
@@ -340,26 +380,79 @@ class RobotLink:
         with self._lock:
             self.plan = plan
             self.plan_primitive, self.plan_source = primitive, source
+            self.plan_scene = scene_key
             self.plan_version += 1
             self._disarm()  # arming confirms one plan: a new one needs a new confirmation
         return plan
 
-    def set_armed(self, armed: bool) -> None:
-        self.armed = bool(armed)
+    @property
+    def armed(self) -> bool:
+        """Whether an Arm tick stands (some browser's, not expired)."""
+        return self.armed_by is not None or self._armed_anonymous
 
-    def _disarm(self) -> None:
+    _armed_anonymous = False
+    """Armed by a caller without a client id (scripts, tests): ``set_armed(True)``."""
+
+    def set_armed(self, armed: bool, client_id: int | None = None) -> None:
+        """The Arm tick of browser ``client_id`` (None: a caller without a browser)."""
+        with self._lock:
+            if not armed:
+                if self.armed_by == client_id or client_id is None:
+                    self._disarm(count=False)
+                return
+            self._acting(client_id)
+            self._disarm(count=False)
+            if client_id is None:
+                self._armed_anonymous = True
+            else:
+                self.armed_by = client_id
+            self.control_by = client_id
+            self._armed_at = time.monotonic()
+
+    def _acting(self, client_id: int | None) -> None:
+        """Another browser than the armed one acts: the standing tick is no longer meant."""
+        with self._lock:
+            if self.armed_by is not None and client_id != self.armed_by:
+                self._notify(f"Arm cleared: browser #{client_id} acted while browser #{self.armed_by} "
+                             "was armed; arming is per browser")
+                self._disarm()
+            if client_id is not None:
+                self.control_by = client_id
+
+    def _disarm(self, count: bool = True) -> None:
         if self.armed:
-            self.armed = False
-            self.disarms += 1
+            self.armed_by = None
+            self._armed_anonymous = False
+            if count:
+                self.disarms += 1
 
-    def run(self) -> bool:
-        """Execute the current plan if armed; returns whether a motion was started (notice if not)."""
+    def on_motion_start(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` just before a motion is sent to the bridge (under the link's lock)."""
+        self._motion_start_listeners.append(listener)
+
+    def run(self, client_id: int | None = None, scene_key: dict | None = None) -> bool:
+        """Execute the current plan if browser ``client_id`` armed it and the scene is still the
+        plan's (``scene_key``); returns whether a motion was started (a notice says why not)."""
         with self._lock:
             if not self.armed:
                 self._notify("Run refused: tick Arm first to confirm that the arm may move")
                 return False
+            if (self.armed_by if not self._armed_anonymous else None) != client_id:
+                self._notify(f"Run refused: Arm was ticked in browser #{self.armed_by}, not this one "
+                             f"(#{client_id}); arming is per browser: tick Arm here")
+                self._disarm()
+                return False
+            if time.monotonic() - self._armed_at > ARM_EXPIRY_S:
+                self._notify(f"Run refused: the Arm tick is older than {ARM_EXPIRY_S:.0f} s; tick it again")
+                self._disarm()
+                return False
             if self.plan is None:
                 self._notify("Run refused: press Plan first")
+                return False
+            changed = scene_changes(self.plan_scene, scene_key)
+            if changed:
+                self._notify(f"Run refused: the scene changed since Plan ({changed}); press Plan again")
+                self._disarm()
                 return False
             if self.motion_active:
                 self._notify("Run refused: a motion is already running")
@@ -370,8 +463,11 @@ class RobotLink:
                 return False
             self._disarm()  # one confirmation, one motion
             self.motion_active = True
+            self.verdict = ""
             plan_id = self.plan.plan_id
             endpoint = cmd.endpoint
+            for listener in self._motion_start_listeners:
+                listener()
         self.result = f"running {plan_id}"
         threading.Thread(target=self._run_motion, args=(endpoint, plan_id), name="bridge-motion",
                          daemon=True).start()
@@ -389,7 +485,8 @@ class RobotLink:
                     final = client.wait_motion(motion_id, timeout_s=timeout)
             self._take_state(final)
             m = final.motion
-            self.result = f"motion {motion_id} {m['state']}" + (f": {m['error']}" if m.get("error") else "")
+            finished = "finished (the arm completed its motion)" if m["state"] == "succeeded" else m["state"]
+            self.result = f"motion {motion_id} {finished}" + (f": {m['error']}" if m.get("error") else "")
             if final.last_error is not None and m["state"] != "succeeded":
                 self.result += f" ({final.last_error['code']})"
             if m["state"] != "succeeded":
@@ -406,8 +503,9 @@ class RobotLink:
         """Call ``listener()`` (on the motion thread) after every motion ended, however it ended."""
         self._motion_listeners.append(listener)
 
-    def estop(self) -> bool:
-        """Send ``stop`` (always allowed by the bridge); False, with a notice, if it could not be delivered."""
+    def estop(self, client_id: int | None = None) -> bool:
+        """Send ``stop`` (always allowed by the bridge, from any browser); False, with a notice, if
+        it could not be delivered."""
         with self._lock:
             self._disarm()
             endpoint = self._cmd.endpoint if self._cmd is not None else None

@@ -1,11 +1,15 @@
 """The Robot GUI: an always-visible STOP button above every folder, and the "Robot" folder.
 
-The folder shows the bridge's status, Plan (the Policy panel's suggestion when it has one, else a
-demo primitive from the viewer's state; drawn in the scene, and the folder says which), an Arm
-checkbox that must be ticked before "Run on robot", Recover (clears the e-stop), Restart bridge,
-live joints, the motion's progress and its result. Callbacks are one line into
-``RobotLink``; ``refresh()`` (called by the viewer a few times a second) writes the link's state
-back into the controls.
+The folder shows the bridge's status (and which browser has control), Plan (the Policy panel's
+suggestion when it has one, else a demo primitive from the viewer's state; drawn in the scene, and
+the folder says which), an Arm checkbox that must be ticked before "Run on robot", Recover (clears
+the e-stop), Restart bridge, live joints, the motion's progress, its result and the insertion's
+verdict. Callbacks are one line into ``RobotLink``; ``refresh()`` (called by the viewer a few times
+a second) writes the link's state back into the controls.
+
+The Arm checkbox is each browser's own (issue 17): a viser client-scope checkbox added to the shared
+folder when a browser connects, so one browser's tick neither shows in nor arms another. Plan, Run
+and STOP pass the clicking browser's id to the link.
 """
 
 from __future__ import annotations
@@ -29,21 +33,21 @@ class RobotPanel:
         # First in the panel and outside every folder, so collapsing folders never hides it.
         self.stop = gui.add_button("STOP robot", color="red", icon=None, order=-100.0,
                                    hint="e-stop: halts any motion at once; Recover clears it")
-        self.stop.on_click(lambda _: link.estop())
-        with gui.add_folder("Robot"):
+        self.stop.on_click(lambda event: link.estop(event.client_id))
+        self._arms: dict[int, object] = {}
+        """Each connected browser's own Arm checkbox, by viser client id."""
+        with gui.add_folder("Robot") as self.folder:
             self.status = gui.add_markdown("starting...")
             self.restart = gui.add_button("Restart bridge", hint="stop the bridge process and start a new one")
             self.restart.on_click(lambda _: link.start_async())
             self.plan_button = gui.add_button("Plan", hint="plan the policy's suggestion (or, without one, a demo "
                                                            "primitive) on the bridge and draw it")
-            self.plan_button.on_click(lambda _: self.plan())
+            self.plan_button.on_click(lambda event: self.plan(event.client_id))
             self.plan_info = gui.add_markdown("no plan")
-            self.arm = gui.add_checkbox("Arm (confirm motion)", False,
-                                        hint="tick to confirm that the arm may move; cleared after each run")
-            self.arm.on_update(lambda _: link.set_armed(self.arm.value))
+            self._arm_order = self.plan_info.order + 0.5
             self.run = gui.add_button("Run on robot", color="orange",
-                                      hint="execute the plan; needs Arm ticked")
-            self.run.on_click(lambda _: self._run())
+                                      hint="execute the plan; needs Arm ticked in this browser")
+            self.run.on_click(lambda event: self._run(event.client_id))
             self.recover = gui.add_button("Recover", hint="clear the e-stop or a fault")
             self.recover.on_click(lambda _: link.recover())
             self.progress = gui.add_progress_bar(0.0)
@@ -51,6 +55,26 @@ class RobotPanel:
             self.joints = gui.add_markdown("q: -")
             self.result = gui.add_markdown("result: -")
         self._disarms = link.disarms
+        server.on_client_connect(self._add_arm)
+        server.on_client_disconnect(lambda client: self._arms.pop(client.client_id, None))
+        for client in server.get_clients().values():
+            self._add_arm(client)
+
+    def _add_arm(self, client) -> None:
+        """This browser's Arm checkbox, in the shared Robot folder between the plan and Run."""
+        with self.folder:
+            arm = client.gui.add_checkbox(
+                f"Arm (this browser, #{client.client_id})", False, order=self._arm_order,
+                hint="tick to confirm that the arm may move on this browser's Run; cleared after "
+                     "each run, a new plan, another browser acting, or 30 s")
+        arm.on_update(lambda _: self._link.set_armed(arm.value, client.client_id))
+        self._arms[client.client_id] = arm
+
+    def scene_key(self) -> dict:
+        """What a plan is bound to: the ring, the rope's material and the suggestion."""
+        s = self._controller.state
+        suggestion = self._suggestion() if self._suggestion is not None else None
+        return {"ring": s.ring, "rope": s.material, "suggestion": suggestion}
 
     def primitive(self) -> tuple[dict, str]:
         """The primitive Plan sends and where it comes from: the policy's suggestion when the Policy
@@ -61,16 +85,17 @@ class RobotPanel:
         s = self._controller.snapshot()
         return demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose), DEMO_SOURCE
 
-    def plan(self):
+    def plan(self, client_id: int | None = None):
         primitive, source = self.primitive()
-        plan = self._link.make_plan(primitive, ring=ring_obstacle(self._controller.state.ring), source=source)
+        plan = self._link.make_plan(primitive, ring=ring_obstacle(self._controller.state.ring), source=source,
+                                    scene_key=self.scene_key(), client_id=client_id)
         if self._on_plan is not None:
             self._on_plan()
         self.refresh()
         return plan
 
-    def _run(self) -> None:
-        self._link.run()
+    def _run(self, client_id: int | None = None) -> None:
+        self._link.run(client_id, self.scene_key())
         self.refresh()  # the Arm tick clears at once, refused or not
 
     @staticmethod
@@ -90,12 +115,15 @@ class RobotPanel:
                   f"(planned in {1000 * plan.planning_time_s:.0f} ms)")
         if link.disarms != self._disarms:  # only the link's own disarming is written back: the tick
             self._disarms = link.disarms  # is the user's, and a refresh racing it must not undo it
-            self._set("armed", self.arm, "value", False)
+            for client_id, arm in list(self._arms.items()):
+                if link.armed_by != client_id:
+                    self._set("armed", arm, "value", False)
         text, progress = link.motion_line()
         self._set("motion", self.motion, "content", text)
         self._set("progress", self.progress, "value", round(100.0 * progress, 1))
         self._set("joints", self.joints, "content", link.joints_line())
-        self._set("result", self.result, "content", f"result: {link.result}")
+        verdict = f"  \n**verdict: {link.verdict}**" if link.verdict else ""
+        self._set("result", self.result, "content", f"result: {link.result}{verdict}")
         self._set("restart", self.restart, "disabled", link.starting)
 
 

@@ -9,6 +9,7 @@ from typing import Callable
 import numpy as np
 import viser
 
+from sim.primitive import PrimitiveConfig
 from workbench.app.camera import IMAGE_ANCHOR_OFFSET_M, CameraMonitor
 from workbench.app.camera_panel import CameraPanel
 from workbench.app.controller import RopeController, Snapshot
@@ -25,6 +26,9 @@ from workbench.app.state import ViewerConfig, ViewerState
 FRAME_RATE_HZ = 60.0
 STATS_PERIOD_S = 0.5
 ROBOT_PANEL_PERIOD_S = 0.1
+VERDICT_DELAY_S = PrimitiveConfig().phase_durations_s[-1]
+"""The insertion is judged this long after the arm's motion ends: the primitive's hold phase, as
+Table II judges."""
 READY_Q = (0.0, -0.7853981633974483, 0.0, -2.356194490192345, 0.0, 1.5707963267948966, 0.7853981633974483)
 """The bridge's ready pose, drawn until the bridge reports the arm's joints."""
 CAMERA_POSITION_M = (0.26, -0.46, 0.32)
@@ -93,9 +97,12 @@ class WorkbenchViewer:
         self.camera_panel = CameraPanel(self.server, self.camera, ImageRope(self.server.scene), self.policy_panel)
         self._requested_material = None
         self._frame_listeners: list[Callable[[Snapshot, float], None]] = []
+        self._verdict_due: float | None = None
         if self.robot is not None:
             self.robot.on_notice(self.panels.show_notice)
-            self.robot.on_motion_end(self.panels.sync)  # the gripper sliders show where the arm left it
+            self.robot.on_motion_start(lambda: self.controller.lock_scene(
+                "a robot motion is running: the scene stays as it was planned until it ends (or STOP)"))
+            self.robot.on_motion_end(self._motion_ended)
         self.loop = RealTimeLoop(self._frame, FRAME_RATE_HZ)
         self._last_stats = 0.0
         self._last_robot_panel = 0.0
@@ -135,6 +142,9 @@ class WorkbenchViewer:
         now = time.perf_counter()
         for listener in self._frame_listeners:
             listener(snapshot, now)
+        if self._verdict_due is not None and now >= self._verdict_due:
+            self._verdict_due = None
+            self._judge()
         if robot is not None and now - self._last_robot_panel >= ROBOT_PANEL_PERIOD_S:
             self._last_robot_panel = now
             self.robot_panel.refresh()
@@ -143,6 +153,22 @@ class WorkbenchViewer:
             self.panels.show_stats(self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds,
                                    self.controller.state.resets)
             self.flex_panel.refresh()
+
+    def _motion_ended(self) -> None:
+        """The arm's motion ended (any way): unlock the scene, and judge the insertion once the
+        rope has hung as long as the primitive's hold (``VERDICT_DELAY_S``)."""
+        self.controller.unlock_scene()
+        self.panels.sync()  # the gripper sliders show where the arm left it
+        self._verdict_due = time.perf_counter() + VERDICT_DELAY_S
+
+    def _judge(self) -> None:
+        metrics = self.controller.judge_run()
+        if metrics is None:
+            return
+        inserted = "inserted" if metrics["success"] else "not inserted"
+        self.robot.verdict = (f"{inserted}, average distance {metrics['avg_distance_cm']:.1f} cm "
+                              "(Table II's test on the simulated rope)")
+        self.controller.notify(f"robot run: {self.robot.verdict}")
 
     def _draw_robot(self) -> None:
         state = self.robot.state

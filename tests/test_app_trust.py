@@ -1,0 +1,127 @@
+"""Issue 17's trust items in headless Chromium, two tabs on one workbench with its sim bridge:
+arming is per browser (one tab's tick neither shows in nor arms the other), a plan made for
+another scene does not run, the scene does not change under a running motion, and the result of
+a run is the insertion's verdict beside the motion's state."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from browser import free_port, headless_page, slider, wait_for_scene, wait_until
+from workbench.app import WorkbenchViewer
+from workbench.app.robot import BridgeOptions
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    v = WorkbenchViewer(port=free_port(), robot=BridgeOptions(speed_scale=1.0)).start()
+    yield v
+    v.stop()
+
+
+@pytest.fixture(scope="module")
+def pages(viewer):
+    with headless_page() as first:
+        second = first.context.new_page()
+        for p in (first, second):
+            p.goto(viewer.url)
+            p.get_by_text("Robot", exact=True).wait_for(timeout=30_000)
+        wait_for_scene(first)
+        assert wait_until(lambda: viewer.robot.connected, timeout_s=15), viewer.robot.status_line()
+        yield first, second
+        second.close()
+
+
+def arm_box(page):
+    """This page's Arm tick (the Camera folder has a checkbox too)."""
+    box = page.get_by_role("checkbox", name=re.compile(r"^Arm \("))
+    assert box.count() == 1, f"expected this browser's one Arm checkbox, found {box.count()}"
+    return box
+
+
+def ready(viewer) -> None:
+    link = viewer.robot
+    assert wait_until(lambda: not link.motion_active and link.state.mode != "moving", timeout_s=30)
+    if link.state.mode != "idle":
+        link.recover()
+    if np.abs(link.state.q - np.array(link.hello["ready_q"])).max() > 1e-3:
+        client = link._client()
+        client.wait_motion(client.home(speed_scale=1.0))
+
+
+def test_one_browsers_arm_tick_neither_shows_in_nor_arms_another(pages, viewer):
+    first, second = pages
+    link = viewer.robot
+    ready(viewer)
+    first.get_by_role("button", name="Plan").click()
+    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=10), link.notice
+    q0 = link.state.q.copy()
+    arm_box(first).click(force=True)
+    assert wait_until(lambda: link.armed, timeout_s=5)
+    first.wait_for_timeout(500)
+    assert arm_box(second).is_checked() is False  # the other tab's own tick stays clear
+    first_id = link.armed_by
+    assert first_id is not None
+    assert first.get_by_text(f"control: browser #{first_id}", exact=False).count() >= 1
+    second.get_by_role("button", name="Run on robot").click()
+    assert wait_until(lambda: "Run refused" in link.notice, timeout_s=5), link.notice
+    assert "per browser" in link.notice
+    assert not link.armed  # another browser acting clears the standing tick
+    first.wait_for_timeout(500)
+    assert not link.motion_active and np.allclose(link.state.q, q0)
+    assert wait_until(lambda: arm_box(first).is_checked() is False, timeout_s=5)
+
+
+def test_a_plan_made_for_another_scene_is_refused(pages, viewer):
+    first, _ = pages
+    link = viewer.robot
+    ready(viewer)
+    first.get_by_role("button", name="Plan").click()
+    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=10), link.notice
+    plan_id = link.plan.plan_id
+    before = round(math.degrees(viewer.state.ring.angle_rad))
+    thumb = slider(first, 0, 135)
+    thumb.focus()
+    thumb.press("ArrowRight" if before < 130 else "ArrowLeft")
+    assert wait_until(lambda: round(math.degrees(viewer.state.ring.angle_rad)) != before)
+    q0 = link.state.q.copy()
+    arm_box(first).click(force=True)
+    assert wait_until(lambda: link.armed, timeout_s=5)
+    first.get_by_role("button", name="Run on robot").click()
+    assert wait_until(lambda: "scene changed since Plan" in link.notice, timeout_s=5), link.notice
+    assert "ring changed" in link.notice
+    first.wait_for_timeout(500)
+    assert not link.motion_active and np.allclose(link.state.q, q0)
+    assert link.state.motion["plan_id"] != plan_id
+
+
+def test_the_scene_holds_during_a_motion_and_the_result_is_the_insertions_verdict(pages, viewer):
+    first, _ = pages
+    link = viewer.robot
+    ready(viewer)
+    first.get_by_role("button", name="Plan").click()  # the demo primitive: it does not insert
+    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=10), link.notice
+    arm_box(first).click(force=True)
+    assert wait_until(lambda: link.armed, timeout_s=5)
+    first.get_by_role("button", name="Run on robot").click()
+    assert wait_until(lambda: link.motion_active, timeout_s=5), link.notice
+    ring = viewer.state.ring
+    thumb = slider(first, 0, 135)
+    thumb.focus()
+    thumb.press("ArrowRight" if math.degrees(ring.angle_rad) < 130 else "ArrowLeft")
+    assert wait_until(lambda: "a robot motion is running" in viewer.state.notice, timeout_s=5), \
+        viewer.state.notice
+    assert viewer.state.ring == ring  # refused: the scene is the one that was planned
+    assert wait_until(lambda: not link.motion_active, timeout_s=30)
+    assert link.state.motion["state"] == "succeeded"  # the arm finished its motion...
+    assert wait_until(lambda: link.verdict != "", timeout_s=5)
+    assert link.verdict.startswith("not inserted")  # ...which did not insert the rope
+    assert wait_until(lambda: first.get_by_text("verdict: not inserted", exact=False).count() >= 1,
+                      timeout_s=5)
+    assert "finished" in link.result and "succeeded" not in link.result
