@@ -45,6 +45,22 @@ def arm_box(page):
     return box
 
 
+def plan_from(page, viewer) -> str:
+    """Press Plan in ``page`` once the arm is idle at its ready pose; the new plan's id."""
+    link = viewer.robot
+    ready(viewer)
+    before = link.plan_version
+    page.get_by_role("button", name="Plan").click()
+    assert wait_until(lambda: link.plan_version > before and link.plan is not None and not link.armed,
+                      timeout_s=10), link.notice
+    return link.plan.plan_id
+
+
+def arm_in(page, viewer) -> None:
+    arm_box(page).click(force=True)
+    assert wait_until(lambda: viewer.robot.armed, timeout_s=5)
+
+
 def ready(viewer) -> None:
     link = viewer.robot
     assert wait_until(lambda: not link.motion_active and link.state.mode != "moving", timeout_s=30)
@@ -58,12 +74,9 @@ def ready(viewer) -> None:
 def test_one_browsers_arm_tick_neither_shows_in_nor_arms_another(pages, viewer):
     first, second = pages
     link = viewer.robot
-    ready(viewer)
-    first.get_by_role("button", name="Plan").click()
-    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=10), link.notice
+    plan_from(first, viewer)
     q0 = link.state.q.copy()
-    arm_box(first).click(force=True)
-    assert wait_until(lambda: link.armed, timeout_s=5)
+    arm_in(first, viewer)
     first.wait_for_timeout(500)
     assert arm_box(second).is_checked() is False  # the other tab's own tick stays clear
     first_id = link.armed_by
@@ -81,18 +94,14 @@ def test_one_browsers_arm_tick_neither_shows_in_nor_arms_another(pages, viewer):
 def test_a_plan_made_for_another_scene_is_refused(pages, viewer):
     first, _ = pages
     link = viewer.robot
-    ready(viewer)
-    first.get_by_role("button", name="Plan").click()
-    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=10), link.notice
-    plan_id = link.plan.plan_id
+    plan_id = plan_from(first, viewer)
     before = round(math.degrees(viewer.state.ring.angle_rad))
     thumb = slider(first, 0, 135)
     thumb.focus()
     thumb.press("ArrowRight" if before < 130 else "ArrowLeft")
     assert wait_until(lambda: round(math.degrees(viewer.state.ring.angle_rad)) != before)
     q0 = link.state.q.copy()
-    arm_box(first).click(force=True)
-    assert wait_until(lambda: link.armed, timeout_s=5)
+    arm_in(first, viewer)
     first.get_by_role("button", name="Run on robot").click()
     assert wait_until(lambda: "scene changed since Plan" in link.notice, timeout_s=5), link.notice
     assert "ring changed" in link.notice
@@ -104,11 +113,8 @@ def test_a_plan_made_for_another_scene_is_refused(pages, viewer):
 def test_the_scene_holds_during_a_motion_and_the_result_is_the_insertions_verdict(pages, viewer):
     first, _ = pages
     link = viewer.robot
-    ready(viewer)
-    first.get_by_role("button", name="Plan").click()  # the demo primitive: it does not insert
-    assert wait_until(lambda: link.plan is not None and not link.armed, timeout_s=10), link.notice
-    arm_box(first).click(force=True)
-    assert wait_until(lambda: link.armed, timeout_s=5)
+    plan_from(first, viewer)  # the demo primitive: it does not insert
+    arm_in(first, viewer)
     first.get_by_role("button", name="Run on robot").click()
     assert wait_until(lambda: link.motion_active, timeout_s=5), link.notice
     ring = viewer.state.ring
