@@ -109,13 +109,16 @@ def _rest_time(t: np.ndarray, q: np.ndarray) -> float:
     lag = np.searchsorted(t, t - 0.02)
     window_speed = np.max(np.abs(q - q[lag]), axis=1) / np.maximum(t - t[lag], 1e-3)
     moving = (window_speed > REST_SPEED_RAD_S) & (t - t[lag] > 0.015)
-    return float(t[np.flatnonzero(moving)[-1] + 1]) if moving.any() else float(t[0])
+    if not moving.any():
+        return float(t[0])
+    last = np.flatnonzero(moving)[-1]
+    return float(t[last + 1]) if last + 1 < len(t) else np.inf  # still moving at the end
 
 
 def _lose_the_heartbeat(bridge, client, monkeypatch, sign: float) -> dict:
     """Moves joints 1 and 7 by 0.6 rad at 0.3 of FR3's limits (about 0.75 rad/s at the peak),
     heartbeating every 20 ms until franky's commanded speed reaches the plan's peak, and samples
-    the arm (q) and franky's command (q_d) until 1 s after the last request.
+    the arm (q) and franky's command (q_d) for 1 s of franky-sim's time after the last request.
 
     Each latency is the bridge's part, from the last request to the stop it sends, on the wall
     clock, plus the arm's part, from that stop to rest, on franky-sim's clock: franky-sim's
@@ -137,7 +140,7 @@ def _lose_the_heartbeat(bridge, client, monkeypatch, sign: float) -> dict:
         state = robot.state
         samples.append((time.monotonic(), state.time.to_sec(), state.q, state.q_d, state.dq_d))
 
-    deadline = time.monotonic() + plan.duration_s
+    deadline = time.monotonic() + 3 * plan.duration_s  # franky-sim may run slow
     while time.monotonic() < deadline:
         sample()
         if np.max(np.abs(samples[-1][4])) >= 0.97 * peak:
@@ -147,7 +150,9 @@ def _lose_the_heartbeat(bridge, client, monkeypatch, sign: float) -> dict:
             client.heartbeat()
         time.sleep(0.001)
     before = len(samples)
-    while time.monotonic() - last_request < 1.0:
+    sim_at_last_request = np.interp(last_request, [s[0] for s in samples],
+                                    [s[1] for s in samples])
+    while samples[-1][1] < sim_at_last_request + 1.0 and time.monotonic() < last_request + 10:
         sample()
         time.sleep(0.001)
     state = client.wait_motion(motion, timeout_s=5)
@@ -262,7 +267,7 @@ def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, cl
     from where the arm stopped, finally rest-to-rest, and the segment still ends at its target."""
     from dataclasses import replace
 
-    from workbench.bridge.backends.franka import PLANNER_RETRIES
+    from workbench.bridge.backends.franka import PLANNER_RETRIES, WAYPOINT_PERIOD_S
     from workbench.bridge.kinematics import Kinematics, robot_spec
     from workbench.bridge.timing import time_segment
 
@@ -270,7 +275,11 @@ def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, cl
     target = q0 + np.array([0.3, -0.1, 0.1, 0.2, -0.1, 0.1, 0.3])
     segment = time_segment("joints", np.vstack([q0, target]), Kinematics(robot_spec("fr3")).limits.scaled(0.3))
     dq = segment.dq.copy()
-    dq[len(dq) // 200 * 100] = 50.0  # a waypoint sample (every 0.1 s), far above any joint's limit
+    # Far above any joint's limit, over one waypoint period (0.1 s) from a waypoint sample: the
+    # first send has a waypoint there, and so has the re-send from wherever the arm stopped
+    # before it (on a loaded machine franky-sim's arm may not have settled on a waypoint).
+    first_bad, stride = len(dq) // 200 * 100, round(WAYPOINT_PERIOD_S / segment.dt)
+    dq[first_bad:first_bad + stride] = 50.0
     backend = bridge.backend
     retries_before = backend.planner_retries
     with client.keepalive():
