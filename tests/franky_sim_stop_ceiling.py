@@ -59,7 +59,10 @@ def rest_time(t: np.ndarray, q: np.ndarray) -> float:
     lag = np.searchsorted(t, t - WINDOW_S)
     speed = np.max(np.abs(q - q[lag]), axis=1) / np.maximum(t - t[lag], 1e-3)
     moving = (speed > REST_SPEED) & (t - t[lag] > 0.015)
-    return float(t[np.flatnonzero(moving)[-1] + 1]) if moving.any() else float(t[0])
+    if not moving.any():
+        return float(t[0])
+    last = np.flatnonzero(moving)[-1]
+    return float(t[last + 1]) if last + 1 < len(t) else np.inf  # still moving at the end
 
 
 class _Backend:
@@ -107,9 +110,9 @@ def one_run(backend: _Backend, variant: str, sign: float) -> dict:
     elif variant == "brake":
         robot.move(FrankaBackend._braking_motion(backend), asynchronous=True)
     elif variant == "brake_measured":
-        s = robot.state
-        target = np.array(s.q) + braking_distance(s.dq, np.zeros(7), backend._a_max,
-                                                  backend._j_max)
+        now = robot.state
+        target = np.array(now.q) + braking_distance(now.dq, np.zeros(7), backend._a_max,
+                                                    backend._j_max)
         robot.move(franky.JointWaypointMotion([franky.JointWaypoint(
             franky.JointState(target.tolist()))], relative_dynamics_factor=1.0),
             asynchronous=True)
@@ -118,8 +121,8 @@ def one_run(backend: _Backend, variant: str, sign: float) -> dict:
     elif variant == "velocity_stop":
         robot.move(franky.JointVelocityStopMotion(relative_dynamics_factor=1.0),
                    asynchronous=True)
-    rows = []
-    while time.monotonic() < t0 + 0.8:
+    rows = [(t0, t0_robot, s.q, s.q_d)]
+    while rows[-1][1] < t0_robot + 0.8 and time.monotonic() < t0 + 10.0:  # robot clock
         s = robot.state
         rows.append((time.monotonic(), s.time.to_sec(), s.q, s.q_d))
         time.sleep(0.0005)
