@@ -131,3 +131,45 @@ def test_the_scene_holds_during_a_motion_and_the_result_is_the_insertions_verdic
     assert wait_until(lambda: first.get_by_text("verdict: not inserted", exact=False).count() >= 1,
                       timeout_s=5)
     assert "finished" in link.result and "succeeded" not in link.result
+
+
+def test_stop_stays_in_view_at_every_scroll_position_and_escape_presses_it(pages, viewer):
+    first, _ = pages
+    link = viewer.robot
+    ready(viewer)
+    stop = first.get_by_role("button", name="STOP robot")
+    for folder in ("Ring", "Policy", "Camera", "Robot"):
+        first.get_by_text(folder, exact=True).first.scroll_into_view_if_needed()
+        first.wait_for_timeout(200)
+        box = stop.bounding_box()
+        assert box is not None and 0 <= box["y"] and box["y"] + box["height"] <= first.viewport_size["height"]
+        on_top = first.evaluate("([x, y]) => document.elementFromPoint(x, y)?.closest('button')?.textContent",
+                                [box["x"] + box["width"] / 2, box["y"] + box["height"] / 2])
+        assert on_top is not None and on_top.strip() == "STOP robot", (folder, on_top)
+    count = link.notice_count
+    thumb = slider(first, 0, 135)
+    thumb.focus()  # whatever has focus
+    first.keyboard.press("Escape")
+    assert wait_until(lambda: link.notice_count > count and "STOP sent" in link.notice, timeout_s=5), link.notice
+    assert wait_until(lambda: link.state.mode == "estopped", timeout_s=5)
+    link.recover()
+
+
+def test_arrow_keys_on_a_focused_slider_move_the_slider_and_not_the_camera(pages, viewer):
+    first, _ = pages
+    first.bring_to_front()  # a page in the background renders no frames: its camera would not move
+    first.wait_for_timeout(500)
+    clients = list(viewer.server.get_clients().values())
+    before = {c.client_id: c.camera.position.copy() for c in clients}
+    angle = round(math.degrees(viewer.state.ring.angle_rad))
+    key, step = ("ArrowRight", 1) if angle < 130 else ("ArrowLeft", -1)
+    thumb = slider(first, 0, 135)
+    thumb.focus()
+    for _ in range(5):
+        thumb.press(key)
+        first.wait_for_timeout(100)
+    assert wait_until(lambda: round(math.degrees(viewer.state.ring.angle_rad)) == angle + 5 * step)
+    first.wait_for_timeout(1000)  # camera updates reach the server within 50 ms
+    for c in clients:
+        assert np.allclose(c.camera.position, before[c.client_id], atol=1e-6), \
+            (before[c.client_id], c.camera.position)

@@ -1,4 +1,5 @@
-"""The Robot GUI: an always-visible STOP button above every folder, and the "Robot" folder.
+"""The Robot GUI: an always-visible STOP button (pinned at the top of the window and on Escape by
+the page script, page_script.js), and the "Robot" folder.
 
 The folder shows the bridge's status (and which browser has control), Plan (the Policy panel's
 suggestion when it has one, else a demo primitive from the viewer's state; drawn in the scene, and
@@ -32,7 +33,7 @@ class RobotPanel:
         gui = server.gui
         # First in the panel and outside every folder, so collapsing folders never hides it.
         self.stop = gui.add_button("STOP robot", color="red", icon=None, order=-100.0,
-                                   hint="e-stop: halts any motion at once; Recover clears it")
+                                   hint="e-stop (key: Escape, whatever has focus): halts any motion at once; Recover clears it")
         self.stop.on_click(lambda event: link.estop(event.client_id))
         self._arms: dict[int, object] = {}
         """Each connected browser's own Arm checkbox, by viser client id."""

@@ -16,6 +16,7 @@ from workbench.app.controller import RopeController, Snapshot
 from workbench.app.flexibility import FlexibilityMonitor
 from workbench.app.flexibility_panel import FlexibilityPanel
 from workbench.app.loop import RealTimeLoop
+from workbench.app.page_script import add_page_script
 from workbench.app.panels import ControlPanels
 from workbench.app.policy import PolicyAdvisor
 from workbench.app.policy_panel import PolicyPanel
@@ -64,6 +65,7 @@ class WorkbenchViewer:
         self._policy_path, self._flex_model_path = policy_path, flex_model_path
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.gui.configure_theme(show_share_button=False, control_width="medium")
+        add_page_script(self.server.gui)
         self.server.initial_camera.position = CAMERA_POSITION_M if robot is None else ROBOT_CAMERA_POSITION_M
         self.server.initial_camera.look_at = CAMERA_LOOK_AT_M if robot is None else ROBOT_CAMERA_LOOK_AT_M
         try:
