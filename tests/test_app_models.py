@@ -53,6 +53,24 @@ def test_flexibility_estimate_follows_the_material_and_falls_with_stiffness():
     assert abs(gnn_soft - analytic_soft) < 0.1 * analytic_soft  # the shipped GNN is within 10 % here
 
 
+def test_a_rope_the_sliders_allow_but_the_estimator_does_not_know_is_named_in_words(viewer):
+    """The sliders' corner (EI 1e-7 N m^2, 10 g/m) did not settle: 'RuntimeError: ... raise
+    max_time_s' named a code setting, and the EI line kept the previous material."""
+    controller, panel, monitor = viewer.controller, viewer.flex_panel, viewer.flexibility
+    controller.set_bend_stiffness_log10(-7.0)
+    controller.set_linear_density_g_per_m(10.0)
+    monitor.request(controller.state.material)
+    assert wait_until(lambda: monitor.failure is not None, timeout_s=30)
+    assert "outside what the estimator knows" in monitor.failure and "stiffer or lighter" in monitor.failure
+    panel.refresh()
+    assert "no estimate" in panel.readout.content and "max_time_s" not in panel.readout.content
+    assert "EI 1e-07" in panel.detail.content and "10 g/m" in panel.detail.content
+    controller.set_preset("medium_nylon")
+    monitor.request(controller.state.material)
+    assert wait_until(lambda: monitor.failure is None and monitor.latest.material == controller.state.material,
+                      timeout_s=30)
+
+
 def test_stiffness_slider_updates_the_flexibility_readout_and_plot(viewer):
     p, panel = viewer.panels, viewer.flex_panel
     p.stiffness.value = -3.5

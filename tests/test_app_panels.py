@@ -124,6 +124,9 @@ def test_two_pages_see_the_same_scene_and_a_control_moved_in_one_shows_in_the_ot
 
 
 def test_readme_screenshot_shows_the_flexibility_and_policy_folders(page, viewer):
+    # The earlier tests moved the ring, which made their suggestion stale: suggest and preflight
+    # for the scene on display.
+    assert viewer.policy_panel.suggest() is not None and viewer.policy_panel.preflight() is not None
     for folder in ("Robot", "Status", "Ring", "Rope", "Gripper"):  # collapsed on this page only
         page.get_by_text(folder, exact=True).first.click()
     page.set_viewport_size({"width": 1280, "height": 1100})

@@ -157,6 +157,8 @@ def test_stop_halts_a_running_motion_and_latches_until_recover(viewer):
     assert np.abs(link.state.dq).max() < 1e-6
     press(panel.recover)
     assert wait_until(lambda: link.state.mode == "idle", timeout_s=2)
+    # The stopped motion is history now, not the bridge's state: the page says so.
+    assert "recovered" in link.notice and link.result.endswith("recovered since"), (link.notice, link.result)
 
 
 def test_a_killed_bridge_shows_disconnected_and_restart_brings_it_back(viewer):

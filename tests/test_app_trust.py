@@ -173,3 +173,27 @@ def test_arrow_keys_on_a_focused_slider_move_the_slider_and_not_the_camera(pages
     for c in clients:
         assert np.allclose(c.camera.position, before[c.client_id], atol=1e-6), \
             (before[c.client_id], c.camera.position)
+
+
+def test_a_suggestion_for_an_earlier_scene_is_marked_stale_and_its_markers_go(pages, viewer):
+    first, _ = pages
+    first.bring_to_front()
+    panel = viewer.policy_panel
+    assert wait_until(lambda: viewer.flexibility.latest is not None, timeout_s=30)
+    assert panel.suggest() is not None, viewer.state.notice
+    assert viewer.markers.marker is not None and not panel.stale
+    before = round(math.degrees(viewer.state.ring.angle_rad))
+    thumb = slider(first, 0, 135)
+    thumb.focus()
+    thumb.press("ArrowRight" if before < 130 else "ArrowLeft")
+    assert wait_until(lambda: panel.stale, timeout_s=5)
+    assert viewer.markers.marker is None and panel.preflight_result is None
+    assert wait_until(lambda: first.get_by_text("stale", exact=False).count() >= 1, timeout_s=5)
+
+
+def test_the_page_says_what_it_is_and_its_sliders_have_names(pages, viewer):
+    first, _ = pages
+    assert first.title() == "DLO insertion workbench"
+    assert first.get_by_text("Escape = STOP", exact=False).count() >= 1
+    for name in ("angle [deg]", "radius [cm]", "x [cm]", "z [cm]"):
+        assert first.get_by_role("slider", name=name, exact=True).count() == 1, name

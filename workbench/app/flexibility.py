@@ -22,7 +22,8 @@ import threading
 import time
 from typing import Callable
 
-from sim.materials import RopeMaterial
+from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, RopeMaterial
+from sim.statics import NotSettled
 
 HISTORY_LENGTH = 240
 """Samples kept for the live plot (one per estimate and one per sampling tick)."""
@@ -45,6 +46,10 @@ class Estimate:
     @property
     def latency_s(self) -> float:
         return self.finished_s - self.requested_s
+
+
+class OutsideEstimator(ValueError):
+    """The rope lies outside the range the flexibility estimator was made for."""
 
 
 class FlexibilityMonitor:
@@ -70,6 +75,8 @@ class FlexibilityMonitor:
         self.t0 = time.perf_counter()
         self.failure: str | None = None
         """The last computation's error, if it failed (the material is then shown as unknown)."""
+        self.failed_material: RopeMaterial | None = None
+        """The material of that failure."""
         self._thread = threading.Thread(target=self._run, name="workbench-flex", daemon=True)
 
     @property
@@ -111,8 +118,19 @@ class FlexibilityMonitor:
             return self.latest
 
     def compute(self, material: RopeMaterial) -> tuple[float, float]:
-        """(GNN f, analytic f) [1/m] of ``material`` under the estimation grasp, on this thread."""
+        """(GNN f, analytic f) [1/m] of ``material`` under the estimation grasp, on this thread.
+
+        Raises ``OutsideEstimator`` for a rope beyond the presets' EI / rho: the estimator was
+        trained on that range, and floppier ropes do not settle within the data's settle."""
         from models.flex_data import label_flexibility, observed_points
+
+        ratio = material.bend_stiffness_nm2 / material.linear_density_kg_per_m
+        lo, hi = PRESET_STIFFNESS_RATIO_RANGE
+        if not lo * (1 - 1e-9) <= ratio <= hi * (1 + 1e-9):
+            raise OutsideEstimator(
+                f"this rope is outside what the estimator knows: EI/ρ = {ratio:.2g} m³/s², the "
+                f"presets span {lo:.2g} (silk) .. {hi:.2g} (wire rope); "
+                + ("make it stiffer or lighter" if ratio < lo else "make it floppier or heavier"))
 
         gnn = float(self._estimator.predict(observed_points([material]))[0])
         return gnn, float(label_flexibility([material])[0])
@@ -134,8 +152,16 @@ class FlexibilityMonitor:
                 self._pending = None
             try:
                 gnn, analytic = self.compute(material)
+            except OutsideEstimator as exc:
+                self.failure, self.failed_material = str(exc), material
+                continue
+            except NotSettled:
+                self.failure, self.failed_material = (
+                    "this rope did not come to rest under the estimation grasp within the estimator's "
+                    "settle (60 s simulated); make it stiffer or lighter"), material
+                continue
             except Exception as exc:  # a material the settle rejects: say so, keep running
-                self.failure = f"{type(exc).__name__}: {exc}"
+                self.failure, self.failed_material = f"the estimate failed: {exc}", material
                 continue
             self.failure = None
             estimate = Estimate(material, gnn, analytic, requested, time.perf_counter())

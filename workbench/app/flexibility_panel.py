@@ -61,7 +61,11 @@ class FlexibilityPanel:
         if not monitor.available:
             return
         if monitor.failure is not None:
-            self.readout.content = f"**estimate failed** for this material: {monitor.failure}"
+            self.readout.content = f"**no estimate** for this material: {monitor.failure}"
+            m = monitor.failed_material
+            if m is not None:  # not the last estimated material's numbers
+                self.detail.content = (f"EI {m.bend_stiffness_nm2:.2g} N m², ρ {1000 * m.linear_density_kg_per_m:.3g} "
+                                       "g/m; no estimate")
         monitor.sample()
         history = np.array(monitor.history, dtype=float).reshape(-1, 3)
         if len(history) >= 2:

@@ -4,7 +4,8 @@
 // 2. the STOP button is pinned to the top of the window, visible at every scroll position of the
 //    panel;
 // 3. keys pressed on a focused control (arrow keys on a slider) go to that control only, not also
-//    to the 3D view's camera.
+//    to the 3D view's camera;
+// 4. the page has a title, and every slider the accessible name of the label beside it.
 (() => {
   if (window.__dloPageScript) return;
   window.__dloPageScript = true;
@@ -30,7 +31,22 @@
     if (target instanceof Element && target.closest(CONTROL)) event.stopPropagation();
   });
 
+  document.title = "DLO insertion workbench";
+  const nameSliders = () => {
+    for (const thumb of document.querySelectorAll('[role="slider"]')) {
+      if (thumb.getAttribute("aria-label")) continue;  // viser's Mantine sets it to ""
+      // viser lays a control out as a row: its label, then the control; the row's first text is it.
+      let row = thumb;
+      for (let i = 0; i < 8 && row && !(row.previousElementSibling?.textContent?.trim()); i++) {
+        row = row.parentElement;
+      }
+      const label = row?.previousElementSibling?.textContent?.trim();
+      if (label) thumb.setAttribute("aria-label", label);
+    }
+  };
+
   const pin = () => {
+    nameSliders();
     const stop = stopButton();
     if (!stop || stop.dataset.pinned) return;
     stop.dataset.pinned = "1";

@@ -18,6 +18,24 @@ from workbench.app.state import CUSTOM_PRESET
 NOTICE_SECONDS = 8.0
 """How long a notice's pop-up stays; the Status folder keeps the last one."""
 
+HELP_LINE = ("**DLO insertion workbench** · Policy: Suggest, Preview, Preflight · Robot: Plan, Arm, "
+             "Run · Escape = STOP · legend and terms under About")
+
+ABOUT = """**DLO insertion workbench**: a rope simulated live (Warp XPBD) beside a ring; estimate its
+flexibility, let the SAC policy suggest a grasp and an insertion, preview it, and run it on the arm
+(Li & Choi, *Learning for DLO Insertion Leveraging Flexibility Estimation from Visual Cues*).
+
+**Legend**: orange rope (red bead: the held particle), blue ring. Policy: green sphere = the
+particle the policy would pick, green / purple palms = start / end gripper poses, green line = the gripper's path,
+dark grey line = the rope on the table as the policy saw it. Camera: cyan = the rope perceived in a
+frame. Robot: the planned TCP path.
+
+**Distance** (Preview, Preflight, the robot's verdict, Table II): how far the rope's head got past
+the ring's far face [cm]; negative when it did not get through (then minus its distance to that
+face). **Inserted**: the rope crossed both faces inside the hole.
+
+Keys: Escape = STOP robot, from anywhere on the page."""
+
 
 class ControlPanels:
     """Builds the folders on ``server.gui`` and keeps them in step with ``controller.state``."""
@@ -28,6 +46,9 @@ class ControlPanels:
         self._local = threading.local()  # marks writes-back, so they do not re-enter the controller
         gui = server.gui
         c = controller
+        self.help = gui.add_markdown(HELP_LINE)
+        with gui.add_folder("About", expand_by_default=False):
+            self.about = gui.add_markdown(ABOUT)
         with gui.add_folder("Status"):
             self.notice = gui.add_markdown("No notices.")
             self.stats = gui.add_markdown("starting...")

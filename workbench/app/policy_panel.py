@@ -47,6 +47,8 @@ class PolicyPanel:
         self.flexibility_source: FlexibilitySource | None = None
         """None: f is the GNN's estimate of the simulated rope."""
         self._suggested_with: FlexibilitySource | None = None
+        self.stale = False
+        """True once the scene changed away from the suggestion's (``refresh``)."""
         gui = server.gui
         with gui.add_folder("Policy"):
             self.status = gui.add_markdown("")
@@ -125,7 +127,10 @@ class PolicyPanel:
             return None
         self.suggestion = suggestion
         self._suggested_with = source
+        self.stale = False
         self.preflight_result = None
+        self.preview_outcome = None
+        self.preview_info.content = ""  # the last Preview played another suggestion
         self._markers.show(suggestion)
         s, e = suggestion.start_pose, suggestion.end_pose
         f_text = "" if f is None else f" · f = {f:.2f} 1/m ({'GNN' if source is None else source.label})"
@@ -140,14 +145,35 @@ class PolicyPanel:
             self._on_suggest(suggestion)
         return suggestion
 
+    def _belongs(self, s: Suggestion) -> bool:
+        """Whether ``s`` was made for the scene on display (ring, material and f source)."""
+        state = self._controller.state
+        return (s.ring == state.ring and s.material == state.material
+                and not (self._advisor.observes_flexibility and self._suggested_with != self.flexibility_source))
+
     def _current(self) -> Suggestion | None:
         """The suggestion if it still belongs to the scene on display (and the f source); otherwise a new one."""
-        state = self._controller.state
         s = self.suggestion
-        if (s is None or s.ring != state.ring or s.material != state.material
-                or (self._advisor.observes_flexibility and self._suggested_with != self.flexibility_source)):
+        if s is None or not self._belongs(s):
             s = self.suggest()
         return s
+
+    def refresh(self) -> None:
+        """Mark what was computed for an earlier scene as stale (called a few times a second): the
+        suggestion's text says so, its markers, Preview line and Preflight result go."""
+        s = self.suggestion
+        stale = s is not None and not self._belongs(s)
+        if stale == self.stale:
+            return
+        self.stale = stale
+        if stale:
+            self._markers.show(None)
+            self.suggestion_info.content = ("**stale**: made for an earlier scene (the ring, the rope or "
+                                            "f changed since); press Suggest")
+            self.preview_info.content = ""
+            self.preview_outcome = None
+            self.preflight_info.content = ""
+            self.preflight_result = None
 
     def planned_suggestion(self) -> Suggestion | None:
         """What the Robot panel's Plan sends: None until Suggest was pressed once; then the suggestion

@@ -181,6 +181,7 @@ class RobotLink:
         self.motion_active = False
         """True from ``run()`` until the motion thread saw the motion end."""
         self.result = "no motion yet"
+        self._last_run_failed = False
         self.notice = ""
         self.notice_count = 0
         self.closed = False
@@ -489,10 +490,12 @@ class RobotLink:
             self.result = f"motion {motion_id} {finished}" + (f": {m['error']}" if m.get("error") else "")
             if final.last_error is not None and m["state"] != "succeeded":
                 self.result += f" ({final.last_error['code']})"
-            if m["state"] != "succeeded":
+            self._last_run_failed = m["state"] != "succeeded"
+            if self._last_run_failed:
                 self._notify(f"robot {self.result}")
         except (BridgeError, TimeoutError) as err:
             self.result = f"motion of {plan_id} failed: {err}"
+            self._last_run_failed = True
             self._notify(f"Run failed: {err}")
         finally:
             self.motion_active = False
@@ -532,4 +535,8 @@ class RobotLink:
         except BridgeError as err:
             self._notify(f"recover refused: {err}")
             return False
+        if self._last_run_failed:
+            self._last_run_failed = False
+            self.result += " · recovered since"  # the failure is history, not the bridge's state
+        self._notify("recovered: the bridge is idle and accepts motions again")
         return True

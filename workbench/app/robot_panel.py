@@ -57,7 +57,7 @@ class RobotPanel:
             self.result = gui.add_markdown("result: -")
         self._disarms = link.disarms
         server.on_client_connect(self._add_arm)
-        server.on_client_disconnect(lambda client: self._arms.pop(client.client_id, None))
+        server.on_client_disconnect(self._drop_arm)
         for client in server.get_clients().values():
             self._add_arm(client)
 
@@ -70,6 +70,11 @@ class RobotPanel:
                      "each run, a new plan, another browser acting, or 30 s")
         arm.on_update(lambda _: self._link.set_armed(arm.value, client.client_id))
         self._arms[client.client_id] = arm
+
+    def _drop_arm(self, client) -> None:
+        """A browser that leaves takes its Arm tick with it."""
+        self._arms.pop(client.client_id, None)
+        self._link.set_armed(False, client.client_id)
 
     def scene_key(self) -> dict:
         """What a plan is bound to: the ring, the rope's material and the suggestion."""

@@ -155,6 +155,7 @@ class WorkbenchViewer:
             self.panels.show_stats(self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds,
                                    self.controller.state.resets)
             self.flex_panel.refresh()
+            self.policy_panel.refresh()
 
     def _motion_ended(self) -> None:
         """The arm's motion ended (any way): unlock the scene, and judge the insertion once the
