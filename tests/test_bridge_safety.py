@@ -182,8 +182,8 @@ def test_a_slow_plan_during_a_motion_does_not_lose_the_heartbeat(bridge, client)
     motion = client.plan_joints(STOP_MOTION_Q, speed_scale=0.1)
     motion_id = client.execute(motion.plan_id)
     t0 = time.monotonic()
-    # No other request while this one (about 0.5 s, five heartbeat timeouts) is being planned,
-    # with the default preview (3,000 samples, whose decoding here is no long silence).
+    # No other request while this one (about 0.5 s with its 3,000-sample preview, five
+    # heartbeat timeouts) is being planned.
     client.plan(**HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE)
     assert time.monotonic() - t0 > 2 * bridge.server.config.heartbeat_timeout_s
     state = client.status()

@@ -199,8 +199,7 @@ class Kinematics:
         """Positions of frames in the base frame for every row of ``qs`` (N, 7): (N, F, 3) [m].
 
         The same forward kinematics as Pinocchio's, vectorised over samples (the arm's joints are
-        all revolute about their local z), so that a plan's 1 kHz samples can be checked. Each
-        rotation is kept as nine arrays of N, which numpy combines fastest."""
+        all revolute about their local z), so that a plan's 1 kHz samples can be checked."""
         qs = np.atleast_2d(np.asarray(qs, dtype=float))
         model = self.model
         if any(model.joints[j].shortname() != "JointModelRZ" for j in range(1, model.njoints)):
@@ -212,24 +211,25 @@ class Kinematics:
             return out
         n = len(qs)
         cos, sin = np.cos(qs.T), np.sin(qs.T)
-        one, zero = np.ones(n), np.zeros(n)
-        R = [[[one, zero, zero], [zero, one, zero], [zero, zero, one]]]
-        p = [[zero, zero, zero]]
+        # Rotations as (3, 3, N) and positions as (3, N): one einsum per product, over all samples.
+        R = [np.broadcast_to(np.eye(3)[:, :, None], (3, 3, n))]
+        p = [np.zeros((3, n))]
         for j in range(1, model.njoints):
             M = model.jointPlacements[j]
             Rp, pp = R[model.parents[j]], p[model.parents[j]]
-            t, Mr = M.translation, M.rotation
-            p.append([pp[i] + Rp[i][0] * t[0] + Rp[i][1] * t[1] + Rp[i][2] * t[2] for i in range(3)])
-            A = [[Rp[i][0] * Mr[0, k] + Rp[i][1] * Mr[1, k] + Rp[i][2] * Mr[2, k] for k in range(3)]
-                 for i in range(3)]
+            p.append(pp + np.einsum("ilN,l->iN", Rp, M.translation))
+            A = np.einsum("ilN,lk->ikN", Rp, M.rotation)
             c, s_ = cos[j - 1], sin[j - 1]  # times Rz(q): only the first two columns turn
-            R.append([[c * a[0] + s_ * a[1], c * a[1] - s_ * a[0], a[2]] for a in A])
+            Rj = np.empty((3, 3, n))
+            Rj[:, 0] = c * A[:, 0] + s_ * A[:, 1]
+            Rj[:, 1] = c * A[:, 1] - s_ * A[:, 0]
+            Rj[:, 2] = A[:, 2]
+            R.append(Rj)
         out = np.empty((n, len(frame_ids), 3))
         for k, f in enumerate(frame_ids):
             frame = model.frames[f]
-            Rj, pj, t = R[frame.parentJoint], p[frame.parentJoint], frame.placement.translation
-            for i in range(3):
-                out[:, k, i] = pj[i] + Rj[i][0] * t[0] + Rj[i][1] * t[1] + Rj[i][2] * t[2]
+            j = frame.parentJoint
+            out[:, k] = (p[j] + np.einsum("ilN,l->iN", R[j], frame.placement.translation)).T
         return out
 
     def reach_bounds_m(self, frame_ids: list[int]) -> np.ndarray:
