@@ -143,7 +143,7 @@ def test_readme_screenshot_shows_the_flexibility_and_policy_folders(page, viewer
 
 def test_load_in_the_camera_folder_perceives_a_shipped_frame_and_draws_its_rope(page, viewer):
     before = colour_count(screenshot_pixels(page, scene_only=True), IMAGE_ROPE_COLOR)
-    page.get_by_role("button", name="Load").click()
+    page.get_by_role("button", name="Load", exact=True).click()  # not "Load scene"
     page.get_by_text("image f =", exact=False).first.wait_for(timeout=30_000)
     reading = viewer.camera.latest
     assert reading.ok and reading.image.name == "frame_000.jpg", reading.error

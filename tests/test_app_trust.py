@@ -5,6 +5,7 @@ a run is the insertion's verdict beside the motion's state."""
 
 from __future__ import annotations
 
+import json
 import math
 import re
 
@@ -197,3 +198,33 @@ def test_the_page_says_what_it_is_and_its_sliders_have_names(pages, viewer):
     assert first.get_by_text("Escape = STOP", exact=False).count() >= 1
     for name in ("angle [deg]", "radius [cm]", "x [cm]", "z [cm]"):
         assert first.get_by_role("slider", name=name, exact=True).count() == 1, name
+
+
+def test_reset_save_and_load_scene_get_out_of_a_scene_and_keep_it(pages, viewer, tmp_path):
+    first, _ = pages
+    first.bring_to_front()
+    ready(viewer)
+    controller, panels = viewer.controller, viewer.panels
+    panels._apply(lambda: controller.set_preset("silk"))
+    panels._apply(lambda: controller.set_ring_angle_deg(60.0))
+    with first.expect_download(timeout=15_000) as download:
+        first.get_by_role("button", name="Save scene").click()
+    saved = tmp_path / "scene.json"
+    download.value.save_as(saved)
+    text = json.loads(saved.read_text())
+    assert text["rope"]["preset"] == "silk" and text["ring"]["angle_deg"] == pytest.approx(60.0)
+    first.get_by_role("button", name="Reset scene").click()
+    default = controller.config
+    assert wait_until(lambda: viewer.state.preset == default.preset and viewer.state.ring == default.ring)
+    assert np.allclose(viewer.state.gripper_target, default.gripper_pose)
+    with first.expect_file_chooser(timeout=15_000) as chooser:
+        first.get_by_role("button", name="Load scene").click()
+    chooser.value.set_files(str(saved))
+    assert wait_until(lambda: viewer.state.preset == "silk", timeout_s=15), viewer.state.notice
+    assert math.degrees(viewer.state.ring.angle_rad) == pytest.approx(60.0)
+    bad = dict(text, ring=dict(text["ring"], angle_deg=200.0))
+    before = viewer.state.ring
+    assert not panels.load_scene(json.dumps(bad).encode())
+    assert "angle_deg = 200 deg is outside [0, 135]" in viewer.state.notice and viewer.state.ring == before
+    assert not panels.load_scene(b"\xff not json")
+    panels._apply(controller.reset_scene)

@@ -135,6 +135,40 @@ class RopeController:
             self._run_max_stretch = None
             return metrics
 
+    # ---- the whole scene ---------------------------------------------------------------------
+    def set_scene(self, ring: Ring, material: RopeMaterial, preset: str, gripper_pose) -> bool:
+        """Ring, rope and gripper at once (a loaded scene, or the default one), all or nothing:
+        False, with a notice, if any part is refused. The gripper is put at its pose (no path
+        from where it was: getting out of a scene is the point) and the rope hangs afresh."""
+        with self._lock:
+            if self._locked():
+                return False
+            if self._preview is not None:
+                self._notify("refused: a preview is playing; wait for it to end")
+                return False
+            pose = np.asarray(gripper_pose, dtype=float)
+            try:
+                material.validated()
+                ring.validated(rope_radius_m=material.radius_m)
+                if np.min(ring.signed_distance(pose[None, :3])) < GRIPPER_CLEARANCE_M:
+                    raise ValueError("the gripper would be inside the ring")
+                self.sim.set_ring(ring)
+            except ValueError as err:
+                self._notify(f"refused: {err}; nothing changed")
+                return False
+            self.sim.set_material(material, self.config.segment_length_m)
+            s = self.state
+            s.ring, s.material, s.preset = ring, material, preset
+            s.ring_version += 1
+            s.gripper_target, s.gripper_pose = pose.copy(), pose.copy()
+            self._restart_rope()
+            return True
+
+    def reset_scene(self) -> bool:
+        """Back to the default scene (``ViewerConfig``)."""
+        c = self.config
+        return self.set_scene(c.ring, PRESETS[c.preset], c.preset, c.gripper_pose)
+
     # ---- ring --------------------------------------------------------------------------------
     def set_ring_angle_deg(self, value) -> float:
         with self._lock:

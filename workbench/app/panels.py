@@ -13,6 +13,7 @@ import threading
 from sim.materials import PRESETS
 from workbench.app import params
 from workbench.app.controller import RopeController, hand_pitch_deg
+from workbench.app.scene_file import Scene, parse_scene, scene_json
 from workbench.app.state import CUSTOM_PRESET
 
 NOTICE_SECONDS = 8.0
@@ -40,7 +41,8 @@ Keys: Escape = STOP robot, from anywhere on the page."""
 class ControlPanels:
     """Builds the folders on ``server.gui`` and keeps them in step with ``controller.state``."""
 
-    def __init__(self, server, controller: RopeController):
+    def __init__(self, server, controller: RopeController, policy_name=lambda: None):
+        """``policy_name()``: the policy file the page runs, written into saved scenes."""
         self._server = server
         self._controller = controller
         self._local = threading.local()  # marks writes-back, so they do not re-enter the controller
@@ -65,8 +67,38 @@ class ControlPanels:
         with gui.add_folder("Gripper"):
             self.height = self._slider(gui, params.GRIPPER_HEIGHT_CM, c.set_gripper_height_cm)
             self.pitch = self._slider(gui, params.GRIPPER_PITCH_DEG, c.set_gripper_pitch_deg)
+        self._policy_name = policy_name
+        with gui.add_folder("Scene"):
+            self.reset = gui.add_button("Reset scene", hint="the default ring, rope and gripper")
+            self.reset.on_click(lambda _: self._apply(c.reset_scene))
+            self.save = gui.add_button("Save scene", hint="download ring, rope, gripper and policy as JSON")
+            self.save.on_click(lambda event: self._save(event.client))
+            self.load = gui.add_upload_button("Load scene", mime_type="application/json",
+                                              hint="a JSON saved by Save scene")
+            self.load.on_upload(lambda _: self.load_scene(self.load.value.content))
         self.sync()
         controller.on_notice(self.show_notice)
+
+    def current_scene(self) -> Scene:
+        s = self._controller.state
+        return Scene(s.ring, s.material, s.preset, tuple(float(v) for v in s.gripper_target), self._policy_name())
+
+    def _save(self, client) -> None:
+        if client is not None:
+            client.send_file_download("scene.json", scene_json(self.current_scene()), save_immediately=True)
+
+    def load_scene(self, data: bytes) -> bool:
+        """Apply a saved scene; False, with a notice naming what is wrong, if it is refused."""
+        c = self._controller
+        try:
+            scene = parse_scene(data, c.state.ring)
+        except ValueError as err:
+            c.notify(f"refused: {err}; nothing changed")
+            return False
+        ok = self._apply(lambda: c.set_scene(scene.ring, scene.material, scene.preset, scene.gripper_pose))
+        if ok and scene.policy is not None and scene.policy != self._policy_name():
+            c.notify(f"scene loaded; it was saved with policy {scene.policy}, this page runs {self._policy_name()}")
+        return bool(ok)
 
     def _slider(self, gui, rng: params.Range, setter):
         handle = gui.add_slider(f"{rng.label.split()[-1]} [{rng.unit}]", rng.low, rng.high, rng.step,
@@ -74,11 +106,13 @@ class ControlPanels:
         handle.on_update(lambda _: self._apply(lambda: setter(handle.value)))
         return handle
 
-    def _apply(self, change) -> None:
+    def _apply(self, change):
+        """Run ``change()`` (a controller setter) and re-synchronise the controls; its result."""
         if getattr(self._local, "syncing", False):
-            return
-        change()
+            return None
+        result = change()
         self.sync()
+        return result
 
     def sync(self) -> None:
         """Show the state's values in every control (without calling back into the controller)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import pathlib
 import time
 from typing import Callable
 
@@ -88,7 +89,8 @@ class WorkbenchViewer:
             self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
             self.robot_panel = RobotPanel(self.server, self.robot, self.controller,
                                           suggestion=lambda: self.policy_panel.planned_suggestion())
-        self.panels = ControlPanels(self.server, self.controller)
+        self.panels = ControlPanels(self.server, self.controller, policy_name=lambda: (
+            pathlib.Path(self.policy.path).name if self.policy.available else None))
         self.flexibility = FlexibilityMonitor(self._flex_model_path)
         self.flex_panel = FlexibilityPanel(self.server, self.flexibility)
         self.markers = SuggestionMarkers(self.server.scene)
