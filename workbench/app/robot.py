@@ -166,9 +166,10 @@ class RobotLink:
         self.plan_version = 0
         self.plan_scene: dict | None = None
         """The scene (``scene_key``) the plan was made for; Run refuses another."""
+        self.armed = False
+        """Whether an Arm tick stands (set by ``set_armed``, cleared by the link's rules)."""
         self.armed_by: int | None = None
-        """The browser session (viser client id; None for a caller without one) whose Arm tick
-        stands, or None when disarmed (see ``armed``)."""
+        """The browser session (viser client id; None for a caller without one) that ticked it."""
         self._armed_at = 0.0
         self.control_by: int | None = None
         """The browser that planned or armed last: the one in control, shown on the page."""
@@ -386,14 +387,6 @@ class RobotLink:
             self._disarm()  # arming confirms one plan: a new one needs a new confirmation
         return plan
 
-    @property
-    def armed(self) -> bool:
-        """Whether an Arm tick stands (some browser's, not expired)."""
-        return self.armed_by is not None or self._armed_anonymous
-
-    _armed_anonymous = False
-    """Armed by a caller without a client id (scripts, tests): ``set_armed(True)``."""
-
     def set_armed(self, armed: bool, client_id: int | None = None) -> None:
         """The Arm tick of browser ``client_id`` (None: a caller without a browser)."""
         with self._lock:
@@ -402,18 +395,14 @@ class RobotLink:
                     self._disarm(count=False)
                 return
             self._acting(client_id)
-            self._disarm(count=False)
-            if client_id is None:
-                self._armed_anonymous = True
-            else:
-                self.armed_by = client_id
+            self.armed, self.armed_by = True, client_id
             self.control_by = client_id
             self._armed_at = time.monotonic()
 
     def _acting(self, client_id: int | None) -> None:
         """Another browser than the armed one acts: the standing tick is no longer meant."""
         with self._lock:
-            if self.armed_by is not None and client_id != self.armed_by:
+            if self.armed and client_id != self.armed_by:
                 self._notify(f"Arm cleared: browser #{client_id} acted while browser #{self.armed_by} "
                              "was armed; arming is per browser")
                 self._disarm()
@@ -422,8 +411,7 @@ class RobotLink:
 
     def _disarm(self, count: bool = True) -> None:
         if self.armed:
-            self.armed_by = None
-            self._armed_anonymous = False
+            self.armed, self.armed_by = False, None
             if count:
                 self.disarms += 1
 
@@ -438,7 +426,7 @@ class RobotLink:
             if not self.armed:
                 self._notify("Run refused: tick Arm first to confirm that the arm may move")
                 return False
-            if (self.armed_by if not self._armed_anonymous else None) != client_id:
+            if self.armed_by != client_id:
                 self._notify(f"Run refused: Arm was ticked in browser #{self.armed_by}, not this one "
                              f"(#{client_id}); arming is per browser: tick Arm here")
                 self._disarm()
@@ -506,7 +494,7 @@ class RobotLink:
         """Call ``listener()`` (on the motion thread) after every motion ended, however it ended."""
         self._motion_listeners.append(listener)
 
-    def estop(self, client_id: int | None = None) -> bool:
+    def estop(self) -> bool:
         """Send ``stop`` (always allowed by the bridge, from any browser); False, with a notice, if
         it could not be delivered."""
         with self._lock:

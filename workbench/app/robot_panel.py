@@ -34,7 +34,7 @@ class RobotPanel:
         # First in the panel and outside every folder, so collapsing folders never hides it.
         self.stop = gui.add_button("STOP robot", color="red", icon=None, order=-100.0,
                                    hint="e-stop (key: Escape, whatever has focus): halts any motion at once; Recover clears it")
-        self.stop.on_click(lambda event: link.estop(event.client_id))
+        self.stop.on_click(lambda _: link.estop())  # from any browser, armed or not
         self._arms: dict[int, object] = {}
         """Each connected browser's own Arm checkbox, by viser client id."""
         with gui.add_folder("Robot") as self.folder:

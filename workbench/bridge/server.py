@@ -260,11 +260,6 @@ class BridgeServer:
 
     # --- requests -----------------------------------------------------------------------
 
-    def handle(self, raw: bytes) -> dict[str, Any]:
-        """Reply to one raw request on the calling thread (planning included); never raises."""
-        request, refusal = self._admit(raw)
-        return refusal if refusal is not None else self._answer(request)
-
     def _admit(self, raw: bytes) -> tuple[Request | None, dict[str, Any] | None]:
         """Parse and authorize; a valid, authorized request is the client's heartbeat."""
         request_id = None
