@@ -98,6 +98,20 @@ def _plan_quietly(client, sample_dt: float) -> None:
         pass  # from a moving arm it may be refused; what it costs the bridge is the point
 
 
+BARS_MS = {"plan_median_ms": 50.0, "status_rtt_median_ms": 5.0, "stop_latency_max_ms": 200.0}
+"""The issues' bars, reported beside the figures (``bars``); timings are this command's to
+measure, not a unit test's: a shared CI machine runs the same code 1.5-2x slower."""
+
+
+def bars(result: dict) -> dict:
+    """Each bar, its figure and whether the figure meets it."""
+    figures = {"plan_median_ms": result["plan_median_ms"], "status_rtt_median_ms": result["status_rtt_median_ms"]}
+    if "stop_latency_ms" in result:
+        figures["stop_latency_max_ms"] = result["stop_latency_ms"]["max"]
+    return {name: {"bar_ms": BARS_MS[name], "figure_ms": value, "met": bool(value < BARS_MS[name])}
+            for name, value in figures.items()}
+
+
 def run_bench(n_plans: int = 30, n_status: int = 500, n_stops: int = 10) -> dict:
     with LocalBridge() as bridge:
         client = bridge.client()
@@ -126,7 +140,7 @@ def run_bench(n_plans: int = 30, n_status: int = 500, n_stops: int = 10) -> dict
             "stop_trials": len(stops),
             "stop_trials_during_planning": sum(t["overlapped_planning"] for t in stops),
         }
-    return {
+    result = {
         "plan_median_ms": statistics.median(planning) * ms,
         "plan_max_ms": max(planning) * ms,
         "plan_request_median_ms": statistics.median(plan_requests) * ms,
@@ -138,6 +152,8 @@ def run_bench(n_plans: int = 30, n_status: int = 500, n_stops: int = 10) -> dict
         "robot_model": "panda",
         "machine": platform.processor() or platform.machine(),
     }
+    result["bars"] = bars(result)
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,7 +169,11 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
     else:
         for k, v in result.items():
-            print(f"{k:>24}: {v:.3f}" if isinstance(v, float) else f"{k:>24}: {v}")
+            if k != "bars":
+                print(f"{k:>24}: {v:.3f}" if isinstance(v, float) else f"{k:>24}: {v}")
+        for name, bar in result["bars"].items():
+            print(f"{'bar ' + name:>24}: {bar['figure_ms']:.1f} < {bar['bar_ms']:.0f} ms "
+                  f"{'met' if bar['met'] else 'NOT MET'}")
     return 0
 
 
