@@ -22,12 +22,13 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
 from sim.env import DLOInsertionEnv, TaskConfig
+from sim.primitive import layout_config
 
 _F_TABLE: dict | None = None
 
 SHIPPED_POLICY_DIR = pathlib.Path(__file__).resolve().parent.parent / "static" / "models" / "policies"
 """Small actor-only exports of the trained policies (`dlo policy export`), one per setting and seed."""
-DEFAULT_POLICY_PATH = SHIPPED_POLICY_DIR / "theta-rand_flex-true_seed-1.pt"
+DEFAULT_POLICY_PATH = SHIPPED_POLICY_DIR / "arm_theta-rand_flex-true_seed-1.pt"
 """The shipped "Ours w/ f, rand theta" policy the workbench loads: of the three seeds, the one with
 the best validation success (83 % of 128 validation scenes, `dlo reproduce`'s history.json), chosen
 on the validation scenes, never on Table II's."""
@@ -38,10 +39,18 @@ class PolicyLoadError(ValueError):
     """A policy checkpoint is missing, corrupt or was trained for another observation."""
 
 
-def shipped_policy_path(theta: str, flex: str, seed: int, folder=SHIPPED_POLICY_DIR) -> pathlib.Path:
-    """The exported policy of one setting (flex 'true', or 'none' / 'false') and seed in ``folder``
-    (default: the shipped one); the one naming `dlo policy export`, eval and reproduce share."""
-    return pathlib.Path(folder) / f"theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
+def shipped_policy_path(theta: str, flex: str, seed: int, folder=SHIPPED_POLICY_DIR,
+                        layout: str = "arm") -> pathlib.Path:
+    """The exported policy of one task layout, setting (flex 'true', or 'none' / 'false') and seed in
+    ``folder`` (default: the shipped one); the one naming `dlo policy export`, eval and reproduce
+    share. The layout leads the name: an arm policy's actions mean other poses in the paper layout."""
+    return pathlib.Path(folder) / f"{layout}_theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
+
+
+def policy_layout(model) -> str:
+    """The task layout a loaded policy was trained in: its export's metadata, else the arm's (every
+    policy exported before the paper layout existed was an arm policy)."""
+    return str(getattr(model, "meta", {}).get("layout", "arm"))
 
 
 def export_policy(model, path, meta: dict) -> pathlib.Path:
@@ -83,7 +92,7 @@ def _load_export(path: pathlib.Path):
     return policy
 
 
-def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None):
+def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None, expect_layout: str | None = None):
     """Load a policy (an exported ``.pt`` actor or a full SB3 SAC ``.zip``) for CPU inference.
 
     Returns an object with SB3's ``predict(obs, deterministic=True)`` and ``observation_space``;
@@ -114,6 +123,17 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
     if expect_flexibility is not None and (dim == base + 1) != expect_flexibility:
         raise PolicyLoadError(f"policy {path} was trained {'with' if dim == base + 1 else 'without'} the "
                               f"flexibility input, but {'with' if expect_flexibility else 'without'} was asked for")
+    if path.suffix == ".zip":  # a training checkpoint: its run's history.json names the layout
+        try:
+            import json
+
+            model.meta = {"layout": json.loads((path.parent / "history.json").read_text())["config"]["layout"]}
+        except (OSError, KeyError, ValueError, TypeError):
+            model.meta = {}
+    if expect_layout is not None and policy_layout(model) != expect_layout:
+        raise PolicyLoadError(f"policy {path} was trained in the {policy_layout(model)!r} task layout, not "
+                              f"{expect_layout!r}: its actions would mean other poses; pass --layout "
+                              f"{policy_layout(model)} or a {expect_layout} policy")
     return model
 
 
@@ -148,9 +168,9 @@ class InsertionVecEnv(VecEnv):
     """SB3 VecEnv whose E sub-environments are the scenes of one batched simulator."""
 
     def __init__(self, num_envs: int, theta: str = "rand", flex: str = "true", seed: int = 0,
-                 reset_options: dict | None = None):
+                 reset_options: dict | None = None, layout: str = "arm"):
         task, provider = make_task(theta, flex)
-        self.env = DLOInsertionEnv(num_envs, task=task, flexibility_fn=provider)
+        self.env = DLOInsertionEnv(num_envs, task=task, primitive=layout_config(layout), flexibility_fn=provider)
         super().__init__(num_envs, self.env.observation_space, self.env.action_space)
         self._seed = seed
         self._reset_options = reset_options

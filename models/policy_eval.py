@@ -5,7 +5,9 @@ Methods (the paper's Table II columns):
 - Ours w/o f: SAC trained and evaluated without f;
 - VB w/ f, VB w/o f: the visual baselines (``models.visual_baselines``), no training;
 - Random f: the Ours w/ f policy evaluated with a uniformly random f (the paper's definition).
-Every method sees the same scenes for a given seed; the ring radius is the paper's 1 cm.
+Every method sees the same scenes for a given seed; the ring radius is the paper's 1 cm. Every
+function takes the task layout (``sim.primitive.LAYOUTS``: "arm", the default, or "paper"); rows
+carry it.
 """
 
 from __future__ import annotations
@@ -23,26 +25,27 @@ seeded stream, a batch at a time), so whatever must see the same scenes draws th
 
 
 def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
-             num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None) -> dict:
+             num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None, layout: str = "arm") -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
 
     ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
     baselines read the env's scenes, as a camera would see them).
     """
     successes, distances, _ = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy,
-                                            angle_range_rad)
+                                            angle_range_rad, layout)
     return {"success_rate": float(np.mean(successes)), "avg_distance_cm": float(np.mean(distances)),
             "episodes": episodes}
 
 
-def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad):
+def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout):
     """Success, distance [cm] and material of each of ``episodes`` fresh scenes."""
     options = {}
     if ring_radius_m is not None:
         options["ring_radius_m"] = ring_radius_m
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    venv = InsertionVecEnv(min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None)
+    venv = InsertionVecEnv(min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None,
+                           layout=layout)
     obs = venv.reset()
     successes, distances, materials = [], [], []
     while len(successes) < episodes:
@@ -55,13 +58,13 @@ def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, p
 
 
 def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: int, bins: int = 5,
-                           ring_radius_m: float | None = 0.01) -> list[dict]:
+                           ring_radius_m: float | None = 0.01, layout: str = "arm", policy=None) -> list[dict]:
     """Success rate per quantile bin of the scenes' true flexibility f [1/m]: where a policy fails
     (the same scenes as ``evaluate`` with the same seed)."""
     from models.insertion_policy import true_flexibility
 
     successes, _, materials = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, EVAL_BATCH_SCENES,
-                                            None, None)
+                                            policy, None, layout)
     f, successes = true_flexibility(materials), np.asarray(successes)
     edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
@@ -71,17 +74,17 @@ def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: in
 
 
 def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed: int,
-                    ring_radius_m: float = 0.01, angle_range_rad=None) -> dict:
+                    ring_radius_m: float = 0.01, angle_range_rad=None, layout: str = "arm") -> dict:
     """One Table II cell: mean and std over the training seeds of ``policies[(theta, flex)]``."""
     from models.visual_baselines import visual_baseline_actions
 
     if method not in METHODS:
         raise ValueError(f"method {method!r}: choose one of {METHODS}")
-    kw = dict(ring_radius_m=ring_radius_m, angle_range_rad=angle_range_rad)
+    kw = dict(ring_radius_m=ring_radius_m, angle_range_rad=angle_range_rad, layout=layout)
     if method.startswith("VB"):
         with_f = method == "VB w/ f"
         runs = [evaluate(None, theta, "true" if with_f else "none", episodes, seed,
-                         policy=lambda obs, env: visual_baseline_actions(env, with_f), **kw)]
+                         policy=lambda obs, env: visual_baseline_actions(env, with_f, env.primitive), **kw)]
     else:
         trained = "none" if method == "Ours w/o f" else "true"
         shown = {"Ours w/ f": "true", "Ours w/o f": "none", "Random f": "random"}[method]
@@ -93,7 +96,7 @@ def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed
     dist = np.array([r["avg_distance_cm"] for r in runs])
     return {"method": method, "theta": theta, "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
             "avg_distance_cm": float(dist.mean()), "avg_distance_cm_std": float(dist.std()),
-            "seeds": len(runs), "episodes": episodes, "ring_radius_m": ring_radius_m}
+            "seeds": len(runs), "episodes": episodes, "ring_radius_m": ring_radius_m, "layout": layout}
 
 
 def table_markdown(rows: list[dict]) -> str:
@@ -115,12 +118,12 @@ def table_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def angle_rows(policies: dict, episodes: int, seed: int, methods=METHODS) -> list[dict]:
+def angle_rows(policies: dict, episodes: int, seed: int, methods=METHODS, layout: str = "arm") -> list[dict]:
     """Rand-theta methods evaluated on the low, mid and high ring-angle ranges."""
     rows = []
     for name, bounds in ANGLE_RANGES_RAD.items():
         for method in methods:
-            row = evaluate_method(method, policies, "rand", episodes, seed, angle_range_rad=bounds)
+            row = evaluate_method(method, policies, "rand", episodes, seed, angle_range_rad=bounds, layout=layout)
             rows.append({**row, "angle_range": name, "angle_range_rad": list(bounds)})
     return rows
 
@@ -143,7 +146,8 @@ def plot_angles(rows: list[dict], path) -> None:
                yerr=[100 * c["success_rate_std"] for c in cells], label=method, capsize=2)
     ax.set_xticks(np.arange(len(ranges)),
                   [f"{a}\n[{ANGLE_RANGES_RAD[a][0] / np.pi:.2g}π, {ANGLE_RANGES_RAD[a][1] / np.pi:.2g}π]" for a in ranges])
-    ax.set(ylabel="success rate [%]", ylim=(0, 100), title="rand θ policies by ring angle (1 cm ring)")
+    layout = rows[0].get("layout", "arm") if rows else "arm"
+    ax.set(ylabel="success rate [%]", ylim=(0, 100), title=f"rand θ policies by ring angle (1 cm ring, {layout} layout)")
     ax.legend(fontsize=7, ncol=len(methods), loc="upper center", bbox_to_anchor=(0.5, -0.22))
     fig.tight_layout()
     fig.savefig(path, dpi=120)

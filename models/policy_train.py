@@ -27,6 +27,8 @@ not touch the reported figures."""
 
 @dataclasses.dataclass
 class TrainConfig:
+    layout: str = "arm"
+    """Task layout (``sim.primitive.LAYOUTS``): "arm" or "paper"."""
     theta: str = "rand"
     flex: str = "true"
     """"true" (Ours w/ f) or "none" (Ours w/o f)."""
@@ -55,7 +57,7 @@ class TrainConfig:
     the last updates settle the policy instead of throwing it."""
 
     def run_name(self) -> str:
-        return f"sac_theta-{self.theta}_flex-{self.flex}_seed-{self.seed}"
+        return f"sac_{self.layout}_theta-{self.theta}_flex-{self.flex}_seed-{self.seed}"
 
 
 def train(config: TrainConfig, progress=None) -> dict:
@@ -68,7 +70,7 @@ def train(config: TrainConfig, progress=None) -> dict:
         raise ValueError(f"flex = {config.flex!r}: train with 'true' or 'none' (Random f evaluates a 'true' policy)")
     out = pathlib.Path(config.out_dir) / config.run_name()
     out.mkdir(parents=True, exist_ok=True)
-    venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed)
+    venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed, layout=config.layout)
     model = SAC("MlpPolicy", venv, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"),
                 gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
                 ent_coef=f"auto_{config.initial_entropy_coefficient}",
@@ -94,7 +96,8 @@ def train(config: TrainConfig, progress=None) -> dict:
                 self.logger.record("train/avg_distance_cm", float(np.mean([i["avg_distance_cm"] for i in infos])))
             if episodes >= self.next_eval:
                 self.next_eval += config.eval_every_episodes
-                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=VALIDATION_SEED)
+                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=VALIDATION_SEED,
+                             layout=config.layout)
                 r["episodes_trained"] = episodes
                 history.append(r)
                 self.logger.record("eval/success_rate", r["success_rate"])
@@ -109,7 +112,7 @@ def train(config: TrainConfig, progress=None) -> dict:
     wall_s = time.time() - t0
     (out / "history.json").write_text(json.dumps({"config": dataclasses.asdict(config), "history": history,
                                                  "wall_s": wall_s}, indent=1))
-    plot_curve(history, out / "training_curve.png", f"theta {config.theta}, flex {config.flex}")
+    plot_curve(history, out / "training_curve.png", f"{config.layout} layout, theta {config.theta}, flex {config.flex}")
     result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
     if history:  # the checkpoint best_checkpoint(out) would read back from history.json
         best = best_entry(history)

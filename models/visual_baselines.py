@@ -7,8 +7,8 @@ what a camera would see), and rotate the gripper by it so that the head lies alo
 axis; start before the entry face on the axis and push through along it.
 VB w/ f: the same, with the grasp index from a square-root function of the flexibility f
 (stiff ropes are grasped further from the head): i_p = clip(20 - 2.3 sqrt(max(f, 0)), 2, 20).
-Both are expressed as actions of ``sim.primitive`` (inverted rectangle mapping), so they run
-through exactly the same primitive, simulator and reward as the learned policies.
+Both are expressed as actions of ``sim.primitive`` (inverted rectangle mapping) in the env's task
+layout, so they run through exactly the same primitive, simulator and reward as the learned policies.
 """
 
 from __future__ import annotations
@@ -38,8 +38,11 @@ def head_sag_rad(materials, grasp_index: np.ndarray, num_particles: int, segment
     return np.arctan2(-d[:, 2], -d[:, 0])
 
 
-def visual_baseline_actions(env, with_flexibility: bool, config: PrimitiveConfig = PrimitiveConfig()) -> np.ndarray:
-    """Actions (E, 7) of VB w/ f or VB w/o f for the env's current scenes."""
+def visual_baseline_actions(env, with_flexibility: bool, config: PrimitiveConfig | None = None) -> np.ndarray:
+    """Actions (E, 7) of VB w/ f or VB w/o f for the env's current scenes, in the env's task layout
+    (``config``, default ``env.primitive``): the same rule in both, the end pose as close to the
+    entry face as the layout allows (the arm's hand 2 cm before it, the paper's picker at it)."""
+    config = env.primitive if config is None else config
     from sim.env import NUM_PARTICLES, SEGMENT_LENGTH_M
 
     s = env.scenes

@@ -15,6 +15,14 @@ hand and put the wrist under the fingers): the hand turns at most a quarter turn
 the grasp, so the wrist stays above the fingers; the gripper stops 2 cm before the ring's entry
 face, room for the fingers; and it never goes below ``min_gripper_height_m`` above the table.
 
+That is the ``"arm"`` task layout, the product's default. The ``"paper"`` layout (``LAYOUTS``) is
+SoftGym's picker as the paper uses it: a clamp on one particle that is not an arm (no reach, no hand
+links), may come up to the ring's entry face but never past it (poses within the ring's outer radius of
+its axis are projected onto u <= -depth / 2: a picker inside the hole would carry the head through whatever the rope's
+flexibility, which would make f irrelevant), turns either way a half turn about the plane normal
+and stays 2 cm above the table. The README's Table II section says what the paper states and what
+was chosen where it is silent.
+
 The trajectory (grasp the rope on the table, lift, go to (p0, q0), then to (pT, qT), hold) comes
 from a critically damped PD controller with velocity limits tracking the waypoints, sampled at the
 simulator's frame rate; every episode has the same length so episodes batch.
@@ -45,8 +53,11 @@ def hand_rotation_rad(pitch_rad: float) -> float:
 
 @dataclasses.dataclass(frozen=True)
 class PrimitiveConfig:
-    """Ranges of the action rectangles [m, rad] and the controller's limits."""
+    """Ranges of the action rectangles [m, rad] and the controller's limits; the defaults are the
+    arm layout's (``LAYOUTS`` holds both layouts)."""
 
+    layout: str = "arm"
+    """The task layout's name: "arm" (what a Franka can do) or "paper" (SoftGym's picker)."""
     p0_s_range_m: tuple[float, float] = (-0.30, -0.08)
     """p0 along the insertion direction from the ring centre (negative: before the entry face)."""
     p0_t_range_m: tuple[float, float] = (-0.10, 0.10)
@@ -70,10 +81,38 @@ class PrimitiveConfig:
     max_pitch_rate_rad_per_s: float = 2.0
     natural_frequency_rad_per_s: float = 12.0
     """PD gains kp = w^2, kd = 2 w (critically damped)."""
+    stop_at_entry_face: bool = False
+    """Project every pose of the trajectory onto u <= -depth / 2 (the ring's entry face): the paper
+    layout's picker may reach the face, never enter the hole. The arm layout's rectangles end 2 cm
+    before it and its poses are the bridge's to check, so it keeps the PD's path as it is."""
 
     @property
     def episode_s(self) -> float:
         return float(sum(self.phase_durations_s))
+
+
+LAYOUTS = {
+    "arm": PrimitiveConfig(),
+    "paper": PrimitiveConfig(
+        layout="paper",
+        p0_s_range_m=(-0.30, -0.10), p0_t_range_m=(-0.10, 0.10),
+        pT_s_range_m=(-0.12, -0.02), pT_t_range_m=(-0.05, 0.05),
+        rotation_range_rad=(-np.pi, np.pi),
+        min_gripper_height_m=0.02,
+        stop_at_entry_face=True),
+}
+"""The two task layouts. paper: the action figure's two squares in the ring's frame, p0 a 20 cm
+square 10-30 cm before the ring's centre and pT a 10 cm square whose near side is the entry face
+(2 cm before the centre of the 4 cm deep ring); rotations a half turn either way (the paper gives
+no range; a picker has no wrist to protect); the picker stays 2 cm above the table."""
+
+
+def layout_config(layout: str) -> PrimitiveConfig:
+    """The primitive of a task layout by name ("arm" or "paper")."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout {layout!r}: choose one of {sorted(LAYOUTS)} (arm: what a Franka can do, "
+                         "the default; paper: SoftGym's picker as the paper uses it)")
+    return LAYOUTS[layout]
 
 
 def _lerp(unit: np.ndarray, bounds) -> np.ndarray:
@@ -165,9 +204,25 @@ def pd_trajectory(waypoints: np.ndarray, frame_dt_s: float,
     return poses
 
 
+def stop_at_entry_face(poses: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
+                       ring_depth_m: float, ring_outer_radius_m: float) -> np.ndarray:
+    """Poses (E, F, 4) with every position inside the ring's cylinder (distance from the axis
+    below the outer radius) and past its entry face (u > -depth / 2) moved back onto the face
+    along the axis: the picker may touch the face, never enter the hole or the wall."""
+    out = np.array(poses, dtype=float)
+    a = insertion_direction(np.asarray(ring_angle_rad, dtype=float).reshape(-1))[:, None, :]
+    d = out[..., :3] - np.asarray(ring_centre_m, dtype=float).reshape(-1, 1, 3)
+    u = np.sum(d * a, axis=-1, keepdims=True)
+    rho = np.linalg.norm(d - u * a, axis=-1, keepdims=True)
+    past = np.where(rho < ring_outer_radius_m, np.maximum(u + 0.5 * ring_depth_m, 0.0), 0.0)
+    out[..., :3] -= past * a
+    return out
+
+
 def primitive_trajectory(action: np.ndarray, rope_positions_m: np.ndarray, ring_centre_m: np.ndarray,
                          ring_angle_rad: np.ndarray, frame_dt_s: float,
-                         config: PrimitiveConfig = PrimitiveConfig()):
+                         config: PrimitiveConfig = PrimitiveConfig(), ring_depth_m: float = 0.04,
+                         ring_outer_radius_m: float = 0.04):
     """Grasp indices (E,) and gripper poses (E, F + 1, 4) for actions on ropes lying on the table."""
     rope = np.asarray(rope_positions_m, dtype=float)
     decoded = decode_action(action, ring_centre_m, ring_angle_rad, rope.shape[1], config)
@@ -178,4 +233,7 @@ def primitive_trajectory(action: np.ndarray, rope_positions_m: np.ndarray, ring_
     lifted[:, 2] = grasp_point[:, 2] + config.lift_height_m
     start, end = decoded["start_pose"], decoded["end_pose"]
     waypoints = np.stack([grasp_pose, lifted, start, end, end], axis=1)
-    return g, pd_trajectory(waypoints, frame_dt_s, config), decoded
+    poses = pd_trajectory(waypoints, frame_dt_s, config)
+    if config.stop_at_entry_face:
+        poses = stop_at_entry_face(poses, ring_centre_m, ring_angle_rad, ring_depth_m, ring_outer_radius_m)
+    return g, poses, decoded

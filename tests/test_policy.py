@@ -58,7 +58,7 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     assert dlo(["policy", "export", str(out / "final.zip"), "--best", "--out", str(tmp_path / "best.pt")]) == 0
     from models.insertion_policy import load_policy
 
-    assert load_policy(tmp_path / "best.pt").meta == {"theta": "fix", "flex": "true", "seed": 0, "episodes": 128,
+    assert load_policy(tmp_path / "best.pt").meta == {"layout": "arm", "theta": "fix", "flex": "true", "seed": 0, "episodes": 128,
                                                       "episodes_selected": best["episodes_trained"]}
     # a later run in the same folder without evaluations ships its own final model, not the old best
     again = train(TrainConfig(theta="fix", flex="true", episodes=32, num_envs=16, eval_every_episodes=64,
@@ -148,7 +148,7 @@ def test_policy_export_writes_into_static_only_with_ship(tmp_path, monkeypatch, 
 
     shipped_dir = tmp_path / "static"
     real = ip.shipped_policy_path
-    monkeypatch.setattr(ip, "shipped_policy_path", lambda t, f, s, folder=shipped_dir: real(t, f, s, folder))
+    monkeypatch.setattr(ip, "shipped_policy_path", lambda t, f, s, folder=shipped_dir, layout="arm": real(t, f, s, folder, layout))
     monkeypatch.setattr(pt, "train", lambda *a, **k: pytest.fail("trained before refusing"))
     run = tmp_path / "run"
     run.mkdir()

@@ -10,13 +10,15 @@ import pytest
 
 
 @pytest.mark.slow
-def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path):
+@pytest.mark.parametrize("layout", ["arm", "paper"])
+def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path, layout):
     out = tmp_path / "repro"
-    done = subprocess.run([sys.executable, "-m", "workbench.cli", "reproduce", "--quick", "--out", str(out), "--json"],
-                          capture_output=True, text=True, timeout=900)
+    done = subprocess.run([sys.executable, "-m", "workbench.cli", "reproduce", "--quick", "--layout", layout,
+                           "--out", str(out), "--json"], capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout)
-    assert summary["quick"] and summary["wall_s"] > 0
+    assert summary["quick"] and summary["wall_s"] > 0 and summary["layout"] == layout
+    assert {r["layout"] for r in summary["table_ii"]} == {layout}
     methods = {(r["method"], r["theta"]) for r in summary["table_ii"]}
     assert methods == {(m, t) for m in ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
                        for t in ("rand", "fix")}
@@ -25,7 +27,7 @@ def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path):
     assert "## Table I" in report and "| rand θ | success rate (%) |" in report and "fix θ" in report
     for name in ("policy_angles.png", "flex/table1.png", "table_ii.md"):
         assert (out / name).stat().st_size > 0
-    assert len(list((out / "policies").glob("theta-*_flex-*_seed-0.pt"))) == 4
-    assert len(list((out / "policy").glob("*/training_curve.png"))) == 4
+    assert len(list((out / "policies").glob(f"{layout}_theta-*_flex-*_seed-0.pt"))) == 4
+    assert len(list((out / "policy").glob(f"sac_{layout}_*/training_curve.png"))) == 4
     angles = json.loads((out / "policy_angles.json").read_text())["rows"]
     assert {r["angle_range"] for r in angles} == {"low", "mid", "high"}

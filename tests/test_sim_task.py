@@ -156,3 +156,83 @@ def test_set_scenes_poses_explicit_scenes_and_names_what_is_wrong():
         env.set_scenes({k: v for k, v in scenes.items() if k != "flexibility"})
     with pytest.raises(ValueError, match="inner_radius"):
         env.set_scenes({**scenes, "ring_radius_m": [0.01, 0.5]})
+
+
+def _random_scenes(rng, E):
+    centre = np.zeros((E, 3))
+    centre[:, 0] = rng.uniform(0.15, 0.25, E)
+    centre[:, 2] = rng.uniform(0.20, 0.35, E)
+    return centre, rng.uniform(0.0, 0.75 * np.pi, E)
+
+
+def test_the_paper_layouts_picker_never_enters_the_hole_or_the_wall():
+    """Every frame of 2,000 random primitives (and of actions aimed straight at the entry face)
+    stays out of the ring's cylinder past its entry face; a path driven straight through the ring
+    is stopped at the face by the projection, which moves no frame outside the cylinder."""
+    import dataclasses
+
+    from sim.env import table_rope
+    from sim.primitive import layout_config, primitive_trajectory
+    from sim.ring import Ring, insertion_direction
+
+    rng = np.random.default_rng(3)
+    E = 2000
+    actions = rng.uniform(-1.0, 1.0, (E, 7))
+    actions[:50, 3], actions[:50, 4] = 1.0, 0.0  # pT on the entry face, on the axis
+    centre, theta = _random_scenes(rng, E)
+    rope = np.repeat(table_rope(0.0)[None], E, axis=0)
+    ring, paper = Ring(), layout_config("paper")
+
+    def inside(poses):
+        a = insertion_direction(theta)[:, None, :]
+        d = poses[..., :3] - centre[:, None]
+        u = np.sum(d * a, axis=-1)
+        rho = np.linalg.norm(d - u[..., None] * a, axis=-1)
+        return (rho < ring.outer_radius_m) & (u > -0.5 * ring.depth_m + 1e-9)
+
+    _, poses, _ = primitive_trajectory(actions, rope, centre, theta, 1 / 60, paper)
+    _, raw, _ = primitive_trajectory(actions, rope, centre, theta, 1 / 60,
+                                     dataclasses.replace(paper, stop_at_entry_face=False))
+    assert not inside(poses).any() and not inside(raw).any()  # the rectangles alone keep the PD out
+    from sim.primitive import stop_at_entry_face
+
+    through = np.zeros((1, 101, 4))  # along the axis of a ring at theta = pi/2, from 10 cm before to 10 cm past
+    through[0, :, 0] = 0.2 + np.linspace(-0.1, 0.1, 101)
+    through[0, :, 2] = 0.3
+    beside = through.copy()
+    beside[0, :, 2] += 0.05  # 5 cm off the axis: outside the 4 cm outer radius
+    for path, moved in ((through, True), (beside, False)):
+        out = stop_at_entry_face(path, np.array([[0.2, 0.0, 0.3]]), np.array([np.pi / 2]), 0.04, 0.04)
+        assert np.max(out[0, :, 0]) == pytest.approx(0.2 - 0.02 if moved else 0.3)
+        assert np.array_equal(out[0, :40], path[0, :40])  # before the face: untouched
+
+
+def test_the_arm_layout_is_the_default_primitive_and_keeps_its_rectangles():
+    from sim.primitive import LAYOUTS, layout_config
+
+    assert layout_config("arm") == PrimitiveConfig() and not PrimitiveConfig().stop_at_entry_face
+    arm, paper = LAYOUTS["arm"], LAYOUTS["paper"]
+    assert arm.pT_s_range_m == (-0.12, -0.04) and arm.rotation_range_rad == (-np.pi / 2, np.pi / 2)
+    assert paper.pT_s_range_m[1] == -0.02 and paper.stop_at_entry_face  # up to the 4 cm ring's face
+    with pytest.raises(ValueError, match="arm.*paper"):
+        layout_config("softgym")
+
+
+def test_visual_baseline_without_f_inserts_a_stiff_rope_in_the_paper_layout_not_on_the_arm():
+    """VB w/o f grasps 4.8 cm behind the head: the paper's picker takes that stub to the entry face
+    and through the 4 cm hole; the arm's hand stops 2 cm before the face, so it cannot."""
+    from models.visual_baselines import visual_baseline_actions
+    from sim.env import ROPE_RADIUS_M
+    from sim.materials import PRESETS, RopeMaterial
+    from sim.primitive import layout_config
+
+    wire = PRESETS["wire_rope"]
+    wire = RopeMaterial(wire.bend_stiffness_nm2, wire.linear_density_kg_per_m, radius_m=ROPE_RADIUS_M)
+    outcome = {}
+    for layout in ("arm", "paper"):
+        env = DLOInsertionEnv(3, TaskConfig(theta="fix"), primitive=layout_config(layout))
+        env.set_scenes({"ring_centre_m": [(0.2, 0.0, 0.3)] * 3, "ring_angle_rad": [np.pi / 2, 0.6, 1.2],
+                        "ring_radius_m": [0.01] * 3, "materials": [wire] * 3, "head_x_m": [0.0] * 3})
+        _, infos = env.step_batch(visual_baseline_actions(env, with_flexibility=False))
+        outcome[layout] = [i["success"] for i in infos]
+    assert outcome == {"paper": [True, True, True], "arm": [False, False, False]}

@@ -12,9 +12,17 @@ import pathlib
 import sys
 
 SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "none")]
+LAYOUT_HELP = ("task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
+               "turn of the hand, stopping 2 cm before the ring) or paper (SoftGym's picker as the paper uses "
+               "it: up to the ring's entry face, a half turn, no arm)")
+
+
+def _layout_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--layout", choices=["arm", "paper"], default="arm", help=LAYOUT_HELP)
 
 
 def add_arguments_train(p: argparse.ArgumentParser) -> None:
+    _layout_argument(p)
     p.add_argument("--theta", choices=["fix", "rand"], default="rand", help="ring angle pi/2 or random in [0, 3pi/4]")
     p.add_argument("--flex", choices=["true", "false"], default="true", help="observe the flexibility f")
     p.add_argument("--seed", type=int, default=0)
@@ -28,7 +36,7 @@ def add_arguments_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--export", metavar="PATH", nargs="?", const="",
                    help="also write the small actor-only file the workbench and `dlo policy eval` load to PATH")
     p.add_argument("--ship", action="store_true",
-                   help="export to static/models/policies/theta-*_flex-*_seed-*.pt instead, replacing the shipped "
+                   help="export to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt instead, replacing the shipped "
                         "policy the workbench and `dlo policy eval` load (as `dlo reproduce --ship`)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -53,12 +61,14 @@ def run_train(args) -> int:
     from models.insertion_policy import export_policy, load_policy, shipped_policy_path
     from models.policy_train import TrainConfig, train
 
-    config = TrainConfig(theta=args.theta, flex=_flex_name(args.flex), seed=args.seed, episodes=args.episodes,
+    config = TrainConfig(layout=args.layout, theta=args.theta, flex=_flex_name(args.flex), seed=args.seed,
+                         episodes=args.episodes,
                          num_envs=args.envs, eval_every_episodes=args.eval_every, eval_episodes=args.eval_episodes,
                          out_dir=args.out, updates_per_episode=args.updates_per_episode)
     export = None
     if args.export is not None or args.ship:  # checked before hours of training, not after
-        export = _export_target(args.export, args.ship, str(shipped_policy_path(config.theta, config.flex, config.seed)),
+        export = _export_target(args.export, args.ship,
+                                str(shipped_policy_path(config.theta, config.flex, config.seed, layout=config.layout)),
                                 "--export")
     with tqdm(total=args.episodes, desc="SAC episodes", disable=args.json) as bar:
         result = train(config, progress=lambda k: bar.update(k - bar.n))
@@ -66,7 +76,8 @@ def run_train(args) -> int:
     if export is not None:  # the best validation checkpoint (models.policy_train.best_checkpoint)
         if "best_episodes" in result:  # the run evaluated: ship its best checkpoint, not the last
             model = load_policy(pathlib.Path(result["out_dir"]) / "best.zip")
-        result["exported"] = str(export_policy(model, export, {"theta": config.theta, "flex": config.flex,
+        result["exported"] = str(export_policy(model, export, {"layout": config.layout, "theta": config.theta,
+                                                              "flex": config.flex,
                                                               "seed": config.seed, "episodes": config.episodes,
                                                               "episodes_selected": result.get("best_episodes")}))
     if args.json:
@@ -83,7 +94,7 @@ def add_arguments_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="a final.zip / checkpoint_*.zip written by `dlo policy train`")
     p.add_argument("--out", help="output .pt")
     p.add_argument("--ship", action="store_true",
-                   help="write to static/models/policies/theta-*_flex-*_seed-*.pt for the run's setting and seed "
+                   help="write to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt for the run's setting and seed "
                         "instead, replacing the shipped policy (as `dlo reproduce --ship`)")
     p.add_argument("--best", action="store_true",
                    help="export the run's best validation checkpoint instead (what `policy train --export` writes)")
@@ -104,15 +115,17 @@ def run_export(args) -> int:
         if not args.out:
             raise ValueError(f"{path.parent}/history.json names the run's setting; without it give --out ({exc})")
         config = {}
-    shipped = ("static/models/policies/theta-*_flex-*_seed-*.pt" if not config
-               else str(shipped_policy_path(config["theta"], config["flex"], config["seed"])))
+    layout = config.get("layout", "arm")  # runs from before the paper layout are arm runs
+    shipped = ("static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt" if not config
+               else str(shipped_policy_path(config["theta"], config["flex"], config["seed"], layout=layout)))
     out = _export_target(args.out, args.ship, shipped, "--out")
-    meta = {k: config[k] for k in ("theta", "flex", "seed", "episodes") if k in config}
+    meta = {"layout": layout, **{k: config[k] for k in ("theta", "flex", "seed", "episodes") if k in config}}
     print(export_policy(model, out, {**meta, **selected}))
     return 0
 
 
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    _layout_argument(p)
     p.add_argument("--policies", default=None, metavar="DIR",
                    help="folder of exported policies (default: the shipped static/models/policies)")
     p.add_argument("--seeds", default="0,1,2", help="training seeds to average (comma-separated)")
@@ -132,19 +145,22 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
     p.add_argument("--by-flex", type=int, metavar="BINS", default=0,
                    help="with one --model: success per quantile bin of the scenes' true f (where it fails)")
-    p.add_argument("--table", default="runs/table_ii.md", help="where the full Table II markdown goes")
+    p.add_argument("--table", default=None,
+                   help="where the full Table II markdown goes (default runs/table_ii.md; runs/table_ii_paper.md "
+                        "with --layout paper)")
 
 
-def load_shipped(folder, seeds: list[int], settings=SETTINGS) -> dict:
-    """{(theta, flex): [policy per seed]} from a folder of exported policies; missing ones are skipped."""
+def load_shipped(folder, seeds: list[int], settings=SETTINGS, layout: str = "arm") -> dict:
+    """{(theta, flex): [policy per seed]} of one task layout from a folder of exported policies;
+    missing ones are skipped."""
     from models.insertion_policy import SHIPPED_POLICY_DIR, load_policy, shipped_policy_path
 
     policies = {}
     for theta, flex in settings:
         for seed in seeds:
-            path = shipped_policy_path(theta, flex, seed, folder or SHIPPED_POLICY_DIR)
+            path = shipped_policy_path(theta, flex, seed, folder or SHIPPED_POLICY_DIR, layout=layout)
             if path.is_file():
-                policies.setdefault((theta, flex), []).append(load_policy(path))
+                policies.setdefault((theta, flex), []).append(load_policy(path, expect_layout=layout))
     return policies
 
 
@@ -162,8 +178,9 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
 def _print_by_flex(models, thetas, flex: str, args) -> int:
     from models.policy_eval import success_by_flexibility
 
-    rows = [{"theta": t, **r} for t in thetas
-            for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex, args.ring_radius)]
+    rows = [{"theta": t, "layout": args.layout, **r} for t in thetas
+            for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex, args.ring_radius,
+                                            layout=args.layout)]
     if args.json:
         print(json.dumps({"by_flexibility": rows}))
     else:
@@ -184,12 +201,13 @@ def run_eval(args) -> int:
         return 2
     if args.baseline:
         method = "VB w/ f" if args.baseline == "vb-w-f" else "VB w/o f"
-        rows = [evaluate_method(method, {}, t, args.episodes, args.seed, args.ring_radius) for t in thetas]
+        rows = [evaluate_method(method, {}, t, args.episodes, args.seed, args.ring_radius, layout=args.layout)
+                for t in thetas]
         _print_rows(rows, args.json)
         return 0
     if args.model:
         try:
-            models = [load_policy(p) for p in args.model]
+            models = [load_policy(p, expect_layout=args.layout) for p in args.model]
         except PolicyLoadError as exc:
             print(f"dlo policy eval: error: {exc}", file=sys.stderr)
             return 2
@@ -197,24 +215,29 @@ def run_eval(args) -> int:
         trained = "none" if args.flex == "false" else "true"
         if args.by_flex:
             return _print_by_flex(models, thetas, trained if args.flex != "random" else "random", args)
-        rows = [evaluate_method(method, {(t, trained): models}, t, args.episodes, args.seed, args.ring_radius)
-                for t in thetas]
+        rows = [evaluate_method(method, {(t, trained): models}, t, args.episodes, args.seed, args.ring_radius,
+                                layout=args.layout) for t in thetas]
         _print_rows(rows, args.json)
         return 0
     from tqdm import tqdm
 
     seeds = [int(s) for s in args.seeds.split(",")]
-    policies = load_shipped(args.policies, seeds)
+    try:
+        policies = load_shipped(args.policies, seeds, layout=args.layout)
+    except PolicyLoadError as exc:
+        print(f"dlo policy eval: error: {exc}", file=sys.stderr)
+        return 2
     if not policies:
-        print("dlo policy eval: error: no exported policies found; run `dlo reproduce` or "
-              "`dlo policy train --export`", file=sys.stderr)
+        print(f"dlo policy eval: error: no exported {args.layout}-layout policies found; run `dlo reproduce "
+              f"--layout {args.layout}` or `dlo policy train --layout {args.layout} --export`", file=sys.stderr)
         return 2
     jobs = [(m, t) for t in thetas for m in METHODS
             if m.startswith("VB") or (t, "none" if m == "Ours w/o f" else "true") in policies]
     rows = []
     for method, theta in tqdm(jobs, desc="Table II", disable=args.json):
-        rows.append(evaluate_method(method, policies, theta, args.episodes, args.seed, args.ring_radius))
-    table = pathlib.Path(args.table)
+        rows.append(evaluate_method(method, policies, theta, args.episodes, args.seed, args.ring_radius,
+                                    layout=args.layout))
+    table = pathlib.Path(args.table or ("runs/table_ii.md" if args.layout == "arm" else f"runs/table_ii_{args.layout}.md"))
     table.parent.mkdir(parents=True, exist_ok=True)
     table.write_text(table_markdown(rows))
     _print_rows(rows, args.json, {"table_markdown": str(table)})
@@ -233,12 +256,12 @@ def run_angles(args) -> int:
     from models.policy_eval import angle_rows, plot_angles
 
     seeds = [int(s) for s in args.seeds.split(",")]
-    policies = load_shipped(args.policies, seeds, [("rand", "true"), ("rand", "none")])
+    policies = load_shipped(args.policies, seeds, [("rand", "true"), ("rand", "none")], layout=args.layout)
     if len(policies) < 2:
         print("dlo policy angles: error: needs the exported rand-theta policies with and without f; run "
               "`dlo reproduce` or `dlo policy train --theta rand --export`", file=sys.stderr)
         return 2
-    rows = angle_rows(policies, args.episodes, args.seed)
+    rows = angle_rows(policies, args.episodes, args.seed, layout=args.layout)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_angles(rows, out)

@@ -9,6 +9,8 @@ Stages (each one `dlo` command, so the report shows exactly what a person would 
 4. REPORT.md: both tables, the figures, the training curves and the wall time of every stage.
 `--quick` is the same pipeline on a tiny budget (CI runs it; its numbers mean nothing).
 `--ship` copies the estimators and exported policies to static/models/ (what the workbench loads).
+`--layout paper` trains, evaluates and ships the paper layout's policies (``sim.primitive.LAYOUTS``;
+names carry the layout, so they sit beside the arm's); `--layout arm` is the default.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "fal
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="tiny budget (minutes): checks the pipeline, not the science")
+    p.add_argument("--layout", choices=["arm", "paper"], default="arm",
+                   help="task layout: arm (what a Franka can do, the default) or paper (SoftGym's picker)")
     p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
     p.add_argument("--episodes", type=int, default=None, help="override the SAC training episodes per run")
     p.add_argument("--parallel", type=int, default=2, help="SAC runs trained at the same time (default 2)")
@@ -87,7 +91,8 @@ def run(args) -> int:
     budget = dict(QUICK if args.quick else FULL)
     if args.episodes:
         budget["episodes"] = args.episodes
-    out = pathlib.Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
+    default_out = "runs/reproduce-quick" if args.quick else "runs/reproduce"
+    out = pathlib.Path(args.out or (default_out if args.layout == "arm" else f"{default_out}-{args.layout}"))
     out.mkdir(parents=True, exist_ok=True)
     stage = Stage(out, args.json)
     t0 = time.perf_counter()
@@ -105,26 +110,27 @@ def run(args) -> int:
 
     policies = out / "policies"
     runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]
-            if not (args.resume and shipped_policy_path(t, f, s, policies).exists())]
+            if not (args.resume and shipped_policy_path(t, f, s, policies, layout=args.layout).exists())]
+    layout = ["--layout", args.layout]
     stage.run_many("SAC training", [
-        ["policy", "train", "--theta", t, "--flex", f, "--seed", str(s), "--episodes", str(budget["episodes"]),
+        ["policy", "train", *layout, "--theta", t, "--flex", f, "--seed", str(s), "--episodes", str(budget["episodes"]),
          "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
          "--eval-episodes", str(budget["train_eval_episodes"]), "--out", str(out / "policy"),
-         "--export", str(shipped_policy_path(t, f, s, policies)), "--json"]
+         "--export", str(shipped_policy_path(t, f, s, policies, layout=args.layout)), "--json"]
         for t, f, s in runs], max(1, args.parallel))
     seeds = ",".join(str(s) for s in budget["seeds"])
-    table2 = stage.run("Table II", ["policy", "eval", "--policies", str(policies), "--seeds", seeds,
+    table2 = stage.run("Table II", ["policy", "eval", *layout, "--policies", str(policies), "--seeds", seeds,
                                     "--episodes", str(budget["table_episodes"]), "--table", str(out / "table_ii.md"),
                                     "--json"])
-    angles = stage.run("angle figure", ["policy", "angles", "--policies", str(policies), "--seeds", seeds,
+    angles = stage.run("angle figure", ["policy", "angles", *layout, "--policies", str(policies), "--seeds", seeds,
                                         "--episodes", str(budget["angle_episodes"]),
                                         "--out", str(out / "policy_angles.png"), "--json"])
     total = round(time.perf_counter() - t0, 1)
-    _write_report(out, budget, args.quick, table1, table2, angles, stage.times, total)
+    _write_report(out, budget, args.quick, table1, table2, angles, stage.times, total, args.layout)
     if args.ship:
         _ship(out)
     summary = {"out_dir": str(out), "report": str(out / "REPORT.md"), "wall_s": total, "stages_s": stage.times,
-               "table_ii": table2["rows"], "table_i": table1["rows"], "quick": args.quick}
+               "table_ii": table2["rows"], "table_i": table1["rows"], "quick": args.quick, "layout": args.layout}
     print(json.dumps(summary) if args.json else f"done in {total / 60:.1f} min: {out / 'REPORT.md'}")
     return 0
 
@@ -137,15 +143,15 @@ def _ship(out: pathlib.Path) -> None:
         shutil.copyfile(path, SHIPPED_POLICY_DIR / path.name)
 
 
-def _write_report(out, budget, quick, table1, table2, angles, times, total) -> None:
+def _write_report(out, budget, quick, table1, table2, angles, times, total, layout="arm") -> None:
     from models.policy_eval import table_markdown
 
     curves = sorted(p.relative_to(out) for p in (out / "policy").glob("*/training_curve.png"))
     lines = [f"# Reproduction report{' (quick: pipeline check, numbers mean nothing)' if quick else ''}", "",
-             f"Command: `dlo reproduce{' --quick' if quick else ''} --out {out}`; total wall time "
+             f"Command: `dlo reproduce{' --quick' if quick else ''} --layout {layout} --out {out}`; total wall time "
              f"{total / 60:.1f} min. Budget: `{json.dumps(budget)}`.", "",
              "## Table I: flexibility estimation (d_pp, mm)", "",
-             pathlib.Path(table1["table"]).read_text(), "![Table I](flex/table1.png)", "", "## Table II: insertion (1 cm ring)", "",
+             pathlib.Path(table1["table"]).read_text(), "![Table I](flex/table1.png)", "", f"## Table II: insertion (1 cm ring, {layout} layout)", "",
               table_markdown(table2["rows"]), "## Success by ring angle (rand θ)", "",
               "![angles](policy_angles.png)", "", "## Training curves", ""]
     lines += [f"![{c.parent.name}]({c})" for c in curves]
