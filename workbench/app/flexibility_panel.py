@@ -9,8 +9,10 @@ import time
 import numpy as np
 
 from workbench.app.flexibility import Estimate, FlexibilityMonitor
+from workbench.app.plots import axes
 
-PLOT_HEIGHT_PX = 150
+PLOT_HEIGHT_PX = 190
+"""With the axes' labels (``plots.axes``) the plot area keeps about the 150 px it had."""
 GNN_STROKE = "#1a9e3c"
 ANALYTIC_STROKE = "#d9730d"
 
@@ -34,7 +36,7 @@ class FlexibilityPanel:
                 (uplot.Series(label="t [s]"),
                  uplot.Series(label="GNN f [1/m]", stroke=GNN_STROKE, width=2),
                  uplot.Series(label="eq. (2) f [1/m]", stroke=ANALYTIC_STROKE, width=1, dash=(4, 4))),
-                scales={"x": uplot.Scale(time=False)}, height=PLOT_HEIGHT_PX,
+                scales={"x": uplot.Scale(time=False)}, axes=axes("t [s]", "f [1/m]"), height=PLOT_HEIGHT_PX,
                 title="flexibility estimate over time")
         if not monitor.available:
             self.readout.content = f"**Flexibility unavailable** (panel disabled): {monitor.error}"
