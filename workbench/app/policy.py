@@ -11,7 +11,10 @@ shipped ``DEFAULT_POLICY_PATH``). A missing or corrupt file leaves ``error`` set
   gripper trajectory (which the viewer's Preview plays in the live simulation).
 * ``preflight``: the same action on ``scenes`` perturbed copies of the scene (ring pose noise and a
   perturbed bending stiffness, the flexibility estimate's uncertainty), in one batched rollout of
-  ``sim.env.DLOInsertionEnv`` (``set_scenes`` + ``step_batch``): the predicted success rate.
+  ``sim.env.DLOInsertionEnv`` (``set_scenes`` + ``step_batch``): the predicted success rate, and
+  each scene's outcome.
+* ``sweep``: success against ring angle for one rope: the policy's suggestion at each angle,
+  preflighted (the README's ring-angle figure, for the page's rope and policy).
 """
 
 from __future__ import annotations
@@ -83,6 +86,19 @@ class PreflightResult:
     """Wall time of the batched rollout (scene setup included) [s]."""
     nominal_success: bool
     """Scene 0 is the unperturbed one."""
+    per_scene: dict = dataclasses.field(default_factory=dict, compare=False)
+    """Each scene's outcome, lists of length ``scenes``: ``success``, ``distance_cm``, and the scene
+    (``ring_angle_rad``, ``ring_centre_m``, ``bend_stiffness_nm2``); what a saved run keeps."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPoint:
+    """One ring angle of a sweep: the policy's suggestion there, preflighted."""
+
+    angle_rad: float
+    success_rate: float
+    mean_distance_cm: float
+    scenes: int
 
 
 class PolicyAdvisor:
@@ -103,8 +119,9 @@ class PolicyAdvisor:
         except Exception as exc:  # missing file, corrupt zip, wrong observation, missing SB3
             self.error = MISSING_PREFIX + str(exc)
             self.observes_flexibility = False
-        self._env: DLOInsertionEnv | None = None
-        self._lock = threading.Lock()  # one preflight at a time (the env is not shareable)
+        self._envs: dict[int, DLOInsertionEnv] = {}
+        """One batched env per scene count (the Preflight's and the Sweep's differ)."""
+        self._lock = threading.Lock()  # one preflight at a time (an env is not shareable)
 
     @property
     def available(self) -> bool:
@@ -155,14 +172,38 @@ class PolicyAdvisor:
             raise ValueError(f"preflight scenes = {config.scenes}: need at least 1")
         with self._lock:
             t0 = time.perf_counter()
-            if self._env is None or self._env.num_envs != config.scenes:
+            env = self._envs.get(config.scenes)
+            if env is None:
                 # flexibility "none": every scene gets the same action, so the env need not observe f
-                self._env = DLOInsertionEnv(config.scenes, task=TaskConfig(flexibility="none"), timing=self.timing)
-            env = self._env
-            env.set_scenes(self.perturbed_scenes(suggestion, config))
+                env = self._envs[config.scenes] = DLOInsertionEnv(
+                    config.scenes, task=TaskConfig(flexibility="none"), timing=self.timing)
+            scenes = self.perturbed_scenes(suggestion, config)
+            env.set_scenes(scenes)
             _, infos = env.step_batch(np.tile(suggestion.action, (config.scenes, 1)))
             wall = time.perf_counter() - t0
         success = np.array([bool(i["success"]) for i in infos])
         distance = np.array([float(i["avg_distance_cm"]) for i in infos])
+        per_scene = {"success": success.tolist(), "distance_cm": distance.round(3).tolist(),
+                     "ring_angle_rad": np.round(scenes["ring_angle_rad"], 5).tolist(),
+                     "ring_centre_m": np.round(scenes["ring_centre_m"], 5).tolist(),
+                     "bend_stiffness_nm2": [m.bend_stiffness_nm2 for m in scenes["materials"]]}
         return PreflightResult(float(success.mean()), float(distance.mean()), config.scenes,
-                               int(sum(bool(i["diverged"]) for i in infos)), wall, bool(success[0]))
+                               int(sum(bool(i["diverged"]) for i in infos)), wall, bool(success[0]), per_scene)
+
+    def sweep(self, ring: Ring, material: RopeMaterial, flexibility_per_m: float | None, angles_rad,
+              scenes: int, on_point=None, should_stop=lambda: False) -> list[SweepPoint]:
+        """Success against ring angle for this rope and policy: at each angle the policy's own
+        suggestion (``suggest``), preflighted on ``scenes`` perturbed scenes (``preflight``).
+        ``on_point(i, point)`` after each angle; ``should_stop()`` ends it early."""
+        points = []
+        config = dataclasses.replace(self.preflight_config, scenes=int(scenes))
+        for i, angle in enumerate(angles_rad):
+            if should_stop():
+                break
+            suggestion = self.suggest(dataclasses.replace(ring, angle_rad=float(angle)), material, flexibility_per_m)
+            r = self.preflight(suggestion, config)
+            point = SweepPoint(float(angle), r.success_rate, r.mean_distance_cm, r.scenes)
+            points.append(point)
+            if on_point is not None:
+                on_point(i, point)
+        return points

@@ -105,21 +105,10 @@ class PolicyPanel:
         state = self._controller.state
         ring, material = state.ring, state.material
         source = self.flexibility_source
-        f = None
-        if self._advisor.observes_flexibility and source is not None:
-            if source.f_per_m is None:
-                self._notify(f"refused: the policy is to use f from the {source.label}, which has none "
-                             f"({source.reason}); untick \"use image f for policy\" in Camera or load a frame")
-                return None
-            f = source.f_per_m
-        elif self._advisor.observes_flexibility:
-            self._monitor.request(material)
-            estimate = self._monitor.estimate_for(material)
-            if estimate is None:
-                self._notify("refused: the policy observes the flexibility f, but there is no GNN estimate "
-                             f"({self._monitor.error or self._monitor.failure or 'still computing'})")
-                return None
-            f = estimate.gnn_per_m
+        f, why = self.policy_flexibility(material)
+        if why:
+            self._notify(f"refused: {why}")
+            return None
         try:
             suggestion = self._advisor.suggest(ring, material, f)
         except ValueError as err:
@@ -144,6 +133,24 @@ class PolicyPanel:
         if self._on_suggest is not None:
             self._on_suggest(suggestion)
         return suggestion
+
+    def policy_flexibility(self, material) -> tuple[float | None, str]:
+        """(f the policy observes for ``material``, "") or (None, why there is none); (None, "")
+        for a policy without the f input."""
+        source = self.flexibility_source
+        if not self._advisor.observes_flexibility:
+            return None, ""
+        if source is not None:
+            if source.f_per_m is None:
+                return None, (f"the policy is to use f from the {source.label}, which has none "
+                              f"({source.reason}); untick \"use image f for policy\" in Camera or load a frame")
+            return source.f_per_m, ""
+        self._monitor.request(material)
+        estimate = self._monitor.estimate_for(material)
+        if estimate is None:
+            return None, ("the policy observes the flexibility f, but there is no GNN estimate "
+                          f"({self._monitor.error or self._monitor.failure or 'still computing'})")
+        return estimate.gnn_per_m, ""
 
     def _belongs(self, s: Suggestion) -> bool:
         """Whether ``s`` was made for the scene on display (ring, material and f source)."""
