@@ -14,18 +14,25 @@ Layout (one concept per file):
 - ``camera`` / ``camera_panel``: the Camera folder: an image or folder of frames perceived by
   ``workbench.perception`` on a worker thread, drawn beside the simulated rope
   (``scene.ImageRope``), its f optionally handed to the policy.
+- ``camera_overlay``: the Camera folder's picture (the frame, the perceived rope and the ring's
+  markers drawn over it) and the ring angle as the paper's theta.
+- ``plots``: labelled uPlot axes with room for their ticks.
+- ``sweep_panel``: the Sweep folder: success against ring angle for the rope and policy, on a thread.
+- ``runs`` / ``runs_panel``: Previews and robot runs recorded, saved under ``runs/workbench`` (with
+  viser's scene recording and an offline page) and replayed from the Runs folder.
 - ``bench``: ``dlo bench workbench``, the latency and rate figures measured in a running viewer.
 - ``robot``: ``RobotLink``, the bridge child process and its clients, GUI-free (Plan, Arm, Run, STOP).
 - ``robot_panel``: the STOP button and the Robot folder; one-line callbacks into ``RobotLink``.
-- ``arm``: the Franka arm from its URDF (viser's ``ViserUrdf``) at the bridge's base frame, and
-  the planned TCP path.
+- ``arm``: the Franka arm from its URDF (viser's ``ViserUrdf``) at the bridge's base frame, the
+  planned TCP path, and ``ArmHolder``: the joints that hold the rope at the clamp while idle.
 - ``viewer``: puts the above together around one ``viser.ViserServer``.
 - ``cli``: ``add_arguments`` / ``run`` for ``dlo workbench`` and ``python -m workbench.app``.
 
 Imports sim, viser, models (``load_estimator``, ``load_policy``, the flexibility data's settles;
 torch and SB3 come with them, imported when the folders are built, and a failed import only
 disables its folder), ``workbench.perception`` (cv2, for the Camera folder; imported when a frame
-is loaded), and of the bridge its client, ``local`` (to spawn it) and ``frames``.
+is loaded), and of the bridge its client, ``local`` (to spawn it), ``frames`` and ``kinematics``
+(the idle arm's IK).
 ``bridge.local`` imports the planner modules too (for its in-process bridge), but
 the planner and the backend the workbench uses run in the bridge's own process.
 """

@@ -139,3 +139,39 @@ class ArmScene:
     def plan_points(self) -> np.ndarray | None:
         """The drawn path's segment end points, (N-1, 2, 3), or None when none is drawn."""
         return None if self._plan is None else np.asarray(self._plan.points)
+
+
+class ArmHolder:
+    """The arm's joints that put its TCP at the rope's clamp (``bridge.kinematics``' CLIK, seeded
+    from the last solution so it stays on one branch), or None where no in-limit solution exists:
+    the idle scene draws the hand holding the rope, a state the arm can be in, instead of a clamp
+    floating beside the arm (issue 17 item 7)."""
+
+    POSITION_TOL_M = 1e-3
+    CACHE_DECIMALS = 4
+    """Clamp poses equal to 0.1 mm / 0.1 mrad reuse the last solution."""
+
+    def __init__(self, T_base_sim: np.ndarray, robot_model: str = "panda"):
+        from workbench.bridge.frames import as_transform
+        from workbench.bridge.kinematics import Kinematics, robot_spec
+
+        self.kin = Kinematics(robot_spec(robot_model))
+        self._base_from_sim = as_transform(np.asarray(T_base_sim, dtype=float))
+        self._key = None
+        self._q: np.ndarray | None = None
+
+    def joints_for(self, clamp_pose, seed_q) -> np.ndarray | None:
+        """(7,) joints [rad] whose TCP holds the clamp pose (x, y, z [m], clamp pitch [rad]), or None."""
+        from workbench.app.robot import bridge_pose
+        from workbench.bridge.frames import tcp_in_sim
+
+        key = tuple(np.round(np.asarray(clamp_pose, dtype=float), self.CACHE_DECIMALS))
+        if key == self._key:
+            return None if self._q is None else self._q.copy()
+        seed = self._q if self._q is not None else np.asarray(seed_q, dtype=float)[:7]
+        target = self._base_from_sim * tcp_in_sim(tuple(bridge_pose(clamp_pose)))
+        result = self.kin.ik(target, seed, restarts=0 if self._q is not None else 4)
+        ok = result.success or result.position_error_m < self.POSITION_TOL_M
+        self._key = key
+        self._q = result.q.copy() if ok and self.kin.within_limits(result.q) else None
+        return None if self._q is None else self._q.copy()

@@ -114,7 +114,7 @@ def measure(args) -> dict:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
         viewer = WorkbenchViewer(port=port, robot=None if args.no_bridge else BridgeOptions(),
-                                 policy_path=policy_path)
+                                 policy_path=policy_path, runs_dir=pathlib.Path(tmp) / "runs")
         frames = _Frames()
         viewer.on_frame(frames)
         viewer.start()

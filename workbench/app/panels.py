@@ -29,7 +29,10 @@ flexibility, let the SAC policy suggest a grasp and an insertion, preview it, an
 **Legend**: orange rope (red bead: the held particle), blue ring. Policy: green sphere = the
 particle the policy would pick, green / purple palms = start / end gripper poses, green line = the gripper's path,
 dark grey line = the rope on the table as the policy saw it. Camera: cyan = the rope perceived in a
-frame. Robot: the planned TCP path.
+frame. Robot: the planned TCP path; while idle the arm is drawn holding the rope at the clamp
+(its joints solved for that pose; a Plan starts from the joints the bridge reports).
+Sweep: success against ring angle for this rope and policy. Runs: every Preview and robot run,
+saved under `runs/workbench/` (the `.html` plays offline) and replayed here.
 
 **Distance** (Preview, Preflight, the robot's verdict, Table II): how far the rope's head got past
 the ring's far face [cm]; negative when it did not get through (then minus its distance to that

@@ -106,6 +106,15 @@ class RopeScene:
         self.suggested_index: int | None = None
         """A particle drawn in the suggestion's colour (the policy's grasp), or None."""
 
+    def set_clamp_visible(self, visible: bool) -> None:
+        """Show or hide the drawn clamp (hidden while the arm's hand holds the rope)."""
+        if self._gripper.visible != visible:
+            self._gripper.visible = visible
+
+    @property
+    def clamp_visible(self) -> bool:
+        return bool(self._gripper.visible)
+
     @staticmethod
     def _diameter(snapshot: Snapshot) -> float:
         return max(2.0 * snapshot.rope_radius_m, MIN_DRAWN_DIAMETER_M)

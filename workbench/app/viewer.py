@@ -22,8 +22,12 @@ from workbench.app.panels import ControlPanels
 from workbench.app.policy import PolicyAdvisor
 from workbench.app.policy_panel import PolicyPanel
 from workbench.app.robot import BridgeOptions, RobotLink
+from workbench.app.runs import DEFAULT_RUNS_DIR, MAX_FRAMES, Replay, RunRecorder, save_run, stem_for
+from workbench.app.runs_panel import RunsPanel
 from workbench.app.scene import ImageRope, RopeScene, SuggestionMarkers
+from workbench.app.scene_file import scene_json
 from workbench.app.state import ViewerConfig, ViewerState
+from workbench.app.sweep_panel import SweepPanel
 
 FRAME_RATE_HZ = 60.0
 STATS_PERIOD_S = 0.5
@@ -57,12 +61,18 @@ class WorkbenchViewer:
     ``models.insertion_policy.DEFAULT_POLICY_PATH``); a missing or corrupt file disables that folder
     with the reason and nothing else. The Camera folder perceives camera frames (default: the
     shipped ``static/perception``) off the render loop and can feed the image's f to the policy.
+
+    Every Preview and robot run is recorded (``runs``) and saved under ``runs_dir`` (default
+    ``runs/workbench``) when it ends; the Runs folder replays them. While the arm is idle it is drawn
+    holding the rope at the clamp (``arm.ArmHolder``), the floating clamp hidden.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig = ViewerConfig(),
                  verbose: bool = False, robot: BridgeOptions | None = None, start_bridge: bool = True,
-                 policy_path=None, flex_model_path=None):
+                 policy_path=None, flex_model_path=None, runs_dir=None, upload_dir=None):
         self.controller = RopeController(config)
+        self.runs_dir = pathlib.Path(runs_dir) if runs_dir is not None else DEFAULT_RUNS_DIR
+        self._upload_dir = upload_dir
         self._policy_path, self._flex_model_path = policy_path, flex_model_path
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.gui.configure_theme(show_share_button=False, control_width="medium")
@@ -85,8 +95,11 @@ class WorkbenchViewer:
             from workbench.app.arm import ArmScene
             from workbench.app.robot_panel import RobotPanel
 
+            from workbench.app.arm import ArmHolder
+
             self.robot = RobotLink(robot)
             self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
+            self.holder = ArmHolder(self.robot.T_base_sim)
             self.robot_panel = RobotPanel(self.server, self.robot, self.controller,
                                           suggestion=lambda: self.policy_panel.planned_suggestion())
         self.panels = ControlPanels(self.server, self.controller, policy_name=lambda: (
@@ -98,7 +111,16 @@ class WorkbenchViewer:
         self.policy_panel = PolicyPanel(self.server, self.policy, self.controller, self.flexibility, self.markers)
         anchor = np.asarray(self.controller.config.gripper_pose[:3]) + IMAGE_ANCHOR_OFFSET_M
         self.camera = CameraMonitor(anchor)
-        self.camera_panel = CameraPanel(self.server, self.camera, ImageRope(self.server.scene), self.policy_panel)
+        self.camera_panel = CameraPanel(self.server, self.camera, ImageRope(self.server.scene), self.policy_panel,
+                                        upload_dir=self._upload_dir)
+        self.sweep_panel = SweepPanel(self.server, self.policy, self.controller, self.policy_panel)
+        self.runs_panel = RunsPanel(self.server, self.runs_dir, self.replay)
+        self._recorder: RunRecorder | None = None
+        self._replay: Replay | None = None
+        self.saved_runs: list[str] = []
+        """Stems of the runs this viewer saved, oldest first."""
+        self.holding = False
+        """True while the arm is drawn holding the rope at the clamp (idle, IK solved)."""
         self._requested_material = None
         self._frame_listeners: list[Callable[[Snapshot, float], None]] = []
         self._verdict_due: float | None = None
@@ -136,16 +158,27 @@ class WorkbenchViewer:
         if material is not self._requested_material:  # a slider, a preset or the API changed it
             self._requested_material = material
             self.flexibility.request(material)
-        snapshot = self.controller.step()
-        with self.server.atomic():
-            self.scene.suggested_index = self.markers.grasp_index
-            self.scene.update(snapshot)
-            self.markers.update(snapshot)
-            if robot is not None:
-                self._draw_robot()
+        replay = self._replay
+        if replay is not None and robot is not None and robot.motion_active:
+            self._end_replay("replay stopped: a robot motion started")
+            replay = None
+        if replay is not None:
+            self._draw_replay(replay)
+        else:
+            self._record_transitions()
+            snapshot = self.controller.step()
+            with self.server.atomic():
+                self.scene.suggested_index = self.markers.grasp_index
+                self.scene.update(snapshot)
+                self.markers.update(snapshot)
+                if robot is not None:
+                    self._draw_robot(snapshot)
+            now = time.perf_counter()
+            if self._recorder is not None:
+                self._recorder.add(now, snapshot, self.arm.configuration if self.arm is not None else None)
+            for listener in self._frame_listeners:
+                listener(snapshot, now)
         now = time.perf_counter()
-        for listener in self._frame_listeners:
-            listener(snapshot, now)
         if self._verdict_due is not None and now >= self._verdict_due:
             self._verdict_due = None
             self._judge()
@@ -159,6 +192,112 @@ class WorkbenchViewer:
             self.flex_panel.refresh()
             self.policy_panel.refresh()
 
+    # ---- runs: record, save, replay ------------------------------------------------------------
+    def _record_transitions(self) -> None:
+        """Start recording when a Preview or a robot motion begins; a Preview's recording ends
+        with it (a robot run's when it is judged, ``_judge``)."""
+        rec = self._recorder
+        previewing = self.controller.state.previewing
+        moving = self.robot is not None and self.robot.motion_active
+        if rec is None and (previewing or moving):
+            self._recorder = RunRecorder("robot" if moving else "preview", self._run_meta(moving),
+                                         self.server.get_scene_serializer())
+        elif rec is not None and rec.kind == "preview" and not previewing:
+            self._finish_run(verdict=self.policy_panel.preview_outcome or "preview ended")
+        elif rec is not None and rec.frames >= MAX_FRAMES:
+            self._finish_run(verdict=f"recording cut after {MAX_FRAMES} frames")
+
+    def _run_meta(self, robot_run: bool) -> dict:
+        import json
+
+        meta = {"scene": json.loads(scene_json(self.panels.current_scene())),
+                "rope_radius_m": self.controller.state.material.radius_m}
+        s = self.policy_panel.suggestion
+        suggestion = None if s is None else {
+            "source": "policy suggestion", "action": s.action.round(5).tolist(), "grasp_index": s.grasp_index,
+            "start_pose": s.start_pose.round(5).tolist(), "end_pose": s.end_pose.round(5).tolist(),
+            "flexibility_per_m": s.flexibility_per_m}
+        if robot_run:
+            link = self.robot
+            meta["primitive"] = {"source": link.plan_source, "plan_id": link.plan.plan_id if link.plan else None,
+                                 "message": link.plan_primitive, **({"suggestion": suggestion} if suggestion else {})}
+        else:
+            meta["primitive"] = suggestion or {"source": "none"}
+        r = self.policy_panel.preflight_result
+        if r is not None and (not robot_run or self.robot.plan_source == "policy suggestion"):
+            meta["preflight"] = {"success_rate": r.success_rate, "mean_distance_cm": r.mean_distance_cm,
+                                 "scenes": r.scenes, "diverged": r.diverged, "nominal_success": r.nominal_success,
+                                 "per_scene": r.per_scene}
+        return meta
+
+    def _finish_run(self, **meta) -> None:
+        """End the recording and save it on a worker thread (serializing meshes takes a moment)."""
+        import threading
+
+        rec, self._recorder = self._recorder, None
+        if rec is None:
+            return
+        if rec.frames < 2:
+            rec.cancel()
+            return
+        run, recording = rec.finish(**meta)
+        stem = stem_for(rec.kind)
+
+        def save() -> None:
+            try:
+                save_run(run, recording, self.runs_dir, stem)
+            except OSError as err:
+                self.controller.notify(f"the run could not be saved in {self.runs_dir}: {err}")
+                return
+            self.saved_runs.append(stem)
+            self.runs_panel.refresh(select=stem)
+
+        threading.Thread(target=save, name="workbench-save-run", daemon=True).start()
+
+    def replay(self, run) -> bool:
+        """Play ``run`` (a ``runs.Run``) in the scene instead of the live simulation, which waits;
+        False, with a notice, while a Preview, a robot motion or another replay runs."""
+        if self._replay is not None or self._recorder is not None or self.controller.state.previewing:
+            self.controller.notify("replay refused: wait for the Preview, the run or the replay to end")
+            return False
+        if self.robot is not None and self.robot.motion_active:
+            self.controller.notify("replay refused: a robot motion is running")
+            return False
+        if run.rope_m.shape[1] != self.controller.config.num_particles:
+            self.controller.notify(f"replay refused: {run.name} has {run.rope_m.shape[1]} particles, this page "
+                                   f"{self.controller.config.num_particles}")
+            return False
+        self._replay = Replay(run, time.perf_counter())
+        self.controller.notify(f"replaying {run.name}: {run.meta.get('verdict')}")
+        return True
+
+    @property
+    def replaying(self) -> bool:
+        return self._replay is not None
+
+    def _draw_replay(self, replay: Replay) -> None:
+        i = replay.frame_at(time.perf_counter())
+        if i is None:
+            self._end_replay(f"replay of {replay.run.name} ended")
+            return
+        run = replay.run
+        ring = run.ring_at(i)
+        # negative versions: the scene redraws the ring whenever the recorded one changes, and the
+        # live ring (versions >= 0) again afterwards
+        version = -1 - int(np.count_nonzero(np.any(np.diff(run.ring[: i + 1], axis=0) != 0, axis=1)))
+        snapshot = Snapshot(run.rope_m[i], run.gripper[i], ring, version,
+                            float(run.meta.get("rope_radius_m", self.controller.state.material.radius_m)),
+                            int(run.grasp_index[i]), i)
+        with self.server.atomic():
+            self.scene.update(snapshot)
+            self.scene.set_clamp_visible(len(run.arm_q) == 0 or run.meta.get("kind") == "preview")
+            if self.arm is not None and len(run.arm_q):
+                self.arm.set_joints(run.arm_q[i], 0.08)
+
+    def _end_replay(self, text: str) -> None:
+        self._replay = None
+        self.controller.notify(text)
+
     def _motion_ended(self) -> None:
         """The arm's motion ended (any way): unlock the scene, and judge the insertion once the
         rope has hung as long as the primitive's hold (``VERDICT_DELAY_S``)."""
@@ -169,16 +308,34 @@ class WorkbenchViewer:
     def _judge(self) -> None:
         metrics = self.controller.judge_run()
         if metrics is None:
+            if self._recorder is not None and self._recorder.kind == "robot":
+                self._finish_run(verdict="not judged", motion=self.robot.result)
             return
         inserted = "inserted" if metrics["success"] else "not inserted"
         self.robot.verdict = (f"{inserted}, average distance {metrics['avg_distance_cm']:.1f} cm "
                               "(Table II's test on the simulated rope)")
         self.controller.notify(f"robot run: {self.robot.verdict}")
+        if self._recorder is not None and self._recorder.kind == "robot":
+            self._finish_run(verdict=self.robot.verdict, motion=self.robot.result,
+                             metrics={k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                                      for k, v in metrics.items() if np.ndim(v) == 0})
 
-    def _draw_robot(self) -> None:
+    def _draw_robot(self, snapshot: Snapshot) -> None:
+        """The arm at the bridge's joints while it moves (or a Preview plays the clamp's primitive);
+        idle, holding the rope at the clamp (``ArmHolder``), where the clamp pose has a solution."""
         state = self.robot.state
-        if state is not None:
+        c = self.controller.state
+        moving = (self.robot.motion_active or c.following or c.previewing
+                  or (state is not None and state.mode == "moving"))
+        q = None
+        if not moving:
+            q = self.holder.joints_for(snapshot.gripper_pose, state.q if state is not None else READY_Q)
+        self.holding = q is not None
+        if q is not None:
+            self.arm.set_joints(q, 2.0 * snapshot.rope_radius_m)
+        elif state is not None:
             self.arm.set_joints(state.q, state.gripper_width_m)
+        self.scene.set_clamp_visible(not self.holding)
         plan = self.robot.plan
         self.arm.show_plan(self.server, None if plan is None else plan.tcp_sim, self.robot.plan_version)
 
