@@ -74,8 +74,9 @@ def test_status_shows_the_connected_sim_bridge_and_the_arm_at_its_joints(viewer)
     status = viewer.robot_panel.status.content
     assert "**connected**" in status and "backend sim" in status and "robot panda" in status, status
     assert "mode idle" in status
-    assert wait_until(lambda: viewer.arm.configuration is not None
-                      and np.allclose(viewer.arm.configuration[:7], link.state.q, atol=1e-4))
+    # idle, the simulated arm is drawn holding the rope at the clamp (test_app_runs), not at the
+    # ready joints beside a floating clamp; moving, at the joints the bridge reports (below)
+    assert wait_until(lambda: viewer.arm.configuration is not None and viewer.holding)
     assert viewer.robot_panel.stop.visible and viewer.robot_panel.run.visible
 
 

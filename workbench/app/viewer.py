@@ -322,13 +322,14 @@ class WorkbenchViewer:
 
     def _draw_robot(self, snapshot: Snapshot) -> None:
         """The arm at the bridge's joints while it moves (or a Preview plays the clamp's primitive);
-        idle, holding the rope at the clamp (``ArmHolder``), where the clamp pose has a solution."""
+        idle with the simulated arm, holding the rope at the clamp (``ArmHolder``), where the clamp
+        pose has a solution. A real arm (franka backend) is always drawn at its reported joints."""
         state = self.robot.state
         c = self.controller.state
         moving = (self.robot.motion_active or c.following or c.previewing
                   or (state is not None and state.mode == "moving"))
         q = None
-        if not moving:
+        if not moving and self.robot.backend in ("sim", None):  # a real arm is drawn where it is
             q = self.holder.joints_for(snapshot.gripper_pose, state.q if state is not None else READY_Q)
         self.holding = q is not None
         if q is not None:
