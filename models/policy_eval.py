@@ -4,7 +4,13 @@ Methods (the paper's Table II columns):
 - Ours w/ f: SAC trained with the true flexibility, evaluated with it;
 - Ours w/o f: SAC trained and evaluated without f;
 - VB w/ f, VB w/o f: the visual baselines (``models.visual_baselines``), no training;
-- Random f: the Ours w/ f policy evaluated with a uniformly random f (the paper's definition).
+- Random f: the Ours w/ f policy evaluated with a uniformly random f (the paper's definition);
+- Ours w/ f + twin search (``SEARCH_METHOD``, beyond the paper, issue 16): the Ours w/ f policy's
+  action as the start of ``models.twin_search``, which sees each scene only as a robot would (noisy
+  particles, the GNN's f on a noisy estimation hang, a noisy ring pose) and chooses the primitive by
+  rollouts in perturbed twins; the scene itself is the truth the chosen primitive is judged in. Not
+  in ``METHODS`` (the paper's columns, what `dlo reproduce` tabulates): it costs about a second of
+  rollouts per hard scene, so the CLI adds it on request.
 Every method sees the same scenes for a given seed; the ring radius is the paper's 1 cm. Every
 function takes the task layout (``sim.primitive.LAYOUTS``: "arm", the default, or "paper"); rows
 carry it.
@@ -17,6 +23,8 @@ import numpy as np
 from models.insertion_policy import InsertionVecEnv
 
 METHODS = ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
+SEARCH_METHOD = "Ours w/ f + twin search"
+ALL_METHODS = METHODS + (SEARCH_METHOD,)
 ANGLE_RANGES_RAD = {"low": (0.0, np.pi / 4), "mid": (np.pi / 4, np.pi / 2), "high": (np.pi / 2, 0.75 * np.pi)}
 """The paper's angle figure: low, mid and high ring angles within rand theta."""
 EVAL_BATCH_SCENES = 64
@@ -25,19 +33,22 @@ seeded stream, a batch at a time), so whatever must see the same scenes draws th
 
 
 def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
-             num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None, layout: str = "arm") -> dict:
+             num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None, layout: str = "arm",
+             on_step=None) -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
 
     ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
-    baselines read the env's scenes, as a camera would see them).
+    baselines read the env's scenes, as a camera would see them); ``on_step(infos) -> infos`` sees
+    (and may amend) each batch's outcomes.
     """
     successes, distances, _ = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy,
-                                            angle_range_rad, layout)
+                                            angle_range_rad, layout, on_step)
     return {"success_rate": float(np.mean(successes)), "avg_distance_cm": float(np.mean(distances)),
             "episodes": episodes}
 
 
-def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout):
+def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout,
+                  on_step=None):
     """Success, distance [cm] and material of each of ``episodes`` fresh scenes."""
     options = {}
     if ring_radius_m is not None:
@@ -52,19 +63,22 @@ def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, p
         materials += list(venv.env.scenes["materials"])  # the scenes this step runs
         actions = policy(obs, venv.env) if policy is not None else model.predict(obs, deterministic=True)[0]
         obs, _, _, infos = venv.step(actions)
+        if on_step is not None:
+            infos = on_step(infos)
         successes += [bool(i["success"]) for i in infos]
         distances += [float(i["avg_distance_cm"]) for i in infos]
     return successes[:episodes], distances[:episodes], materials[:episodes]
 
 
 def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: int, bins: int = 5,
-                           ring_radius_m: float | None = 0.01, layout: str = "arm", policy=None) -> list[dict]:
+                           ring_radius_m: float | None = 0.01, layout: str = "arm", policy=None,
+                           on_step=None) -> list[dict]:
     """Success rate per quantile bin of the scenes' true flexibility f [1/m]: where a policy fails
     (the same scenes as ``evaluate`` with the same seed)."""
     from models.insertion_policy import true_flexibility
 
     successes, _, materials = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, EVAL_BATCH_SCENES,
-                                            policy, None, layout)
+                                            policy, None, layout, on_step)
     f, successes = true_flexibility(materials), np.asarray(successes)
     edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
@@ -73,15 +87,41 @@ def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: in
             for b in range(bins) if np.any(which == b)]
 
 
+def twin_search_evaluator(model, seed: int, layout: str = "arm", plannable=None, config=None, log_path=None):
+    """(policy, on_step) for ``evaluate`` / ``success_by_flexibility``: the Ours w/ f policy ``model``
+    searched in twins (``models.twin_search.EvalSearcher``); ``plannable(knowledge, action)`` is the
+    arm's planner (the CLI passes the bridge's), ``log_path`` a JSONL file of every scene's decision."""
+    from models.twin_search import EvalSearcher, SearchConfig, TwinSearch
+
+    search = TwinSearch(model, config or SearchConfig(), layout=layout, plannable=plannable)
+    searcher = EvalSearcher(search, seed, log_path=log_path)
+    return searcher, searcher.on_step
+
+
 def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed: int,
-                    ring_radius_m: float = 0.01, angle_range_rad=None, layout: str = "arm") -> dict:
-    """One Table II cell: mean and std over the training seeds of ``policies[(theta, flex)]``."""
+                    ring_radius_m: float = 0.01, angle_range_rad=None, layout: str = "arm", plannable=None,
+                    search_config=None, log_dir=None) -> dict:
+    """One Table II cell: mean and std over the training seeds of ``policies[(theta, flex)]``.
+
+    ``plannable``, ``search_config`` and ``log_dir`` (a folder for one JSONL log per seed) are the
+    twin search's (``SEARCH_METHOD``)."""
     from models.visual_baselines import visual_baseline_actions
 
-    if method not in METHODS:
-        raise ValueError(f"method {method!r}: choose one of {METHODS}")
+    if method not in ALL_METHODS:
+        raise ValueError(f"method {method!r}: choose one of {ALL_METHODS}")
     kw = dict(ring_radius_m=ring_radius_m, angle_range_rad=angle_range_rad, layout=layout)
-    if method.startswith("VB"):
+    if method == SEARCH_METHOD:
+        import pathlib
+
+        models = policies.get((theta, "true"), [])
+        if not models:
+            raise ValueError(f"{method} at theta {theta}: no policy trained with flex 'true' was given")
+        runs = []
+        for k, m in enumerate(models):
+            log = None if log_dir is None else pathlib.Path(log_dir) / f"{layout}_theta-{theta}_policy-{k}.jsonl"
+            searcher, on_step = twin_search_evaluator(m, seed, layout, plannable, search_config, log)
+            runs.append(evaluate(m, theta, "true", episodes, seed, policy=searcher, on_step=on_step, **kw))
+    elif method.startswith("VB"):
         with_f = method == "VB w/ f"
         runs = [evaluate(None, theta, "true" if with_f else "none", episodes, seed,
                          policy=lambda obs, env: visual_baseline_actions(env, with_f, env.primitive), **kw)]
@@ -105,7 +145,7 @@ def table_markdown(rows: list[dict]) -> str:
         value = f"{scale * row[key]:{fmt}}"
         return value + (f" ± {scale * row[key + '_std']:{fmt}}" if row["seeds"] > 1 else "")
 
-    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    methods = [m for m in ALL_METHODS if any(r["method"] == m for r in rows)]
     lines = ["| theta | metric | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
     for theta in ("rand", "fix"):
         by_method = {r["method"]: r for r in rows if r["theta"] == theta}

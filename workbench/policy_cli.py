@@ -11,6 +11,8 @@ import json
 import pathlib
 import sys
 
+import numpy as np
+
 SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "none")]
 LAYOUT_HELP = ("task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
                "turn of the hand, stopping 2 cm before the ring) or paper (SoftGym's picker as the paper uses "
@@ -148,6 +150,15 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--table", default=None,
                    help="where the full Table II markdown goes (default runs/table_ii.md; runs/table_ii_paper.md "
                         "with --layout paper)")
+    p.add_argument("--method", choices=["twin-search"], default=None,
+                   help="only the row 'Ours w/ f + twin search' (models.twin_search), for the --model(s) given or "
+                        "the shipped w/ f policies; with --by-flex BINS per fifth of f. About a second of rollouts "
+                        "per hard scene on an idle 2-core machine")
+    p.add_argument("--search", action="store_true",
+                   help="add the row 'Ours w/ f + twin search' to the full table (not by default: it costs about "
+                        "30-60 min of a 2-core machine per policy at 512 episodes)")
+    p.add_argument("--search-log", default="runs/twin_search", metavar="DIR",
+                   help="where the twin search writes one JSON line per scene as the batches come")
 
 
 def load_shipped(folder, seeds: list[int], settings=SETTINGS, layout: str = "arm") -> dict:
@@ -175,12 +186,56 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
               f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)")
 
 
-def _print_by_flex(models, thetas, flex: str, args) -> int:
-    from models.policy_eval import success_by_flexibility
+def arm_plannable(layout: str = "arm"):
+    """``plannable(knowledge, action) -> bool`` for ``models.twin_search``: the bridge's planner
+    (Panda, default ``T_base_sim``, from the ready pose, the measured ring as an obstacle) on the
+    primitive exactly as the workbench sends it (``workbench.app.robot.suggestion_primitive``); None
+    for the paper layout, which is not an arm."""
+    if layout != "arm":
+        return None
+    from types import SimpleNamespace
 
-    rows = [{"theta": t, "layout": args.layout, **r} for t in thetas
-            for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex, args.ring_radius,
-                                            layout=args.layout)]
+    from sim.env import NUM_PARTICLES
+    from sim.primitive import decode_action, layout_config
+    from sim.ring import Ring
+    from workbench.app.robot import ring_obstacle, suggestion_primitive
+    from workbench.bridge.frames import default_T_base_sim
+    from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
+    from workbench.bridge.planner import Planner, Primitive, ring_from_message
+    from workbench.bridge.protocol import ProtocolError
+
+    planner, T = Planner(Kinematics(robot_spec("panda"))), default_T_base_sim().tolist()
+    config = layout_config(layout)
+
+    def plannable(know, action) -> bool:
+        d = decode_action(np.asarray(action)[None], know.ring_centre_m, know.ring_angle_rad, NUM_PARTICLES, config)
+        suggestion = SimpleNamespace(rope_m=know.rope_m, grasp_index=int(d["grasp_index"][0]),
+                                     start_pose=d["start_pose"][0], end_pose=d["end_pose"][0])
+        ring = Ring(centre_m=tuple(know.ring_centre_m), angle_rad=float(know.ring_angle_rad),
+                    inner_radius_m=float(know.ring_radius_m))
+        try:
+            planner.plan_primitive(Primitive.from_message({**suggestion_primitive(suggestion), "T_base_sim": T}),
+                                   READY_Q, ring=ring_from_message(ring_obstacle(ring)))
+        except ProtocolError:
+            return False
+        return True
+
+    return plannable
+
+
+def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int:
+    from models.policy_eval import success_by_flexibility, twin_search_evaluator
+
+    rows = []
+    for t in thetas:
+        policy = on_step = None
+        if search:
+            log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl"
+            policy, on_step = twin_search_evaluator(models[0], args.seed, args.layout, arm_plannable(args.layout),
+                                                    log_path=log)
+        rows += [{"theta": t, "layout": args.layout, **({"method": "Ours w/ f + twin search"} if search else {}), **r}
+                 for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex,
+                                                 args.ring_radius, layout=args.layout, policy=policy, on_step=on_step)]
     if args.json:
         print(json.dumps({"by_flexibility": rows}))
     else:
@@ -190,11 +245,41 @@ def _print_by_flex(models, thetas, flex: str, args) -> int:
     return 0
 
 
+def _run_search_row(args, thetas) -> int:
+    from models.insertion_policy import PolicyLoadError, load_policy
+    from models.policy_eval import SEARCH_METHOD, evaluate_method
+
+    try:
+        if args.model:
+            models = [load_policy(p, expect_flexibility=True, expect_layout=args.layout) for p in args.model]
+            policies = {(t, "true"): models for t in thetas}
+        else:
+            policies = load_shipped(args.policies, [int(s) for s in args.seeds.split(",")],
+                                    [(t, "true") for t in thetas], layout=args.layout)
+    except PolicyLoadError as exc:
+        print(f"dlo policy eval: error: {exc}", file=sys.stderr)
+        return 2
+    if args.by_flex:
+        if args.by_flex < 1 or not args.model or len(args.model) != 1:
+            print(f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
+                  "--model PATH", file=sys.stderr)
+            return 2
+        return _print_by_flex(policies[(thetas[0], "true")], thetas, "true", args, search=True)
+    plannable = arm_plannable(args.layout)
+    rows = [evaluate_method(SEARCH_METHOD, policies, t, args.episodes, args.seed, args.ring_radius,
+                            layout=args.layout, plannable=plannable, log_dir=args.search_log)
+            for t in thetas if (t, "true") in policies]
+    _print_rows(rows, args.json)
+    return 0
+
+
 def run_eval(args) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
-    from models.policy_eval import METHODS, evaluate_method, table_markdown
+    from models.policy_eval import METHODS, SEARCH_METHOD, evaluate_method, table_markdown
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
+    if args.method == "twin-search":
+        return _run_search_row(args, thetas)
     if args.by_flex and (args.by_flex < 1 or not args.model or len(args.model) != 1):
         print(f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
               "--model PATH", file=sys.stderr)
@@ -231,12 +316,14 @@ def run_eval(args) -> int:
         print(f"dlo policy eval: error: no exported {args.layout}-layout policies found; run `dlo reproduce "
               f"--layout {args.layout}` or `dlo policy train --layout {args.layout} --export`", file=sys.stderr)
         return 2
-    jobs = [(m, t) for t in thetas for m in METHODS
+    methods = METHODS + ((SEARCH_METHOD,) if args.search else ())
+    jobs = [(m, t) for t in thetas for m in methods
             if m.startswith("VB") or (t, "none" if m == "Ours w/o f" else "true") in policies]
+    plannable = arm_plannable(args.layout) if args.search else None
     rows = []
     for method, theta in tqdm(jobs, desc="Table II", disable=args.json):
         rows.append(evaluate_method(method, policies, theta, args.episodes, args.seed, args.ring_radius,
-                                    layout=args.layout))
+                                    layout=args.layout, plannable=plannable, log_dir=args.search_log))
     table = pathlib.Path(args.table or ("runs/table_ii.md" if args.layout == "arm" else f"runs/table_ii_{args.layout}.md"))
     table.parent.mkdir(parents=True, exist_ok=True)
     table.write_text(table_markdown(rows))
