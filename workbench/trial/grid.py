@@ -1,0 +1,191 @@
+"""The paper's grid of trials (DLOs x ring angles), Table III beside the paper's, and a contact sheet.
+
+Trials run on ``cells`` simulated cells at once (one bridge process each, like ``cells`` robots
+side by side): the arm moves in real time, about 10 s per trial, and each cell's trials are
+independent. A real arm (``backend="franka"``) is one cell. Every trial's scene comes from the
+grid's seed, its DLO and angle and its number, so a grid is the same whatever runs it in parallel.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import math
+import queue
+import threading
+
+import numpy as np
+
+from workbench.trial.cell import PAPER_ANGLES_DEG, PAPER_DLOS, TrialScene, sample_scene
+from workbench.trial.run import STAGES, TrialResult, ground_truth_outcome, run_trial
+
+PAPER_TABLE_III = {"rand": {66.0: (86, 2.21), 90.0: (86, 2.04), 110.0: (29, 1.71)}, "fix": {90.0: (57, 2.98)}}
+"""Table III, Ours w/ f: (success %, avg. distance cm) per ring angle; 21 trials at rand theta
+(seven DLOs at three angles), 14 at fix theta. Its rand-theta mean is 66.67 %."""
+PAPER_RAND_SUCCESS = 100.0 * 14 / 21
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeCell:
+    """How to start one cell's bridge (``workbench.bridge.local.spawn_bridge`` arguments)."""
+
+    backend: str = "sim"
+    robot_ip: str | None = None
+    extra_args: tuple = ()
+
+    def args(self) -> list[str]:
+        args = ["--backend", self.backend, "--bind", "127.0.0.1", "--port", "0", "--state-port", "0"]
+        if self.backend == "sim":
+            args += ["--heartbeat-timeout", "0.5"]  # the workbench's choice for a simulated arm (robot.py)
+        if self.robot_ip:
+            args += ["--robot-ip", self.robot_ip]
+        return args + list(self.extra_args)
+
+
+def grid_scenes(dlos, angles_deg, trials: int, seed: int) -> list[TrialScene]:
+    return [sample_scene(dlo, angle, int(np.random.SeedSequence([seed, d, a, k]).generate_state(1)[0]))
+            for d, dlo in enumerate(dlos) for a, angle in enumerate(angles_deg) for k in range(trials)]
+
+
+def run_grid(model, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 10, seed: int = 0, cells: int = 6,
+             bridge: BridgeCell = BridgeCell(), progress=None, cancel: threading.Event | None = None) -> dict:
+    """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after each."""
+    from models.insertion_policy import true_flexibility
+    from sim.env import DLOInsertionEnv, TaskConfig
+    from workbench.bridge.local import spawn_bridge
+    from workbench.perception.render import settle_ropes
+
+    scenes = grid_scenes(dlos, angles_deg, trials, seed)
+    truth = ground_truth_outcome(model, scenes, true_flexibility)
+    held = dict(zip(dlos, settle_ropes([sample_scene(d, 90.0, 0).material for d in dlos])))
+    cells = 1 if bridge.backend != "sim" else max(1, min(int(cells), len(scenes)))
+    bridges = [spawn_bridge(bridge.args()) for _ in range(cells)]
+    free = queue.Queue()
+    for b in bridges:
+        free.put(b)
+    envs = threading.local()
+    results: list[TrialResult | None] = [None] * len(scenes)
+    lock, done = threading.Lock(), [0]
+
+    def one(k: int) -> None:
+        if cancel is not None and cancel.is_set():
+            return
+        if not hasattr(envs, "env"):
+            envs.env = DLOInsertionEnv(1, TaskConfig(flexibility="none"))
+        b = free.get()
+        try:
+            results[k] = run_trial(scenes[k], model, (b.endpoint, b.state_endpoint), envs.env, held[scenes[k].dlo])
+        finally:
+            free.put(b)
+        with lock:
+            done[0] += 1
+            if progress is not None:
+                progress(done[0], len(scenes), results[k])
+
+    try:
+        with concurrent.futures.ThreadPoolExecutor(cells) as pool:
+            for f in [pool.submit(one, k) for k in range(len(scenes))]:
+                f.result()
+    finally:
+        for b in bridges:
+            b.stop()
+    finished = [(r, t) for r, t in zip(results, truth) if r is not None]
+    return {"rows": table_rows(finished, dlos, angles_deg), "trials": [r.as_dict() | {"ground_truth_success": bool(t["success"])}
+                                                                     for r, t in finished],
+            "results": [r for r, _ in finished], "cells": cells}
+
+
+def table_rows(finished, dlos, angles_deg) -> list[dict]:
+    """One row per DLO and angle: successes, average distance, failures by stage, ground truth."""
+    rows = []
+    for dlo in dlos:
+        for angle in angles_deg:
+            cell = [(r, t) for r, t in finished if r.scene.dlo == dlo and r.scene.angle_deg == angle]
+            if not cell:
+                continue
+            dist = [r.avg_distance_cm for r, _ in cell if r.avg_distance_cm is not None]
+            stages = collections.Counter(r.failed_stage for r, _ in cell if r.failed_stage)
+            rows.append({"dlo": dlo, "angle_deg": angle, "trials": len(cell),
+                         "successes": sum(r.success for r, _ in cell),
+                         "avg_distance_cm": float(np.mean(dist)) if dist else None,
+                         "failures_by_stage": {s: stages[s] for s in STAGES if stages[s]},
+                         "ground_truth_successes": sum(bool(t["success"]) for _, t in cell)})
+    return rows
+
+
+def summary(rows: list[dict]) -> dict:
+    """Success overall and per angle, the ground truth's, the loss between them, the stage that failed most."""
+    def rate(key, sel):
+        n = sum(r["trials"] for r in sel)
+        return 100.0 * sum(r[key] for r in sel) / n if n else float("nan")
+
+    stages = collections.Counter()
+    for r in rows:
+        stages.update(r["failures_by_stage"])
+    by_angle = {}
+    for angle in sorted({r["angle_deg"] for r in rows}):
+        sel = [r for r in rows if r["angle_deg"] == angle]
+        dist = [r["avg_distance_cm"] * r["trials"] for r in sel if r["avg_distance_cm"] is not None]
+        by_angle[angle] = {"success_pct": rate("successes", sel), "ground_truth_success_pct": rate("ground_truth_successes", sel),
+                           "avg_distance_cm": sum(dist) / sum(r["trials"] for r in sel if r["avg_distance_cm"] is not None)
+                           if dist else None}
+    success, truth = rate("successes", rows), rate("ground_truth_successes", rows)
+    return {"success_pct": success, "ground_truth_success_pct": truth, "perception_to_execution_loss_pct": truth - success,
+            "by_angle": by_angle, "most_failed_stage": stages.most_common(1)[0][0] if stages else None,
+            "failures_by_stage": dict(stages), "paper_rand_success_pct": PAPER_RAND_SUCCESS}
+
+
+def table_markdown(rows: list[dict], theta: str = "rand") -> str:
+    """Table III as the paper lays it out (success and distance per angle), ours beside the paper's,
+    then one line per DLO."""
+    s = summary(rows)
+    angles = sorted(s["by_angle"])
+    paper = PAPER_TABLE_III.get(theta, {})
+    head = "| | " + " | ".join(f"≈{a:.0f}° success (%) | avg. dis. (cm)" for a in angles) + " | all angles |"
+    lines = [head, "|---|" + "---|---|" * len(angles) + "---|"]
+
+    def cells(values):
+        return " | ".join(f"{v[0]} | {v[1]}" for v in values)
+
+    ours = [(f"{s['by_angle'][a]['success_pct']:.0f}",
+             "" if s["by_angle"][a]["avg_distance_cm"] is None else f"{s['by_angle'][a]['avg_distance_cm']:.2f}")
+            for a in angles]
+    truth = [(f"{s['by_angle'][a]['ground_truth_success_pct']:.0f}", "") for a in angles]
+    lines.append(f"| this trial grid ({theta} θ policy) | {cells(ours)} | {s['success_pct']:.1f} |")
+    lines.append(f"| same scenes, ground truth, simulated primitive | {cells(truth)} | {s['ground_truth_success_pct']:.1f} |")
+    pp = [(str(paper[a][0]), str(paper[a][1])) if a in paper else ("", "") for a in angles]
+    lines.append(f"| paper, real robot (Table III, {theta} θ) | {cells(pp)} | "
+                 f"{PAPER_RAND_SUCCESS:.2f} |" if theta == "rand" else f"| paper (Table III, {theta} θ) | {cells(pp)} | |")
+    lines += ["", "| DLO | angle (°) | trials | successes | avg. dis. (cm) | ground truth successes | failures by stage |",
+              "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        d = "" if r["avg_distance_cm"] is None else f"{r['avg_distance_cm']:.2f}"
+        f = ", ".join(f"{k} {v}" for k, v in r["failures_by_stage"].items())
+        lines.append(f"| {r['dlo'].replace('_', ' ')} | {r['angle_deg']:.0f} | {r['trials']} | {r['successes']} | {d} | "
+                     f"{r['ground_truth_successes']} | {f} |")
+    return "\n".join(lines) + "\n"
+
+
+def contact_sheet(results: list[TrialResult], path, columns: int | None = None, tile_px=(320, 180)) -> None:
+    """The first perceived frame of every DLO and angle (with the perception's overlay), labelled."""
+    import cv2
+
+    firsts = {}
+    for r in results:
+        firsts.setdefault((r.scene.dlo, r.scene.angle_deg), r)
+    keys = sorted(firsts, key=lambda k: (PAPER_DLOS.index(k[0]) if k[0] in PAPER_DLOS else 99, k[1]))
+    angles = sorted({k[1] for k in keys})
+    columns = columns or len(angles)
+    w, h = tile_px
+    rows = math.ceil(len(keys) / columns)
+    sheet = np.full((rows * (h + 22), columns * w, 3), 255, np.uint8)
+    for i, key in enumerate(keys):
+        r = firsts[key]
+        tile = np.full((h, w, 3), 200, np.uint8) if r.frame is None else cv2.resize(r.frame, (w, h), interpolation=cv2.INTER_AREA)
+        y, x = (i // columns) * (h + 22), (i % columns) * w
+        sheet[y:y + h, x:x + w] = tile
+        verdict = "inserted" if r.success else (r.failed_stage or "failed")
+        cv2.putText(sheet, f"{key[0].replace('_', ' ')} {key[1]:.0f} deg: {verdict}", (x + 4, y + h + 16),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), sheet)

@@ -1,0 +1,106 @@
+"""`dlo trial`: the paper's real-robot experiment (Table III), end to end on the simulated cell.
+
+Implementation in ``workbench.trial``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+from workbench.trial.cell import EVALUATION_SEED
+
+
+def _list(text: str, cast, what: str):
+    try:
+        values = [cast(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: {text!r} is not a comma-separated list")
+    if not values:
+        raise argparse.ArgumentTypeError(f"{what}: give at least one")
+    return values
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dlos", default="paper",
+                   help="'paper' (Table III's seven: wire rope, rubber rope, thick, medium, thin and soaked thin "
+                        "nylon, silk) or a comma-separated list of sim.materials presets")
+    p.add_argument("--angles", default="66,90,110", help="ring angles, the paper's theta [deg] (default Table III's)")
+    p.add_argument("--trials", type=int, default=10, help="trials per DLO and angle")
+    p.add_argument("--seed", type=int, default=EVALUATION_SEED,
+                   help="seed of the scenes, frames and observation noise (default 1; seed 0's frames tuned the "
+                        "cell's segmentation)")
+    p.add_argument("--policy", default=None,
+                   help="exported policy (default: the shipped Ours w/ f, rand theta, the workbench's)")
+    p.add_argument("--cells", type=int, default=6,
+                   help="simulated cells (bridges) running trials at once; a real arm is one cell")
+    p.add_argument("--backend", choices=["sim", "franka"], default="sim",
+                   help="sim: the simulated Panda (default); franka: a real arm through franky (--robot-ip)")
+    p.add_argument("--robot-ip", default=None, help="the Franka's address (with --backend franka)")
+    p.add_argument("--out", default="runs/trial", help="folder for table_iii.md, trials.json and contact_sheet.png")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from models.insertion_policy import DEFAULT_POLICY_PATH, PolicyLoadError, load_policy
+    from sim.materials import PRESETS
+    from workbench.trial.cell import PAPER_DLOS
+    from workbench.trial.grid import BridgeCell, contact_sheet, run_grid, summary, table_markdown
+
+    def fail(message: str) -> int:
+        print(f"dlo trial: error: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        dlos = list(PAPER_DLOS) if args.dlos == "paper" else _list(args.dlos, str, "--dlos")
+        angles = _list(args.angles, float, "--angles")
+    except argparse.ArgumentTypeError as exc:
+        return fail(str(exc))
+    unknown = [d for d in dlos if d not in PRESETS]
+    if unknown:
+        return fail(f"--dlos: unknown {unknown}; choose 'paper' or from {sorted(PRESETS)}")
+    bad = [a for a in angles if not 0.0 <= a <= 135.0]
+    if bad:
+        return fail(f"--angles: {bad} outside the task's [0, 135] degrees")
+    if args.trials < 1 or args.cells < 1:
+        return fail("--trials and --cells must be at least 1")
+    if args.backend == "franka" and not args.robot_ip:
+        return fail("--backend franka needs --robot-ip (the arm's address); the default sim backend needs none")
+    try:
+        model = load_policy(args.policy or DEFAULT_POLICY_PATH, expect_layout="arm")
+    except PolicyLoadError as exc:
+        return fail(str(exc))
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    total = len(dlos) * len(angles) * args.trials
+    t0 = time.perf_counter()
+    with tqdm(total=total, desc="trials", disable=args.json) as bar:
+        def progress(done, _total, result):
+            bar.set_postfix_str(f"{result.scene.dlo} {result.scene.angle_deg:.0f}°: "
+                                f"{'inserted' if result.success else result.failed_stage}")
+            bar.update(1)
+
+        grid = run_grid(model, dlos, angles, args.trials, args.seed, args.cells,
+                        BridgeCell(args.backend, args.robot_ip), progress=progress)
+    wall = time.perf_counter() - t0
+    theta = getattr(model, "meta", {}).get("theta", "rand")
+    (out / "table_iii.md").write_text(table_markdown(grid["rows"], theta))
+    (out / "trials.json").write_text(json.dumps({"rows": grid["rows"], "trials": grid["trials"]}, indent=1))
+    contact_sheet(grid["results"], out / "contact_sheet.png")
+    result = {"rows": grid["rows"], "summary": summary(grid["rows"]), "wall_s": round(wall, 1), "cells": grid["cells"],
+              "policy": str(args.policy or DEFAULT_POLICY_PATH), "table_markdown": str(out / "table_iii.md"),
+              "contact_sheet": str(out / "contact_sheet.png")}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print((out / "table_iii.md").read_text())
+        s = result["summary"]
+        print(f"{total} trials in {wall / 60:.1f} min on {grid['cells']} cell(s): success {s['success_pct']:.1f} % "
+              f"(ground truth {s['ground_truth_success_pct']:.1f} %, paper's real robot {s['paper_rand_success_pct']:.2f} %); "
+              f"most failures at: {s['most_failed_stage']}; written to {out}/")
+    return 0
