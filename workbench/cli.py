@@ -123,6 +123,20 @@ def _add_bench(sub) -> None:
     br.add_argument("--status", type=int, default=500, help="status round trips to time (default 500)")
     br.add_argument("--json", action="store_true", help="print one JSON object")
     br.set_defaults(func=_run_bench_bridge)
+    bs = bench_sub.add_parser(
+        "search", help="twin search: seconds per decision (observation to chosen primitive)",
+        description="Decide scenes one at a time with models.twin_search (the shipped rand-theta policy with f, "
+                    "noisy observations, the arm's planner on the chosen primitive) and report candidates, "
+                    "twins, rollouts and seconds per decision.")
+    bs.add_argument("--scenes", type=int, default=16, help="decisions to time (default 16)")
+    bs.add_argument("--seed", type=int, default=4242, help="seed of the scenes (not Table II's)")
+    bs.add_argument("--theta", choices=["fix", "rand"], default="rand")
+    bs.add_argument("--model", default=None, help="policy trained with f (default: the workbench's shipped one)")
+    bs.add_argument("--device", default=None, help="Warp device of the twins' rollouts (default cpu; cuda:0)")
+    bs.add_argument("--budget-s", type=float, default=None, help="time budget per decision [s] (default none)")
+    bs.add_argument("--no-plan-check", action="store_true", help="skip the bridge's planner (times the search only)")
+    bs.add_argument("--json", action="store_true", help="print one JSON object")
+    bs.set_defaults(func=_run_bench_search)
     _add_delegated(bench_sub, "workbench", "workbench.app.bench",
                    "viewer: slider-to-rope and flexibility-readout latency, 64-scene Preflight time and the "
                    "scene update rate, measured in a running workbench")
@@ -133,6 +147,24 @@ def _run_bench_bridge(args) -> int:
 
     argv = ["--plans", str(args.plans), "--status", str(args.status)] + (["--json"] if args.json else [])
     return int(bench.main(argv) or 0)
+
+
+def _run_bench_search(args) -> int:
+    import warp as wp
+
+    from models.twin_search import bench
+    from workbench.policy_cli import arm_plannable
+
+    wp.config.quiet = True
+    result = bench(args.scenes, args.seed, args.theta, args.model, device=args.device,
+                   plannable=None if args.no_plan_check else arm_plannable("arm"), time_budget_s=args.budget_s)
+    lines = [f"{result['decisions']} decisions on {result['device']}: median {result['seconds_median']:.2f} s, "
+             f"max {result['seconds_max']:.2f} s ({100 * result['searched_fraction']:.0f} % went past the screen, "
+             f"their median {result['seconds_median_searched'] or 0:.2f} s); rollouts median "
+             f"{result['rollouts_median']:.0f}, max {result['rollouts_max']} ({result['rollouts_per_s']:.0f}/s); "
+             f"load average {result['load_average_1_5_15'][0][0]:.2f}"]
+    _print_json_or_table(result, args.json, lines)
+    return 0
 
 
 def _run_bench_sim(args) -> int:
