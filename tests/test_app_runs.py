@@ -50,10 +50,15 @@ def page(viewer):
         yield page
 
 
-def open_folder(page, name: str) -> None:
-    """Expand a folder that starts collapsed (Sweep, Runs)."""
-    page.get_by_text(name, exact=True).first.click()
-    page.wait_for_timeout(300)
+def open_folder(page, name: str, probe: str) -> None:
+    """Expand a folder that starts collapsed (Sweep, Runs) until ``probe`` (a text in it) shows."""
+    inside = page.get_by_text(probe, exact=False).first
+    for _ in range(3):
+        if inside.is_visible():
+            return
+        page.get_by_text(name, exact=True).first.click()
+        page.wait_for_timeout(700)
+    assert inside.is_visible(), f"the {name} folder did not open"
 
 
 def tcp_in_sim(viewer) -> np.ndarray:
@@ -108,9 +113,9 @@ def test_a_preview_is_recorded_saved_listed_and_replayed_and_plays_offline(page,
     gap = np.abs(run.gripper[:40, None, :] - path[None, :, :]).max(axis=-1).min(axis=1)
     assert gap.max() < 1e-4  # the recorded gripper is the primitive's, frame by frame
 
-    open_folder(page, "Runs")
+    open_folder(page, "Runs", "recorded Previews and robot runs")
     assert wait_until(lambda: viewer.runs_panel.choice.value == stem, timeout_s=10)
-    page.get_by_text("the .html plays offline", exact=False).first.wait_for(timeout=10_000)
+    assert wait_until(lambda: "the .html plays offline" in viewer.runs_panel.info.content, timeout_s=10)
     page.get_by_role("button", name="Replay", exact=True).click()
     assert wait_until(lambda: viewer.replaying, timeout_s=5), viewer.state.notice
     live_frame = viewer.state.frame
@@ -140,7 +145,7 @@ def test_a_preview_is_recorded_saved_listed_and_replayed_and_plays_offline(page,
 
 def test_a_ring_angle_sweep_runs_off_the_gui_thread_shows_progress_and_keeps_sliders_live(page, viewer):
     panel = viewer.sweep_panel
-    open_folder(page, "Sweep")
+    open_folder(page, "Sweep", "scenes per angle")
     panel.angles.value, panel.scenes.value = 12, 32
     page.get_by_role("button", name="Sweep ring angle").click()
     assert wait_until(lambda: panel.running, timeout_s=5), viewer.state.notice
