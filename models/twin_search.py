@@ -217,7 +217,7 @@ class SearchConfig:
 
     screen_twins: int = 8
     """Twins the policy's action is tried on first; all inserted: it is returned."""
-    explore_candidates: int = 24
+    explore_candidates: int = 32
     explore_twins: int = 4
     policy_samples: int = 8
     """Explore candidates drawn from the SAC actor's own Gaussian."""
@@ -226,7 +226,7 @@ class SearchConfig:
     family_min_f_per_m: float = 40.0
     local_sigma: float = 0.15
     """Std of the Gaussian steps around the policy's action, in action units ([-1, 1] per axis)."""
-    uniform_fraction: float = 0.0
+    uniform_fraction: float = 0.5
     """Of the explore candidates neither from the policy's Gaussian nor the family, the fraction
     drawn uniformly in [-1, 1]^7 (beyond the policy); the rest are steps around its action."""
     refine_candidates: int = 16

@@ -236,12 +236,17 @@ def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int
         rows += [{"theta": t, "layout": args.layout, **({"method": "Ours w/ f + twin search"} if search else {}), **r}
                  for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex,
                                                  args.ring_radius, layout=args.layout, policy=policy, on_step=on_step)]
+    # the bins partition the evaluation's scenes: their weighted mean is the row's success rate
+    overall = {t: sum(r["success_rate"] * r["episodes"] for r in rows if r["theta"] == t)
+               / sum(r["episodes"] for r in rows if r["theta"] == t) for t in thetas}
     if args.json:
-        print(json.dumps({"by_flexibility": rows}))
+        print(json.dumps({"by_flexibility": rows, "success_rate": overall}))
     else:
         for r in rows:
             print(f"{r['theta']:4s} f {r['f_min_per_m']:7.2f} .. {r['f_max_per_m']:7.2f} 1/m: "
                   f"success {100 * r['success_rate']:5.1f} % ({r['episodes']} episodes)")
+        for t, v in overall.items():
+            print(f"{t:4s} all: success {100 * v:5.1f} %")
     return 0
 
 
