@@ -3,7 +3,7 @@
 Scenes of ``DLOInsertionEnv(N, TaskConfig(theta=...)).reset_batch(seed)`` with actions drawn
 uniformly in [-1, 1]^7, decoded by ``sim.primitive.decode_action`` and built into plan requests
 exactly as the workbench builds them (``workbench.app.robot.suggestion_primitive`` and
-``ring_obstacle``, through ``workbench.bridge.policy_reach.scene_primitives``), planned from the
+``ring_obstacle``, through ``workbench.policy_reach.scene_primitives``), planned from the
 ready pose with the ring as an obstacle.
 
 Before the task's layout was made arm-feasible (the rope's head away from the ring, so the hand
@@ -20,14 +20,14 @@ import pytest
 from workbench.bridge.frames import default_T_base_sim, sim_pose_of_tcp
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.planner import Planner, Primitive, ring_from_message
-from workbench.bridge.policy_reach import plan_all, scene_primitives
 from workbench.bridge.protocol import ErrorCode, ProtocolError
+from workbench.policy_reach import plan_all, scene_primitives
 
 SCENES = 40
 SEED = 123
 MIN_PLANNED = 0.5
 """Fraction of uniform random primitives the arm must plan (measured here: 32 and 24 of 40 at rand
-and fix theta, 69 of 100 at rand theta with `python -m workbench.bridge.policy_reach --uniform
+and fix theta, 69 of 100 at rand theta with `dlo policy reach --uniform
 --scenes 100`; the same command with `--policy` gives a trained policy's figure)."""
 
 
@@ -92,8 +92,31 @@ def test_scene_primitives_are_what_the_workbench_sends():
 def test_policy_reach_prints_planned_and_refusals(capsys):
     import json
 
-    from workbench.bridge.policy_reach import main
+    from workbench.cli import main
 
-    assert main(["--uniform", "--scenes", "3", "--seed", "1", "--json"]) == 0
+    assert main(["policy", "reach", "--uniform", "--scenes", "3", "--seed", "1", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["scenes"] == 3 and result["planned"] + sum(result["refusals"].values()) == 3
+
+
+def test_refusals_carry_structured_details_that_policy_reach_counts():
+    """A refusal says where in fields (segment, colliding pairs, link, joint), not only in words:
+    `dlo policy reach` counts them without parsing the planner's English."""
+    from workbench.policy_reach import refusal_reason
+
+    cases = scene_primitives(None, "rand", 40, 3, uniform=True)
+    planner = Planner(Kinematics(robot_spec("panda")))
+    refusals = []
+    for msg, ring in cases:
+        try:
+            planner.plan_primitive(Primitive.from_message({**msg, "T_base_sim": default_T_base_sim().tolist()}),
+                                   READY_Q, ring=ring_from_message(ring))
+        except ProtocolError as err:
+            refusals.append(err)
+    assert refusals, "40 uniform actions all planned: nothing to check"
+    for err in refusals:
+        assert err.details and "segment" in err.details, err.message
+        assert err.details["segment"] in err.message and err.to_error()["details"] == err.details
+        if err.code == ErrorCode.COLLISION and err.details["segment"] != "grasp":
+            assert all(f"{a} / {b}" in err.message for a, b in err.details["pairs"])
+            assert " | " in refusal_reason(err)

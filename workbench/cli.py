@@ -222,6 +222,7 @@ POLICY_COMMANDS = {
     "eval": "Table II: success rate and average distance of the policies and baselines",
     "angles": "the ring-angle figure: rand-theta methods on low, mid and high angles",
     "ceiling": "how many scenes of a flexibility band any hand-built primitive inserts, per ring angle",
+    "reach": "how many of a policy's primitives the bridge's planner accepts on the arm, refusals by kind",
 }
 
 

@@ -1,7 +1,7 @@
-"""`dlo policy train|export|eval|angles|ceiling`: SAC on the insertion task and Table II.
+"""`dlo policy train|export|eval|angles|ceiling|reach`: SAC on the insertion task and Table II.
 
 Implementations live in models.policy_train / models.policy_eval / models.insertion_policy /
-models.policy_ceiling.
+models.policy_ceiling and workbench.policy_reach.
 """
 
 from __future__ import annotations
@@ -417,3 +417,15 @@ def run_ceiling(args) -> int:
     print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every "
           "other scene succeeded")
     return 0
+
+
+def add_arguments_reach(p: argparse.ArgumentParser) -> None:
+    from workbench.policy_reach import add_arguments
+
+    add_arguments(p)
+
+
+def run_reach(args) -> int:
+    from workbench.policy_reach import run
+
+    return run(args)

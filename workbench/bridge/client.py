@@ -39,6 +39,12 @@ class BridgeError(Exception):
         self.message = message
         self.reply = reply or {}
 
+    @property
+    def details(self) -> dict[str, Any]:
+        """The refusal's structured details (``ProtocolError.details``), empty when it has none."""
+        details = self.reply.get("error", {}).get("details")
+        return details if isinstance(details, dict) else {}
+
 
 class BridgeUnavailable(BridgeError):
     """No reply in time: the bridge is not running, crashed, or is unreachable."""

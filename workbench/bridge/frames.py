@@ -17,7 +17,7 @@ the ring (x 0.20 +- 0.05, 0.25-0.35 m above the table). The task spans about 0.8
 within the Panda's reach. The earlier default (the same axes, origin 0.45 m along base +x) put
 the grasps near the head 0.05 .. 0.13 m in front of the base, outside the workspace box or
 without IK solution, and refused every trained policy's primitive before its insertion
-(``python -m workbench.bridge.policy_reach`` measures how many a policy's primitives plan).
+(``dlo policy reach`` measures how many a policy's primitives plan).
 
 The ring is an annulus of the simulator frame: centre, axis direction
 R_y(axis_angle) (1, 0, 0) in the x-z plane, inner radius, outer radius and depth.

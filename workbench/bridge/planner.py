@@ -223,6 +223,7 @@ class Planner:
                 ErrorCode.COLLISION,
                 f"grasp: the point {np.round(primitive.grasp, 4).tolist()} m (simulator frame) is "
                 f"{-100 * gz:.1f} cm below the table top; a rope on the table lies above z = 0",
+                {"segment": "grasp", "pairs": [["grasp point", "table"]]},
             )
         grasp_z = max(gz, self.grasp_tcp_min_z_m)
         lift = primitive.lift_height_m
@@ -275,6 +276,7 @@ class Planner:
                 f"joint target {np.round(q_target, 4).tolist()} is outside the joint limits "
                 f"(less {self.config.limit_margin_rad} rad): "
                 f"q_min {self.kin.limits.q_min.tolist()}, q_max {self.kin.limits.q_max.tolist()}",
+                {"segment": "joint target"},
             )
         q0 = self._check_current(q_current)
         self._check_workspace("joint target", self.kin.fk(q_target).translation)
@@ -308,6 +310,7 @@ class Planner:
                 ErrorCode.OUT_OF_WORKSPACE,
                 f"{label} TCP position {np.round(p_base, 4).tolist()} m (robot base frame) is "
                 f"outside the workspace box {lo.tolist()} .. {hi.tolist()} m",
+                {"segment": label, "link": "tcp"},
             )
 
     def _check_cell(self, T_base_sim: np.ndarray | None) -> None:
@@ -380,6 +383,7 @@ class Planner:
                     f"{np.round(oMdes.translation, 4).tolist()} m (base frame), waypoint {i}/{n}; "
                     f"best error {result.position_error_m * 1000:.1f} mm, "
                     f"{math.degrees(result.rotation_error_rad):.2f} deg",
+                    {"segment": name, "reason": "no_ik", "waypoint": i},
                 )
             jump = float(np.max(np.abs(result.q - q)))
             if jump > cfg.max_joint_step_rad:
@@ -387,6 +391,7 @@ class Planner:
                     ErrorCode.UNREACHABLE,
                     f"{name}: the joint path jumps {jump:.2f} rad between waypoints {i - 1} and "
                     f"{i} (IK branch switch near a singularity or joint limit)",
+                    {"segment": name, "reason": "branch_switch", "waypoint": i},
                 )
             q = result.q
             qs.append(q)
@@ -403,6 +408,7 @@ class Planner:
                 ErrorCode.OUT_OF_LIMITS,
                 f"{segment.name}: joint {j + 1} reaches {q[i, j]:.4f} rad at t = "
                 f"{i * segment.dt:.3f} s, outside [{lim.q_min[j]}, {lim.q_max[j]}]",
+                {"segment": segment.name, "joint": int(j) + 1, "t_s": round(float(i * segment.dt), 4)},
             )
         self._check_path_in_workspace(segment)
         budget.check_time(segment.name)
@@ -434,6 +440,8 @@ class Planner:
             raise ProtocolError(
                 ErrorCode.COLLISION,
                 f"{segment.name}: collision between {', '.join(map(str, contacts))}{where}",
+                {"segment": segment.name, "pairs": [[c.first, c.second] for c in contacts],
+                 "t_s": round(float(i * segment.dt), 4)},
             )
 
     def _check_path_in_workspace(self, segment: TimedSegment) -> None:
@@ -473,6 +481,7 @@ class Planner:
             f"{i * segment.dt:.3f} of {segment.duration_s:.3f} s, at "
             f"{np.round(p[row, k], 4).tolist()} m (robot base frame); that box is "
             f"{np.round(lo[k], 4).tolist()} .. {np.round(hi[k], 4).tolist()} m",
+            {"segment": segment.name, "link": self._box_frame_names[k], "t_s": round(float(i * segment.dt), 4)},
         )
 
     def _collision_samples(self, q: np.ndarray) -> np.ndarray:

@@ -106,15 +106,24 @@ class ErrorCode(str, Enum):
 
 
 class ProtocolError(Exception):
-    """A request the bridge refuses; becomes an ``ok: false`` reply with ``code``."""
+    """A request the bridge refuses; becomes an ``ok: false`` reply with ``code``.
 
-    def __init__(self, code: ErrorCode, message: str):
+    ``details`` (optional, JSON-ready) says where, for programs that count refusals: ``segment``
+    (the plan step or target), and as they apply ``pairs`` (colliding link pairs), ``link`` (the
+    link that left the workspace), ``joint`` (1-based), ``t_s`` (time into the segment) and
+    ``reason`` (``no_ik``, ``branch_switch``); the message stays the words for people."""
+
+    def __init__(self, code: ErrorCode, message: str, details: dict[str, Any] | None = None):
         super().__init__(message)
         self.code = code
         self.message = message
+        self.details = details
 
-    def to_error(self) -> dict[str, str]:
-        return {"code": self.code.value, "message": self.message}
+    def to_error(self) -> dict[str, Any]:
+        error: dict[str, Any] = {"code": self.code.value, "message": self.message}
+        if self.details:
+            error["details"] = self.details
+        return error
 
 
 # --- a small schema language ----------------------------------------------------------------

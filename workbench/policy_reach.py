@@ -1,4 +1,4 @@
-"""How many of a policy's primitives the bridge's planner accepts: ``python -m workbench.bridge.policy_reach``.
+"""How many of a policy's primitives the bridge's planner accepts: ``dlo policy reach``.
 
 Draws scenes of the insertion task (``sim.env.DLOInsertionEnv(N, TaskConfig(theta, flexibility))``,
 ``reset_batch(seed)``), takes the policy's deterministic actions (or, with ``--uniform``, actions
@@ -9,7 +9,9 @@ Prints the number planned and the refusals grouped by code, segment and collidin
 
 A policy decodes correctly only with the sim/ conventions it was trained with (the ring angle
 changed in commit 966e403, the task's layout - rope head towards the ring, hand rotations from
-the grasp - for the arm). Not used by the bridge itself; imports sim/, models/ and the app.
+the grasp - for the arm). An analysis of the policies, not part of the bridge: it imports sim/,
+models/, the app's primitive conversion and the bridge's planner, and counts refusals by their
+structured details (``ProtocolError.details``), never by parsing their words.
 """
 
 from __future__ import annotations
@@ -17,32 +19,25 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import re
 import sys
 from types import SimpleNamespace
 
 import numpy as np
 
-from .frames import default_T_base_sim
-from .kinematics import READY_Q, Kinematics, robot_spec
-from .planner import Planner, Primitive, ring_from_message
-from .protocol import ProtocolError
+from workbench.bridge.frames import default_T_base_sim
+from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
+from workbench.bridge.planner import Planner, Primitive, ring_from_message
+from workbench.bridge.protocol import ProtocolError
 
 
 def refusal_reason(err: ProtocolError) -> str:
-    """``code: segment[ | pair]`` of a refusal, without its numbers."""
-    msg = err.message
-    if err.code.value == "out_of_workspace":
-        return f"{err.code.value}: {msg.split(' TCP position')[0].split(' at t = ')[0]}"
-    segment = msg.split(":")[0]
-    if "collision between " in msg:
-        return f"{err.code.value}: {segment} | {msg.split('collision between ')[1].split(' at t = ')[0]}"
-    if "no IK solution" in msg:
-        return f"{err.code.value}: {segment} (no IK solution)"
-    if "jumps" in msg:
-        return f"{err.code.value}: {segment} (IK branch switch)"
-    m = re.search(r"joint (\d)", msg)
-    return f"{err.code.value}: {segment}" + (f" (joint {m.group(1)})" if m else "")
+    """``code: segment[ | pairs][ (link / joint / reason)]`` of a refusal, from its details."""
+    d = err.details or {}
+    text = f"{err.code.value}: {d.get('segment', '?')}"
+    if d.get("pairs"):
+        text += " | " + ", ".join(" / ".join(pair) for pair in d["pairs"])
+    extra = [f"{k} {d[k]}" for k in ("link", "joint", "reason") if k in d]
+    return text + (f" ({', '.join(extra)})" if extra else "")
 
 
 def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int, uniform: bool):
@@ -93,18 +88,20 @@ def plan_all(cases, T_base_sim: np.ndarray, with_ring: bool = True, planner: Pla
     return ok, reasons
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m workbench.bridge.policy_reach", description=__doc__.split("\n")[0])
-    parser.add_argument("--policy", help="exported .pt actor or SB3 .zip (not with --uniform)")
-    parser.add_argument("--uniform", action="store_true", help="uniform random actions instead of a policy")
-    parser.add_argument("--theta", choices=("rand", "fix"), default="rand")
-    parser.add_argument("--scenes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=123)
-    parser.add_argument("--no-ring", action="store_true", help="plan without the ring obstacle")
-    parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", help="exported .pt actor or SB3 .zip (not with --uniform)")
+    p.add_argument("--uniform", action="store_true", help="uniform random actions instead of a policy")
+    p.add_argument("--theta", choices=("rand", "fix"), default="rand")
+    p.add_argument("--scenes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=123)
+    p.add_argument("--no-ring", action="store_true", help="plan without the ring obstacle")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args) -> int:
     if not args.uniform and not args.policy:
-        parser.error("give --policy PATH or --uniform")
+        print("dlo policy reach: error: give --policy PATH or --uniform", file=sys.stderr)
+        return 2
     cases = scene_primitives(args.policy, args.theta, args.scenes, args.seed, args.uniform)
     ok, reasons = plan_all(cases, default_T_base_sim(), not args.no_ring, Planner(Kinematics(robot_spec("panda"))))
     result = {"planned": ok, "scenes": len(cases), "refusals": dict(reasons.most_common())}
@@ -115,7 +112,3 @@ def main(argv=None) -> int:
         for reason, n in result["refusals"].items():
             print(f"  {n:4d}  {reason}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
