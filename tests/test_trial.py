@@ -154,3 +154,30 @@ def test_dlo_trial_refuses_bad_arguments_in_one_line(capsys):
         assert main(["trial", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and len(err.splitlines()) == 1, err
+
+
+def test_a_trial_executes_through_the_franka_backend_against_franky_sim():
+    """The real arm's code path (franky) on franky-sim's FR3: the same stages, the rope following
+    what franky-sim's arm did."""
+    from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy
+    from sim.env import DLOInsertionEnv, TaskConfig
+    from workbench.bridge.local import spawn_bridge
+    from workbench.trial.grid import BridgeCell
+
+    bridge = spawn_bridge(BridgeCell("franka", franky_sim=True).args())
+    try:
+        scene = sample_scene("thin_nylon", 90.0, 11)
+        result = trial_run.run_trial(scene, load_policy(DEFAULT_POLICY_PATH), (bridge.endpoint, bridge.state_endpoint),
+                                     DLOInsertionEnv(1, TaskConfig(flexibility="none")), _held(scene))
+    finally:
+        bridge.stop()
+    assert result.failed_stage in (None, "insertion"), result.reason
+    assert result.executed_s > 3.0 and result.state_rate_hz >= 50.0 and result.avg_distance_cm is not None
+
+
+def test_the_operator_judges_a_real_arm_and_the_twin_is_kept_beside():
+    scene = sample_scene("silk", 110.0, 0)
+    answers = iter(["maybe", "y", "3.5"])
+    assert trial_run.operator_judge(scene, ask=lambda _prompt: next(answers)) == (True, 3.5)
+    answers = iter(["n", ""])
+    assert trial_run.operator_judge(scene, ask=lambda _prompt: next(answers)) == (False, None)

@@ -40,6 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=["sim", "franka"], default="sim",
                    help="sim: the simulated Panda (default); franka: a real arm through franky (--robot-ip)")
     p.add_argument("--robot-ip", default=None, help="the Franka's address (with --backend franka)")
+    p.add_argument("--franky-sim", action="store_true",
+                   help="with --backend franka: against franky-sim's simulated FR3 instead of a real arm")
+    p.add_argument("--outcome", choices=["sim", "operator"], default=None,
+                   help="who judges a trial: the simulated rope following the executed motion (default for "
+                        "the sim backend and franky-sim) or the operator at the keyboard (default for a real arm)")
     p.add_argument("--out", default="runs/trial", help="folder for table_iii.md, trials.json and contact_sheet.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -69,8 +74,11 @@ def run(args) -> int:
         return fail(f"--angles: {bad} outside the task's [0, 135] degrees")
     if args.trials < 1 or args.cells < 1:
         return fail("--trials and --cells must be at least 1")
-    if args.backend == "franka" and not args.robot_ip:
-        return fail("--backend franka needs --robot-ip (the arm's address); the default sim backend needs none")
+    if args.backend == "franka" and not (args.robot_ip or args.franky_sim):
+        return fail("--backend franka needs --robot-ip (the arm's address) or --franky-sim; the default sim "
+                    "backend needs neither")
+    real_arm = args.backend == "franka" and not args.franky_sim
+    outcome = args.outcome or ("operator" if real_arm else "sim")
     try:
         model = load_policy(args.policy or DEFAULT_POLICY_PATH, expect_layout="arm")
     except PolicyLoadError as exc:
@@ -85,15 +93,18 @@ def run(args) -> int:
                                 f"{'inserted' if result.success else result.failed_stage}")
             bar.update(1)
 
+        from workbench.trial.run import operator_judge
+
         grid = run_grid(model, dlos, angles, args.trials, args.seed, args.cells,
-                        BridgeCell(args.backend, args.robot_ip), progress=progress)
+                        BridgeCell(args.backend, args.robot_ip, args.franky_sim), progress=progress,
+                        judge=operator_judge if outcome == "operator" else None)
     wall = time.perf_counter() - t0
     theta = getattr(model, "meta", {}).get("theta", "rand")
     (out / "table_iii.md").write_text(table_markdown(grid["rows"], theta))
     (out / "trials.json").write_text(json.dumps({"rows": grid["rows"], "trials": grid["trials"]}, indent=1))
     contact_sheet(grid["results"], out / "contact_sheet.png")
     result = {"rows": grid["rows"], "summary": summary(grid["rows"]), "wall_s": round(wall, 1), "cells": grid["cells"],
-              "policy": str(args.policy or DEFAULT_POLICY_PATH), "table_markdown": str(out / "table_iii.md"),
+              "policy": str(args.policy or DEFAULT_POLICY_PATH), "backend": args.backend, "outcome": outcome, "table_markdown": str(out / "table_iii.md"),
               "contact_sheet": str(out / "contact_sheet.png")}
     if args.json:
         print(json.dumps(result))

@@ -32,14 +32,18 @@ class BridgeCell:
 
     backend: str = "sim"
     robot_ip: str | None = None
+    franky_sim: bool = False
+    """The franka backend against franky-sim's simulated FR3 (the real arm's code path, no arm)."""
     extra_args: tuple = ()
 
     def args(self) -> list[str]:
         args = ["--backend", self.backend, "--bind", "127.0.0.1", "--port", "0", "--state-port", "0"]
-        if self.backend == "sim":
+        if self.backend == "sim" or self.franky_sim:
             args += ["--heartbeat-timeout", "0.5"]  # the workbench's choice for a simulated arm (robot.py)
         if self.robot_ip:
             args += ["--robot-ip", self.robot_ip]
+        if self.franky_sim:
+            args += ["--franky-sim"]
         return args + list(self.extra_args)
 
 
@@ -49,8 +53,10 @@ def grid_scenes(dlos, angles_deg, trials: int, seed: int) -> list[TrialScene]:
 
 
 def run_grid(model, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 10, seed: int = 0, cells: int = 6,
-             bridge: BridgeCell = BridgeCell(), progress=None, cancel: threading.Event | None = None) -> dict:
-    """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after each."""
+             bridge: BridgeCell = BridgeCell(), progress=None, cancel: threading.Event | None = None,
+             judge=None) -> dict:
+    """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after
+    each; ``judge`` as ``run.run_trial``'s (a real arm's operator)."""
     from models.insertion_policy import true_flexibility
     from sim.env import DLOInsertionEnv, TaskConfig
     from workbench.bridge.local import spawn_bridge
@@ -75,7 +81,8 @@ def run_grid(model, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 
             envs.env = DLOInsertionEnv(1, TaskConfig(flexibility="none"))
         b = free.get()
         try:
-            results[k] = run_trial(scenes[k], model, (b.endpoint, b.state_endpoint), envs.env, held[scenes[k].dlo])
+            results[k] = run_trial(scenes[k], model, (b.endpoint, b.state_endpoint), envs.env, held[scenes[k].dlo],
+                                   judge=judge)
         finally:
             free.put(b)
         with lock:

@@ -295,9 +295,28 @@ def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout
     return infos
 
 
+def operator_judge(scene: TrialScene, ask=input) -> tuple[bool, float | None]:
+    """A real arm's outcome, from the person beside it: inserted (the rope's head out of the ring's
+    floor) or not, and how far past the floor it came [cm] if they measured it (blank: unknown)."""
+    while True:
+        answer = ask(f"{scene.dlo} at {scene.angle_deg:.0f} deg: did the rope come out of the ring's floor? [y/n] ")
+        if answer.strip().lower() in ("y", "yes", "n", "no"):
+            break
+    inserted = answer.strip().lower().startswith("y")
+    distance = ask("distance of the head past the floor face [cm] (blank: not measured) ").strip()
+    try:
+        d = abs(float(distance)) if distance else None
+    except ValueError:
+        d = None
+    return inserted, (None if d is None else (d if inserted else -d))
+
+
 def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInsertionEnv, held_rope_m: np.ndarray,
-              config: PrimitiveConfig = PrimitiveConfig()) -> TrialResult:
-    """All stages of one trial on the bridge at ``bridge`` = (command endpoint, state endpoint)."""
+              config: PrimitiveConfig = PrimitiveConfig(), judge=None) -> TrialResult:
+    """All stages of one trial on the bridge at ``bridge`` = (command endpoint, state endpoint).
+
+    ``judge(scene) -> (inserted, distance_cm or None)`` decides the outcome instead of the simulated
+    rope (a real arm: ``operator_judge``); the simulated rope's verdict is then kept as the twin's."""
     from workbench.app.robot import ring_obstacle
 
     times, t0 = {}, time.perf_counter()
@@ -325,6 +344,9 @@ def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInserti
         metrics = rope_outcome(env, scene, grasp, clamp)
         times["rope"] = time.perf_counter() - t0 - sum(times.values())
         result.success, result.avg_distance_cm = bool(metrics["success"]), float(metrics["avg_distance_cm"])
+        if judge is not None:
+            result.perceived["twin_success"] = result.success
+            result.success, result.avg_distance_cm = judge(scene)
     except TrialRefused as exc:
         result.failed_stage, result.reason = exc.stage, exc.reason
     if not result.success and result.failed_stage is None:
