@@ -95,7 +95,7 @@ def run(args) -> int:
 
         from workbench.trial.run import operator_judge
 
-        grid = run_grid(model, dlos, angles, args.trials, args.seed, args.cells,
+        grid = run_grid(model, args.policy or DEFAULT_POLICY_PATH, dlos, angles, args.trials, args.seed, args.cells,
                         BridgeCell(args.backend, args.robot_ip, args.franky_sim), progress=progress,
                         judge=operator_judge if outcome == "operator" else None)
     wall = time.perf_counter() - t0

@@ -1,7 +1,7 @@
 """The paper's grid of trials (DLOs x ring angles), Table III beside the paper's, and a contact sheet.
 
-Trials run on ``cells`` simulated cells at once (one bridge process each, like ``cells`` robots
-side by side): the arm moves in real time, about 10 s per trial, and each cell's trials are
+Trials run on ``cells`` simulated cells at once (a process and a bridge each, like ``cells``
+robots side by side): the arm moves in real time, about 10 s per trial, and each cell's trials are
 independent. A real arm (``backend="franka"``) is one cell. Every trial's scene comes from the
 grid's seed, its DLO and angle and its number, so a grid is the same whatever runs it in parallel.
 """
@@ -12,8 +12,6 @@ import collections
 import concurrent.futures
 import dataclasses
 import math
-import queue
-import threading
 
 import numpy as np
 
@@ -52,55 +50,85 @@ def grid_scenes(dlos, angles_deg, trials: int, seed: int) -> list[TrialScene]:
             for d, dlo in enumerate(dlos) for a, angle in enumerate(angles_deg) for k in range(trials)]
 
 
-def run_grid(model, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 10, seed: int = 0, cells: int = 6,
-             bridge: BridgeCell = BridgeCell(), progress=None, cancel: threading.Event | None = None,
-             judge=None) -> dict:
-    """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after
-    each; ``judge`` as ``run.run_trial``'s (a real arm's operator)."""
-    from models.insertion_policy import true_flexibility
+_WORKER: dict = {}
+
+
+def _start_cell(policy_path: str, bridge: BridgeCell) -> None:
+    """A cell's process: its own bridge (a child of this process), policy, simulator and GIL, so
+    that one cell's rendering never delays another's heartbeats during a motion."""
+    import atexit
+
+    from models.insertion_policy import load_policy
     from sim.env import DLOInsertionEnv, TaskConfig
     from workbench.bridge.local import spawn_bridge
+
+    b = spawn_bridge(bridge.args())
+    atexit.register(b.stop)
+    _WORKER.update(bridge=b, model=load_policy(policy_path), env=DLOInsertionEnv(1, TaskConfig(flexibility="none")),
+                   held={})
+
+
+def _held_rope(dlo: str, cache: dict) -> np.ndarray:
     from workbench.perception.render import settle_ropes
+
+    if dlo not in cache:
+        cache[dlo] = settle_ropes([sample_scene(dlo, 90.0, 0).material])[0]
+    return cache[dlo]
+
+
+def _cell_trial(scene: TrialScene) -> TrialResult:
+    w = _WORKER
+    return run_trial(scene, w["model"], (w["bridge"].endpoint, w["bridge"].state_endpoint), w["env"],
+                     _held_rope(scene.dlo, w["held"]))
+
+
+def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 10, seed: int = 0,
+             cells: int = 6, bridge: BridgeCell = BridgeCell(), progress=None, judge=None) -> dict:
+    """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after
+    each. Several simulated cells run in processes of their own (``_start_cell``); one cell (a real
+    arm, whose ``judge`` is the operator at this keyboard) runs here."""
+    import multiprocessing
+
+    from models.insertion_policy import true_flexibility
+    from workbench.bridge.local import spawn_bridge
 
     scenes = grid_scenes(dlos, angles_deg, trials, seed)
     truth = ground_truth_outcome(model, scenes, true_flexibility)
-    held = dict(zip(dlos, settle_ropes([sample_scene(d, 90.0, 0).material for d in dlos])))
     cells = 1 if bridge.backend != "sim" else max(1, min(int(cells), len(scenes)))
-    bridges = [spawn_bridge(bridge.args()) for _ in range(cells)]
-    free = queue.Queue()
-    for b in bridges:
-        free.put(b)
-    envs = threading.local()
-    results: list[TrialResult | None] = [None] * len(scenes)
-    lock, done = threading.Lock(), [0]
+    results: list[TrialResult] = []
 
-    def one(k: int) -> None:
-        if cancel is not None and cancel.is_set():
-            return
-        if not hasattr(envs, "env"):
-            envs.env = DLOInsertionEnv(1, TaskConfig(flexibility="none"))
-        b = free.get()
+    def finished(result: TrialResult) -> None:
+        results.append(result)
+        if progress is not None:
+            progress(len(results), len(scenes), result)
+
+    if cells == 1:
+        from sim.env import DLOInsertionEnv, TaskConfig
+
+        b, env, held = spawn_bridge(bridge.args()), DLOInsertionEnv(1, TaskConfig(flexibility="none")), {}
         try:
-            results[k] = run_trial(scenes[k], model, (b.endpoint, b.state_endpoint), envs.env, held[scenes[k].dlo],
-                                   judge=judge)
+            for scene in scenes:
+                finished(run_trial(scene, model, (b.endpoint, b.state_endpoint), env, _held_rope(scene.dlo, held),
+                                   judge=judge))
         finally:
-            free.put(b)
-        with lock:
-            done[0] += 1
-            if progress is not None:
-                progress(done[0], len(scenes), results[k])
-
-    try:
-        with concurrent.futures.ThreadPoolExecutor(cells) as pool:
-            for f in [pool.submit(one, k) for k in range(len(scenes))]:
-                f.result()
-    finally:
-        for b in bridges:
             b.stop()
-    finished = [(r, t) for r, t in zip(results, truth) if r is not None]
-    return {"rows": table_rows(finished, dlos, angles_deg), "trials": [r.as_dict() | {"ground_truth_success": bool(t["success"])}
-                                                                     for r, t in finished],
-            "results": [r for r, _ in finished], "cells": cells}
+    else:
+        with concurrent.futures.ProcessPoolExecutor(cells, mp_context=multiprocessing.get_context("spawn"),
+                                                    initializer=_start_cell,
+                                                    initargs=(str(policy_path), bridge)) as pool:
+            futures = {pool.submit(_cell_trial, scene): k for k, scene in enumerate(scenes)}
+            try:
+                for f in concurrent.futures.as_completed(futures):
+                    finished(f.result())
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+    by_scene = {(r.scene.dlo, r.scene.angle_deg, r.scene.seed): r for r in results}
+    paired = [(by_scene[(s.dlo, s.angle_deg, s.seed)], t) for s, t in zip(scenes, truth)]
+    return {"rows": table_rows(paired, dlos, angles_deg),
+            "trials": [r.as_dict() | {"ground_truth_success": bool(t["success"])} for r, t in paired],
+            "results": [r for r, _ in paired], "cells": cells}
 
 
 def table_rows(finished, dlos, angles_deg) -> list[dict]:
