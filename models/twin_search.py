@@ -40,11 +40,12 @@ The search (``TwinSearch.decide`` / ``decide_batch``, ``SearchConfig``):
 3. refine: one CEM step, a diagonal Gaussian fitted to the elite of everything tried so far;
 4. verify: the policy's action and the best others by a neighbourhood-smoothed score (a
    candidate's success blended with the kernel-weighted success of the candidates around it, so an
-   isolated lucky action does not rank) are re-run on ``verify_twins`` *fresh* twins; the winner is
-   the best there (success rate first, mean distance second). Its fresh-twin success is the
-   predicted success, with a Wilson interval.
-Candidates are then tried on ``plannable`` (the bridge's planner, in score order) and the first the
-arm accepts is returned; none returned is ever refused. A time budget skips stages that would not
+   isolated lucky action does not rank), each of them one that ``plannable`` (the bridge's planner)
+   accepts, asked in ranking order, are re-run on ``verify_twins`` *fresh* twins; the winner is the
+   best there (success rate first, mean distance second). Its fresh-twin success is the predicted
+   success, with a Wilson interval.
+Nothing ``plannable`` refuses is ever returned: without a plannable candidate the decision has no
+action (``source`` "none"). A time budget skips stages that would not
 fit; ``progress(done, total, stage)`` is called and ``cancelled()`` checked between rollout batches.
 Deterministic for a seed (every draw comes from ``numpy.random.default_rng([seed, ...])``; a
 binding time budget makes the result depend on the machine's speed, as it must).
@@ -240,8 +241,10 @@ class SearchConfig:
     """Action-space distance [action units] over which a candidate's neighbours vouch for it."""
     smoothing_weight: float = 0.5
     """Weight of the neighbourhood in the verify ranking (the rest is the candidate's own rate)."""
-    max_plan_checks: int = 8
-    """Candidates tried on ``plannable`` before the search gives up."""
+    max_plan_checks: int = 12
+    """Candidates asked of ``plannable`` per scene (the verify stage asks in ranking order until it
+    has verify_candidates - 1 plannable ones; the bridge refuses about a third of uniform actions,
+    README "The workbench page"); when none of them plans, nothing is returned."""
     batch_envs: int = 256
     """Most rollouts per batched simulation (cancellation and progress are checked between them)."""
 
@@ -492,8 +495,14 @@ class TwinSearch:
             stage[0] = "verify"
             jobs = []
             for sc in active:
-                others = [c for c in self._ranked(sc, smoothed=True) if c != 0][:cfg.verify_candidates - 1]
-                sc.verified = [0] + others
+                # only what the arm can do is worth verifying: the planner is asked in ranking order
+                others = []
+                for c in self._ranked(sc, smoothed=True):
+                    if len(others) >= cfg.verify_candidates - 1 or len(sc.plan_ok) >= cfg.max_plan_checks:
+                        break
+                    if c != 0 and self._plans(sc, c):
+                        others.append(c)
+                sc.verified = ([0] if self._plans(sc, 0) else []) + others
                 jobs += [(sc, c, k) for c in sc.verified for k in fresh]
                 sc.stages.append("verify")
             run(jobs)
@@ -544,7 +553,9 @@ class TwinSearch:
         else:  # the budget ran out before verification: the smoothed score over what was tried
             order, twins = self._ranked(sc, smoothed=True), None
         chosen = None
-        for c in order[:cfg.max_plan_checks]:
+        for c in order:
+            if c not in sc.plan_ok and len(sc.plan_ok) >= cfg.max_plan_checks:
+                break
             if self._plans(sc, c):
                 chosen = c
                 break
@@ -557,7 +568,7 @@ class TwinSearch:
                       plan_refusals=sum(not ok for ok in sc.plan_ok.values()))
         if chosen is None:
             return Decision(None, 0.0, (0.0, 1.0), 0, "none", **common)
-        s, _, n = sc.rate(chosen, twins)
+        s, _, n = sc.rate(chosen, twins if chosen in sc.verified or sc.done else None)
         return Decision(sc.actions[chosen].astype(np.float32), s, wilson(s * n, n), n,
                         "policy" if chosen == 0 else "search", **common)
 
