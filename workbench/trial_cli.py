@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "cell's segmentation)")
     p.add_argument("--policy", default=None,
                    help="exported policy (default: the shipped Ours w/ f, rand theta, the workbench's)")
+    p.add_argument("--search", action="store_true",
+                   help="choose each primitive by the twin search (models.twin_search) from what was perceived, "
+                        "not by the policy alone")
     p.add_argument("--cells", type=int, default=6,
                    help="simulated cells (bridges) running trials at once; a real arm is one cell")
     p.add_argument("--backend", choices=["sim", "franka"], default="sim",
@@ -97,14 +100,15 @@ def run(args) -> int:
 
         grid = run_grid(model, args.policy or DEFAULT_POLICY_PATH, dlos, angles, args.trials, args.seed, args.cells,
                         BridgeCell(args.backend, args.robot_ip, args.franky_sim), progress=progress,
-                        judge=operator_judge if outcome == "operator" else None)
+                        judge=operator_judge if outcome == "operator" else None, search=args.search)
     wall = time.perf_counter() - t0
     theta = getattr(model, "meta", {}).get("theta", "rand")
     (out / "table_iii.md").write_text(table_markdown(grid["rows"], theta))
     (out / "trials.json").write_text(json.dumps({"rows": grid["rows"], "trials": grid["trials"]}, indent=1))
     contact_sheet(grid["results"], out / "contact_sheet.png")
     result = {"rows": grid["rows"], "summary": summary(grid["rows"]), "wall_s": round(wall, 1), "cells": grid["cells"],
-              "policy": str(args.policy or DEFAULT_POLICY_PATH), "backend": args.backend, "outcome": outcome, "table_markdown": str(out / "table_iii.md"),
+              "policy": str(args.policy or DEFAULT_POLICY_PATH), "backend": args.backend, "outcome": outcome,
+              "chooser": "policy + twin search" if args.search else "policy", "table_markdown": str(out / "table_iii.md"),
               "contact_sheet": str(out / "contact_sheet.png")}
     if args.json:
         print(json.dumps(result))

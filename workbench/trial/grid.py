@@ -53,7 +53,15 @@ def grid_scenes(dlos, angles_deg, trials: int, seed: int) -> list[TrialScene]:
 _WORKER: dict = {}
 
 
-def _start_cell(policy_path: str, bridge: BridgeCell) -> None:
+def make_searcher(model):
+    """The twin searcher of a policy, checking every candidate with the arm's planner."""
+    from models.twin_search import TwinSearch
+    from workbench.policy_cli import arm_plannable
+
+    return TwinSearch(model, plannable=arm_plannable("arm"))
+
+
+def _start_cell(policy_path: str, bridge: BridgeCell, search: bool = False) -> None:
     """A cell's process: its own bridge (a child of this process), policy, simulator and GIL, so
     that one cell's rendering never delays another's heartbeats during a motion."""
     import atexit
@@ -64,8 +72,9 @@ def _start_cell(policy_path: str, bridge: BridgeCell) -> None:
 
     b = spawn_bridge(bridge.args())
     atexit.register(b.stop)
-    _WORKER.update(bridge=b, model=load_policy(policy_path), env=DLOInsertionEnv(1, TaskConfig(flexibility="none")),
-                   held={})
+    model = load_policy(policy_path)
+    _WORKER.update(bridge=b, model=model, env=DLOInsertionEnv(1, TaskConfig(flexibility="none")), held={},
+                   searcher=make_searcher(model) if search else None)
 
 
 def _held_rope(dlo: str, cache: dict) -> np.ndarray:
@@ -79,14 +88,16 @@ def _held_rope(dlo: str, cache: dict) -> np.ndarray:
 def _cell_trial(scene: TrialScene) -> TrialResult:
     w = _WORKER
     return run_trial(scene, w["model"], (w["bridge"].endpoint, w["bridge"].state_endpoint), w["env"],
-                     _held_rope(scene.dlo, w["held"]))
+                     _held_rope(scene.dlo, w["held"]), searcher=w["searcher"])
 
 
 def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 10, seed: int = 0,
-             cells: int = 6, bridge: BridgeCell = BridgeCell(), progress=None, judge=None) -> dict:
+             cells: int = 6, bridge: BridgeCell = BridgeCell(), progress=None, judge=None,
+             search: bool = False) -> dict:
     """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after
     each. Several simulated cells run in processes of their own (``_start_cell``); one cell (a real
-    arm, whose ``judge`` is the operator at this keyboard) runs here."""
+    arm, whose ``judge`` is the operator at this keyboard) runs here. ``search``: the twin search
+    chooses each primitive (``make_searcher``)."""
     import multiprocessing
 
     from models.insertion_policy import true_flexibility
@@ -106,16 +117,17 @@ def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, t
         from sim.env import DLOInsertionEnv, TaskConfig
 
         b, env, held = spawn_bridge(bridge.args()), DLOInsertionEnv(1, TaskConfig(flexibility="none")), {}
+        searcher = make_searcher(model) if search else None
         try:
             for scene in scenes:
                 finished(run_trial(scene, model, (b.endpoint, b.state_endpoint), env, _held_rope(scene.dlo, held),
-                                   judge=judge))
+                                   judge=judge, searcher=searcher))
         finally:
             b.stop()
     else:
         with concurrent.futures.ProcessPoolExecutor(cells, mp_context=multiprocessing.get_context("spawn"),
                                                     initializer=_start_cell,
-                                                    initargs=(str(policy_path), bridge)) as pool:
+                                                    initargs=(str(policy_path), bridge, search)) as pool:
             futures = {pool.submit(_cell_trial, scene): k for k, scene in enumerate(scenes)}
             try:
                 for f in concurrent.futures.as_completed(futures):

@@ -6,8 +6,9 @@ Stages, in order; each may refuse, and a refusal ends the trial as a failure nam
    (the shipped GNN) and the ring pose from that frame alone (a ``PerceptionError`` or no ring ->
    refused);
 2. ``policy``: the policy's observation is built from what was perceived (ring pose, f) and the
-   rope on the table as observed (``cell.observed_table_rope``), never from the truth; its action is
-   decoded into the grasp particle and poses (``sim.primitive``);
+   rope on the table as observed (``cell.observed_table_rope``), never from the truth; its action
+   (or the twin search's, ``models.twin_search``, from the same knowledge) is decoded into the
+   grasp particle and poses (``sim.primitive``);
 3. ``plan``: the bridge plans the primitive (Pinocchio IK, limits, workspace and collisions, the
    perceived ring as the obstacle); a refusal carries the bridge's code (``no_ik``, ``collision``...);
 4. ``execution``: the bridge executes it on its backend while the state stream (>= 50 Hz) is
@@ -108,13 +109,24 @@ def perceive_scene(scene: TrialScene, held_rope_m: np.ndarray, keep_frame=None) 
 
 
 # ---- 2. policy ---------------------------------------------------------------------------------
-def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: PrimitiveConfig, frame_dt_s: float):
-    """The policy's action on what was perceived, and its decoded primitive."""
+def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: PrimitiveConfig, frame_dt_s: float,
+           searcher=None, seed: int = 0):
+    """The primitive chosen from what was perceived: the policy's action, or with ``searcher`` (a
+    ``models.twin_search.TwinSearch``) the twin search's, which starts from it."""
     ring = perceived["ring"]
     f = perceived["flexibility_per_m"] if model.observation_space.shape[0] == 2 * len(table_rope_observed_m) + 5 else None
-    obs = observation(table_rope_observed_m[None], np.array([ring.centre_m]), np.array([ring.angle_rad]),
-                      np.array([ring.inner_radius_m]), None if f is None else np.array([f]))
-    action = np.asarray(model.predict(obs, deterministic=True)[0], dtype=float).reshape(1, -1)
+    if searcher is not None:
+        from models.twin_search import Knowledge
+
+        decision = searcher.decide(Knowledge(np.asarray(table_rope_observed_m), np.asarray(ring.centre_m, dtype=float),
+                                             float(ring.angle_rad), float(ring.inner_radius_m), float(f)), seed=seed)
+        if decision.action is None:
+            raise TrialRefused("policy", "the twin search found no candidate the arm can plan")
+        action = np.asarray(decision.action, dtype=float).reshape(1, -1)
+    else:
+        obs = observation(table_rope_observed_m[None], np.array([ring.centre_m]), np.array([ring.angle_rad]),
+                          np.array([ring.inner_radius_m]), None if f is None else np.array([f]))
+        action = np.asarray(model.predict(obs, deterministic=True)[0], dtype=float).reshape(1, -1)
     grasp, poses, decoded = primitive_trajectory(action, table_rope_observed_m[None], np.array([ring.centre_m]),
                                                  np.array([ring.angle_rad]), frame_dt_s, config)
     return action[0], int(grasp[0]), decoded["start_pose"][0], decoded["end_pose"][0]
@@ -312,11 +324,12 @@ def operator_judge(scene: TrialScene, ask=input) -> tuple[bool, float | None]:
 
 
 def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInsertionEnv, held_rope_m: np.ndarray,
-              config: PrimitiveConfig = PrimitiveConfig(), judge=None) -> TrialResult:
+              config: PrimitiveConfig = PrimitiveConfig(), judge=None, searcher=None) -> TrialResult:
     """All stages of one trial on the bridge at ``bridge`` = (command endpoint, state endpoint).
 
     ``judge(scene) -> (inserted, distance_cm or None)`` decides the outcome instead of the simulated
-    rope (a real arm: ``operator_judge``); the simulated rope's verdict is then kept as the twin's."""
+    rope (a real arm: ``operator_judge``); the simulated rope's verdict is then kept as the twin's.
+    ``searcher``: choose the primitive by the twin search (``decide``)."""
     from workbench.app.robot import ring_obstacle
 
     times, t0 = {}, time.perf_counter()
@@ -331,7 +344,8 @@ def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInserti
         env.set_scenes(scene.env_scene())
         table = observed_table_rope(env._start[0], scene.seed)
         try:
-            action, grasp, start, end = decide(model, perceived, table, config, env.timing.frame_dt_s)
+            action, grasp, start, end = decide(model, perceived, table, config, env.timing.frame_dt_s,
+                                               searcher, scene.seed)
         except ValueError as exc:
             raise TrialRefused("policy", str(exc)) from exc
         result.action = [round(float(a), 4) for a in action]
