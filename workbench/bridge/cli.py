@@ -16,12 +16,15 @@ import sys
 import threading
 import time
 
+import numpy as np
+
 from .protocol import (
     DEFAULT_HEARTBEAT_TIMEOUT_S,
     DEFAULT_PORT,
     DEFAULT_STATE_PORT,
     DEFAULT_STATE_RATE_HZ,
     TOKEN_ENV,
+    ProtocolError,
     is_loopback,
 )
 
@@ -56,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="box every TCP target must lie in, robot base frame [m]")
     parser.add_argument("--no-realtime", action="store_true",
                         help="franka backend: do not require a realtime kernel")
+    parser.add_argument("--initial-q", type=float, nargs=7, default=None, metavar="Q",
+                        help="sim backend only: start the arm at these 7 joint angles [rad] instead of "
+                             "the ready pose (checked like set_joints: limits, collisions)")
     parser.add_argument("--parent-pid", type=int, default=None,
                         help="stop the arm and exit when this process is gone (the workbench "
                         "passes its own PID, so that a killed workbench leaves no bridge)")
@@ -119,6 +125,14 @@ def run(args: argparse.Namespace) -> int:
             backend.close()
             print(f"dlo bridge: cannot start: {exc}", file=sys.stderr)
             return 2
+        if args.initial_q is not None:
+            try:
+                server.place_arm(np.array(args.initial_q))
+            except ProtocolError as exc:
+                server.shutdown()
+                backend.close()
+                print(f"dlo bridge: --initial-q refused ({exc.code.value}): {exc}", file=sys.stderr)
+                return 2
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: server.shutdown())

@@ -309,6 +309,7 @@ COMMANDS: dict[str, Obj] = {
         },
     ),
     "home": Obj({}, {"speed_scale": SPEED_SCALE}),
+    "set_joints": Obj({"q": Vector(7)}, {"gripper_width_m": Number(0.0, 0.08)}),
 }
 """Command name -> schema of its fields (besides ``cmd`` and the envelope)."""
 

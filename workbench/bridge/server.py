@@ -424,6 +424,45 @@ class BridgeServer:
                 raise ProtocolError(ErrorCode.FAULT, str(exc)) from None
         return {"motion_id": motion_id}
 
+    def _cmd_set_joints(self, args) -> dict[str, Any]:
+        return {"q": self.place_arm(np.array(args["q"], dtype=float), args.get("gripper_width_m"))}
+
+    def place_arm(self, q: np.ndarray, gripper_width_m: float | None = None) -> list[float]:
+        """Place the simulated idle arm at ``q`` (``set_joints``; ``dlo bridge --initial-q``): only
+        the sim backend, only idle (not moving, e-stopped or faulted), within the joint limits and
+        free of self- and table collisions. Nothing moves, so a plan made before starts elsewhere
+        and ``execute`` refuses it (``stale_plan``). Raises ``ProtocolError``."""
+        if self.backend.name != "sim":
+            raise ProtocolError(
+                ErrorCode.INVALID_REQUEST,
+                f"set_joints is for the sim backend only; the {self.backend.name} backend's arm is "
+                "where it is: move it with plan_joints and execute",
+            )
+        q = np.asarray(q, dtype=float)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise ProtocolError(ErrorCode.NOT_FINITE, "set_joints needs 7 finite joint angles")
+        lim = self.kin.limits
+        outside = np.flatnonzero((q < lim.q_min) | (q > lim.q_max))
+        if outside.size:
+            j = int(outside[0])
+            raise ProtocolError(
+                ErrorCode.OUT_OF_LIMITS,
+                f"joint {j + 1} at {q[j]:.4f} rad is outside [{lim.q_min[j]:.4f}, {lim.q_max[j]:.4f}]",
+                {"segment": "set_joints", "joint": j + 1},
+            )
+        contacts = self.planner._checker(None).contacts(q)
+        if contacts:
+            pairs = [[c.first, c.second] for c in contacts]
+            raise ProtocolError(
+                ErrorCode.COLLISION,
+                f"the configuration collides: {', '.join(f'{a} with {b}' for a, b in pairs)}",
+                {"segment": "set_joints", "pairs": pairs},
+            )
+        with self._lock:
+            self._require_can_move()
+            self.backend.set_joints(q, gripper_width_m)
+        return q.tolist()
+
     def _cmd_stop(self, args) -> dict[str, Any]:
         # Under the lock, which no one holds for longer than starting a motion: a motion that a
         # planner-thread ``home`` starts at this instant is either refused (estopped) or stopped.

@@ -7,6 +7,9 @@ and jerk limits (not the plan's scaled ones), integrated at 1 kHz in real time, 
 the plans' default speed takes well under 100 ms. The gripper opens and closes at its speed;
 a grasp always succeeds (there is no object to feel).
 
+``set_joints`` places the idle arm at a configuration at once (the server checks it first): a
+simulated arm can start where the workbench draws it holding the rope, which a real one cannot.
+
 Must not import the server or zmq.
 """
 
@@ -50,6 +53,17 @@ class SimBackend(Backend):
     def arm_state(self) -> ArmState:
         with self._state_lock:
             return ArmState(self._q.copy(), self._dq.copy(), self._width, self.fault)
+
+    def set_joints(self, q: np.ndarray, gripper_width_m: float | None = None) -> None:
+        """Place the idle arm at ``q`` (shape (7,) [rad]), at rest, and the gripper at
+        ``gripper_width_m`` if given. The server checks limits, collisions and the arm's mode."""
+        if self.busy:
+            raise RuntimeError("cannot set the joints while a motion runs")
+        with self._state_lock:
+            self._q = np.array(q, dtype=float)
+            self._dq, self._ddq = np.zeros(7), np.zeros(7)
+            if gripper_width_m is not None:
+                self._width = float(np.clip(gripper_width_m, 0.0, GRIPPER_MAX_WIDTH_M))
 
     def _set(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> None:
         with self._state_lock:
