@@ -108,8 +108,8 @@ def test_a_frame_without_the_rope_is_a_perception_failure(cell, monkeypatch):
 
 
 def test_a_plan_the_bridge_refuses_is_a_plan_failure(cell, monkeypatch):
-    def out_of_reach(model, perceived, table, config, dt):
-        action, grasp, start, end = real_decide(model, perceived, table, config, dt)
+    def out_of_reach(model, perceived, table, config, dt, *search):
+        action, grasp, start, end = real_decide(model, perceived, table, config, dt, *search)
         return action, grasp, start, np.array([2.0, 0.0, 0.3, end[3]])  # 2 m away
 
     real_decide = trial_run.decide
