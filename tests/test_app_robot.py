@@ -80,6 +80,20 @@ def test_status_shows_the_connected_sim_bridge_and_the_arm_at_its_joints(viewer)
     assert viewer.robot_panel.stop.visible and viewer.robot_panel.run.visible
 
 
+def test_the_bridges_idle_arm_is_the_arm_drawn_holding_the_rope(viewer):
+    """Issue 17 item 7: the simulated bridge is placed (``set_joints``) where the page draws the arm
+    holding the rope, so a plan starts from the drawn arm and the first Run does not jump."""
+    link = viewer.robot
+    assert wait_until(lambda: viewer.holding and link.placements >= 1 and link.state is not None
+                      and np.allclose(link.state.q, viewer.arm.configuration[:7], atol=1e-6), timeout_s=10), \
+        (link.state.q if link.state else None, viewer.arm.configuration, link.notice)
+    s = viewer.controller.snapshot()
+    assert np.allclose(task_pose(link.state.tcp_sim)[:3], s.gripper_pose[:3], atol=1e-3)
+    plan = link.make_plan(robot_module.demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose))
+    assert plan is not None, link.notice
+    assert np.allclose(plan.q[0], viewer.arm.configuration[:7], atol=1e-6)
+
+
 def test_plan_returns_a_trajectory_and_draws_its_tcp_path(viewer):
     link, panel = viewer.robot, viewer.robot_panel
     press(panel.plan_button)

@@ -160,6 +160,13 @@ class ArmHolder:
         self._key = None
         self._q: np.ndarray | None = None
 
+    def adopt(self, clamp_pose, q) -> np.ndarray:
+        """Take ``q`` (the bridge's arm, which holds ``clamp_pose``) as the solution there, so the
+        next solution starts from the arm the bridge has, on its branch."""
+        self._key = tuple(np.round(np.asarray(clamp_pose, dtype=float), self.CACHE_DECIMALS))
+        self._q = np.asarray(q, dtype=float)[:7].copy()
+        return self._q.copy()
+
     def joints_for(self, clamp_pose, seed_q) -> np.ndarray | None:
         """(7,) joints [rad] whose TCP holds the clamp pose (x, y, z [m], clamp pitch [rad]), or None."""
         from workbench.app.robot import bridge_pose

@@ -12,6 +12,8 @@ Safety lives in the bridge; this class adds only the page's own rules (issue 17)
 - a plan is bound to the scene it was made for (``scene_key``): Run refuses a plan whose ring,
   rope or suggestion changed since Plan;
 - the e-stop is always sent, whatever the page believes about the bridge.
+With the sim backend the idle arm is placed (the bridge's ``set_joints``) where the page draws it
+holding the rope (``place_arm``), so that the arm the bridge plans from is the arm on the page.
 While a motion runs, the motion thread polls ``status`` through ``BridgeClient.wait_motion``, which
 is the client's heartbeat. The motion's state says only whether the arm finished its motion; the
 insertion's verdict (``verdict``) is the viewer's, from the simulated rope.
@@ -186,6 +188,12 @@ class RobotLink:
         self.notice = ""
         self.notice_count = 0
         self.closed = False
+        self._placement: tuple | None = None
+        """The latest (q, gripper width) to place the idle simulated arm at, not yet sent."""
+        self._placer: threading.Thread | None = None
+        self._placement_refusal = ""
+        self.placements = 0
+        """``set_joints`` the bridge accepted (tests read it)."""
 
     # ---- notices -----------------------------------------------------------------------------
     def on_notice(self, listener: Callable[[str], None]) -> None:
@@ -363,6 +371,46 @@ class RobotLink:
         with self._lock:
             return self._cmd
 
+    def place_arm(self, q, gripper_width_m: float) -> None:
+        """Place the idle simulated arm at ``q`` (the bridge's ``set_joints``) without waiting: the
+        latest request wins, one at a time, on a thread of its own (never the render loop's). Only
+        with the sim backend and no motion; a refusal is a notice once per reason."""
+        if self.backend != "sim" or self.motion_active:
+            return
+        with self._lock:
+            self._placement = (np.asarray(q, dtype=float).copy(), float(gripper_width_m))
+            if self._placer is not None and self._placer.is_alive():
+                return
+            self._placer = threading.Thread(target=self._send_placements, name="bridge-place", daemon=True)
+            self._placer.start()
+
+    def _send_placements(self) -> None:
+        while True:
+            with self._lock:
+                placement, self._placement = self._placement, None
+                cmd = self._cmd
+            if placement is None or cmd is None or self.motion_active:
+                return
+            q, width = placement
+            try:
+                reply = cmd.request("set_joints", q=[float(v) for v in q], gripper_width_m=min(max(width, 0.0), 0.08))
+            except BridgeError as err:
+                if str(err) != self._placement_refusal:
+                    self._placement_refusal = str(err)
+                    self._notify(f"the simulated arm could not be placed where it holds the rope: {err}")
+                continue
+            self._placement_refusal = ""
+            self.placements += 1
+            with self._lock:
+                if self.state is not None and self.state.mode == "idle":
+                    self.state = dataclasses.replace(self.state, q=np.asarray(reply["q"], dtype=float))
+
+    def settle_placement(self, timeout_s: float = 5.0) -> None:
+        """Wait until the last requested placement reached the bridge (a plan starts from it)."""
+        placer = self._placer
+        if placer is not None and placer is not threading.current_thread():
+            placer.join(timeout_s)
+
     def make_plan(self, primitive: dict, ring: dict | None = None, source: str = DEMO_SOURCE,
                   scene_key: dict | None = None, client_id: int | None = None) -> PlanPreview | None:
         """Ask the bridge to plan ``primitive`` (protocol fields; ``source`` says where it came from,
@@ -372,6 +420,7 @@ class RobotLink:
         if cmd is None or not self.alive:
             self._notify("cannot plan: the robot bridge is disconnected; press Restart bridge")
             return None
+        self.settle_placement()  # the plan starts where the arm is drawn
         try:
             plan = cmd.plan(primitive["grasp"], primitive["lift_height_m"], primitive["start"],
                             primitive["end"], T_base_sim=self.T_base_sim, ring=ring,

@@ -323,14 +323,21 @@ class WorkbenchViewer:
     def _draw_robot(self, snapshot: Snapshot) -> None:
         """The arm at the bridge's joints while it moves (or a Preview plays the clamp's primitive);
         idle with the simulated arm, holding the rope at the clamp (``ArmHolder``), where the clamp
-        pose has a solution. A real arm (franka backend) is always drawn at its reported joints."""
+        pose has a solution, and the bridge's simulated arm placed there too (``place_arm``), so the
+        arm drawn is the arm the bridge plans from and the first Run does not jump. A real arm
+        (franka backend) is always drawn at its reported joints."""
         state = self.robot.state
         c = self.controller.state
         moving = (self.robot.motion_active or c.following or c.previewing
                   or (state is not None and state.mode == "moving"))
         q = None
         if not moving and self.robot.backend in ("sim", None):  # a real arm is drawn where it is
-            q = self.holder.joints_for(snapshot.gripper_pose, state.q if state is not None else READY_Q)
+            if state is not None and state.mode == "idle" and _holds(state.tcp_sim, snapshot.gripper_pose):
+                q = self.holder.adopt(snapshot.gripper_pose, state.q)  # the bridge's arm already holds it
+            else:
+                q = self.holder.joints_for(snapshot.gripper_pose, state.q if state is not None else READY_Q)
+                if q is not None and state is not None and state.mode == "idle":
+                    self.robot.place_arm(q, 2.0 * snapshot.rope_radius_m)
         self.holding = q is not None
         if q is not None:
             self.arm.set_joints(q, 2.0 * snapshot.rope_radius_m)
@@ -367,3 +374,16 @@ class WorkbenchViewer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+HOLD_TOLERANCE_M = 1e-3
+HOLD_TOLERANCE_RAD = 2e-3
+
+
+def _holds(tcp_sim, clamp_pose) -> bool:
+    """Whether the bridge's TCP (simulator frame) is at the clamp pose: its arm holds the rope."""
+    from workbench.app.robot import task_pose
+
+    tcp = task_pose(tcp_sim)
+    return (float(np.max(np.abs(tcp[:3] - np.asarray(clamp_pose[:3])))) < HOLD_TOLERANCE_M
+            and abs(float(tcp[3] - clamp_pose[3])) < HOLD_TOLERANCE_RAD)
