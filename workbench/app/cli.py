@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", default=None, metavar="PATH",
                         help="policy for the Policy panel: an exported actor (.pt) or an SB3 SAC .zip "
                              "(default: the shipped models.insertion_policy.DEFAULT_POLICY_PATH)")
+    parser.add_argument("--layout", choices=("arm", "paper"), default="arm",
+                        help="task layout: arm (a Franka's primitives, default) or paper (SoftGym's picker as the "
+                             "paper uses it; its policies, and no Plan/Run on the arm: the picker is not an arm)")
     parser.add_argument("--flex-model", default=None, metavar="PATH",
                         help="GNN checkpoint for the Flexibility panel (default: static/models/flex_gnn.pt)")
 
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         viewer = WorkbenchViewer(host=args.host, port=args.port, verbose=False, robot=robot,
                                  start_bridge=not args.no_bridge, policy_path=args.policy,
-                                 flex_model_path=args.flex_model)
+                                 flex_model_path=args.flex_model, layout=args.layout)
         viewer.start()
         link = viewer.robot
         if link.process is not None:

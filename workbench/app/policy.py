@@ -1,8 +1,11 @@
 """The insertion policy's advice for the viewer's scene, GUI-free: Suggest and Preflight.
 
 ``PolicyAdvisor`` loads a SAC checkpoint with ``models.insertion_policy.load_policy`` (default: the
-shipped ``DEFAULT_POLICY_PATH``). A missing or corrupt file leaves ``error`` set ("policy missing:
-<reason>") and the Policy panel disabled; nothing else depends on it.
+shipped policy of the task layout, ``default_policy_path``). A missing or corrupt file, or a policy
+of the other layout, leaves ``error`` set ("policy missing: <reason>") and the Policy panel
+disabled; nothing else depends on it. The layout (``arm``, the default, or ``paper``: SoftGym's
+picker) decides what an action means: ``sim.primitive.layout_config(layout)`` decodes it and the
+Preflight's env rolls it out.
 
 * ``suggest``: the policy's observation (``sim.env.observation``) of the viewer's ring and the rope
   lying straight on the table as the env poses it (``table_rope``), with the GNN's flexibility
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
 import threading
 import time
 
@@ -29,11 +33,23 @@ import numpy as np
 from sim.env import DLOInsertionEnv, TaskConfig, observation
 from sim.env import table_rope as env_table_rope
 from sim.materials import BEND_STIFFNESS_RANGE_NM2, RopeMaterial
-from sim.primitive import primitive_trajectory
+from sim.primitive import layout_config, primitive_trajectory
 from sim.ring import ANGLE_RANGE_RAD, Ring
 from sim.rope_sim import Timing
 
 MISSING_PREFIX = "policy missing: "
+
+
+DEFAULT_POLICY = dict(theta="rand", flex="true", seed=1)
+"""The shipped setting the page loads in each layout ("Ours w/ f, rand theta", seed 1: the arm
+layout's best validation seed, ``models.insertion_policy.DEFAULT_POLICY_PATH``)."""
+
+
+def default_policy_path(layout: str = "arm"):
+    """The shipped policy the page loads in ``layout`` (its name carries the layout)."""
+    from models.insertion_policy import shipped_policy_path
+
+    return shipped_policy_path(**DEFAULT_POLICY, layout=layout)
 
 
 def table_rope(head_x_m: float = TaskConfig().rope_head_x_m) -> np.ndarray:
@@ -104,19 +120,26 @@ class SweepPoint:
 class PolicyAdvisor:
     """The loaded policy (or the reason there is none), ``suggest`` and ``preflight``."""
 
-    def __init__(self, path=None, preflight: PreflightConfig = PreflightConfig(), timing: Timing = Timing()):
+    def __init__(self, path=None, preflight: PreflightConfig = PreflightConfig(), timing: Timing = Timing(),
+                 layout: str = "arm"):
+        self.layout = layout
+        self.primitive = layout_config(layout)
         self.path = path
         self.preflight_config = preflight
         self.timing = timing
         self.model = None
         self.error: str | None = None
         try:
-            from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, observes_flexibility
+            from models.insertion_policy import load_policy, observes_flexibility
 
-            self.path = DEFAULT_POLICY_PATH if path is None else path
-            self.model = load_policy(self.path)
+            self.path = default_policy_path(layout) if path is None else path
+            if path is None and layout != "arm" and not pathlib.Path(self.path).is_file():
+                raise FileNotFoundError(
+                    f"no {layout}-layout policy is shipped yet ({pathlib.Path(self.path).name}): train them with "
+                    f"`dlo reproduce --layout {layout}`, or pass --policy with a {layout}-layout policy")
+            self.model = load_policy(self.path, expect_layout=layout)
             self.observes_flexibility = observes_flexibility(self.model)
-        except Exception as exc:  # missing file, corrupt zip, wrong observation, missing SB3
+        except Exception as exc:  # missing file, corrupt zip, wrong observation or layout, missing SB3
             self.error = MISSING_PREFIX + str(exc)
             self.observes_flexibility = False
         self._envs: dict[int, DLOInsertionEnv] = {}
@@ -144,8 +167,16 @@ class PolicyAdvisor:
         rope = table_rope()
         obs = self.observe(ring, rope, flexibility_per_m)
         action = np.asarray(self.model.predict(obs, deterministic=True)[0], dtype=float).reshape(1, -1)
+        return self.decoded(action[0], ring, material, flexibility_per_m)
+
+    def decoded(self, action, ring: Ring, material: RopeMaterial, flexibility_per_m: float | None) -> Suggestion:
+        """An action (7,) for the scene decoded in this layout into the primitive (a Suggestion)."""
+        rope = table_rope()
+        action = np.asarray(action, dtype=float).reshape(1, -1)
         grasp, poses, decoded = primitive_trajectory(action, rope[None], np.array(ring.centre_m)[None],
-                                                     np.array([ring.angle_rad]), self.timing.frame_dt_s)
+                                                     np.array([ring.angle_rad]), self.timing.frame_dt_s,
+                                                     self.primitive, ring_depth_m=ring.depth_m,
+                                                     ring_outer_radius_m=ring.outer_radius_m)
         return Suggestion(action[0], int(grasp[0]), decoded["start_pose"][0], decoded["end_pose"][0], poses[0],
                           rope, ring, material, flexibility_per_m if self.observes_flexibility else None)
 
@@ -176,7 +207,7 @@ class PolicyAdvisor:
             if env is None:
                 # flexibility "none": every scene gets the same action, so the env need not observe f
                 env = self._envs[config.scenes] = DLOInsertionEnv(
-                    config.scenes, task=TaskConfig(flexibility="none"), timing=self.timing)
+                    config.scenes, task=TaskConfig(flexibility="none"), primitive=self.primitive, timing=self.timing)
             scenes = self.perturbed_scenes(suggestion, config)
             env.set_scenes(scenes)
             _, infos = env.step_batch(np.tile(suggestion.action, (config.scenes, 1)))

@@ -76,7 +76,7 @@ class PolicyPanel:
         source = self.flexibility_source
         f = (f"observes the flexibility f ({GNN_SOURCE if source is None else source.label})"
              if advisor.observes_flexibility else "without f")
-        self.status.content = f"policy `{pathlib.Path(advisor.path).name}` · {f}"
+        self.status.content = f"policy `{pathlib.Path(advisor.path).name}` · {f} · {advisor.layout} layout"
 
     def use_flexibility(self, source: FlexibilitySource | None) -> None:
         """Take f from ``source`` from now on (None: the GNN's estimate of the simulated rope); a

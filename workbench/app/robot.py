@@ -45,6 +45,8 @@ END_PITCH_RAD = -math.pi / 2
 POLICY_SOURCE = "policy suggestion"
 DEMO_SOURCE = "demo primitive"
 SIM_HEARTBEAT_TIMEOUT_S = 0.5
+PAPER_LAYOUT_REFUSAL = "the paper layout's picker is not an arm; start with --layout arm"
+"""What Plan, Run and Trial say in the paper layout (SoftGym's picker: no reach, no hand links)."""
 ARM_EXPIRY_S = 30.0
 """An Arm tick older than this no longer lets Run move the arm [s]."""
 
@@ -74,6 +76,11 @@ class BridgeOptions:
         if heartbeat is not None:
             args += ["--heartbeat-timeout", repr(float(heartbeat))]
         return args + list(self.extra_args)
+
+
+def layout_refusal(layout: str) -> str | None:
+    """Why the arm may not run primitives of ``layout`` (None for the arm layout)."""
+    return None if layout == "arm" else PAPER_LAYOUT_REFUSAL
 
 
 def demo_primitive(held_position_m, gripper_pose) -> dict:

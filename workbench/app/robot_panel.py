@@ -18,13 +18,16 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from workbench.app.robot import (DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, ring_obstacle,
-                                 suggestion_primitive)
+from workbench.app.robot import (DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, layout_refusal,
+                                 ring_obstacle, suggestion_primitive)
 
 
 class RobotPanel:
-    def __init__(self, server, link: RobotLink, controller, on_plan=None, suggestion: Callable | None = None):
-        """``suggestion()`` gives the Policy panel's suggestion for the current scene, or None."""
+    def __init__(self, server, link: RobotLink, controller, on_plan=None, suggestion: Callable | None = None,
+                 layout: str = "arm"):
+        """``suggestion()`` gives the Policy panel's suggestion for the current scene, or None.
+        In the paper layout (``layout``) Plan and Run refuse: its picker is not an arm."""
+        self.refusal = layout_refusal(layout)
         self._server = server
         self._link = link
         self._controller = controller
@@ -91,7 +94,17 @@ class RobotPanel:
         s = self._controller.snapshot()
         return demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose), DEMO_SOURCE
 
+    def refused(self, action: str) -> bool:
+        """In the paper layout: say that ``action`` is refused, and why; True if so."""
+        if self.refusal is None:
+            return False
+        self._link._notify(f"{action} refused: {self.refusal}")
+        self.refresh()
+        return True
+
     def plan(self, client_id: int | None = None):
+        if self.refused("Plan"):
+            return None
         primitive, source = self.primitive()
         plan = self._link.make_plan(primitive, ring=ring_obstacle(self._controller.state.ring), source=source,
                                     scene_key=self.scene_key(), client_id=client_id)
@@ -101,6 +114,8 @@ class RobotPanel:
         return plan
 
     def _run(self, client_id: int | None = None) -> None:
+        if self.refused("Run on robot"):
+            return
         self._link.run(client_id, self.scene_key())
         self.refresh()  # the Arm tick clears at once, refused or not
 
@@ -115,7 +130,7 @@ class RobotPanel:
         link = self._link
         self._set("status", self.status, "content", link.status_line())
         plan = link.plan
-        self._set("plan", self.plan_info, "content", "no plan" if plan is None else
+        self._set("plan", self.plan_info, "content", f"**{self.refusal}**" if self.refusal else "no plan" if plan is None else
                   f"**{link.plan_source}**{_source_detail(link)}  \n"
                   f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
                   f"(planned in {1000 * plan.planning_time_s:.0f} ms)")

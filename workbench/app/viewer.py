@@ -10,7 +10,7 @@ from typing import Callable
 import numpy as np
 import viser
 
-from sim.primitive import PrimitiveConfig
+from sim.primitive import PrimitiveConfig, layout_config
 from workbench.app.camera import IMAGE_ANCHOR_OFFSET_M, CameraMonitor
 from workbench.app.camera_panel import CameraPanel
 from workbench.app.controller import RopeController, Snapshot
@@ -58,7 +58,7 @@ class WorkbenchViewer:
 
     The Flexibility and Policy folders load their models (``flex_model_path``: the GNN checkpoint,
     default the shipped one; ``policy_path``: the SAC checkpoint, default
-    ``models.insertion_policy.DEFAULT_POLICY_PATH``); a missing or corrupt file disables that folder
+    ``models.insertion_policy.DEFAULT_POLICY_PATH``, or the paper layout's, ``layout``); a missing or corrupt file disables that folder
     with the reason and nothing else. The Camera folder perceives camera frames (default: the
     shipped ``static/perception``) off the render loop and can feed the image's f to the policy.
 
@@ -69,7 +69,9 @@ class WorkbenchViewer:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig = ViewerConfig(),
                  verbose: bool = False, robot: BridgeOptions | None = None, start_bridge: bool = True,
-                 policy_path=None, flex_model_path=None, runs_dir=None, upload_dir=None):
+                 policy_path=None, flex_model_path=None, runs_dir=None, upload_dir=None, layout: str = "arm"):
+        layout_config(layout)  # an unknown layout is refused before anything starts
+        self.layout = layout
         self.controller = RopeController(config)
         self.runs_dir = pathlib.Path(runs_dir) if runs_dir is not None else DEFAULT_RUNS_DIR
         self._upload_dir = upload_dir
@@ -101,13 +103,14 @@ class WorkbenchViewer:
             self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
             self.holder = ArmHolder(self.robot.T_base_sim)
             self.robot_panel = RobotPanel(self.server, self.robot, self.controller,
-                                          suggestion=lambda: self.policy_panel.planned_suggestion())
+                                          suggestion=lambda: self.policy_panel.planned_suggestion(),
+                                          layout=self.layout)
         self.panels = ControlPanels(self.server, self.controller, policy_name=lambda: (
             pathlib.Path(self.policy.path).name if self.policy.available else None))
         self.flexibility = FlexibilityMonitor(self._flex_model_path)
         self.flex_panel = FlexibilityPanel(self.server, self.flexibility)
         self.markers = SuggestionMarkers(self.server.scene)
-        self.policy = PolicyAdvisor(self._policy_path)
+        self.policy = PolicyAdvisor(self._policy_path, layout=self.layout)
         self.policy_panel = PolicyPanel(self.server, self.policy, self.controller, self.flexibility, self.markers)
         anchor = np.asarray(self.controller.config.gripper_pose[:3]) + IMAGE_ANCHOR_OFFSET_M
         self.camera = CameraMonitor(anchor)
@@ -331,7 +334,8 @@ class WorkbenchViewer:
         moving = (self.robot.motion_active or c.following or c.previewing
                   or (state is not None and state.mode == "moving"))
         q = None
-        if not moving and self.robot.backend in ("sim", None):  # a real arm is drawn where it is
+        if not moving and self.robot.backend in ("sim", None) and self.layout == "arm":
+            # a real arm is drawn where it is; the paper layout's rope hangs from its picker
             if state is not None and state.mode == "idle" and _holds(state.tcp_sim, snapshot.gripper_pose):
                 q = self.holder.adopt(snapshot.gripper_pose, state.q)  # the bridge's arm already holds it
             else:
