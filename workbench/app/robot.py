@@ -201,6 +201,10 @@ class RobotLink:
         self._placement_refusal = ""
         self.placements = 0
         """``set_joints`` the bridge accepted (tests read it)."""
+        self.trial_active = False
+        """Whether the motion running (or the last one) is a trial's rather than a Run's."""
+        self.stops = 0
+        """STOPs pressed on this page (a trial checks it between its stages)."""
 
     # ---- notices -----------------------------------------------------------------------------
     def on_notice(self, listener: Callable[[str], None]) -> None:
@@ -475,21 +479,42 @@ class RobotLink:
         """Call ``listener()`` just before a motion is sent to the bridge (under the link's lock)."""
         self._motion_start_listeners.append(listener)
 
+    def _may_move(self, action: str, client_id: int | None) -> bool:
+        """The page's rules for anything that moves the arm (under the lock): this browser's Arm
+        tick, fresh, no motion running, the bridge connected; a notice says which failed."""
+        if not self.armed:
+            self._notify(f"{action} refused: tick Arm first to confirm that the arm may move")
+            return False
+        if self.armed_by != client_id:
+            self._notify(f"{action} refused: Arm was ticked in browser #{self.armed_by}, not this one "
+                         f"(#{client_id}); arming is per browser: tick Arm here")
+            self._disarm()
+            return False
+        if time.monotonic() - self._armed_at > ARM_EXPIRY_S:
+            self._notify(f"{action} refused: the Arm tick is older than {ARM_EXPIRY_S:.0f} s; tick it again")
+            self._disarm()
+            return False
+        if self.motion_active:
+            self._notify(f"{action} refused: a motion is already running")
+            return False
+        if self._client() is None or not self.connected:
+            self._notify(f"{action} refused: the robot bridge is disconnected")
+            return False
+        return True
+
+    def _begin_motion(self) -> None:
+        """One confirmation, one motion: clear the tick, mark the motion, tell the listeners."""
+        self._disarm()
+        self.motion_active = True
+        self.verdict = ""
+        for listener in self._motion_start_listeners:
+            listener()
+
     def run(self, client_id: int | None = None, scene_key: dict | None = None) -> bool:
         """Execute the current plan if browser ``client_id`` armed it and the scene is still the
         plan's (``scene_key``); returns whether a motion was started (a notice says why not)."""
         with self._lock:
-            if not self.armed:
-                self._notify("Run refused: tick Arm first to confirm that the arm may move")
-                return False
-            if self.armed_by != client_id:
-                self._notify(f"Run refused: Arm was ticked in browser #{self.armed_by}, not this one "
-                             f"(#{client_id}); arming is per browser: tick Arm here")
-                self._disarm()
-                return False
-            if time.monotonic() - self._armed_at > ARM_EXPIRY_S:
-                self._notify(f"Run refused: the Arm tick is older than {ARM_EXPIRY_S:.0f} s; tick it again")
-                self._disarm()
+            if not self._may_move("Run", client_id):
                 return False
             if self.plan is None:
                 self._notify("Run refused: press Plan first")
@@ -499,24 +524,37 @@ class RobotLink:
                 self._notify(f"Run refused: the scene changed since Plan ({changed}); press Plan again")
                 self._disarm()
                 return False
-            if self.motion_active:
-                self._notify("Run refused: a motion is already running")
-                return False
-            cmd = self._client()
-            if cmd is None or not self.connected:
-                self._notify("Run refused: the robot bridge is disconnected")
-                return False
-            self._disarm()  # one confirmation, one motion
-            self.motion_active = True
-            self.verdict = ""
+            self.trial_active = False
+            self._begin_motion()
             plan_id = self.plan.plan_id
-            endpoint = cmd.endpoint
-            for listener in self._motion_start_listeners:
-                listener()
+            endpoint = self._cmd.endpoint
         self.result = f"running {plan_id}"
         threading.Thread(target=self._run_motion, args=(endpoint, plan_id), name="bridge-motion",
                          daemon=True).start()
         return True
+
+    def begin_trial(self, client_id: int | None = None) -> bool:
+        """A trial (``workbench.app.trial``) is about to move the arm: the same rules as Run (this
+        browser's Arm tick), a plan of its own; ``end_trial`` when it is over, however it ended."""
+        with self._lock:
+            if not self._may_move("Trial", client_id):
+                return False
+            self.trial_active = True
+            self._begin_motion()
+        self.result = "trial running"
+        return True
+
+    def end_trial(self, result: str) -> None:
+        self.result = result
+        self.motion_active = False
+        for listener in self._motion_listeners:
+            listener()
+
+    def endpoints(self) -> tuple[str | None, str | None]:
+        """The bridge's (command, state) endpoints, (None, None) without a bridge."""
+        with self._lock:
+            p = self.process
+            return (p.endpoint, p.state_endpoint) if p is not None and self._cmd is not None else (None, None)
 
     def _run_motion(self, endpoint: str, plan_id: str) -> None:
         """Execute and wait on one client, whose status polls are the heartbeat from the first
@@ -554,6 +592,7 @@ class RobotLink:
         """Send ``stop`` (always allowed by the bridge, from any browser); False, with a notice, if
         it could not be delivered."""
         with self._lock:
+            self.stops += 1
             self._disarm()
             endpoint = self._cmd.endpoint if self._cmd is not None else None
         if endpoint is None:

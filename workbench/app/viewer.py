@@ -117,6 +117,14 @@ class WorkbenchViewer:
         self.camera_panel = CameraPanel(self.server, self.camera, ImageRope(self.server.scene), self.policy_panel,
                                         upload_dir=self._upload_dir)
         self.sweep_panel = SweepPanel(self.server, self.policy, self.controller, self.policy_panel)
+        self.trial = None
+        self.trial_panel = None
+        if self.robot is not None:
+            from workbench.app.trial import PageTrial
+            from workbench.app.trial_panel import TrialPanel
+
+            self.trial = PageTrial(self.robot, self.policy)
+            self.trial_panel = TrialPanel(self.server, self.trial, self.controller, self.robot_panel)
         self.runs_panel = RunsPanel(self.server, self.runs_dir, self.replay)
         self._recorder: RunRecorder | None = None
         self._replay: Replay | None = None
@@ -188,6 +196,7 @@ class WorkbenchViewer:
         if robot is not None and now - self._last_robot_panel >= ROBOT_PANEL_PERIOD_S:
             self._last_robot_panel = now
             self.robot_panel.refresh()
+            self.trial_panel.refresh()
         if now - self._last_stats >= STATS_PERIOD_S:
             self._last_stats = now
             self.panels.show_stats(self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds,
@@ -220,14 +229,17 @@ class WorkbenchViewer:
             "source": "policy suggestion", "action": s.action.round(5).tolist(), "grasp_index": s.grasp_index,
             "start_pose": s.start_pose.round(5).tolist(), "end_pose": s.end_pose.round(5).tolist(),
             "flexibility_per_m": s.flexibility_per_m}
-        if robot_run:
+        if robot_run and self.robot.trial_active:
+            meta["primitive"] = {"source": "trial (workbench.trial: perception, policy, plan, execution, rope)"}
+        elif robot_run:
             link = self.robot
             meta["primitive"] = {"source": link.plan_source, "plan_id": link.plan.plan_id if link.plan else None,
                                  "message": link.plan_primitive, **({"suggestion": suggestion} if suggestion else {})}
         else:
             meta["primitive"] = suggestion or {"source": "none"}
         r = self.policy_panel.preflight_result
-        if r is not None and (not robot_run or self.robot.plan_source == "policy suggestion"):
+        if r is not None and (not robot_run or (not self.robot.trial_active
+                                                and self.robot.plan_source == "policy suggestion")):
             meta["preflight"] = {"success_rate": r.success_rate, "mean_distance_cm": r.mean_distance_cm,
                                  "scenes": r.scenes, "diverged": r.diverged, "nominal_success": r.nominal_success,
                                  "per_scene": r.per_scene}
@@ -303,9 +315,16 @@ class WorkbenchViewer:
 
     def _motion_ended(self) -> None:
         """The arm's motion ended (any way): unlock the scene, and judge the insertion once the
-        rope has hung as long as the primitive's hold (``VERDICT_DELAY_S``)."""
+        rope has hung as long as the primitive's hold (``VERDICT_DELAY_S``). A trial judged its own
+        rope (``workbench.app.trial``): its outcome is the verdict."""
         self.controller.unlock_scene()
         self.panels.sync()  # the gripper sliders show where the arm left it
+        if self.robot.trial_active:
+            self.robot.verdict = self.robot.result
+            self.controller.judge_run()  # ends the page's judging of this motion
+            if self._recorder is not None and self._recorder.kind == "robot":
+                self._finish_run(verdict=self.robot.result, motion=self.robot.result)
+            return
         self._verdict_due = time.perf_counter() + VERDICT_DELAY_S
 
     def _judge(self) -> None:
