@@ -646,7 +646,7 @@ def bench(scenes: int = 16, seed: int = 4242, theta: str = "rand", policy_path=N
     env.reset_batch(seed=seed, options={"ring_radius_m": 0.01})
     knows = observe(env.scenes, np.random.default_rng([seed, 1616]), estimator=load_estimator("gnn"))
     search = TwinSearch(policy, config, layout=layout, plannable=plannable, device=device)
-    search.decide(knows[0], seed=-1)  # warm-up: kernels loaded, environments of every size allocated
+    search.decide(knows[0], seed=scenes)  # warm-up (another seed): kernels loaded, environments of every size allocated
     load_before = os.getloadavg()
     decisions = [search.decide(k, seed=e, time_budget_s=time_budget_s) for e, k in enumerate(knows)]
     secs = np.array([d.seconds for d in decisions])
