@@ -664,3 +664,27 @@ def bench(scenes: int = 16, seed: int = 4242, theta: str = "rand", policy_path=N
             "rollouts_per_decision": {"screen_only": screen_n, "full_search": full_n},
             "plan_checks_max": int(max(d.plan_checks for d in decisions)),
             "time_budget_s": time_budget_s, "load_average_1_5_15": [list(load_before), list(os.getloadavg())]}
+
+
+def log_by_flexibility(log_path, theta: str = "rand", episodes: int = 512, seed: int = 12345, bins: int = 5,
+                       ring_radius_m: float = 0.01) -> dict:
+    """Success per fifth (``bins``) of f of the scenes an ``EvalSearcher`` log holds so far, the bins
+    being the quantiles of the full evaluation's ``episodes`` scenes (what `dlo policy eval --by-flex`
+    cuts), so that a run still going reports the same bins it will end with."""
+    import json
+
+    from models.policy_ceiling import band_scenes
+
+    rows = [json.loads(line) for line in open(log_path) if line.strip()]
+    f_all = band_scenes(theta, episodes, seed, (0.0, 1.0), ring_radius_m)["scenes"]["flexibility"]
+    edges = np.quantile(f_all, np.linspace(0.0, 1.0, bins + 1))
+    f = np.array([r["f_true_per_m"] for r in rows])
+    s = np.array([r["success"] for r in rows], dtype=bool)
+    which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
+    return {"log": str(log_path), "scenes_done": len(rows), "of": episodes,
+            "success_rate": float(s.mean()) if len(s) else None,
+            "sources": {k: sum(r["source"] == k for r in rows) for k in ("policy", "search", "none")},
+            "predicted_success_mean": float(np.mean([r["predicted_success"] for r in rows])) if rows else None,
+            "by_flexibility": [{"f_min_per_m": float(edges[b]), "f_max_per_m": float(edges[b + 1]),
+                                "success_rate": float(s[which == b].mean()) if np.any(which == b) else None,
+                                "episodes": int((which == b).sum())} for b in range(bins)]}

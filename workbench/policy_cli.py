@@ -159,6 +159,10 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
                         "30-60 min of a 2-core machine per policy at 512 episodes)")
     p.add_argument("--search-log", default="runs/twin_search", metavar="DIR",
                    help="where the twin search writes one JSON line per scene as the batches come")
+    p.add_argument("--from-log", metavar="JSONL", default=None,
+                   help="with --method twin-search: summarise a twin-search log (of a run still going or done) "
+                        "instead of running: success so far, per bin of --by-flex (default 5) of the full "
+                        "--episodes scenes' f")
 
 
 def load_shipped(folder, seeds: list[int], settings=SETTINGS, layout: str = "arm") -> dict:
@@ -283,6 +287,12 @@ def run_eval(args) -> int:
     from models.policy_eval import METHODS, SEARCH_METHOD, evaluate_method, table_markdown
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
+    if args.method == "twin-search" and args.from_log:
+        from models.twin_search import log_by_flexibility
+
+        print(json.dumps(log_by_flexibility(args.from_log, thetas[0], args.episodes, args.seed, args.by_flex or 5,
+                                            args.ring_radius)))
+        return 0
     if args.method == "twin-search":
         return _run_search_row(args, thetas)
     if args.by_flex and (args.by_flex < 1 or not args.model or len(args.model) != 1):
