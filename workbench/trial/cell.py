@@ -134,6 +134,10 @@ def render_estimation_frame(scene: TrialScene, held_rope_m: np.ndarray):
 
 
 def observed_table_rope(table_rope_m: np.ndarray, seed: int) -> np.ndarray:
-    """The rope on the table as the policy sees it: the truth with ``TABLE_ROPE_NOISE_M`` noise."""
+    """The rope on the table as the policy sees it: the truth with ``TABLE_ROPE_NOISE_M`` noise,
+    never below the table top (a rope seen on the table is on it; a grasp point 1 mm inside the
+    table was refused by the bridge in 6 of 210 trials)."""
     rng = np.random.default_rng([seed, 2])
-    return np.asarray(table_rope_m, dtype=float) + rng.normal(0.0, TABLE_ROPE_NOISE_M, np.shape(table_rope_m))
+    seen = np.asarray(table_rope_m, dtype=float) + rng.normal(0.0, TABLE_ROPE_NOISE_M, np.shape(table_rope_m))
+    seen[..., 2] = np.maximum(seen[..., 2], 0.0)
+    return seen
