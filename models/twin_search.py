@@ -406,6 +406,16 @@ class TwinSearch:
                 stds.append(np.exp(log_std.numpy()[0].astype(float)))
         return np.stack(means), np.stack(stds)
 
+    def preflight(self, know: Knowledge, action, twins: int = 64, seed: int = 0) -> dict:
+        """Success rate, its Wilson interval and mean distance [cm] of one primitive over ``twins``
+        fresh twins of what the robot knows (the Policy panel's Preflight on the search's twins)."""
+        rng = np.random.default_rng([int(seed), 64])
+        scenes = make_twins(know, int(twins), rng, self.uncertainty)
+        s, d = self._rollouts.run(scenes, np.repeat(np.asarray(action, float)[None], len(scenes), axis=0),
+                                  lambda done: None)
+        return {"success_rate": float(s.mean()), "interval": wilson(s.sum(), len(s)),
+                "avg_distance_cm": float(d.mean()), "twins": len(s)}
+
     # ---- the search -----------------------------------------------------------------------------
     def decide(self, know: Knowledge, seed: int = 0, time_budget_s: float | None = None, progress=None,
                cancelled=None) -> Decision:

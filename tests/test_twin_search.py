@@ -70,6 +70,7 @@ def test_the_search_is_deterministic_for_a_seed(policy):
     # a batch of scenes decides each as it would alone
     c = search.decide_batch([knowledge(theta=0.5), know], [9, 5])[1]
     np.testing.assert_array_equal(a.action, c.action)
+    assert search.preflight(know, a.action, twins=2, seed=1) == search.preflight(know, a.action, twins=2, seed=1)
 
 
 def test_the_search_respects_its_time_budget_and_can_be_cancelled(policy):
