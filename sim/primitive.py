@@ -19,7 +19,7 @@ That is the ``"arm"`` task layout, the product's default. The ``"paper"`` layout
 SoftGym's picker as the paper uses it: a clamp on one particle that is not an arm (no reach, no hand
 links), may come up to the ring's entry face but never past it (poses within the ring's outer radius of
 its axis are projected onto u <= -depth / 2: a picker inside the hole would carry the head through whatever the rope's
-flexibility, which would make f irrelevant), turns either way a half turn about the plane normal
+flexibility, which would make f irrelevant), turns about the plane normal as the arm's hand does
 and stays 2 cm above the table. The README's Table II section says what the paper states and what
 was chosen where it is silent.
 
@@ -97,14 +97,16 @@ LAYOUTS = {
         layout="paper",
         p0_s_range_m=(-0.30, -0.10), p0_t_range_m=(-0.10, 0.10),
         pT_s_range_m=(-0.12, -0.02), pT_t_range_m=(-0.05, 0.05),
-        rotation_range_rad=(-np.pi, np.pi),
         min_gripper_height_m=0.02,
         stop_at_entry_face=True),
 }
 """The two task layouts. paper: the action figure's two squares in the ring's frame, p0 a 20 cm
 square 10-30 cm before the ring's centre and pT a 10 cm square whose near side is the entry face
-(2 cm before the centre of the 4 cm deep ring); rotations a half turn either way (the paper gives
-no range; a picker has no wrist to protect); the picker stays 2 cm above the table."""
+(2 cm before the centre of the 4 cm deep ring); the picker stays 2 cm above the table. Rotations:
+the paper gives no range; both layouts turn a quarter turn either way from the grasp, which holds
+every pitch the task needs (``head_down_pitch`` for every ring angle). A half turn was tried
+first: of two SAC seeds at the reproduction's budget one learned (72 % validation) and one never
+inserted once in 12,288 episodes, four times the rotation area to search for the same poses."""
 
 
 def layout_config(layout: str) -> PrimitiveConfig:

@@ -214,6 +214,7 @@ def test_the_arm_layout_is_the_default_primitive_and_keeps_its_rectangles():
     arm, paper = LAYOUTS["arm"], LAYOUTS["paper"]
     assert arm.pT_s_range_m == (-0.12, -0.04) and arm.rotation_range_rad == (-np.pi / 2, np.pi / 2)
     assert paper.pT_s_range_m[1] == -0.02 and paper.stop_at_entry_face  # up to the 4 cm ring's face
+    assert paper.rotation_range_rad == arm.rotation_range_rad
     with pytest.raises(ValueError, match="arm.*paper"):
         layout_config("softgym")
 

@@ -16,7 +16,7 @@ import numpy as np
 SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "none")]
 LAYOUT_HELP = ("task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
                "turn of the hand, stopping 2 cm before the ring) or paper (SoftGym's picker as the paper uses "
-               "it: up to the ring's entry face, a half turn, no arm)")
+               "it: up to the ring's entry face, no arm)")
 
 
 def _layout_argument(p: argparse.ArgumentParser) -> None:
