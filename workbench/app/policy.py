@@ -16,6 +16,11 @@ Preflight's env rolls it out.
   perturbed bending stiffness, the flexibility estimate's uncertainty), in one batched rollout of
   ``sim.env.DLOInsertionEnv`` (``set_scenes`` + ``step_batch``): the predicted success rate, and
   each scene's outcome.
+* ``search``: the twin search (``models.twin_search``, issue 16): candidates around and beyond the
+  policy's action rolled out in perturbed twins of the scene, only ones the bridge's planner accepts
+  (``workbench.policy_cli.arm_plannable``; none in the paper layout, which is not an arm); the
+  chosen action decoded as a Suggestion, with the search's ``Decision`` (predicted success and its
+  Wilson interval, every candidate's success rate).
 * ``sweep``: success against ring angle for one rope: the policy's suggestion at each angle,
   preflighted (the README's ring-angle figure, for the page's rope and policy).
 """
@@ -145,6 +150,9 @@ class PolicyAdvisor:
         self._envs: dict[int, DLOInsertionEnv] = {}
         """One batched env per scene count (the Preflight's and the Sweep's differ)."""
         self._lock = threading.Lock()  # one preflight at a time (an env is not shareable)
+        self._twin_search = None
+        self.search_config = None
+        """The twin search's ``models.twin_search.SearchConfig`` (None: its defaults); read at the first search."""
 
     @property
     def available(self) -> bool:
@@ -179,6 +187,37 @@ class PolicyAdvisor:
                                                      ring_outer_radius_m=ring.outer_radius_m)
         return Suggestion(action[0], int(grasp[0]), decoded["start_pose"][0], decoded["end_pose"][0], poses[0],
                           rope, ring, material, flexibility_per_m if self.observes_flexibility else None)
+
+    def search(self, ring: Ring, material: RopeMaterial, flexibility_per_m: float, progress=None, cancelled=None,
+               time_budget_s: float | None = None, seed: int = 0):
+        """(Suggestion or None, Decision): the twin search's primitive for the scene (None when no
+        candidate was plannable). ``progress(done, total, stage)`` and ``cancelled()`` are called
+        between rollout batches; a cancel raises ``models.twin_search.SearchCancelled``."""
+        from models.twin_search import Knowledge
+
+        if self.model is None:
+            raise RuntimeError(self.error)
+        if flexibility_per_m is None or not math.isfinite(flexibility_per_m):
+            raise ValueError("the twin search needs an estimate of f (it starts from a policy trained with f)")
+        searcher = self._searcher()
+        know = Knowledge(table_rope(), np.array(ring.centre_m, dtype=float), float(ring.angle_rad),
+                         float(ring.inner_radius_m), float(flexibility_per_m))
+        decision = searcher.decide(know, seed=seed, time_budget_s=time_budget_s, progress=progress,
+                                   cancelled=cancelled)
+        if decision.action is None:
+            return None, decision
+        return self.decoded(decision.action, ring, material, flexibility_per_m), decision
+
+    def _searcher(self):
+        """The twin searcher of this policy and layout (built once: its planner and envs are reused)."""
+        with self._lock:
+            if self._twin_search is None:
+                from models.twin_search import SearchConfig, TwinSearch
+                from workbench.policy_cli import arm_plannable
+
+                self._twin_search = TwinSearch(self.model, self.search_config or SearchConfig(), layout=self.layout,
+                                               plannable=arm_plannable(self.layout))
+            return self._twin_search
 
     def perturbed_scenes(self, suggestion: Suggestion, config: PreflightConfig) -> dict:
         """``config.scenes`` scenes around the suggestion's (scene 0 unperturbed), for ``set_scenes``."""

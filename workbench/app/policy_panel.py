@@ -3,6 +3,12 @@ simulation) and Preflight (the same primitive on perturbed scenes, batched: the 
 rate). Without a loadable policy the folder says "policy missing: <reason>" and its buttons stay
 disabled. Work that takes long (a preflight, ~1-2 s) runs on its own thread, buttons disabled.
 
+Suggest offers two methods (``method``): the policy alone (its deterministic action), or the policy
+and the twin search (``PolicyAdvisor.search``, issue 16), which runs on its own thread with a
+progress bar and Cancel while the sliders stay live, then shows every candidate's success rate over
+its twins (a histogram), the chosen grasp and poses (the scene's markers) and the predicted success
+with its 95 % interval; Preflight, Preview and Plan / Run on robot then use the chosen primitive.
+
 The f a policy observes is the GNN's estimate of the simulated rope, unless another source was set
 with ``use_flexibility`` (the Camera panel's "use image f for policy": f from a camera frame)."""
 
@@ -12,13 +18,21 @@ import dataclasses
 import pathlib
 import threading
 
+import numpy as np
+
 from workbench.app import params
 from workbench.app.controller import RopeController, hand_pitch_deg
+from workbench.app.plots import axes
 from workbench.app.flexibility import FlexibilityMonitor
 from workbench.app.policy import PolicyAdvisor, PreflightResult, Suggestion
 from workbench.app.scene import SuggestionMarkers
 
 GNN_SOURCE = "GNN estimate of the simulated rope"
+POLICY_METHOD = "policy"
+SEARCH_METHOD = "policy + twin search"
+SEARCH_BUDGET_S = 60.0
+"""Wall-time budget of one twin search [s] (stages that would not fit are skipped)."""
+HISTOGRAM_BIN_PCT = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,11 +63,35 @@ class PolicyPanel:
         self._suggested_with: FlexibilitySource | None = None
         self.stale = False
         """True once the scene changed away from the suggestion's (``refresh``)."""
+        self.decision = None
+        """The twin search's ``models.twin_search.Decision`` behind the suggestion (None: the policy's)."""
+        self.searching = False
+        self._cancel = threading.Event()
+        self._search_thread: threading.Thread | None = None
+        import viser.uplot as uplot
+
         gui = server.gui
         with gui.add_folder("Policy"):
             self.status = gui.add_markdown("")
+            self.method = gui.add_dropdown(
+                "Suggest with", (POLICY_METHOD, SEARCH_METHOD), initial_value=POLICY_METHOD,
+                hint="the policy's action alone, or searched in simulated twins of the scene (perturbed ring pose "
+                     "and material) around and beyond it, keeping only primitives the arm can plan")
             self.suggest_button = gui.add_button("Suggest", hint="the policy's grasp and primitive for this scene")
-            self.suggest_button.on_click(lambda _: self.suggest())
+            self.suggest_button.on_click(lambda _: self.suggest_clicked())
+            self.search_progress = gui.add_progress_bar(0.0, visible=False)
+            self.cancel_button = gui.add_button("Cancel search", visible=False, hint="stop the twin search; the "
+                                                "suggestion stays as it was")
+            self.cancel_button.on_click(lambda _: self._cancel.set())
+            self.search_info = gui.add_markdown("")
+            empty = np.zeros(0)
+            self.search_plot = gui.add_uplot(
+                (empty, empty),
+                (uplot.Series(label="success [%]"),
+                 uplot.Series(label="candidates", stroke="#2a6fdb", fill="rgba(42, 111, 219, 0.35)", width=1)),
+                scales={"x": uplot.Scale(time=False, range=(0.0, 100.0)), "y": uplot.Scale(range=(0.0, 1.0))},
+                axes=axes("success over its twins [%]", "candidates"), height=160,
+                title="searched candidates", visible=False)
             self.suggestion_info = gui.add_markdown("no suggestion")
             self.preview_button = gui.add_button("Preview", hint="play the suggested primitive in the simulation")
             self.preview_button.on_click(lambda _: self.preview())
@@ -89,8 +127,9 @@ class PolicyPanel:
         return self._advisor.available
 
     def _enable(self, busy: bool = False) -> None:
-        on = self._advisor.available and not busy
+        on = self._advisor.available and not busy and not self.searching
         self.suggest_button.disabled = not on
+        self.method.disabled = not on
         self.scenes.disabled = not on
         self.preview_button.disabled = not on or self.suggestion is None
         self.preflight_button.disabled = not on or self.suggestion is None
@@ -114,6 +153,13 @@ class PolicyPanel:
         except ValueError as err:
             self._notify(f"refused: {err}")
             return None
+        self.decision = None
+        self.search_info.content = ""
+        self.search_plot.visible = False
+        return self._adopt(suggestion, source, f)
+
+    def _adopt(self, suggestion: Suggestion, source, f) -> Suggestion:
+        """Make ``suggestion`` the folder's: markers, text, a fresh Preview and Preflight."""
         self.suggestion = suggestion
         self._suggested_with = source
         self.stale = False
@@ -133,6 +179,95 @@ class PolicyPanel:
         if self._on_suggest is not None:
             self._on_suggest(suggestion)
         return suggestion
+
+    def suggest_clicked(self) -> None:
+        """Suggest with the chosen method: the policy's action now, or the twin search on a thread."""
+        if self.method.value == SEARCH_METHOD:
+            self.search_async()
+        else:
+            self.suggest()
+
+    def search_async(self) -> bool:
+        """Start the twin search for the current scene on its own thread; False, with a notice, if
+        refused (a search runs, no f, a policy without f)."""
+        if not self._advisor.available or self.searching:
+            return False
+        if not self._advisor.observes_flexibility:
+            self._notify("twin search refused: it starts from a policy trained with f (Ours w/ f); this one takes no f")
+            return False
+        state = self._controller.state
+        ring, material = state.ring, state.material
+        source = self.flexibility_source
+        f, why = self.policy_flexibility(material)
+        if why:
+            self._notify(f"twin search refused: {why}")
+            return False
+        self.searching = True
+        self._cancel.clear()
+        self._enable()
+        self.search_progress.value = 0.0
+        self.search_progress.visible = self.cancel_button.visible = True
+        self.search_info.content = "twin search starting (building the twins and the arm's planner)..."
+        self._search_thread = threading.Thread(target=self._search, args=(ring, material, f, source),
+                                               name="workbench-twin-search", daemon=True)
+        self._search_thread.start()
+        return True
+
+    def wait_search(self, timeout_s: float = 120.0) -> bool:
+        thread = self._search_thread
+        if thread is not None:
+            thread.join(timeout_s)
+        return not self.searching
+
+    def _search_progressed(self, done: int, total: int, stage: str) -> None:
+        self.search_progress.value = round(100.0 * min(done / max(total, 1), 1.0), 1)
+        self.search_info.content = f"twin search: **{stage}**, {done}/{total} rollouts..."
+
+    def _search(self, ring, material, f, source) -> None:
+        from models.twin_search import SearchCancelled
+
+        try:
+            suggestion, decision = self._advisor.search(ring, material, f, progress=self._search_progressed,
+                                                        cancelled=self._cancel.is_set, time_budget_s=SEARCH_BUDGET_S)
+        except SearchCancelled:
+            self.search_info.content = "twin search **cancelled**: the suggestion is as it was"
+            return
+        except Exception as err:  # a scene the simulator refuses, a planner error: say so, stay usable
+            self.search_info.content = f"twin search failed: {type(err).__name__}: {err}"
+            return
+        finally:
+            self.searching = False
+            self.search_progress.visible = self.cancel_button.visible = False
+            self._enable()
+        self._show_candidates(decision)
+        if suggestion is None:
+            self.search_info.content = (f"twin search: **no candidate the arm can plan** ({decision.plan_checks} asked of "
+                                        f"the planner, {decision.plan_refusals} refused): nothing suggested")
+            return
+        self._adopt(suggestion, source, f)
+        self.decision = decision
+        lo, hi = decision.predicted_interval
+        chosen = "the policy's own action" if decision.source == "policy" else "a searched candidate"
+        self.search_info.content = (
+            f"twin search chose **{chosen}**: predicted success **{100 * decision.predicted_success:.0f} %** "
+            f"(95 % interval {100 * lo:.0f}-{100 * hi:.0f} %, {decision.twins} twins) · "
+            f"{len(decision.candidates)} candidates, {decision.rollouts} rollouts in {decision.seconds:.1f} s "
+            f"({', '.join(decision.stages)})"
+            + (f" · planner asked {decision.plan_checks}, refused {decision.plan_refusals}" if decision.plan_checks else ""))
+
+    def _show_candidates(self, decision) -> None:
+        """The histogram of the candidates' success rates (bars drawn as a filled outline)."""
+        rates = 100.0 * np.asarray(decision.candidate_success, dtype=float)
+        edges = np.arange(0.0, 100.0 + HISTOGRAM_BIN_PCT, HISTOGRAM_BIN_PCT)
+        counts, _ = np.histogram(rates, bins=edges)
+        x, y = [], []
+        for lo, hi, c in zip(edges[:-1], edges[1:], counts):
+            x += [lo + 0.5, lo + 0.5, hi - 0.5, hi - 0.5]
+            y += [0.0, float(c), float(c), 0.0]
+        self.search_plot.data = (np.array(x), np.array(y))
+        self.search_plot.scales = {"x": self.search_plot.scales["x"],
+                                   "y": {"time": False, "range": (0.0, float(max(counts.max(), 1)) * 1.1)}}
+        self.search_plot.visible = True
 
     def policy_flexibility(self, material) -> tuple[float | None, str]:
         """(f the policy observes for ``material``, "") or (None, why there is none); (None, "")
@@ -159,9 +294,14 @@ class PolicyPanel:
                 and not (self._advisor.observes_flexibility and self._suggested_with != self.flexibility_source))
 
     def _current(self) -> Suggestion | None:
-        """The suggestion if it still belongs to the scene on display (and the f source); otherwise a new one."""
+        """The suggestion if it still belongs to the scene on display (and the f source); otherwise a
+        new one from the policy, or, with the twin search, None and a notice (a search takes a while)."""
         s = self.suggestion
         if s is None or not self._belongs(s):
+            if self.method.value == SEARCH_METHOD:
+                self._notify("the twin search's suggestion is missing or was made for an earlier scene: press Suggest"
+                             + (" and wait for the search" if not self.searching else " once the search ended"))
+                return None
             s = self.suggest()
         return s
 
@@ -181,6 +321,8 @@ class PolicyPanel:
             self.preview_outcome = None
             self.preflight_info.content = ""
             self.preflight_result = None
+            if self.decision is not None:
+                self.search_info.content = "**stale**: the twin search was for an earlier scene; press Suggest"
 
     def planned_suggestion(self) -> Suggestion | None:
         """What the Robot panel's Plan sends: None until Suggest was pressed once; then the suggestion
