@@ -81,8 +81,13 @@ def perceived_text(view: PageTrialView) -> str:
     c, tc = p["ring_centre_m"], p["true_ring_centre_m"]
     truth_f = "" if view.true_f_per_m is None else f" (truth: label {view.true_f_per_m:.1f} 1/m)"
     return (f"perceived f **{p['flexibility_per_m']:.1f} 1/m**{truth_f}  \n"
-            f"ring perceived x {100 * c[0]:.1f} z {100 * c[2]:.1f} cm, θ {p['ring_angle_deg']:.1f}° "
-            f"(truth: x {100 * tc[0]:.1f} z {100 * tc[2]:.1f} cm, θ {p['true_ring_angle_deg']:.1f}°)")
+            f"ring perceived x {_one(100 * c[0])} z {_one(100 * c[2])} cm, θ {_one(p['ring_angle_deg'])}° "
+            f"(truth: x {_one(100 * tc[0])} z {_one(100 * tc[2])} cm, θ {_one(p['true_ring_angle_deg'])}°)")
+
+
+def _one(value: float) -> str:
+    """One decimal, without a "-0.0" for a value that rounds to zero."""
+    return f"{value:.1f}" if round(value, 1) != 0 else "0.0"
 
 
 def history_table(trials: list[PageTrialView]) -> str:
