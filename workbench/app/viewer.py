@@ -340,7 +340,7 @@ class WorkbenchViewer:
         if self._recorder is not None and self._recorder.kind == "robot":
             self._finish_run(verdict=self.robot.verdict, motion=self.robot.result,
                              metrics={k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
-                                      for k, v in metrics.items() if np.ndim(v) == 0})
+                                      for k, v in metrics.items() if isinstance(v, (bool, int, float, np.generic))})
 
     def _draw_robot(self, snapshot: Snapshot) -> None:
         """The arm at the bridge's joints while it moves (or a Preview plays the clamp's primitive);
