@@ -49,6 +49,10 @@ def test_paper_layout_without_its_policy_says_so_and_refuses_the_arm_in_words():
             assert wait_until(lambda: PAPER_LAYOUT_REFUSAL in viewer.robot.notice, timeout_s=10), viewer.robot.notice
             assert viewer.robot.plan is None
             page.get_by_text("the paper layout's picker is not an arm", exact=False).first.wait_for(timeout=10_000)
+            page.get_by_role("button", name="Trial", exact=True).click()
+            assert wait_until(lambda: "Trial refused: " + PAPER_LAYOUT_REFUSAL in viewer.robot.notice,
+                              timeout_s=10), viewer.robot.notice
+            assert not viewer.trial.running
             # the rest works: a ring-angle slider still moves the simulated ring
             angle = viewer.state.ring.angle_rad
             viewer.panels.ring_angle.value = viewer.panels.ring_angle.value + 10

@@ -9,6 +9,7 @@ The screenshot of a trial in the page is kept in /tmp (the README's comes from i
 from __future__ import annotations
 
 import re
+import time
 
 import pytest
 
@@ -57,6 +58,31 @@ def idle(viewer) -> None:
     assert wait_until(lambda: not viewer.trial.running and not link.motion_active, timeout_s=90)
     if link.state.mode != "idle":
         link.recover()
+
+
+def test_the_idle_arm_drawn_is_the_bridges_and_a_run_from_the_page_starts_there(page, viewer):
+    """Issue 17 item 7: the simulated bridge's idle arm is placed where the page draws it holding the
+    rope, so Plan starts from the drawn arm and the drawn arm does not jump when Run starts."""
+    import numpy as np
+
+    idle(viewer)
+    link = viewer.robot
+    assert wait_until(lambda: viewer.holding and link.placements >= 1
+                      and np.allclose(link.state.q, viewer.arm.configuration[:7], atol=1e-6), timeout_s=15)
+    drawn = viewer.arm.configuration[:7].copy()
+    page.get_by_role("button", name="Plan", exact=True).click()
+    assert wait_until(lambda: link.plan is not None, timeout_s=15), link.notice
+    assert np.allclose(link.plan.q[0], drawn, atol=1e-6)
+    arm(page, viewer)
+    page.get_by_role("button", name="Run on robot").click()
+    assert wait_until(lambda: link.motion_active, timeout_s=10), link.notice
+    path, off, t_end = link.plan.q, [], time.monotonic() + 1.5
+    while time.monotonic() < t_end:  # every arm drawn as the motion starts lies on the planned path
+        q = viewer.arm.configuration[:7]
+        off.append(float(np.abs(path - q).max(axis=1).min()))
+        time.sleep(0.005)
+    assert max(off) < 0.05, f"the drawn arm left the planned path by {max(off):.2f} rad when Run started"
+    idle(viewer)
 
 
 def test_trial_without_the_arm_tick_is_refused_in_words(page, viewer):
