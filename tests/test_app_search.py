@@ -86,7 +86,8 @@ def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(p
     page.wait_for_timeout(700)
     screenshot_pixels(page, path=SEARCH_SCREENSHOT_PATH)
     page.get_by_role("button", name="Preflight", exact=True).click()
-    assert wait_until(lambda: panel.preflight_result is not None, timeout_s=60)
+    assert wait_until(lambda: panel.twin_preflight_result is not None, timeout_s=90), panel.preflight_info.content
+    assert "on the twin search's twins" in panel.preflight_info.content  # Preflight reuses the search's twins
     page.get_by_role("button", name="Plan").click()
     link = viewer.robot
     assert wait_until(lambda: link.plan is not None or "refused" in link.notice, timeout_s=20), link.notice

@@ -193,20 +193,25 @@ class PolicyAdvisor:
         """(Suggestion or None, Decision): the twin search's primitive for the scene (None when no
         candidate was plannable). ``progress(done, total, stage)`` and ``cancelled()`` are called
         between rollout batches; a cancel raises ``models.twin_search.SearchCancelled``."""
-        from models.twin_search import Knowledge
-
         if self.model is None:
             raise RuntimeError(self.error)
         if flexibility_per_m is None or not math.isfinite(flexibility_per_m):
             raise ValueError("the twin search needs an estimate of f (it starts from a policy trained with f)")
         searcher = self._searcher()
-        know = Knowledge(table_rope(), np.array(ring.centre_m, dtype=float), float(ring.angle_rad),
-                         float(ring.inner_radius_m), float(flexibility_per_m))
+        know = _knowledge(ring, flexibility_per_m)
         decision = searcher.decide(know, seed=seed, time_budget_s=time_budget_s, progress=progress,
                                    cancelled=cancelled)
         if decision.action is None:
             return None, decision
         return self.decoded(decision.action, ring, material, flexibility_per_m), decision
+
+    def twin_preflight(self, suggestion: Suggestion, twins: int, seed: int = 0) -> dict:
+        """The suggestion's action over ``twins`` fresh twins of the scene as the twin search draws
+        them (``TwinSearch.preflight``: success rate, Wilson interval, mean distance [cm])."""
+        if suggestion.flexibility_per_m is None:
+            raise ValueError("the twin search's twins need the f the policy observed")
+        return self._searcher().preflight(_knowledge(suggestion.ring, suggestion.flexibility_per_m),
+                                          suggestion.action, twins=twins, seed=seed)
 
     def _searcher(self):
         """The twin searcher of this policy and layout (built once: its planner and envs are reused)."""
@@ -277,3 +282,11 @@ class PolicyAdvisor:
             if on_point is not None:
                 on_point(i, point)
         return points
+
+
+def _knowledge(ring: Ring, flexibility_per_m: float):
+    """What the twin search knows of the page's scene: the rope the policy sees, the ring, f."""
+    from models.twin_search import Knowledge
+
+    return Knowledge(table_rope(), np.array(ring.centre_m, dtype=float), float(ring.angle_rad),
+                     float(ring.inner_radius_m), float(flexibility_per_m))

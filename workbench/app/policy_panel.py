@@ -63,6 +63,8 @@ class PolicyPanel:
         self._suggested_with: FlexibilitySource | None = None
         self.stale = False
         """True once the scene changed away from the suggestion's (``refresh``)."""
+        self.twin_preflight_result: dict | None = None
+        """The last Preflight of a searched primitive over the search's own twins (``TwinSearch.preflight``)."""
         self.decision = None
         """The twin search's ``models.twin_search.Decision`` behind the suggestion (None: the policy's)."""
         self.searching = False
@@ -163,7 +165,7 @@ class PolicyPanel:
         self.suggestion = suggestion
         self._suggested_with = source
         self.stale = False
-        self.preflight_result = None
+        self.preflight_result = self.twin_preflight_result = None
         self.preview_outcome = None
         self.preview_info.content = ""  # the last Preview played another suggestion
         self._markers.show(suggestion)
@@ -320,7 +322,7 @@ class PolicyPanel:
             self.preview_info.content = ""
             self.preview_outcome = None
             self.preflight_info.content = ""
-            self.preflight_result = None
+            self.preflight_result = self.twin_preflight_result = None
             if self.decision is not None:
                 self.search_info.content = "**stale**: the twin search was for an earlier scene; press Suggest"
 
@@ -373,6 +375,19 @@ class PolicyPanel:
                 f", mean distance {r.mean_distance_cm:.1f} cm, nominal scene "
                 f"{'inserted' if r.nominal_success else 'not inserted'}"
                 f"{f', {r.diverged} diverged' if r.diverged else ''} · {r.wall_s:.2f} s")
+            self.twin_preflight_result = None
+            if self.decision is not None:  # a searched primitive: also over the search's own twins
+                try:
+                    t = self._advisor.twin_preflight(s, scenes)
+                except Exception as err:
+                    self.preflight_info.content += f"  \non the twin search's twins: failed ({type(err).__name__}: {err})"
+                    return r
+                self.twin_preflight_result = t
+                lo, hi = t["interval"]
+                self.preflight_info.content += (
+                    f"  \non the twin search's twins: **{100 * t['success_rate']:.0f} %** (95 % interval "
+                    f"{100 * lo:.0f}-{100 * hi:.0f} %, {t['twins']} fresh twins), mean distance "
+                    f"{t['avg_distance_cm']:.1f} cm")
             return r
         finally:
             self._enable()
