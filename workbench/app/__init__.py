@@ -23,12 +23,17 @@ Layout (one concept per file):
 - ``bench``: ``dlo bench workbench``, the latency and rate figures measured in a running viewer.
 - ``robot``: ``RobotLink``, the bridge child process and its clients, GUI-free (Plan, Arm, Run, STOP).
 - ``robot_panel``: the STOP button and the Robot folder; one-line callbacks into ``RobotLink``.
+- ``trial`` / ``trial_panel``: the Trial folder inside Robot: one trial of ``workbench.trial``
+  (perception, policy, plan, execution, rope) on the page's rope and ring against the page's bridge,
+  on a thread, stage by stage, and the last trials with their failed stage.
 - ``arm``: the Franka arm from its URDF (viser's ``ViserUrdf``) at the bridge's base frame, the
   planned TCP path, and ``ArmHolder``: the joints that hold the rope at the clamp while idle.
 - ``viewer``: puts the above together around one ``viser.ViserServer``.
 - ``cli``: ``add_arguments`` / ``run`` for ``dlo workbench`` and ``python -m workbench.app``.
 
-Imports sim, viser, models (``load_estimator``, ``load_policy``, the flexibility data's settles;
+Imports sim, viser, models (``load_estimator``, ``load_policy``, the flexibility data's settles,
+``twin_search`` for Suggest's twin search with ``workbench.policy_cli.arm_plannable`` as its planner
+check; ``workbench.trial`` for the Trial folder;
 torch and SB3 come with them, imported when the folders are built, and a failed import only
 disables its folder), ``workbench.perception`` (cv2, for the Camera folder; imported when a frame
 is loaded), and of the bridge its client, ``local`` (to spawn it), ``frames`` and ``kinematics``
