@@ -551,8 +551,10 @@ class BridgeServer:
             time.sleep(0.002)
 
 
-PLANNING_COMMANDS = frozenset({"plan", "plan_joints", "home"})
-"""Commands served by the planner thread; all others are answered on the request thread."""
+PLANNING_COMMANDS = frozenset({"plan", "plan_joints", "home", "set_joints"})
+"""Commands served by the planner thread; all others are answered on the request thread.
+``set_joints`` too: its collision check uses the planner's checker (Pinocchio data that one thread
+at a time may use)."""
 
 
 def _quaternion_xyzw(R: np.ndarray) -> list[float]:
