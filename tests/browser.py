@@ -63,6 +63,19 @@ def headless_page(viewport: dict = VIEWPORT):
             context.close()
 
 
+@contextlib.contextmanager
+def workbench_page(viewer, folder: str, viewport: dict = VIEWPORT, robot_connected: bool = False):
+    """A headless page on ``viewer`` once ``folder``'s title is shown and the 3D scene is drawn
+    (and, with ``robot_connected``, the bridge answers)."""
+    with headless_page(viewport) as page:
+        page.goto(viewer.url)
+        page.get_by_text(folder, exact=True).first.wait_for(timeout=30_000)
+        wait_for_scene(page)
+        if robot_connected:
+            assert wait_until(lambda: viewer.robot.connected, timeout_s=15), viewer.robot.status_line()
+        yield page
+
+
 @pytest.fixture
 def chromium_page():
     """Function-scoped headless page; fails with install instructions if Chromium is missing."""

@@ -15,7 +15,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from browser import free_port, headless_page, screenshot_pixels, slider, wait_for_scene, wait_until
+from browser import free_port, screenshot_pixels, slider, wait_for_scene, wait_until, workbench_page
 from test_app_models import untrained_policy
 from workbench.app import WorkbenchViewer
 from workbench.app.camera import DEFAULT_FRAMES_DIR
@@ -42,11 +42,7 @@ def viewer(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(viewer):
-    with headless_page() as page:
-        page.goto(viewer.url)
-        page.get_by_text("Runs", exact=True).wait_for(timeout=30_000)
-        wait_for_scene(page)
-        assert wait_until(lambda: viewer.robot.connected, timeout_s=15), viewer.robot.status_line()
+    with workbench_page(viewer, "Runs", robot_connected=True) as page:
         yield page
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from browser import free_port, headless_page, screenshot_pixels, slider, wait_for_scene, wait_until
+from browser import free_port, screenshot_pixels, slider, wait_until, workbench_page
 from models.twin_search import SearchConfig
 from workbench.app import WorkbenchViewer
 from workbench.app.policy_panel import POLICY_METHOD, SEARCH_METHOD
@@ -37,10 +37,7 @@ def viewer(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(viewer):
-    with headless_page(viewport={"width": 1280, "height": 1000}) as page:
-        page.goto(viewer.url)
-        page.get_by_text("Policy", exact=True).first.wait_for(timeout=30_000)
-        wait_for_scene(page)
+    with workbench_page(viewer, "Policy", {"width": 1280, "height": 1000}) as page:
         assert wait_until(lambda: viewer.flexibility.estimate_for(viewer.state.material) is not None, timeout_s=60)
         yield page
 

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from browser import free_port, headless_page, screenshot_pixels, wait_for_scene, wait_until
+from browser import free_port, screenshot_pixels, wait_until, workbench_page
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
 
@@ -35,11 +35,7 @@ def viewer(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(viewer):
-    with headless_page(viewport={"width": 1280, "height": 1000}) as page:
-        page.goto(viewer.url)
-        page.get_by_text("Trial", exact=True).first.wait_for(timeout=30_000)
-        wait_for_scene(page)
-        assert wait_until(lambda: viewer.robot.connected, timeout_s=15), viewer.robot.status_line()
+    with workbench_page(viewer, "Trial", {"width": 1280, "height": 1000}, robot_connected=True) as page:
         yield page
 
 
