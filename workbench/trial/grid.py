@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from workbench.trial.cell import PAPER_ANGLES_DEG, PAPER_DLOS, TrialScene, sample_scene
+from workbench.trial.cell import PAPER_ANGLES_DEG, PAPER_DLOS, TrialScene, dlo_material, sample_scene
 from workbench.trial.run import STAGES, TrialResult, ground_truth_outcome, run_trial
 
 PAPER_TABLE_III = {"rand": {66.0: (86, 2.21), 90.0: (86, 2.04), 110.0: (29, 1.71)}, "fix": {90.0: (57, 2.98)}}
@@ -81,7 +81,7 @@ def _held_rope(dlo: str, cache: dict) -> np.ndarray:
     from workbench.perception.render import settle_ropes
 
     if dlo not in cache:
-        cache[dlo] = settle_ropes([sample_scene(dlo, 90.0, 0).material])[0]
+        cache[dlo] = settle_ropes([dlo_material(dlo)])[0]
     return cache[dlo]
 
 

@@ -113,8 +113,10 @@ def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: Pr
            searcher=None, seed: int = 0):
     """The primitive chosen from what was perceived: the policy's action, or with ``searcher`` (a
     ``models.twin_search.TwinSearch``) the twin search's, which starts from it."""
+    from models.insertion_policy import observes_flexibility
+
     ring = perceived["ring"]
-    f = perceived["flexibility_per_m"] if model.observation_space.shape[0] == 2 * len(table_rope_observed_m) + 5 else None
+    f = perceived["flexibility_per_m"] if observes_flexibility(model) else None
     if searcher is not None:
         from models.twin_search import Knowledge
 
@@ -293,9 +295,10 @@ def rope_outcome(env: DLOInsertionEnv, scene: TrialScene, grasp_index: int, clam
 def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout: str = "arm") -> list[dict]:
     """The same scenes seen perfectly (true table rope, ring and f label) through the simulated
     primitive, batched: the policy's Table II figure for exactly these DLOs and angles."""
+    from models.insertion_policy import observes_flexibility
     from sim.primitive import layout_config
 
-    observes_f = model.observation_space.shape[0] % 2 == 1
+    observes_f = observes_flexibility(model)
     env = DLOInsertionEnv(len(scenes), TaskConfig(flexibility="given" if observes_f else "none"),
                           primitive=layout_config(layout), flexibility_fn=flexibility_fn)
     merged = {k: (sum((s.env_scene()[k] for s in scenes), []) if k == "materials"
