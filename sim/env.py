@@ -25,13 +25,13 @@ import gymnasium as gym
 import numpy as np
 
 from sim.insertion import insertion_metrics
-from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, SAMPLED_DENSITY_RANGE_KG_PER_M, RopeMaterial
+from sim.materials import (PRESET_STIFFNESS_RATIO_RANGE, SAMPLED_DENSITY_RANGE_KG_PER_M, SEGMENT_LENGTH_M,
+                           RopeMaterial)
 from sim.primitive import ACTION_DIM, PrimitiveConfig, primitive_trajectory
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
 
 NUM_PARTICLES = 40
-SEGMENT_LENGTH_M = 0.012
 ROPE_RADIUS_M = 0.002
 F_RANGE_PER_M = (0.0, 200.0)
 """Flexibility range the Random f baseline draws from, uniformly: the presets' eq. (2) labels run

@@ -19,6 +19,10 @@ SEGMENT_LENGTH_RANGE_M = (1e-3, 0.05)
 ROPE_RADIUS_RANGE_M = (1e-4, 0.01)
 PARTICLE_COUNT_RANGE = (3, 400)
 
+SEGMENT_LENGTH_M = 0.012
+"""The paper's rope: segments of 1.2 cm (its n = 40 particles span 0.468 m). The one place this
+default is written; every other module imports it."""
+
 
 @dataclasses.dataclass(frozen=True)
 class RopeMaterial:
