@@ -120,6 +120,46 @@ class Advisor:
             on_point(i, SweepPoint(float(a), 0.5, 2.0, scenes))
 
 
+# ---- the helper ---------------------------------------------------------------------------------
+
+def test_a_job_runs_once_at_a_time_off_the_callers_thread_and_ends_after_its_last_word():
+    from workbench.app.worker import Job
+
+    job, gate, seen = Job("workbench-test"), threading.Event(), []
+
+    def ended():
+        seen.append(("ended", job.running))
+        gate.wait(0.05)  # whoever sees running False sees what ended wrote
+
+    assert job.start(lambda: seen.append(threading.current_thread().name) or gate.wait(10), seen.append, ended)
+    assert wait_until(lambda: seen, 5) and job.running
+    assert not job.start(lambda: seen.append("second"), seen.append)
+    gate.set()
+    assert job.wait(10) and not job.running
+    assert seen == ["workbench-test", ("ended", True)]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # failed_badly's, on purpose
+def test_a_job_hands_its_exception_to_failed_and_can_start_again_even_if_failed_raises():
+    from workbench.app.worker import Job, failure_text
+
+    job, seen = Job("workbench-test"), []
+    err = ValueError("the ring is inside the table")
+
+    def boom():
+        raise err
+
+    assert job.start(boom, lambda e: seen.append(failure_text(e)), lambda: seen.append("ended"))
+    assert job.wait(10) and seen == ["ValueError: the ring is inside the table", "ended"]
+
+    def failed_badly(e):
+        raise RuntimeError("the folder's own write failed")
+
+    assert job.start(boom, failed_badly, lambda: seen.append("ended again"))
+    assert job.wait(10) and seen[-1] == "ended again"  # the thread's excepthook prints the rest
+    assert job.start(lambda: seen.append("third"), seen.append) and job.wait(10) and seen[-1] == "third"
+
+
 def policy_panel(server, advisor=None, monitor=None):
     controller = Controller()
     panel = PolicyPanel(server, advisor or Advisor(), controller, monitor or Monitor(), Markers())
