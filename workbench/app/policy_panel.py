@@ -20,6 +20,8 @@ import threading
 
 import numpy as np
 
+from sim.materials import RopeMaterial
+from sim.ring import Ring
 from workbench.app import params
 from workbench.app.controller import RopeController, hand_pitch_deg
 from workbench.app.plots import axes
@@ -44,6 +46,20 @@ class FlexibilitySource:
     f_per_m: float | None
     """f [1/m], or None while the source has no value (Suggest then refuses, saying ``reason``)."""
     reason: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneInputs:
+    """What a suggestion is made from (``PolicyPanel.scene_inputs``): the scene on display and the f
+    the policy observes there, read once, so a thread works on the scene as it was when pressed."""
+
+    ring: Ring
+    material: RopeMaterial
+    preset: str
+    f_per_m: float | None
+    """The f the policy observes (None for a policy without the f input)."""
+    source: FlexibilitySource | None
+    """Where f came from (None: the GNN's estimate of the simulated rope)."""
 
 
 class PolicyPanel:
@@ -143,22 +159,18 @@ class PolicyPanel:
         """The policy's primitive for the current ring and material (drawn in the scene)."""
         if not self._advisor.available:
             return None
-        state = self._controller.state
-        ring, material = state.ring, state.material
-        source = self.flexibility_source
-        f, why = self.policy_flexibility(material)
-        if why:
-            self._notify(f"refused: {why}")
+        inputs = self.scene_inputs("refused")
+        if inputs is None:
             return None
         try:
-            suggestion = self._advisor.suggest(ring, material, f)
+            suggestion = self._advisor.suggest(inputs.ring, inputs.material, inputs.f_per_m)
         except ValueError as err:
             self._notify(f"refused: {err}")
             return None
         self.decision = None
         self.search_info.content = ""
         self.search_plot.visible = False
-        return self._adopt(suggestion, source, f)
+        return self._adopt(suggestion, inputs.source, inputs.f_per_m)
 
     def _adopt(self, suggestion: Suggestion, source, f) -> Suggestion:
         """Make ``suggestion`` the folder's: markers, text, a fresh Preview and Preflight."""
@@ -197,12 +209,8 @@ class PolicyPanel:
         if not self._advisor.observes_flexibility:
             self._notify("twin search refused: it starts from a policy trained with f (Ours w/ f); this one takes no f")
             return False
-        state = self._controller.state
-        ring, material = state.ring, state.material
-        source = self.flexibility_source
-        f, why = self.policy_flexibility(material)
-        if why:
-            self._notify(f"twin search refused: {why}")
+        inputs = self.scene_inputs("twin search refused")
+        if inputs is None:
             return False
         self.searching = True
         self._cancel.clear()
@@ -210,7 +218,7 @@ class PolicyPanel:
         self.search_progress.value = 0.0
         self.search_progress.visible = self.cancel_button.visible = True
         self.search_info.content = "twin search starting (building the twins and the arm's planner)..."
-        self._search_thread = threading.Thread(target=self._search, args=(ring, material, f, source),
+        self._search_thread = threading.Thread(target=self._search, args=(inputs,),
                                                name="workbench-twin-search", daemon=True)
         self._search_thread.start()
         return True
@@ -225,11 +233,12 @@ class PolicyPanel:
         self.search_progress.value = round(100.0 * min(done / max(total, 1), 1.0), 1)
         self.search_info.content = f"twin search: **{stage}**, {done}/{total} rollouts..."
 
-    def _search(self, ring, material, f, source) -> None:
+    def _search(self, inputs: SceneInputs) -> None:
         from models.twin_search import SearchCancelled
 
         try:
-            suggestion, decision = self._advisor.search(ring, material, f, progress=self._search_progressed,
+            suggestion, decision = self._advisor.search(inputs.ring, inputs.material, inputs.f_per_m,
+                                                        progress=self._search_progressed,
                                                         cancelled=self._cancel.is_set, time_budget_s=SEARCH_BUDGET_S)
         except SearchCancelled:
             self.search_info.content = "twin search **cancelled**: the suggestion is as it was"
@@ -246,7 +255,7 @@ class PolicyPanel:
             self.search_info.content = (f"twin search: **no candidate the arm can plan** ({decision.plan_checks} asked of "
                                         f"the planner, {decision.plan_refusals} refused): nothing suggested")
             return
-        self._adopt(suggestion, source, f)
+        self._adopt(suggestion, inputs.source, inputs.f_per_m)
         self.decision = decision
         lo, hi = decision.predicted_interval
         chosen = "the policy's own action" if decision.source == "policy" else "a searched candidate"
@@ -271,10 +280,20 @@ class PolicyPanel:
                                    "y": {"time": False, "range": (0.0, float(max(counts.max(), 1)) * 1.1)}}
         self.search_plot.visible = True
 
-    def policy_flexibility(self, material) -> tuple[float | None, str]:
-        """(f the policy observes for ``material``, "") or (None, why there is none); (None, "")
-        for a policy without the f input."""
+    def scene_inputs(self, refused: str) -> SceneInputs | None:
+        """The inputs of a suggestion for the scene on display (Suggest, the twin search, the
+        Sweep); None, with the notice "<refused>: <why>", when the policy observes f and there is none."""
+        state = self._controller.state
         source = self.flexibility_source
+        f, why = self._flexibility(state.material, source)
+        if why:
+            self._notify(f"{refused}: {why}")
+            return None
+        return SceneInputs(state.ring, state.material, state.preset, f, source)
+
+    def _flexibility(self, material, source: FlexibilitySource | None) -> tuple[float | None, str]:
+        """(f the policy observes for ``material`` from ``source``, "") or (None, why there is
+        none); (None, "") for a policy without the f input."""
         if not self._advisor.observes_flexibility:
             return None, ""
         if source is not None:

@@ -70,12 +70,10 @@ class SweepPanel:
         """Start a sweep on its own thread; False, with a notice, if one runs or there is no f."""
         if self.running or not self._advisor.available:
             return False
-        state = self._controller.state
-        ring, material = state.ring, state.material
-        f, why = self._policy.policy_flexibility(material)
-        if why:
-            self._controller.notify(f"sweep refused: {why}")
+        inputs = self._policy.scene_inputs("sweep refused")
+        if inputs is None:
             return False
+        ring, material, f = inputs.ring, inputs.material, inputs.f_per_m
         n = int(min(max(self.angles.value, 2), 28))
         scenes = int(min(max(self.scenes.value, 1), 64))
         angles = np.radians(np.linspace(RING_ANGLE_DEG.low, RING_ANGLE_DEG.high, n))
@@ -85,7 +83,7 @@ class SweepPanel:
         self.button.disabled, self.stop_button.disabled = True, False
         self.progress.value = 0.0
         f_text = "" if f is None else f", f = {f:.2f} 1/m"
-        self._scene_text = (f"{state.preset} (EI {material.bend_stiffness_nm2:.2g} N m²{f_text}), ring r "
+        self._scene_text = (f"{inputs.preset} (EI {material.bend_stiffness_nm2:.2g} N m²{f_text}), ring r "
                             f"{100 * ring.inner_radius_m:.1f} cm at x {100 * ring.centre_m[0]:.1f} z "
                             f"{100 * ring.centre_m[2]:.1f} cm, {scenes} scenes per angle")
         self.info.content = f"sweeping {n} angles: {self._scene_text}..."
