@@ -21,7 +21,8 @@ import numpy as np
 import warp as wp
 
 from sim import xpbd_kernels as K
-from sim.materials import PARTICLE_COUNT_RANGE, RopeMaterial, SEGMENT_LENGTH_RANGE_M, check_range
+from sim.materials import (PARTICLE_COUNT_RANGE, SEGMENT_LENGTH_M, SEGMENT_LENGTH_RANGE_M, RopeMaterial,
+                           check_range)
 from sim.ring import Ring
 
 GRAVITY_M_PER_S2 = (0.0, 0.0, -9.81)
@@ -193,7 +194,7 @@ class BatchedRopeSim:
             raise ValueError(f"env ids must be in [0, {self.num_envs - 1}], got {ids.tolist()[:8]}")
         return ids
 
-    def set_material(self, material: RopeMaterial, segment_length_m: float = 0.012, env_ids=None,
+    def set_material(self, material: RopeMaterial, segment_length_m: float = SEGMENT_LENGTH_M, env_ids=None,
                      upload: bool = True):
         """Set rope parameters for the given environments (all by default).
 
