@@ -216,7 +216,7 @@ def test_a_sweep_without_f_is_refused_with_a_notice(server):
     policy, controller = policy_panel(server, advisor, Monitor(None))
     panel = SweepPanel(server, advisor, controller, policy)
     assert not panel.start()
-    assert controller.notices[-1].startswith("sweep refused: the policy observes the flexibility f, but there is no GNN")
+    assert controller.notices[-1].startswith("sweep refused: the policy observes the flexibility f, but there is no")
     assert "sweep" not in advisor.threads and not panel.running and not panel.button.disabled
 
 

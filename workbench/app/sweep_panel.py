@@ -2,9 +2,9 @@
 live in the page (the README's ring-angle figure): at each angle the policy's own suggestion,
 preflighted on perturbed scenes (``PolicyAdvisor.sweep``), drawn point by point in a uPlot plot.
 
-The sweep runs on its own thread, so the sliders and the live simulation stay responsive; it is
-for the rope, ring radius and position and f at the moment Sweep was pressed (the folder says so),
-shows its progress, and Stop ends it after the angle in flight.
+The sweep runs on its own thread (``worker.Job``), so the sliders and the live simulation stay
+responsive; it is for the rope, ring radius and position and f at the moment Sweep was pressed
+(the folder says so), shows its progress, and Stop ends it after the angle in flight.
 """
 
 from __future__ import annotations
@@ -17,8 +17,9 @@ import numpy as np
 from workbench.app.controller import RopeController
 from workbench.app.plots import axes
 from workbench.app.policy import PolicyAdvisor, SweepPoint
-from workbench.app.policy_panel import PolicyPanel
+from workbench.app.policy_panel import PolicyPanel, SceneInputs
 from workbench.app.params import RING_ANGLE_DEG
+from workbench.app.worker import Job, failure_text
 
 PLOT_HEIGHT_PX = 200
 SUCCESS_STROKE = "#2a6fdb"
@@ -33,10 +34,9 @@ class SweepPanel:
         self._advisor = advisor
         self._controller = controller
         self._policy = policy
-        self._thread: threading.Thread | None = None
+        self._job = Job("workbench-sweep")
         self._stop = threading.Event()
         self.points: list[SweepPoint] = []
-        self.running = False
         gui = server.gui
         with gui.add_folder("Sweep", expand_by_default=False):
             self.help = gui.add_markdown("success against ring angle for this rope and policy "
@@ -66,6 +66,10 @@ class SweepPanel:
             self.info.content = f"**{advisor.error}** (sweep disabled)"
             self.button.disabled = True
 
+    @property
+    def running(self) -> bool:
+        return self._job.running
+
     def start(self) -> bool:
         """Start a sweep on its own thread; False, with a notice, if one runs or there is no f."""
         if self.running or not self._advisor.available:
@@ -78,7 +82,6 @@ class SweepPanel:
         scenes = int(min(max(self.scenes.value, 1), 64))
         angles = np.radians(np.linspace(RING_ANGLE_DEG.low, RING_ANGLE_DEG.high, n))
         self.points = []
-        self.running = True
         self._stop.clear()
         self.button.disabled, self.stop_button.disabled = True, False
         self.progress.value = 0.0
@@ -87,30 +90,22 @@ class SweepPanel:
                             f"{100 * ring.inner_radius_m:.1f} cm at x {100 * ring.centre_m[0]:.1f} z "
                             f"{100 * ring.centre_m[2]:.1f} cm, {scenes} scenes per angle")
         self.info.content = f"sweeping {n} angles: {self._scene_text}..."
-        self._thread = threading.Thread(target=self._run, args=(ring, material, f, angles, scenes),
-                                        name="workbench-sweep", daemon=True)
-        self._thread.start()
-        return True
+        return self._job.start(lambda: self._run(inputs, angles, scenes), failed=self._failed, ended=self._ended)
 
     def wait(self, timeout_s: float = 120.0) -> bool:
-        thread = self._thread
-        if thread is not None:
-            thread.join(timeout_s)
-        return not self.running
+        return self._job.wait(timeout_s)
 
-    def _run(self, ring, material, f, angles, scenes) -> None:
-        try:
-            self._advisor.sweep(ring, material, f, angles, scenes,
-                                on_point=lambda i, p: self._add(p, i + 1, len(angles)),
-                                should_stop=self._stop.is_set)
-            done = "stopped" if self._stop.is_set() else "done"
-            self.info.content = (f"**sweep {done}** ({len(self.points)} of {len(angles)} angles): "
-                                 f"{self._scene_text}")
-        except Exception as err:  # a scene the simulator refuses: say so, stay usable
-            self.info.content = f"sweep failed: {type(err).__name__}: {err}"
-        finally:
-            self.running = False
-            self.button.disabled, self.stop_button.disabled = False, True
+    def _run(self, inputs: SceneInputs, angles, scenes: int) -> None:
+        self._advisor.sweep(inputs.ring, inputs.material, inputs.f_per_m, angles, scenes,
+                            on_point=lambda i, p: self._add(p, i + 1, len(angles)), should_stop=self._stop.is_set)
+        done = "stopped" if self._stop.is_set() else "done"
+        self.info.content = f"**sweep {done}** ({len(self.points)} of {len(angles)} angles): {self._scene_text}"
+
+    def _failed(self, err: Exception) -> None:  # a scene the simulator refuses: say so, stay usable
+        self.info.content = f"sweep failed: {failure_text(err)}"
+
+    def _ended(self) -> None:
+        self.button.disabled, self.stop_button.disabled = False, True
 
     def _add(self, point: SweepPoint, done: int, total: int) -> None:
         """After each angle (on the sweep's thread): the point joins the plot, the bar moves."""
