@@ -149,8 +149,6 @@ class BatchedRopeSim:
             _alloc((E, blocks), wp.vec3, dev),  # comp
             _alloc((E, blocks), wp.vec3, dev),  # mu (warm-start multipliers)
             _alloc((E, n), wp.vec3, dev),  # warm (J^T mu)
-            _alloc((E, n), int, dev),  # lifting (active-set guess from the last substep)
-            _alloc((E, n), wp.vec3, dev),  # lift_normal
         ]
         self.x = _alloc((E, n), wp.vec3, dev)
         self.v = _alloc((E, n), wp.vec3, dev)
@@ -244,7 +242,7 @@ class BatchedRopeSim:
 
     def _reset_warm_start(self):
         """Forget the warm-start multipliers (their rows change meaning with the grasp)."""
-        for array in self._scratch[-4:]:  # mu, warm, lifting, lift_normal
+        for array in self._scratch[-2:]:  # mu, warm
             array.zero_()
 
     def upload(self):

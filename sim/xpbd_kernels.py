@@ -61,15 +61,11 @@ ACTIVE_SET_PASSES = wp.constant(3)
 TRUST_REGION = wp.constant(0.5)
 """Largest displacement one Newton step may give a particle, in segment lengths."""
 MAX_SPEED = wp.constant(3.0)
+"""Per-particle speed cap [m/s] (with the ring's wall thickness it bounds a substep's travel)."""
 NEWTON_ITERATIONS = wp.constant(3)
 """Newton iterations per substep with contacts at most: another is taken only while the stretch
 residual is above tolerance and halves per iteration; what remains is split. Contact-free steps
 take one (their residual comes from fast rotation, which splitting handles)."""
-LIFT_GUESS = wp.constant(0)
-"""1 starts a particle that the last solve pulled off a surface free. Off: the warm start already
-predicts such a particle off the surface, and the guess made resting contacts chatter."""
-
-"""Per-particle speed cap [m/s] (with the ring's wall thickness it bounds a substep's travel)."""
 
 
 @wp.struct
@@ -555,9 +551,7 @@ def take_step(
     tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp.vec2), jac: wp.array2d(dtype=wp.mat33),
     cval: wp.array2d(dtype=wp.vec3), lower_1: wp.array2d(dtype=wp.mat33), lower_2: wp.array2d(dtype=wp.mat33),
     diag_inv: wp.array2d(dtype=wp.mat33), rhs: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
-    mu: wp.array2d(dtype=wp.vec3),
-    warm: wp.array2d(dtype=wp.vec3), lifting: wp.array2d(dtype=int), lift_normal: wp.array2d(dtype=wp.vec3),
-    solves: wp.array(dtype=int), ring: RingGeom, e: int, n: int, g: int,
+    mu: wp.array2d(dtype=wp.vec3), warm: wp.array2d(dtype=wp.vec3), solves: wp.array(dtype=int), ring: RingGeom, e: int, n: int, g: int,
     clamped: int, pose: wp.vec4, dt: float, model: RopeModel, w_interior: float, rest_length: float,
     radius: float, friction: float, wall_step: float, last_resort: int,
 ) -> float:
@@ -627,15 +621,6 @@ def take_step(
             n1, n2 = add_contact_normal(n1, n2, nr)
             dep = wp.max(dep, dr)
         x[e, p] = xs
-        lift_normal[e, p] = zero
-        if LIFT_GUESS != 0 and lifting[e, p] != 0 and dep > 0.0:
-            # released last substep: start this solve free (the active set's best guess); the
-            # projection above keeps it out of the surface, and it is re-examined after the solve
-            lift_normal[e, p] = n1
-            n1 = zero
-            n2 = zero
-            dep = 0.0
-        lifting[e, p] = 0
         if dep > 0.0:
             touching = 1
         normal_1[e, p] = n1
@@ -672,12 +657,12 @@ def take_step(
                 wpp = particle_inv_mass(w_interior, g, clamped, p, n)
                 # released only when the solve pulls harder than the prediction pressed it in (its
                 # total normal impulse turns negative): a resting contact whose small correction
-                # points outwards keeps its contact instead of chattering
+                # points outwards keeps its contact instead of chattering. A released particle is
+                # not remembered: the warm start predicts it off the surface next substep (starting
+                # it free there as well made resting contacts chatter)
                 thr = depth[e, p] / wp.max(wpp, 1.0e-20)
                 pull2 = wp.dot(n2, fp) > thr
                 pull1 = wp.dot(n1, fp) > thr
-                if pull1 or pull2:
-                    lifting[e, p] = 1  # the next substep starts this particle free
                 if attempt < ACTIVE_SET_PASSES - 1:
                     if pull2:
                         normal_2[e, p] = zero
@@ -692,10 +677,6 @@ def take_step(
             solves[e] = solves[e] + 1
             if released == 0:
                 attempt = ACTIVE_SET_PASSES
-        for p in range(n):
-            ln = lift_normal[e, p]
-            if wp.dot(ln, force[e, p]) > 0.0:
-                lifting[e, p] = 1
         # trust region: a Newton step that would move a particle more than half a segment (a stiff
         # rope released far from equilibrium) is shortened as a whole; later substeps finish it
         largest = float(0.0)
@@ -845,8 +826,6 @@ def simulate_frames(
     comp: wp.array2d(dtype=wp.vec3),  # [env, block] alpha / dt^2
     mu: wp.array2d(dtype=wp.vec3),  # [env, block] last step's multipliers / dt^2 (warm start)
     warm: wp.array2d(dtype=wp.vec3),  # [env, particle] J^T mu
-    lifting: wp.array2d(dtype=int),  # [env, particle] 1 if the last solve pulled it off a surface
-    lift_normal: wp.array2d(dtype=wp.vec3),  # that surface's normal while it starts a solve free
     record: wp.array3d(dtype=wp.vec3),  # [env, k, particle] state after frame (k + 1) * record_every
     record_every: int,
     max_stretch: wp.array(dtype=float),  # running max of |segment| / l
@@ -878,9 +857,8 @@ def simulate_frames(
                 alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
                 pose = gripper_pose(gripper, e, frame, alpha)
                 residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, tangent, lengths,
-                                     jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, warm, lifting,
-                                     lift_normal, solves, ring, e, n, g, clamped, pose, h, model, w_interior,
-                                     rest_length, radius, friction, wall_step, int(split >= MAX_SPLIT))
+                                     jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, warm, solves, ring, e, n,
+                                     g, clamped, pose, h, model, w_interior, rest_length, radius, friction, wall_step, int(split >= MAX_SPLIT))
                 if residual > tolerance and split < MAX_SPLIT:
                     for p in range(n):
                         x[e, p] = x_prev[e, p]
