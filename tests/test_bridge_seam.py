@@ -1,0 +1,144 @@
+"""The seam between the simulator and the arm, pinned (issue 14 item 1): for one scene (a rope
+lying on the table, a ring at theta = 1.43 rad, one action decoded by ``sim.primitive``), the joint
+path the bridge's planner makes of the primitive as the workbench sends it and as a trial sends it,
+and the refusal of a scene whose ring is in the arm's way. The numbers were recorded before the
+seam was restructured: a change of convention that moved the arm moves them."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from sim.primitive import PrimitiveConfig, decode_action
+from sim.ring import Ring
+from workbench.bridge.frames import sim_pose_of_tcp
+from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
+from workbench.bridge.planner import Planner, PlannerConfig, Primitive, ring_from_message
+from workbench.bridge.protocol import ErrorCode, ProtocolError
+
+ROPE_M = np.array([[-0.012 * i, 0.0, 0.0021] for i in range(40)])
+"""A rope as an episode starts (``sim.env.table_rope(0.0)``): straight on the table from its head at
+x = 0 along -x, 40 particles 1.2 cm apart, 0.1 mm above the table's contact with its 2 mm radius."""
+RING = Ring(centre_m=(0.2, 0.0, 0.28), angle_rad=1.43, inner_radius_m=0.015)
+ACTION = (-0.83, 0.62, 0.33, -0.02, 0.31, -0.48, -0.39)
+RING_IN_THE_WAY = Ring(centre_m=(0.2, 0.0, 0.28), angle_rad=0.69, inner_radius_m=0.015)
+ACTION_INTO_THE_RING = (0.95, -0.27, 0.14, 0.14, -0.44, 0.47, 0.98)
+
+TOL_RAD = 1e-4
+"""Joint positions may differ by the IK's tolerance (1e-5 m, 1e-4 rad), not by a convention."""
+TOL_S = 1e-3
+
+
+@pytest.fixture(scope="module")
+def planner():
+    # no bound on the computing time: this machine may be loaded, the plan is what is pinned
+    return Planner(Kinematics(robot_spec("panda")), PlannerConfig(max_planning_time_s=60.0))
+
+
+def scene(ring: Ring, action) -> SimpleNamespace:
+    """The decoded primitive in the shape of the workbench's suggestion."""
+    d = decode_action(np.array([action]), np.array([ring.centre_m]), np.array([ring.angle_rad]), len(ROPE_M),
+                      PrimitiveConfig())
+    return SimpleNamespace(rope_m=ROPE_M, grasp_index=int(d["grasp_index"][0]), start_pose=d["start_pose"][0],
+                           end_pose=d["end_pose"][0], ring=ring)
+
+
+def workbench_messages(s):
+    from workbench.app.robot import ring_obstacle, suggestion_primitive
+
+    return suggestion_primitive(s), ring_obstacle(s.ring)
+
+
+def trial_messages(s, planner):
+    """What ``workbench.trial.run.plan_and_execute`` plans: the primitive compensated for the rope held
+    below the TCP, measured on a first plan."""
+    from workbench.app.robot import ring_obstacle
+    from workbench.trial.run import bridge_primitive
+
+    grasp = s.rope_m[s.grasp_index]
+    lift = PrimitiveConfig().lift_height_m
+    first = plan(planner, bridge_primitive(grasp, s.start_pose, s.end_pose, lift), ring_obstacle(s.ring))
+    descend = next(seg for seg in first.segments if seg.name == "descend")
+    below = max(tcp_sim(planner, descend.q[-1])[2] - float(grasp[2]), 0.0)
+    return bridge_primitive(grasp, s.start_pose, s.end_pose, lift, below), ring_obstacle(s.ring)
+
+
+def plan(planner, primitive: dict, ring: dict):
+    return planner.plan_primitive(Primitive.from_message(primitive), READY_Q, ring=ring_from_message(ring))
+
+
+def tcp_sim(planner, q) -> np.ndarray:
+    return np.array(sim_pose_of_tcp(planner.baseMsim.inverse() * planner.kin.fk(q)))
+
+
+def summary(p) -> dict:
+    """Per segment: its duration and the joints halfway and at its end."""
+    return {seg.name: (seg.duration_s, seg.q[len(seg.q) // 2], seg.q[-1]) for seg in p.segments}
+
+
+def assert_pinned(p, pinned) -> None:
+    got = summary(p)
+    assert list(got) == list(pinned)
+    for name, (duration, mid, end) in pinned.items():
+        assert got[name][0] == pytest.approx(duration, abs=TOL_S), name
+        np.testing.assert_allclose(got[name][1], mid, atol=TOL_RAD, err_msg=f"{name}: halfway")
+        np.testing.assert_allclose(got[name][2], end, atol=TOL_RAD, err_msg=f"{name}: end")
+
+
+# (duration [s], joints halfway [rad], joints at the end [rad]) per segment, recorded at efcc8e7
+WORKBENCH_PLAN = {
+    "approach": (4.3810,
+        (0.2170220, -0.4693867, -0.1302534, -2.3805012, -0.0624296, 1.9139194, 0.0816655),
+        (0.3394169, -0.1075294, -0.2311474, -2.2606880, -0.0294952, 2.1557970, -0.6595497)),
+    "descend": (2.4430,
+        (0.3341195, 0.1689007, -0.2255648, -2.3889728, 0.0677307, 2.5526130, -0.7300845),
+        (0.2592753, 0.5242081, -0.1224967, -2.3357203, 0.2146397, 2.8503519, -0.8381630)),
+    "lift": (2.4390,
+        (0.3413058, 0.1686458, -0.2326290, -2.3889009, 0.0696453, 2.5519651, -0.7314509),
+        (0.3496576, -0.1077923, -0.2411784, -2.2606799, -0.0308255, 2.1557656, -0.6585476)),
+    "transfer": (2.7470,
+        (0.4027983, -0.1093898, -0.2730701, -2.2551462, 0.4246599, 2.1582356, -0.8912002),
+        (0.4498286, -0.0772372, -0.2952291, -2.2506173, 0.8748264, 2.1069180, -1.1267499)),
+    "insert": (0.5170,
+        (0.4761796, -0.0677626, -0.2571089, -2.2407987, 0.8124215, 2.1654948, -1.0433274),
+        (0.5001621, -0.0526566, -0.2230318, -2.2256769, 0.7447889, 2.2113332, -0.9566430)),
+}
+TRIAL_PLAN = {
+    "approach": (4.3810,
+        (0.2170220, -0.4693867, -0.1302534, -2.3805012, -0.0624296, 1.9139194, 0.0816655),
+        (0.3394169, -0.1075294, -0.2311474, -2.2606880, -0.0294952, 2.1557970, -0.6595497)),
+    "descend": (2.4430,
+        (0.3341195, 0.1689007, -0.2255648, -2.3889728, 0.0677307, 2.5526130, -0.7300845),
+        (0.2592753, 0.5242081, -0.1224967, -2.3357203, 0.2146397, 2.8503519, -0.8381630)),
+    "lift": (2.4390,
+        (0.3413058, 0.1686458, -0.2326290, -2.3889009, 0.0696453, 2.5519651, -0.7314509),
+        (0.3496576, -0.1077923, -0.2411784, -2.2606799, -0.0308255, 2.1557656, -0.6585476)),
+    "transfer": (2.7060,
+        (0.3998236, -0.1142130, -0.2763121, -2.2517106, 0.4167429, 2.1493839, -0.8898212),
+        (0.4456735, -0.0877814, -0.3038507, -2.2462145, 0.8612555, 2.0912405, -1.1200040)),
+    "insert": (0.5180,
+        (0.4715578, -0.0794212, -0.2644931, -2.2368739, 0.7995571, 2.1492289, -1.0367759),
+        (0.4952712, -0.0650203, -0.2287666, -2.2218287, 0.7322382, 2.1948704, -0.9496667)),
+}
+REFUSAL = ("insert", [["panda_link7", "ring"], ["panda_hand", "ring"]], 1.389)
+"""(segment, colliding pairs, time into the segment [s]) of the refusal, recorded at efcc8e7."""
+
+
+def test_the_workbench_plans_the_suggestion_as_it_did(planner):
+    assert_pinned(plan(planner, *workbench_messages(scene(RING, ACTION))), WORKBENCH_PLAN)
+
+
+def test_a_trial_plans_the_primitive_as_it_did(planner):
+    assert_pinned(plan(planner, *trial_messages(scene(RING, ACTION), planner)), TRIAL_PLAN)
+
+
+def test_a_ring_in_the_way_is_refused_where_it_was(planner):
+    with pytest.raises(ProtocolError) as err:
+        plan(planner, *workbench_messages(scene(RING_IN_THE_WAY, ACTION_INTO_THE_RING)))
+    assert err.value.code == ErrorCode.COLLISION
+    d = err.value.details
+    assert (d["segment"], d["pairs"]) == REFUSAL[:2]
+    assert d["t_s"] == pytest.approx(REFUSAL[2], abs=TOL_S)
+
