@@ -82,6 +82,7 @@ class Advisor:
         self.outcome = None
         self.threads: dict[str, list[str]] = {}
         self.in_call = threading.Event()
+        self.plannable = True
 
     def _enter(self, what: str):
         self.threads.setdefault(what, []).append(threading.current_thread().name)
@@ -106,7 +107,7 @@ class Advisor:
             action=np.zeros(7), candidate_success=[0.5, 0.8], predicted_interval=(0.6, 0.9), predicted_success=0.8,
             source="search", twins=16, candidates=[1, 2], rollouts=32, seconds=1.0, stages=["explore"],
             plan_checks=0, plan_refusals=0)
-        return suggestion(ring, material, f), decision
+        return (suggestion(ring, material, f) if self.plannable else None), decision
 
     def preflight(self, s, config=None):
         self._enter("preflight")
@@ -263,6 +264,29 @@ def test_a_twin_search_runs_off_the_callers_thread_refuses_a_second_start_and_ad
     assert panel.search_plot.visible
     assert not panel.searching and not panel.suggest_button.disabled and not panel.preflight_button.disabled
     assert not panel.search_progress.visible and not panel.cancel_button.visible
+
+
+def test_a_twin_search_with_nothing_plannable_suggests_nothing_and_says_so(server):
+    panel, _ = policy_panel(server)
+    advisor = panel._advisor
+    advisor.plannable = False
+    advisor.gate.set()
+    assert panel.search_async() and panel.wait_search(10)
+    assert panel.search_info.content.startswith("twin search: **no candidate the arm can plan**")
+    assert panel.suggestion is None and panel.search_plot.visible and not panel.suggest_button.disabled
+
+
+def test_a_failure_while_showing_the_searchs_choice_is_shown_too_and_the_folder_stays_usable(server):
+    panel, _ = policy_panel(server)
+    panel._advisor.gate.set()
+
+    def broken(s):
+        raise RuntimeError("the scene refused a marker")
+
+    panel._markers.show = broken
+    assert panel.search_async() and panel.wait_search(10)
+    assert panel.search_info.content == "twin search failed: RuntimeError: the scene refused a marker"
+    assert not panel.searching and not panel.suggest_button.disabled and not panel.cancel_button.visible
 
 
 def test_a_failed_twin_search_says_why_and_leaves_the_folder_usable(server):

@@ -1,7 +1,8 @@
 """The Policy folder: Suggest (the policy's primitive drawn in the scene), Preview (played in the live
 simulation) and Preflight (the same primitive on perturbed scenes, batched: the predicted success
 rate). Without a loadable policy the folder says "policy missing: <reason>" and its buttons stay
-disabled. Work that takes long (a preflight, ~1-2 s) runs on its own thread, buttons disabled.
+disabled. Work that takes long (a preflight, ~1-2 s) runs on its own thread (``worker.Job``),
+buttons disabled.
 
 Suggest offers two methods (``method``): the policy alone (its deterministic action), or the policy
 and the twin search (``PolicyAdvisor.search``, issue 16), which runs on its own thread with a
@@ -28,6 +29,7 @@ from workbench.app.plots import axes
 from workbench.app.flexibility import FlexibilityMonitor
 from workbench.app.policy import PolicyAdvisor, PreflightResult, Suggestion
 from workbench.app.scene import SuggestionMarkers
+from workbench.app.worker import Job, failure_text
 
 GNN_SOURCE = "GNN estimate of the simulated rope"
 POLICY_METHOD = "policy"
@@ -83,9 +85,9 @@ class PolicyPanel:
         """The last Preflight of a searched primitive over the search's own twins (``TwinSearch.preflight``)."""
         self.decision = None
         """The twin search's ``models.twin_search.Decision`` behind the suggestion (None: the policy's)."""
-        self.searching = False
+        self._search_job = Job("workbench-twin-search")
         self._cancel = threading.Event()
-        self._search_thread: threading.Thread | None = None
+        self._preflight_job = Job("workbench-preflight")
         import viser.uplot as uplot
 
         gui = server.gui
@@ -144,8 +146,16 @@ class PolicyPanel:
     def enabled(self) -> bool:
         return self._advisor.available
 
-    def _enable(self, busy: bool = False) -> None:
-        on = self._advisor.available and not busy and not self.searching
+    @property
+    def searching(self) -> bool:
+        """Whether the twin search runs (from Suggest until its result and controls are back)."""
+        return self._search_job.running
+
+    def _enable(self, busy: bool | None = None) -> None:
+        """The controls on, unless the policy is missing or ``busy`` (a job of this folder runs;
+        default: whether the twin search does)."""
+        busy = self.searching if busy is None else busy
+        on = self._advisor.available and not busy
         self.suggest_button.disabled = not on
         self.method.disabled = not on
         self.scenes.disabled = not on
@@ -212,44 +222,26 @@ class PolicyPanel:
         inputs = self.scene_inputs("twin search refused")
         if inputs is None:
             return False
-        self.searching = True
         self._cancel.clear()
-        self._enable()
+        self._enable(busy=True)
         self.search_progress.value = 0.0
         self.search_progress.visible = self.cancel_button.visible = True
         self.search_info.content = "twin search starting (building the twins and the arm's planner)..."
-        self._search_thread = threading.Thread(target=self._search, args=(inputs,),
-                                               name="workbench-twin-search", daemon=True)
-        self._search_thread.start()
-        return True
+        return self._search_job.start(lambda: self._search_and_adopt(inputs), failed=self._search_failed,
+                                      ended=self._search_ended)
 
     def wait_search(self, timeout_s: float = 120.0) -> bool:
-        thread = self._search_thread
-        if thread is not None:
-            thread.join(timeout_s)
-        return not self.searching
+        return self._search_job.wait(timeout_s)
 
     def _search_progressed(self, done: int, total: int, stage: str) -> None:
         self.search_progress.value = round(100.0 * min(done / max(total, 1), 1.0), 1)
         self.search_info.content = f"twin search: **{stage}**, {done}/{total} rollouts..."
 
-    def _search(self, inputs: SceneInputs) -> None:
-        from models.twin_search import SearchCancelled
-
-        try:
-            suggestion, decision = self._advisor.search(inputs.ring, inputs.material, inputs.f_per_m,
-                                                        progress=self._search_progressed,
-                                                        cancelled=self._cancel.is_set, time_budget_s=SEARCH_BUDGET_S)
-        except SearchCancelled:
-            self.search_info.content = "twin search **cancelled**: the suggestion is as it was"
-            return
-        except Exception as err:  # a scene the simulator refuses, a planner error: say so, stay usable
-            self.search_info.content = f"twin search failed: {type(err).__name__}: {err}"
-            return
-        finally:
-            self.searching = False
-            self.search_progress.visible = self.cancel_button.visible = False
-            self._enable()
+    def _search_and_adopt(self, inputs: SceneInputs) -> None:
+        """The twin search's thread: search, then show its candidates and adopt its choice."""
+        suggestion, decision = self._advisor.search(inputs.ring, inputs.material, inputs.f_per_m,
+                                                    progress=self._search_progressed,
+                                                    cancelled=self._cancel.is_set, time_budget_s=SEARCH_BUDGET_S)
         self._show_candidates(decision)
         if suggestion is None:
             self.search_info.content = (f"twin search: **no candidate the arm can plan** ({decision.plan_checks} asked of "
@@ -265,6 +257,18 @@ class PolicyPanel:
             f"{len(decision.candidates)} candidates, {decision.rollouts} rollouts in {decision.seconds:.1f} s "
             f"({', '.join(decision.stages)})"
             + (f" · planner asked {decision.plan_checks}, refused {decision.plan_refusals}" if decision.plan_checks else ""))
+
+    def _search_failed(self, err: Exception) -> None:
+        from models.twin_search import SearchCancelled
+
+        if isinstance(err, SearchCancelled):
+            self.search_info.content = "twin search **cancelled**: the suggestion is as it was"
+        else:  # a scene the simulator refuses, a planner error: say so, stay usable
+            self.search_info.content = f"twin search failed: {failure_text(err)}"
+
+    def _search_ended(self) -> None:
+        self.search_progress.visible = self.cancel_button.visible = False
+        self._enable(busy=False)  # the search's last word: it counts as running until this returns
 
     def _show_candidates(self, decision) -> None:
         """The histogram of the candidates' success rates (bars drawn as a filled outline)."""
@@ -364,8 +368,12 @@ class PolicyPanel:
         self.preview_outcome = outcome
         self.preview_info.content = outcome
 
-    def preflight_async(self) -> None:
-        threading.Thread(target=self.preflight, name="workbench-preflight", daemon=True).start()
+    def preflight_async(self) -> bool:
+        """Run ``preflight`` on the Preflight's thread; False (nothing started) while one runs."""
+        return self._preflight_job.start(self.preflight, failed=self._preflight_failed)
+
+    def _preflight_failed(self, err: Exception) -> None:
+        self.preflight_info.content = f"preflight failed: {failure_text(err)}"
 
     def preflight(self) -> PreflightResult | None:
         """Run the preflight now (blocking); the folder shows the result."""
@@ -386,7 +394,7 @@ class PolicyPanel:
             try:
                 r = self._advisor.preflight(s, config)
             except Exception as err:  # a perturbed scene the simulator refuses: say so, stay usable
-                self.preflight_info.content = f"preflight failed: {type(err).__name__}: {err}"
+                self._preflight_failed(err)
                 return None
             self.preflight_result = r
             self.preflight_info.content = (
@@ -399,7 +407,7 @@ class PolicyPanel:
                 try:
                     t = self._advisor.twin_preflight(s, scenes)
                 except Exception as err:
-                    self.preflight_info.content += f"  \non the twin search's twins: failed ({type(err).__name__}: {err})"
+                    self.preflight_info.content += f"  \non the twin search's twins: failed ({failure_text(err)})"
                     return r
                 self.twin_preflight_result = t
                 lo, hi = t["interval"]
