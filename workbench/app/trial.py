@@ -2,13 +2,14 @@
 
 ``PageTrial`` runs a trial of the page's scene (its rope preset, its ring: ``sample_scene`` for the
 rest, with the page's ring in place of a drawn one, so the arm goes to the ring on the page) on the
-workbench's own bridge (``RobotLink``'s process), on a thread of its own, stage by stage, as
-``workbench.trial.run.run_trial`` composes them: ``perceive_scene`` (the rendered estimation frame
-and the perceived rope over it, f and the ring pose beside the truth), ``decide`` (the page's policy
-on what was perceived), the arm brought to its ready pose, ``plan_and_execute`` (the bridge plans and
-runs the primitive while the page's rope follows the arm's TCP, as in a Run), ``clamp_trajectory``
-and ``rope_outcome`` (the trial's true rope driven by the executed trajectory, judged as Table II
-judges). Each stage's refusal (``TrialRefused``) ends the trial as a failure named by its stage.
+workbench's own bridge (``RobotLink``'s process), on a thread of its own (``worker.Job``), stage by
+stage, as ``workbench.trial.run.run_trial`` composes them: ``perceive_scene`` (the rendered
+estimation frame and the perceived rope over it, f and the ring pose beside the truth), ``decide``
+(the page's policy on what was perceived), the arm brought to its ready pose, ``plan_and_execute``
+(the bridge plans and runs the primitive while the page's rope follows the arm's TCP, as in a Run),
+``clamp_trajectory`` and ``rope_outcome`` (the trial's true rope driven by the executed trajectory,
+judged as Table II judges). Each stage's refusal (``TrialRefused``) ends the trial as a failure
+named by its stage.
 
 Composed here rather than by calling ``run_trial`` because the page shows each stage as it
 finishes (``run_trial`` returns only at the end), keeps the page's own safety rules (the Arm tick
@@ -32,6 +33,7 @@ from typing import Callable
 import numpy as np
 
 from workbench.app.robot import RobotLink, ring_obstacle
+from workbench.app.worker import Job, failure_text
 
 MAX_LISTED = 6
 """Trials the page lists (the latest first)."""
@@ -81,7 +83,8 @@ class PageTrial:
         self._advisor = advisor
         self._on_change = on_change
         self._lock = threading.Lock()
-        self._thread: threading.Thread | None = None
+        """Held by ``start``: two presses cannot both pass its checks and start the job."""
+        self._job = Job("workbench-trial")
         self._env = None
         self._held: dict = {}
         self.view: PageTrialView | None = None
@@ -91,8 +94,8 @@ class PageTrial:
 
     @property
     def running(self) -> bool:
-        t = self._thread
-        return t is not None and t.is_alive()
+        """From ``start`` until the trial is listed and its outcome handed to the link."""
+        return self._job.running
 
     def start(self, dlo: str, ring, client_id: int | None = None) -> bool:
         """Run one trial of ``dlo`` (a ``sim.materials.PRESETS`` name of the paper's DLOs) with the
@@ -100,23 +103,24 @@ class PageTrial:
         from sim.materials import PRESETS
 
         link = self._link
-        if self.running:
-            link._notify("Trial refused: a trial is already running")
-            return False
-        if not self._advisor.available:
-            link._notify(f"Trial refused: {self._advisor.error}")
-            return False
-        if dlo not in PRESETS:
-            link._notify(f"Trial refused: the rope is {dlo!r}; a trial needs one of the rope presets "
-                         f"({', '.join(PRESETS)}): choose one in Rope")
-            return False
-        if not link.begin_trial(client_id):
-            return False
-        self.count += 1
-        self.view = PageTrialView(self.count, dlo, round(math.degrees(ring.angle_rad), 1))
-        self._thread = threading.Thread(target=self._run, args=(self.view, dlo, ring, link.stops),
-                                        name="workbench-trial", daemon=True)
-        self._thread.start()
+        with self._lock:
+            if self.running:
+                link._notify("Trial refused: a trial is already running")
+                return False
+            if not self._advisor.available:
+                link._notify(f"Trial refused: {self._advisor.error}")
+                return False
+            if dlo not in PRESETS:
+                link._notify(f"Trial refused: the rope is {dlo!r}; a trial needs one of the rope presets "
+                             f"({', '.join(PRESETS)}): choose one in Rope")
+                return False
+            if not link.begin_trial(client_id):
+                return False
+            self.count += 1
+            view = self.view = PageTrialView(self.count, dlo, round(math.degrees(ring.angle_rad), 1))
+            t0, stops = time.perf_counter(), link.stops
+            self._job.start(lambda: self._stages(view, dlo, ring, stops), failed=lambda err: self._failed(view, err),
+                            ended=lambda: self._ended(view, t0))  # not running (checked above, under the lock)
         self._changed()
         return True
 
@@ -133,16 +137,19 @@ class PageTrial:
         view.stage, view.progress = stage, PROGRESS[stage]
         self._changed()
 
-    def _run(self, view: PageTrialView, dlo: str, ring, stops: int) -> None:
+    @staticmethod
+    def _failed(view: PageTrialView, err: Exception) -> None:
+        """A stage's refusal ends the trial as a failure of that stage; anything else (a bug, a
+        library error) as a failure of the stage it raised in, named in words: the page stays usable."""
         from workbench.trial.run import TrialRefused
 
-        t0 = time.perf_counter()
-        try:
-            self._stages(view, dlo, ring, stops)
-        except TrialRefused as exc:
-            view.success, view.failed_stage, view.reason = False, exc.stage, exc.reason
-        except Exception as exc:  # a bug or a library error: the page says so and stays usable
-            view.success, view.failed_stage, view.reason = False, view.stage, f"{type(exc).__name__}: {exc}"
+        if isinstance(err, TrialRefused):
+            view.success, view.failed_stage, view.reason = False, err.stage, err.reason
+        else:
+            view.success, view.failed_stage, view.reason = False, view.stage, failure_text(err)
+
+    def _ended(self, view: PageTrialView, t0: float) -> None:
+        """However it ended: listed, and its outcome handed to the link (the arm's motion is over)."""
         view.seconds = time.perf_counter() - t0
         view.stage, view.progress = "done", 1.0
         self.trials.appendleft(view)
