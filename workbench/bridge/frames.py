@@ -1,4 +1,4 @@
-"""The frames contract between the simulator and the robot (ARCHITECTURE.md, issue 5).
+"""The frames contract between the simulator and the robot (ARCHITECTURE.md, PROTOCOL.md "Frames").
 
 Simulator frame: SI units, z up, table surface at z = 0, insertion plane = world x-z plane
 (plane normal +y). A gripper pose is (x, y, z, pitch): the TCP position and a rotation by
@@ -13,11 +13,8 @@ front of the robot: sim +x -> base +y, sim +y -> base -x, sim +z -> base +z, and
 origin sits at base (0.5, 0.1, 0) (the robot is mounted on the table top, z = 0). The robot
 base thus stands at sim (x, y) = (-0.1, +0.5), beside the insertion plane and facing it, halfway
 between the rope (lying along sim -x from its head at x 0.00 +- 0.05, so x -0.52 .. 0.05) and
-the ring (x 0.20 +- 0.05, 0.25-0.35 m above the table). The task spans about 0.8 m along sim x; laid along base y it stays
-within the Panda's reach. The earlier default (the same axes, origin 0.45 m along base +x) put
-the grasps near the head 0.05 .. 0.13 m in front of the base, outside the workspace box or
-without IK solution, and refused every trained policy's primitive before its insertion
-(``dlo policy reach`` measures how many a policy's primitives plan).
+the ring (x 0.20 +- 0.05, 0.25-0.35 m above the table). The task spans about 0.8 m along sim x;
+laid along base y it stays within the Panda's reach.
 
 The ring is an annulus of the simulator frame: centre, axis direction
 R_y(axis_angle) (1, 0, 0) in the x-z plane, inner radius, outer radius and depth.
