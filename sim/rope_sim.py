@@ -87,6 +87,23 @@ def _alloc(shape, dtype, device):
     return wp.zeros(shape, dtype=dtype, device=device)
 
 
+_PARTICLE_SCRATCH = ("x_start", "v_start", "normal_1", "normal_2", "depth", "correction", "warm_force")
+_SLOT_SCRATCH = ("jac",)
+"""Fields of ``xpbd_kernels.StepScratch`` with a row per particle, and per block and particle slot;
+the others have one per segment (constraint block)."""
+
+
+def alloc_scratch(num_envs: int, num_particles: int, device) -> K.StepScratch:
+    """Zeroed working arrays of the kernel's substep for E environments of n particles (shapes and
+    units in ``xpbd_kernels.StepScratch``)."""
+    scratch = K.StepScratch()
+    segments = num_particles - 1
+    for name, var in K.StepScratch.vars.items():
+        rows = num_particles if name in _PARTICLE_SCRATCH else 3 * segments if name in _SLOT_SCRATCH else segments
+        setattr(scratch, name, _alloc((num_envs, rows), var.type.dtype, device))
+    return scratch
+
+
 def _read(array) -> np.ndarray:
     """Host copy of a Warp array, also of the strided (env-minor) views used on CUDA."""
     if array.is_contiguous:
@@ -120,7 +137,6 @@ class BatchedRopeSim:
         self.num_particles = int(num_particles)
         self.timing = timing
         E, n = self.num_envs, self.num_particles
-        blocks = n - 1  # one 3x3 block of constraint rows (stretch, bend_1, bend_2) per segment
         dev = self.device
         self.model = K.RopeModel()
         for names, dtype in ((FLOAT_FIELDS, float), (INT_FIELDS, int), (VEC3_FIELDS, wp.vec3)):
@@ -131,25 +147,7 @@ class BatchedRopeSim:
         self._host = {  # host mirrors of the model's arrays, uploaded on change
             name: getattr(self.model, name).numpy().copy() for name in FLOAT_FIELDS + INT_FIELDS + VEC3_FIELDS
         }
-        self._scratch = [  # in the kernel's argument order, after x and v
-            _alloc((E, n), wp.vec3, dev),  # x_prev
-            _alloc((E, n), wp.vec3, dev),  # v_prev
-            _alloc((E, n), wp.vec3, dev),  # normal_1
-            _alloc((E, n), wp.vec3, dev),  # normal_2
-            _alloc((E, n), float, dev),  # depth
-            _alloc((E, n), wp.vec3, dev),  # force
-            _alloc((E, blocks), wp.vec3, dev),  # tangent (per segment)
-            _alloc((E, blocks), wp.vec2, dev),  # lengths: (length, 1 / length) per segment
-            _alloc((E, 3 * blocks), wp.mat33, dev),  # jac (one gradient block per block and particle slot)
-            _alloc((E, blocks), wp.vec3, dev),  # cval (-C)
-            _alloc((E, blocks), wp.mat33, dev),  # lower_1 (block Cholesky factor)
-            _alloc((E, blocks), wp.mat33, dev),  # lower_2
-            _alloc((E, blocks), wp.mat33, dev),  # diag_inv
-            _alloc((E, blocks), wp.vec3, dev),  # rhs (then lambda)
-            _alloc((E, blocks), wp.vec3, dev),  # comp
-            _alloc((E, blocks), wp.vec3, dev),  # mu (warm-start multipliers)
-            _alloc((E, n), wp.vec3, dev),  # warm (J^T mu)
-        ]
+        self._scratch = alloc_scratch(E, n, dev)
         self.x = _alloc((E, n), wp.vec3, dev)
         self.v = _alloc((E, n), wp.vec3, dev)
         self.max_stretch = wp.zeros(E, dtype=float, device=dev)
@@ -241,9 +239,9 @@ class BatchedRopeSim:
         self._reset_warm_start()
 
     def _reset_warm_start(self):
-        """Forget the warm-start multipliers (their rows change meaning with the grasp)."""
-        for array in self._scratch[-2:]:  # mu, warm
-            array.zero_()
+        """Forget the warm-start multipliers (their rows change meaning with the grasp); they are the
+        only scratch a substep carries to the next."""
+        self._scratch.mu.zero_()
 
     def upload(self):
         """Copy the host-side parameters to the device."""
@@ -347,8 +345,8 @@ class BatchedRopeSim:
     def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
         wp.launch(
             K.simulate_frames, dim=env_count,
-            inputs=[self.model, gripper, frame_begin, frame_count, self.timing.substeps,
+            inputs=[self.model, self._scratch, gripper, frame_begin, frame_count, self.timing.substeps,
                     self.timing.substep_dt_s, self.num_particles, env_offset, self.x, self.v,
-                    *self._scratch, record, record_every, self.max_stretch, self.diverged, self.splits, self.solves],
+                    record, record_every, self.max_stretch, self.diverged, self.splits, self.solves],
             device=self.device,
         )

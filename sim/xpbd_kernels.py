@@ -39,6 +39,14 @@ l / (2 EI)). Each block touches three consecutive particles starting at ``block_
 blocks i and i - 3 share at most the clamped particle (which does not move): the block band has
 half-width 2.
 
+Code layout: ``simulate_frames`` (one thread per environment) runs the error control over the
+substeps of a frame; ``take_step`` is one substep and reads top-down as the physics does:
+``warm_start``, ``predict``, then per Newton iteration ``build_jacobian``, ``solve_active_set``
+(``solve_constraints``, ``release_pulling_contacts``), ``trust_region``, ``apply_correction``,
+``coulomb_friction``, ``project_new_contacts``, ``stretch_sweeps`` and ``stretch_repair``. The
+per-environment constants are a ``RopeModel``, what one substep derives from them a ``Substep``,
+and its working arrays a ``StepScratch``.
+
 Imports nothing from models/ or workbench/.
 """
 
@@ -57,7 +65,8 @@ RESIDUAL_TOLERANCE = wp.constant(0.005)
 MAX_SPLIT = wp.constant(32)
 """A substep is halved at most log2(MAX_SPLIT) times."""
 ACTIVE_SET_PASSES = wp.constant(3)
-"""Solves per substep at most: contacts that pull are dropped and the solve repeated."""
+"""Exact solves per Newton iteration at most: contacts that pull are dropped and the solve repeated
+(a correction iteration takes one)."""
 TRUST_REGION = wp.constant(0.5)
 """Largest displacement one Newton step may give a particle, in segment lengths."""
 MAX_SPEED = wp.constant(3.0)
@@ -92,11 +101,132 @@ class RopeModel:
     table_z: float  # table surface height [m]
 
 
+@wp.struct
+class StepScratch:
+    """The substep's working arrays, for every environment; one thread uses row [e] of each.
+
+    Shapes: E environments, n particles, n - 1 segments, each segment one constraint block of
+    three rows (stretch, bend_1, bend_2). Only ``mu`` is carried from one substep to the next
+    (the warm start); every other field is written before it is read within a substep, so a
+    caller zeroes ``mu`` alone to forget the past. A row's multiplier lambda is in [N s^2] for
+    stretch and [N m s^2] for bending (lambda / dt^2 is the row's force or moment).
+    """
+
+    x_start: wp.array2d(dtype=wp.vec3)
+    """(E, n) positions at the substep's start [m]: the contact paths' origin, the velocity
+    update's, and what a rejected substep returns to."""
+    v_start: wp.array2d(dtype=wp.vec3)
+    """(E, n) velocities at the substep's start [m/s], restored with x_start."""
+    normal_1: wp.array2d(dtype=wp.vec3)
+    """(E, n) unit normal of a particle's first contact (table or ring), zero when free."""
+    normal_2: wp.array2d(dtype=wp.vec3)
+    """(E, n) unit normal of a second contact, orthogonal to normal_1; zero unless normal_1 is set."""
+    depth: wp.array2d(dtype=float)
+    """(E, n) how far the prediction was projected out of a surface [m], then, after the solve,
+    the normal load for friction [m]."""
+    correction: wp.array2d(dtype=wp.vec3)
+    """(E, n) J^T dlambda of the last solve [N s^2]; W times it is the particle's correction [m]."""
+    warm_force: wp.array2d(dtype=wp.vec3)
+    """(E, n) J^T mu, last substep's constraint forces at the current positions [N]; also the
+    iterate that a correction Newton iteration starts from [m]."""
+    tangent: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) unit tangent of each segment at the current iterate."""
+    lengths: wp.array2d(dtype=wp.vec2)
+    """(E, n - 1) (length [m], 1 / length [1/m]) of each segment; also the stretch repair's
+    elimination coefficients."""
+    jac: wp.array2d(dtype=wp.mat33)
+    """(E, 3 (n - 1)) [e, 3 i + slot]: gradients of block i's rows with respect to particle
+    block_base(i) + slot, one row per constraint (stretch [-], bend [1/m])."""
+    minus_c: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) -C of each block's rows (stretch [m], bend [-])."""
+    compliance: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) alpha / dt^2 of each block's rows (stretch [1/kg], bend [1/(kg m^2)])."""
+    lower_1: wp.array2d(dtype=wp.mat33)
+    """(E, n - 1) Cholesky factor block L_{i,i-1} of J W J^T + alpha / dt^2."""
+    lower_2: wp.array2d(dtype=wp.mat33)
+    """(E, n - 1) Cholesky factor block L_{i,i-2}."""
+    diag_inv: wp.array2d(dtype=wp.mat33)
+    """(E, n - 1) inverse of the diagonal factor block, L_ii^-1."""
+    rhs: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) the forward substitution's values, then dlambda, then lambda, per row."""
+    mu: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) the multipliers the next solve starts from, / dt^2 (stretch [N], bend [N m]):
+    last substep's at a substep's start (the warm start)."""
+
+
+@wp.struct
+class Substep:
+    """What one environment's substep needs besides its arrays, derived once per substep by
+    ``substep_constants`` from the model, the step length and the gripper's pose."""
+
+    e: int  # environment
+    n: int  # particles
+    g: int  # the clamped particle
+    clamped: int  # 1 while the gripper holds particle g
+    last_resort: int  # 1 when the caller cannot split the substep further
+    w_interior: float  # inverse mass of an interior particle [1/kg]
+    rest_length: float  # l [m]
+    radius: float  # rope radius [m]
+    friction: float  # Coulomb coefficient [-]
+    dt: float  # substep length [s]
+    dt2: float  # dt^2 [s^2]
+    inv_dt: float  # [1/s]
+    inv_dt2: float  # [1/s^2]
+    stretch_alpha: float  # alpha / dt^2 of a stretch row [1/kg]
+    bend_alpha: float  # alpha / dt^2 of an interior joint's bending rows [1/(kg m^2)]
+    drag: float  # fraction of the velocity kept by the damping over one substep [-]
+    max_speed: float  # speed cap of the prediction [m/s]
+    gravity_dv: wp.vec3  # velocity gravity adds in one substep [m/s]
+    floor_z: float  # lowest height of a particle's centre: the table plus the radius [m]
+    pivot_floor: float  # smallest pivot [1/kg]: a row whose only free direction contacts removed stays solvable
+    clamp_position: wp.vec3  # the gripper's position [m]
+    clamp_tangent: wp.vec3  # the rope's direction in the jaws (the gripper's pitch, in the x-z plane)
+
+
 @wp.func
-def block_base(i: int, g: int, clamped: int) -> int:
-    if clamped == 0 or i >= g:
+def substep_constants(model: RopeModel, e: int, n: int, pose: wp.vec4, dt: float, last_resort: int) -> Substep:
+    sub = Substep()
+    sub.e = e
+    sub.n = n
+    sub.g = model.grasp_index[e]
+    sub.clamped = model.clamped[e]
+    sub.last_resort = last_resort
+    sub.w_interior = model.inv_mass[e]
+    sub.rest_length = model.rest_length[e]
+    sub.radius = model.radius[e]
+    sub.friction = model.friction[e]
+    sub.dt = dt
+    sub.dt2 = dt * dt
+    sub.inv_dt = 1.0 / dt
+    sub.inv_dt2 = sub.inv_dt * sub.inv_dt
+    # XPBD's compliance enters the dual system as alpha / dt^2
+    sub.stretch_alpha = model.stretch_compliance[e] * sub.inv_dt2
+    sub.bend_alpha = model.bend_compliance[e] * sub.inv_dt2
+    sub.drag = wp.max(0.0, 1.0 - model.damping[e] * dt)
+    sub.max_speed = wp.min(MAX_SPEED * dt, model.wall_step[e]) * sub.inv_dt  # never further than the wall is thick
+    sub.gravity_dv = model.gravity * dt
+    sub.floor_z = model.table_z + sub.radius
+    sub.pivot_floor = 1.0e-6 * sub.w_interior
+    sub.clamp_position = wp.vec3(pose[0], pose[1], pose[2])
+    sub.clamp_tangent = wp.vec3(wp.cos(pose[3]), 0.0, -wp.sin(pose[3]))
+    return sub
+
+
+@wp.func
+def block_base(sub: Substep, i: int) -> int:
+    """First of the three consecutive particles that block i's rows touch."""
+    if sub.clamped == 0 or i >= sub.g:
         return i - 1
     return i
+
+
+@wp.func
+def particle_inv_mass(sub: Substep, p: int) -> float:
+    if sub.clamped != 0 and p == sub.g:
+        return 0.0
+    if p == 0 or p == sub.n - 1:
+        return 2.0 * sub.w_interior  # end particles carry half a segment
+    return sub.w_interior
 
 
 @wp.func
@@ -124,15 +254,6 @@ def project_tangent(t: wp.vec3, d: wp.vec3, inv_len: float) -> wp.vec3:
 def apply_inverse_mass(w: float, n1: wp.vec3, n2: wp.vec3, v: wp.vec3) -> wp.vec3:
     """W_p v with contact normals removed: the solve cannot move a particle into a surface."""
     return (v - n1 * wp.dot(n1, v) - n2 * wp.dot(n2, v)) * w
-
-
-@wp.func
-def particle_inv_mass(w_interior: float, g: int, clamped: int, p: int, n: int) -> float:
-    if clamped != 0 and p == g:
-        return 0.0
-    if p == 0 or p == n - 1:
-        return 2.0 * w_interior  # end particles carry half a segment
-    return w_interior
 
 
 @wp.struct
@@ -248,61 +369,59 @@ def ring_contact(ring: RingGeom, x: wp.vec3, x_start: wp.vec3, radius: float):
 
 
 @wp.func
-def build_block(tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp.vec2),
-                jac: wp.array2d(dtype=wp.mat33), cval: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
-                e: int, i: int, g: int, clamped: int, rest_length: float, stretch_alpha: float,
-                bend_alpha: float, tangent_clamp: wp.vec3):
+def build_block(scratch: StepScratch, sub: Substep, i: int):
     """Evaluate block i's rows (stretch, bend_1, bend_2) from the segments' unit tangents and
-    (length, 1 / length): -C into cval, alpha / dt^2 into comp, and one gradient matrix per
-    particle slot into jac (row r = dC_r / dx of particle base + slot)."""
+    (length, 1 / length): -C into minus_c, alpha / dt^2 into compliance, and one gradient matrix
+    per particle slot into jac (row r = dC_r / dx of particle base + slot)."""
+    e = sub.e
     zero = wp.vec3(0.0)
     # stretch row: C = |x_{i+1} - x_i| - l
-    t = tangent[e, i]
-    length = lengths[e, i]
+    t = scratch.tangent[e, i]
+    length = scratch.lengths[e, i]
     s0 = zero
     s1 = -t
     s2 = t
-    if block_base(i, g, clamped) == i:  # particle i sits in slot 0 left of the clamp, slot 1 right of it
+    if block_base(sub, i) == i:  # particle i sits in slot 0 left of the clamp, slot 1 right of it
         s0 = -t
         s1 = t
         s2 = zero
     # bending rows: C_k = d_k . (t_b - t_a) for the two directions d_k normal to the mean tangent
     kind = 0  # 0 inactive, 1 full joint, 2 half joint with the clamp behind, 3 half joint ahead
     j = i  # the joint's second segment (a full joint bends segment j - 1 against segment j)
-    if clamped != 0 and i == g:
+    if sub.clamped != 0 and i == sub.g:
         kind = 2
-    elif clamped != 0 and i == g - 1:
+    elif sub.clamped != 0 and i == sub.g - 1:
         kind = 3
-    elif clamped != 0 and i < g:
+    elif sub.clamped != 0 and i < sub.g:
         kind = 1
         j = i + 1
     elif i >= 1:
         kind = 1
     if kind == 0:
-        jac[e, 3 * i] = wp.matrix_from_rows(s0, zero, zero)
-        jac[e, 3 * i + 1] = wp.matrix_from_rows(s1, zero, zero)
-        jac[e, 3 * i + 2] = wp.matrix_from_rows(s2, zero, zero)
-        cval[e, i] = wp.vec3(-(length[0] - rest_length), 0.0, 0.0)
-        comp[e, i] = wp.vec3(stretch_alpha, 1.0, 1.0)
+        scratch.jac[e, 3 * i] = wp.matrix_from_rows(s0, zero, zero)
+        scratch.jac[e, 3 * i + 1] = wp.matrix_from_rows(s1, zero, zero)
+        scratch.jac[e, 3 * i + 2] = wp.matrix_from_rows(s2, zero, zero)
+        scratch.minus_c[e, i] = wp.vec3(-(length[0] - sub.rest_length), 0.0, 0.0)
+        scratch.compliance[e, i] = wp.vec3(sub.stretch_alpha, 1.0, 1.0)
         return
-    ta = tangent_clamp
-    tb = tangent_clamp
+    ta = sub.clamp_tangent
+    tb = sub.clamp_tangent
     inv_a = 0.0
     inv_b = 0.0
-    alpha = bend_alpha
+    alpha = sub.bend_alpha
     if kind == 1:
-        ta = tangent[e, j - 1]
-        tb = tangent[e, j]
-        inv_a = lengths[e, j - 1][1]
-        inv_b = lengths[e, j][1]
+        ta = scratch.tangent[e, j - 1]
+        tb = scratch.tangent[e, j]
+        inv_a = scratch.lengths[e, j - 1][1]
+        inv_b = scratch.lengths[e, j][1]
     elif kind == 2:
         inv_b = length[1]
         tb = t
-        alpha = 0.5 * bend_alpha
+        alpha = 0.5 * sub.bend_alpha
     else:
         inv_a = length[1]
         ta = t
-        alpha = 0.5 * bend_alpha
+        alpha = 0.5 * sub.bend_alpha
     d1, d2 = bend_frames(ta, tb)
     ga1 = project_tangent(ta, d1, inv_a)  # derivative of d . t_a wrt its segment's end
     gb1 = project_tangent(tb, d1, inv_b)
@@ -313,39 +432,37 @@ def build_block(tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp
     if kind != 1:  # a half joint moves only its free end (slot 2 ahead of the clamp, 0 behind it)
         b11 = zero
         b12 = zero
-    jac[e, 3 * i] = wp.matrix_from_rows(s0, ga1, ga2)
-    jac[e, 3 * i + 1] = wp.matrix_from_rows(s1, b11, b12)
-    jac[e, 3 * i + 2] = wp.matrix_from_rows(s2, gb1, gb2)
-    cval[e, i] = wp.vec3(-(length[0] - rest_length), -wp.dot(d1, tb - ta), -wp.dot(d2, tb - ta))
-    comp[e, i] = wp.vec3(stretch_alpha, alpha, alpha)
+    scratch.jac[e, 3 * i] = wp.matrix_from_rows(s0, ga1, ga2)
+    scratch.jac[e, 3 * i + 1] = wp.matrix_from_rows(s1, b11, b12)
+    scratch.jac[e, 3 * i + 2] = wp.matrix_from_rows(s2, gb1, gb2)
+    scratch.minus_c[e, i] = wp.vec3(-(length[0] - sub.rest_length), -wp.dot(d1, tb - ta), -wp.dot(d2, tb - ta))
+    scratch.compliance[e, i] = wp.vec3(sub.stretch_alpha, alpha, alpha)
 
 
 @wp.func
-def build_jacobian(x: wp.array2d(dtype=wp.vec3), tangent: wp.array2d(dtype=wp.vec3),
-                   lengths: wp.array2d(dtype=wp.vec2), jac: wp.array2d(dtype=wp.mat33),
-                   cval: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int,
-                   clamped: int, rest_length: float, stretch_alpha: float, bend_alpha: float,
-                   tangent_clamp: wp.vec3):
+def build_jacobian(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """All blocks' rows at positions x; each segment's tangent and length are computed once."""
-    for i in range(n - 1):
+    e = sub.e
+    for i in range(sub.n - 1):
         seg = x[e, i + 1] - x[e, i]
         length = wp.length(seg)
         inv = 1.0 / wp.max(length, 1.0e-12)
-        tangent[e, i] = seg * inv
-        lengths[e, i] = wp.vec2(length, inv)
-    for i in range(n - 1):
-        build_block(tangent, lengths, jac, cval, comp, e, i, g, clamped, rest_length, stretch_alpha,
-                    bend_alpha, tangent_clamp)
+        scratch.tangent[e, i] = seg * inv
+        scratch.lengths[e, i] = wp.vec2(length, inv)
+    for i in range(sub.n - 1):
+        build_block(scratch, sub, i)
 
 
 @wp.func
 def jacobian_transpose_times(jac: wp.array2d(dtype=wp.mat33), values: wp.array2d(dtype=wp.vec3),
-                             out: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int, clamped: int):
+                             out: wp.array2d(dtype=wp.vec3), sub: Substep):
     """out[p] = sum over blocks i of J_i(p)^T values[i]: per-particle J^T v."""
+    e = sub.e
+    n = sub.n
     for p in range(n):
         out[e, p] = wp.vec3(0.0)
     for i in range(n - 1):
-        base = block_base(i, g, clamped)
+        base = block_base(sub, i)
         value = values[e, i]
         for slot in range(3):
             p = base + slot
@@ -380,16 +497,47 @@ def lower_cholesky_inverse(s: wp.mat33, floor: float) -> wp.mat33:
 
 
 @wp.func
-def solve_constraints(normal_1: wp.array2d(dtype=wp.vec3), normal_2: wp.array2d(dtype=wp.vec3),
-                      force: wp.array2d(dtype=wp.vec3), jac: wp.array2d(dtype=wp.mat33),
-                      cval: wp.array2d(dtype=wp.vec3), lower_1: wp.array2d(dtype=wp.mat33),
-                      lower_2: wp.array2d(dtype=wp.mat33), diag_inv: wp.array2d(dtype=wp.mat33),
-                      rhs: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
-                      mu: wp.array2d(dtype=wp.vec3), e: int, n: int, g: int, clamped: int, w_interior: float,
-                      dt2: float):
+def assemble_block_row(scratch: StepScratch, sub: Substep, i: int):
+    """Block row i of J W J^T + alpha / dt^2: the blocks (i, i), (i, i - 1) and (i, i - 2).
+
+    Block i couples to block k through every particle both touch; W_p = w (I - n n^T) of a
+    particle in contact removes its normal direction. The diagonal is kept at least
+    ``pivot_floor`` so that a row whose only free direction a contact removed stays solvable.
+    """
+    e = sub.e
+    n = sub.n
+    zero3 = wp.mat33(0.0)
+    base = block_base(sub, i)
+    base_1 = block_base(sub, i - 1)
+    base_2 = block_base(sub, i - 2)
+    c = scratch.compliance[e, i]
+    a0 = wp.mat33(c[0], 0.0, 0.0, 0.0, c[1], 0.0, 0.0, 0.0, c[2])  # block (i, i)
+    a1 = zero3  # block (i, i - 1)
+    a2 = zero3  # block (i, i - 2)
+    for slot in range(3):
+        p = base + slot
+        if p >= 0 and p < n:
+            w = particle_inv_mass(sub, p)
+            if w > 0.0:
+                jp = scratch.jac[e, 3 * i + slot]
+                wj = weighted_rows(jp, w, scratch.normal_1[e, p], scratch.normal_2[e, p])
+                a0 = a0 + wj @ wp.transpose(jp)
+                s1 = p - base_1
+                if i >= 1 and s1 >= 0 and s1 <= 2:
+                    a1 = a1 + wj @ wp.transpose(scratch.jac[e, 3 * (i - 1) + s1])
+                s2 = p - base_2
+                if i >= 2 and s2 >= 0 and s2 <= 2:
+                    a2 = a2 + wj @ wp.transpose(scratch.jac[e, 3 * (i - 2) + s2])
+    for k in range(3):
+        a0[k, k] = wp.max(a0[k, k], sub.pivot_floor)
+    return a0, a1, a2
+
+
+@wp.func
+def solve_constraints(scratch: StepScratch, sub: Substep):
     """One exact Newton step on all constraints of env e (rows from ``build_jacobian``, contacts
-    from the normals), starting from the warm multipliers lambda_0 = mu dt^2 (already applied in
-    the prediction). Writes J^T dlambda into ``force`` and leaves the total multipliers
+    from the normals), starting from the multipliers lambda_0 = mu dt^2 (already applied in the
+    prediction). Writes J^T dlambda into ``correction`` and leaves the total multipliers
     lambda_0 + dlambda in ``rhs``.
 
     J W J^T + alpha / dt^2 is block banded: 3x3 blocks (one per segment), block i coupled to
@@ -398,8 +546,9 @@ def solve_constraints(normal_1: wp.array2d(dtype=wp.vec3), normal_2: wp.array2d(
     two previous rows ride along in registers, and only what the back substitution needs is
     stored (lower_1 = L_{i,i-1}, lower_2 = L_{i,i-2}, diag_inv = L_ii^-1).
     """
-    nb = n - 1
-    floor = 1.0e-6 * w_interior  # keeps a row solvable when a contact removes its only free direction
+    e = sub.e
+    nb = sub.n - 1
+    dt2 = sub.dt2
     zero3 = wp.mat33(0.0)
     y_1 = wp.vec3(0.0)  # forward-substitution values of blocks i - 1 and i - 2
     y_2 = wp.vec3(0.0)
@@ -407,39 +556,17 @@ def solve_constraints(normal_1: wp.array2d(dtype=wp.vec3), normal_2: wp.array2d(
     inv_1 = zero3  # L_{i-1, i-1}^-1 and L_{i-2, i-2}^-1
     inv_2 = zero3
     for i in range(nb):
-        base = block_base(i, g, clamped)
-        base_1 = block_base(i - 1, g, clamped)
-        base_2 = block_base(i - 2, g, clamped)
-        c = comp[e, i]
-        a0 = wp.mat33(c[0], 0.0, 0.0, 0.0, c[1], 0.0, 0.0, 0.0, c[2])  # block (i, i)
-        a1 = zero3  # block (i, i - 1)
-        a2 = zero3  # block (i, i - 2)
-        for slot in range(3):
-            p = base + slot
-            if p >= 0 and p < n:
-                w = particle_inv_mass(w_interior, g, clamped, p, n)
-                if w > 0.0:
-                    jp = jac[e, 3 * i + slot]
-                    wj = weighted_rows(jp, w, normal_1[e, p], normal_2[e, p])
-                    a0 = a0 + wj @ wp.transpose(jp)
-                    s1 = p - base_1
-                    if i >= 1 and s1 >= 0 and s1 <= 2:
-                        a1 = a1 + wj @ wp.transpose(jac[e, 3 * (i - 1) + s1])
-                    s2 = p - base_2
-                    if i >= 2 and s2 >= 0 and s2 <= 2:
-                        a2 = a2 + wj @ wp.transpose(jac[e, 3 * (i - 2) + s2])
-        for k in range(3):
-            a0[k, k] = wp.max(a0[k, k], floor)
+        a0, a1, a2 = assemble_block_row(scratch, sub, i)
         l2 = a2 @ wp.transpose(inv_2)  # L_{i, i-2}
         l1 = (a1 - l2 @ wp.transpose(lower_prev)) @ wp.transpose(inv_1)  # L_{i, i-1}
         schur = a0 - l2 @ wp.transpose(l2) - l1 @ wp.transpose(l1)
         inv_0 = lower_cholesky_inverse(schur, 1.0e-30)
-        b = cval[e, i] - wp.cw_mul(c, mu[e, i]) * dt2  # -C - alpha~ lambda_0
+        b = scratch.minus_c[e, i] - wp.cw_mul(scratch.compliance[e, i], scratch.mu[e, i]) * dt2  # -C - alpha~ lambda_0
         y = inv_0 @ (b - l1 @ y_1 - l2 @ y_2)
-        lower_1[e, i] = l1
-        lower_2[e, i] = l2
-        diag_inv[e, i] = inv_0
-        rhs[e, i] = y
+        scratch.lower_1[e, i] = l1
+        scratch.lower_2[e, i] = l2
+        scratch.diag_inv[e, i] = inv_0
+        scratch.rhs[e, i] = y
         lower_prev = l1
         inv_2 = inv_1
         inv_1 = inv_0
@@ -450,19 +577,19 @@ def solve_constraints(normal_1: wp.array2d(dtype=wp.vec3), normal_2: wp.array2d(
     d_2 = wp.vec3(0.0)
     for ii in range(nb):
         i = nb - 1 - ii
-        y = rhs[e, i]
+        y = scratch.rhs[e, i]
         if i + 1 < nb:
-            y = y - wp.transpose(lower_1[e, i + 1]) @ d_1
+            y = y - wp.transpose(scratch.lower_1[e, i + 1]) @ d_1
         if i + 2 < nb:
-            y = y - wp.transpose(lower_2[e, i + 2]) @ d_2
-        d_0 = wp.transpose(diag_inv[e, i]) @ y
-        rhs[e, i] = d_0
+            y = y - wp.transpose(scratch.lower_2[e, i + 2]) @ d_2
+        d_0 = wp.transpose(scratch.diag_inv[e, i]) @ y
+        scratch.rhs[e, i] = d_0
         d_2 = d_1
         d_1 = d_0
     # J^T dlambda per particle
-    jacobian_transpose_times(jac, rhs, force, e, n, g, clamped)
+    jacobian_transpose_times(scratch.jac, scratch.rhs, scratch.correction, sub)
     for i in range(nb):
-        rhs[e, i] = rhs[e, i] + mu[e, i] * dt2
+        scratch.rhs[e, i] = scratch.rhs[e, i] + scratch.mu[e, i] * dt2
 
 
 @wp.func
@@ -475,49 +602,48 @@ def positions_finite(x: wp.array2d(dtype=wp.vec3), e: int, n: int) -> int:
 
 
 @wp.func
-def stretch_residual(x: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3), e: int, n: int,
-                     rest_length: float, stretch_alpha: float) -> float:
+def stretch_residual(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep) -> float:
     """Largest |C + alpha lambda| of the stretch rows [m]."""
+    e = sub.e
     residual = float(0.0)
-    for i in range(n - 1):
-        gap = rest_length - wp.length(x[e, i + 1] - x[e, i]) - stretch_alpha * rhs[e, i][0]
+    for i in range(sub.n - 1):
+        gap = sub.rest_length - wp.length(x[e, i + 1] - x[e, i]) - sub.stretch_alpha * scratch.rhs[e, i][0]
         residual = wp.max(residual, wp.abs(gap))
     return residual
 
 
 @wp.func
-def stretch_newton(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
-                   normal_2: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3),
-                   tangent: wp.array2d(dtype=wp.vec3), tridiag: wp.array2d(dtype=wp.vec2), e: int, n: int,
-                   g: int, clamped: int, w_interior: float, rest_length: float, stretch_alpha: float,
-                   floor_gs: float):
+def stretch_newton(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """One Newton iteration on the stretch rows alone: their J W J^T is tridiagonal (segments
     share one particle), solved exactly by the Thomas algorithm; the multipliers continue in rhs."""
+    e = sub.e
+    n = sub.n
+    tridiag = scratch.lengths
     for i in range(n - 1):
         seg = x[e, i + 1] - x[e, i]
         length = wp.length(seg)
-        tangent[e, i] = seg / wp.max(length, 1.0e-12)
+        scratch.tangent[e, i] = seg / wp.max(length, 1.0e-12)
         tridiag[e, i] = wp.vec2(length, 0.0)
     # forward elimination, tridiag[i] = (c'_i, d'_i)
     prev_c = float(0.0)
     prev_d = float(0.0)
     for i in range(n - 1):
-        wa = particle_inv_mass(w_interior, g, clamped, i, n)
-        wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
-        t = tangent[e, i]
-        wta = apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t)
-        wtb = apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t)
-        diag = wp.dot(t, wta) + wp.dot(t, wtb) + stretch_alpha + floor_gs
-        sub = float(0.0)  # coupling with segment i - 1 through particle i
+        wa = particle_inv_mass(sub, i)
+        wb = particle_inv_mass(sub, i + 1)
+        t = scratch.tangent[e, i]
+        wta = apply_inverse_mass(wa, scratch.normal_1[e, i], scratch.normal_2[e, i], t)
+        wtb = apply_inverse_mass(wb, scratch.normal_1[e, i + 1], scratch.normal_2[e, i + 1], t)
+        diag = wp.dot(t, wta) + wp.dot(t, wtb) + sub.stretch_alpha + sub.pivot_floor
+        sub_diag = float(0.0)  # coupling with segment i - 1 through particle i
         if i > 0:
-            sub = -wp.dot(tangent[e, i - 1], wta)
+            sub_diag = -wp.dot(scratch.tangent[e, i - 1], wta)
         sup = float(0.0)  # coupling with segment i + 1 through particle i + 1
         if i + 1 < n - 1:
-            sup = -wp.dot(tangent[e, i + 1], wtb)
-        gap = rest_length - tridiag[e, i][0] - stretch_alpha * rhs[e, i][0]
-        pivot = diag - sub * prev_c
+            sup = -wp.dot(scratch.tangent[e, i + 1], wtb)
+        gap = sub.rest_length - tridiag[e, i][0] - sub.stretch_alpha * scratch.rhs[e, i][0]
+        pivot = diag - sub_diag * prev_c
         prev_c = sup / pivot
-        prev_d = (gap - sub * prev_d) / pivot
+        prev_d = (gap - sub_diag * prev_d) / pivot
         tridiag[e, i] = wp.vec2(prev_c, prev_d)
     # back substitution (dlambda into tridiag[i][1]), then x_i -= W_i t_i dlambda_i and
     # x_{i+1} += W_{i+1} t_i dlambda_i with the tangents the system was built from
@@ -529,13 +655,14 @@ def stretch_newton(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.v
         tridiag[e, i] = wp.vec2(0.0, dlam_next)
     for i in range(n - 1):
         dlam = tridiag[e, i][1]
-        t = tangent[e, i]
-        wa = particle_inv_mass(w_interior, g, clamped, i, n)
-        wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
-        lam_block = rhs[e, i]
-        rhs[e, i] = wp.vec3(lam_block[0] + dlam, lam_block[1], lam_block[2])
-        x[e, i] = x[e, i] - apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t) * dlam
-        x[e, i + 1] = x[e, i + 1] + apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t) * dlam
+        t = scratch.tangent[e, i]
+        wa = particle_inv_mass(sub, i)
+        wb = particle_inv_mass(sub, i + 1)
+        lam_block = scratch.rhs[e, i]
+        scratch.rhs[e, i] = wp.vec3(lam_block[0] + dlam, lam_block[1], lam_block[2])
+        x[e, i] = x[e, i] - apply_inverse_mass(wa, scratch.normal_1[e, i], scratch.normal_2[e, i], t) * dlam
+        wtb = apply_inverse_mass(wb, scratch.normal_1[e, i + 1], scratch.normal_2[e, i + 1], t)
+        x[e, i + 1] = x[e, i + 1] + wtb * dlam
 
 
 @wp.func
@@ -544,78 +671,61 @@ def gripper_pose(gripper: wp.array2d(dtype=wp.vec4), e: int, frame: int, alpha: 
 
 
 @wp.func
-def take_step(
-    x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), x_prev: wp.array2d(dtype=wp.vec3),
-    v_prev: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
-    normal_2: wp.array2d(dtype=wp.vec3), depth: wp.array2d(dtype=float), force: wp.array2d(dtype=wp.vec3),
-    tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp.vec2), jac: wp.array2d(dtype=wp.mat33),
-    cval: wp.array2d(dtype=wp.vec3), lower_1: wp.array2d(dtype=wp.mat33), lower_2: wp.array2d(dtype=wp.mat33),
-    diag_inv: wp.array2d(dtype=wp.mat33), rhs: wp.array2d(dtype=wp.vec3), comp: wp.array2d(dtype=wp.vec3),
-    mu: wp.array2d(dtype=wp.vec3), warm: wp.array2d(dtype=wp.vec3), solves: wp.array(dtype=int), ring: RingGeom, e: int, n: int, g: int,
-    clamped: int, pose: wp.vec4, dt: float, model: RopeModel, w_interior: float, rest_length: float,
-    radius: float, friction: float, wall_step: float, last_resort: int,
-) -> float:
-    """One XPBD substep of length dt: predict, contacts, exact solve, stretch sweeps, friction.
-
-    Returns the largest remaining stretch-constraint residual |C + alpha lambda| [m] so that the
-    caller can reject the step and retry with a shorter one. ``last_resort`` is 1 when the caller
-    cannot split any further: a step the trust region shortened then gets the stretch repair.
-    """
-    inv_dt = 1.0 / dt
-    inv_dt2 = inv_dt * inv_dt
-    stretch_alpha = model.stretch_compliance[e] * inv_dt2
-    bend_alpha = model.bend_compliance[e] * inv_dt2
-    max_step = wp.min(MAX_SPEED * dt, wall_step)
-    drag = wp.max(0.0, 1.0 - model.damping[e] * dt)
-    max_speed = max_step * inv_dt
-    floor_z = model.table_z + radius
-    gravity_dv = model.gravity * dt
-    floor_gs = 1.0e-6 * w_interior
-    zero = wp.vec3(0.0)
-    tangent_clamp = wp.vec3(wp.cos(pose[3]), 0.0, -wp.sin(pose[3]))
-    residual = float(0.0)
-    # warm start: last step's constraint forces J(x)^T mu, with J at the current positions, are
-    # part of the prediction, so a rope at rest predicts itself and the Newton step is tiny
-    build_jacobian(x, tangent, lengths, jac, cval, comp, e, n, g, clamped, rest_length, stretch_alpha,
-                   bend_alpha, tangent_clamp)
-    jacobian_transpose_times(jac, mu, warm, e, n, g, clamped)
-    # the warm start obeys the same trust region as the Newton step: far from equilibrium it is
-    # shortened, so last step's large impulse is not replayed at full strength
+def warm_start(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """Last substep's constraint forces J(x)^T mu, with J at the current positions, into
+    ``warm_force``: they are part of the prediction, so a rope at rest predicts itself and the
+    Newton step is tiny. The warm start obeys the same trust region as the Newton step: far from
+    equilibrium it is shortened, so last substep's large impulse is not replayed at full strength."""
+    e = sub.e
+    n = sub.n
+    build_jacobian(x, scratch, sub)
+    jacobian_transpose_times(scratch.jac, scratch.mu, scratch.warm_force, sub)
     warm_largest = float(0.0)
     for p in range(n):
-        w = particle_inv_mass(w_interior, g, clamped, p, n)
-        warm_largest = wp.max(warm_largest, wp.length(warm[e, p]) * w * dt * dt)
-    if warm_largest > TRUST_REGION * rest_length:
-        shrink_warm = TRUST_REGION * rest_length / warm_largest
+        w = particle_inv_mass(sub, p)
+        warm_largest = wp.max(warm_largest, wp.length(scratch.warm_force[e, p]) * w * sub.dt * sub.dt)
+    if warm_largest > TRUST_REGION * sub.rest_length:
+        shrink_warm = TRUST_REGION * sub.rest_length / warm_largest
         for p in range(n):
-            warm[e, p] = warm[e, p] * shrink_warm
+            scratch.warm_force[e, p] = scratch.warm_force[e, p] * shrink_warm
         for i in range(n - 1):
-            mu[e, i] = mu[e, i] * shrink_warm
-    touching = int(0)  # 1 once a particle touched a surface this step
-    # predict, then project contacts (the projection is part of x*)
-    for p in range(n):
+            scratch.mu[e, i] = scratch.mu[e, i] * shrink_warm
+
+
+@wp.func
+def predict(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, ring: RingGeom,
+            sub: Substep) -> int:
+    """The prediction x* = x + dt v' + dt^2 W J^T mu, with v' the damped velocity plus gravity's
+    (capped at ``max_speed``), then every particle projected out of the table and the ring: the
+    projection is part of x*, and its normal and depth set up the solve's contacts. The clamped
+    particle goes to the gripper. Saves the substep's start in x_start, v_start; returns 1 when a
+    particle touches a surface."""
+    e = sub.e
+    zero = wp.vec3(0.0)
+    touching = int(0)
+    for p in range(sub.n):
         xp = x[e, p]
-        x_prev[e, p] = xp
-        v_prev[e, p] = v[e, p]
-        normal_1[e, p] = zero
-        normal_2[e, p] = zero
-        depth[e, p] = 0.0
-        if clamped != 0 and p == g:
-            x[e, p] = wp.vec3(pose[0], pose[1], pose[2])
+        scratch.x_start[e, p] = xp
+        scratch.v_start[e, p] = v[e, p]
+        scratch.normal_1[e, p] = zero
+        scratch.normal_2[e, p] = zero
+        scratch.depth[e, p] = 0.0
+        if sub.clamped != 0 and p == sub.g:
+            x[e, p] = sub.clamp_position
             continue
-        vp = v[e, p] * drag + gravity_dv  # drag acts on motion only, never on the static load
+        vp = v[e, p] * sub.drag + sub.gravity_dv  # drag acts on motion only, never on the static load
         speed = wp.length(vp)
-        if speed > max_speed:
-            vp = vp * (max_speed / speed)
-        xs = xp + vp * dt + warm[e, p] * (particle_inv_mass(w_interior, g, clamped, p, n) * dt * dt)
+        if speed > sub.max_speed:
+            vp = vp * (sub.max_speed / speed)
+        xs = xp + vp * sub.dt + scratch.warm_force[e, p] * (particle_inv_mass(sub, p) * sub.dt * sub.dt)
         n1 = zero
         n2 = zero
         dep = float(0.0)
-        if xs[2] < floor_z:
-            dep = floor_z - xs[2]
-            xs = wp.vec3(xs[0], xs[1], floor_z)
+        if xs[2] < sub.floor_z:
+            dep = sub.floor_z - xs[2]
+            xs = wp.vec3(xs[0], xs[1], sub.floor_z)
             n1 = wp.vec3(0.0, 0.0, 1.0)
-        xr, nr, dr = ring_contact(ring, xs, xp, radius)
+        xr, nr, dr = ring_contact(ring, xs, xp, sub.radius)
         if dr > 0.0:
             xs = xr
             n1, n2 = add_contact_normal(n1, n2, nr)
@@ -623,210 +733,307 @@ def take_step(
         x[e, p] = xs
         if dep > 0.0:
             touching = 1
-        normal_1[e, p] = n1
-        normal_2[e, p] = n2
-        depth[e, p] = dep
-    newton = int(0)
-    previous_residual = float(1.0e9)
-    while newton < NEWTON_ITERATIONS:
-        if newton > 0:
-            # the step's residual is too large: one more Newton iteration from here, continuing
-            # from the multipliers reached (same fixed point), before the caller splits the step;
-            # the iterate is kept (x in warm, lambda in mu) in case the iteration does not improve it
-            for i in range(n - 1):
-                mu[e, i] = rhs[e, i] * inv_dt2
-            for p in range(n):
-                depth[e, p] = 0.0
-                warm[e, p] = x[e, p]
-        # exact solve with the active contacts; a contact the solve pulls away from its surface is
-        # dropped and the solve repeated (active set), so contacts stay unilateral and consistent
-        attempt = int(0)
-        if newton > 0:
-            attempt = ACTIVE_SET_PASSES - 1  # a correction iteration keeps the contacts it starts with
-        # the rows are linearised once at x; the active-set passes change only W
-        build_jacobian(x, tangent, lengths, jac, cval, comp, e, n, g, clamped, rest_length, stretch_alpha,
-                       bend_alpha, tangent_clamp)
-        while attempt < ACTIVE_SET_PASSES:
-            solve_constraints(normal_1, normal_2, force, jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, e, n, g,
-                              clamped, w_interior, dt * dt)
-            released = int(0)
-            for p in range(n):
-                n1 = normal_1[e, p]
-                n2 = normal_2[e, p]
-                fp = force[e, p]
-                wpp = particle_inv_mass(w_interior, g, clamped, p, n)
-                # released only when the solve pulls harder than the prediction pressed it in (its
-                # total normal impulse turns negative): a resting contact whose small correction
-                # points outwards keeps its contact instead of chattering. A released particle is
-                # not remembered: the warm start predicts it off the surface next substep (starting
-                # it free there as well made resting contacts chatter)
-                thr = depth[e, p] / wp.max(wpp, 1.0e-20)
-                pull2 = wp.dot(n2, fp) > thr
-                pull1 = wp.dot(n1, fp) > thr
-                if attempt < ACTIVE_SET_PASSES - 1:
-                    if pull2:
-                        normal_2[e, p] = zero
-                        released = released + 1
-                    if pull1:
-                        normal_1[e, p] = normal_2[e, p]
-                        normal_2[e, p] = zero
-                        released = released + 1
-                    if wp.length(normal_1[e, p]) == 0.0:
-                        depth[e, p] = 0.0
-            attempt = attempt + 1
-            solves[e] = solves[e] + 1
-            if released == 0:
-                attempt = ACTIVE_SET_PASSES
-        # trust region: a Newton step that would move a particle more than half a segment (a stiff
-        # rope released far from equilibrium) is shortened as a whole; later substeps finish it
-        largest = float(0.0)
-        for p in range(n):
-            w = particle_inv_mass(w_interior, g, clamped, p, n)
-            largest = wp.max(largest, wp.length(apply_inverse_mass(w, normal_1[e, p], normal_2[e, p], force[e, p])))
-        limit = TRUST_REGION * rest_length
-        shortened = int(0)
-        if largest > limit:
-            shortened = 1
-            shrink = limit / largest
-            for p in range(n):
-                force[e, p] = force[e, p] * shrink
-            dt2 = dt * dt
-            for i in range(n - 1):
-                warm_lambda = mu[e, i] * dt2
-                rhs[e, i] = warm_lambda + (rhs[e, i] - warm_lambda) * shrink
-        # apply W J^T dlambda; the normal load each contact carries feeds friction
-        for p in range(n):
-            w = particle_inv_mass(w_interior, g, clamped, p, n)
-            if w > 0.0:
-                n1 = normal_1[e, p]
-                n2 = normal_2[e, p]
-                fp = force[e, p]
-                x[e, p] = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
-                load = depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w - wp.min(wp.dot(n2, fp), 0.0) * w
-                depth[e, p] = load  # from here on: the normal load for friction [m]
-        # Coulomb friction on the substep's tangential travel, with the normal load from the solve
-        for p in range(n):
-            load = depth[e, p]
-            n1 = normal_1[e, p]
-            if newton == 0 and load > 0.0 and wp.length(n1) > 0.0 and particle_inv_mass(w_interior, g, clamped, p, n) > 0.0:
-                n2 = normal_2[e, p]
-                xn = x[e, p]
-                travel = xn - x_prev[e, p]
-                tangential = travel - n1 * wp.dot(n1, travel) - n2 * wp.dot(n2, travel)
-                tl = wp.length(tangential)
-                limit = friction * load
-                if tl <= limit:
-                    x[e, p] = xn - tangential
-                else:
-                    x[e, p] = xn - tangential * (limit / tl)
-        # particles the solve pulled into a surface they were not touching at prediction: project
-        # them out and hold them there for the sweeps below
-        for p in range(n):
-            if particle_inv_mass(w_interior, g, clamped, p, n) > 0.0:
-                xn = x[e, p]
-                n1 = normal_1[e, p]
-                if xn[2] < floor_z:
-                    xn = wp.vec3(xn[0], xn[1], floor_z)
-                    if wp.length(n1) == 0.0:
-                        n1 = wp.vec3(0.0, 0.0, 1.0)
-                xr, nr, dr = ring_contact(ring, xn, x_prev[e, p], radius)
-                n2 = normal_2[e, p]
-                if dr > 0.0:
-                    xn = xr
-                    n1, n2 = add_contact_normal(n1, n2, nr)
-                if wp.length(n1) > 0.0:
-                    touching = 1
-                normal_1[e, p] = n1
-                normal_2[e, p] = n2
-                x[e, p] = xn
-        # nonlinear Gauss-Seidel sweeps on the stretch rows, continuing from the Newton
-        # multipliers: it removes what the linearisation left when segments rotate fast, and
-        # has the same fixed point, so statics are untouched
-        for sweep in range(STRETCH_SWEEPS):
-            for ii in range(n - 1):
-                i = ii
-                if sweep % 2 == 1:
-                    i = n - 2 - ii
-                wa = particle_inv_mass(w_interior, g, clamped, i, n)
-                wb = particle_inv_mass(w_interior, g, clamped, i + 1, n)
-                seg = x[e, i + 1] - x[e, i]
-                seg_len = wp.length(seg)
-                t = seg / wp.max(seg_len, 1.0e-12)
-                wta = apply_inverse_mass(wa, normal_1[e, i], normal_2[e, i], t)
-                wtb = apply_inverse_mass(wb, normal_1[e, i + 1], normal_2[e, i + 1], t)
-                lam_block = rhs[e, i]
-                lam = lam_block[0]
-                gap = rest_length - seg_len - stretch_alpha * lam
-                dlam = gap / (wp.dot(t, wta) + wp.dot(t, wtb) + stretch_alpha + floor_gs)
-                rhs[e, i] = wp.vec3(lam + dlam, lam_block[1], lam_block[2])
-                x[e, i] = x[e, i] - wta * dlam
-                x[e, i + 1] = x[e, i + 1] + wtb * dlam
-        residual = stretch_residual(x, rhs, e, n, rest_length, stretch_alpha)
-        # A step the trust region shortened is a linearised rotation cut short, which stretches
-        # the rope: Newton iterations on the stretch rows alone put it back on its lengths, so it
-        # is accepted as the partial progress it is (instead of being split into steps that the
-        # trust region would shorten again, whose corrections would become spurious velocity)
-        repair = int(0)
-        while (shortened != 0 and last_resort != 0 and repair < REPAIR_ITERATIONS
-               and residual > RESIDUAL_TOLERANCE * rest_length):
-            stretch_newton(x, normal_1, normal_2, rhs, tangent, lengths, e, n, g, clamped, w_interior,
-                           rest_length, stretch_alpha, floor_gs)
-            residual = stretch_residual(x, rhs, e, n, rest_length, stretch_alpha)
-            repair = repair + 1
-        if newton > 0:
-            if positions_finite(x, e, n) == 0 or not (residual < previous_residual):
-                # no improvement (or float32 breakdown of a near-singular system): keep the iterate
-                for p in range(n):
-                    x[e, p] = warm[e, p]
-                for i in range(n - 1):
-                    rhs[e, i] = mu[e, i] * dt * dt
-                residual = previous_residual
-                newton = NEWTON_ITERATIONS
-        newton = newton + 1
-        if touching == 0 or residual <= RESIDUAL_TOLERANCE * rest_length:
-            newton = NEWTON_ITERATIONS
-        if newton > 1 and residual > 0.5 * previous_residual:
-            newton = NEWTON_ITERATIONS
-        previous_residual = residual
+        scratch.normal_1[e, p] = n1
+        scratch.normal_2[e, p] = n2
+        scratch.depth[e, p] = dep
+    return touching
+
+
+@wp.func
+def release_pulling_contacts(scratch: StepScratch, sub: Substep) -> int:
+    """Drop the contacts that the last solve pulls away from their surface; returns how many.
+
+    n . J^T dlambda is the solve's normal impulse on the particle (W^-1 times its normal
+    correction [N s^2]), and depth / w the impulse with which the projection pressed it out. A
+    contact is released only when the solve pulls harder than the projection pressed (its total
+    normal impulse turns negative): a resting contact whose small correction points outwards keeps
+    its contact instead of chattering. A released particle is not remembered: the warm start
+    predicts it off the surface next substep (starting it free there as well made resting
+    contacts chatter)."""
+    e = sub.e
+    zero = wp.vec3(0.0)
+    released = int(0)
+    for p in range(sub.n):
+        n1 = scratch.normal_1[e, p]
+        n2 = scratch.normal_2[e, p]
+        fp = scratch.correction[e, p]
+        thr = scratch.depth[e, p] / wp.max(particle_inv_mass(sub, p), 1.0e-20)
+        pull2 = wp.dot(n2, fp) > thr
+        pull1 = wp.dot(n1, fp) > thr
+        if pull2:
+            scratch.normal_2[e, p] = zero
+            released = released + 1
+        if pull1:
+            scratch.normal_1[e, p] = scratch.normal_2[e, p]
+            scratch.normal_2[e, p] = zero
+            released = released + 1
+        if wp.length(scratch.normal_1[e, p]) == 0.0:
+            scratch.depth[e, p] = 0.0
+    return released
+
+
+@wp.func
+def solve_active_set(scratch: StepScratch, sub: Substep, first_pass: int, solves: wp.array(dtype=int)):
+    """Exact solves with the active contacts: a contact the solve pulls away from its surface is
+    dropped and the solve repeated, so contacts stay unilateral and consistent. Passes
+    ``first_pass`` to ACTIVE_SET_PASSES - 1; the last keeps the contacts it has."""
+    for attempt in range(first_pass, ACTIVE_SET_PASSES):
+        solve_constraints(scratch, sub)
+        solves[sub.e] = solves[sub.e] + 1
+        if attempt == ACTIVE_SET_PASSES - 1:
+            break
+        if release_pulling_contacts(scratch, sub) == 0:
+            break
+
+
+@wp.func
+def trust_region(scratch: StepScratch, sub: Substep) -> int:
+    """A Newton step that would move a particle more than TRUST_REGION segments (a stiff rope
+    released far from equilibrium) is shortened as a whole, multipliers with it; later substeps
+    finish it. Returns 1 when it shortened the step."""
+    e = sub.e
+    n = sub.n
+    largest = float(0.0)
     for p in range(n):
-        v[e, p] = (x[e, p] - x_prev[e, p]) * inv_dt
-    # keep the multipliers as forces for the next step's warm start
-    for i in range(n - 1):
-        mu[e, i] = rhs[e, i] * inv_dt2
+        w = particle_inv_mass(sub, p)
+        step = apply_inverse_mass(w, scratch.normal_1[e, p], scratch.normal_2[e, p], scratch.correction[e, p])
+        largest = wp.max(largest, wp.length(step))
+    limit = TRUST_REGION * sub.rest_length
+    if largest > limit:
+        shrink = limit / largest
+        for p in range(n):
+            scratch.correction[e, p] = scratch.correction[e, p] * shrink
+        for i in range(n - 1):
+            warm_lambda = scratch.mu[e, i] * sub.dt2
+            scratch.rhs[e, i] = warm_lambda + (scratch.rhs[e, i] - warm_lambda) * shrink
+        return 1
+    return 0
+
+
+@wp.func
+def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """x += W J^T dlambda. Each contact's normal load [m] is its projection depth plus the normal
+    correction with which the solve pushed the particle against the surface (both as distances)."""
+    e = sub.e
+    for p in range(sub.n):
+        w = particle_inv_mass(sub, p)
+        if w > 0.0:
+            n1 = scratch.normal_1[e, p]
+            n2 = scratch.normal_2[e, p]
+            fp = scratch.correction[e, p]
+            x[e, p] = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
+            load = scratch.depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w - wp.min(wp.dot(n2, fp), 0.0) * w
+            scratch.depth[e, p] = load  # from here on: the normal load for friction [m]
+
+
+@wp.func
+def coulomb_friction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """Coulomb friction on the substep's tangential travel with the normal load from the solve:
+    travel up to friction * load is cancelled (sticking), longer travel shortened by that much
+    (sliding)."""
+    e = sub.e
+    for p in range(sub.n):
+        load = scratch.depth[e, p]
+        n1 = scratch.normal_1[e, p]
+        if load > 0.0 and wp.length(n1) > 0.0 and particle_inv_mass(sub, p) > 0.0:
+            n2 = scratch.normal_2[e, p]
+            xn = x[e, p]
+            travel = xn - scratch.x_start[e, p]
+            tangential = travel - n1 * wp.dot(n1, travel) - n2 * wp.dot(n2, travel)
+            tl = wp.length(tangential)
+            limit = sub.friction * load
+            if tl <= limit:
+                x[e, p] = xn - tangential
+            else:
+                x[e, p] = xn - tangential * (limit / tl)
+
+
+@wp.func
+def project_new_contacts(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, ring: RingGeom, sub: Substep) -> int:
+    """Particles the solve pulled into a surface they were not touching at prediction: project them
+    out and hold them there (a new contact normal) for the sweeps that follow. Returns 1 when a
+    particle is in contact."""
+    e = sub.e
+    touching = int(0)
+    for p in range(sub.n):
+        if particle_inv_mass(sub, p) > 0.0:
+            xn = x[e, p]
+            n1 = scratch.normal_1[e, p]
+            if xn[2] < sub.floor_z:
+                xn = wp.vec3(xn[0], xn[1], sub.floor_z)
+                if wp.length(n1) == 0.0:
+                    n1 = wp.vec3(0.0, 0.0, 1.0)
+            xr, nr, dr = ring_contact(ring, xn, scratch.x_start[e, p], sub.radius)
+            n2 = scratch.normal_2[e, p]
+            if dr > 0.0:
+                xn = xr
+                n1, n2 = add_contact_normal(n1, n2, nr)
+            if wp.length(n1) > 0.0:
+                touching = 1
+            scratch.normal_1[e, p] = n1
+            scratch.normal_2[e, p] = n2
+            x[e, p] = xn
+    return touching
+
+
+@wp.func
+def stretch_sweeps(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """Nonlinear Gauss-Seidel sweeps on the stretch rows, continuing from the Newton multipliers
+    (alternating direction): they remove what the linearisation left when segments rotate fast,
+    and have the same fixed point, so statics are untouched."""
+    e = sub.e
+    n = sub.n
+    for sweep in range(STRETCH_SWEEPS):
+        for ii in range(n - 1):
+            i = ii
+            if sweep % 2 == 1:
+                i = n - 2 - ii
+            wa = particle_inv_mass(sub, i)
+            wb = particle_inv_mass(sub, i + 1)
+            seg = x[e, i + 1] - x[e, i]
+            seg_len = wp.length(seg)
+            t = seg / wp.max(seg_len, 1.0e-12)
+            wta = apply_inverse_mass(wa, scratch.normal_1[e, i], scratch.normal_2[e, i], t)
+            wtb = apply_inverse_mass(wb, scratch.normal_1[e, i + 1], scratch.normal_2[e, i + 1], t)
+            lam_block = scratch.rhs[e, i]
+            lam = lam_block[0]
+            gap = sub.rest_length - seg_len - sub.stretch_alpha * lam
+            dlam = gap / (wp.dot(t, wta) + wp.dot(t, wtb) + sub.stretch_alpha + sub.pivot_floor)
+            scratch.rhs[e, i] = wp.vec3(lam + dlam, lam_block[1], lam_block[2])
+            x[e, i] = x[e, i] - wta * dlam
+            x[e, i + 1] = x[e, i + 1] + wtb * dlam
+
+
+@wp.func
+def stretch_repair(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep, residual: float) -> float:
+    """A step the trust region shortened is a linearised rotation cut short, which stretches the
+    rope: Newton iterations on the stretch rows alone put it back on its lengths, so it is
+    accepted as the partial progress it is (instead of being split into steps that the trust
+    region would shorten again, whose corrections would become spurious velocity). Returns the
+    stretch residual [m] reached."""
+    tolerance = RESIDUAL_TOLERANCE * sub.rest_length
+    for repair in range(REPAIR_ITERATIONS):
+        if not (residual > tolerance):
+            break
+        stretch_newton(x, scratch, sub)
+        residual = stretch_residual(x, scratch, sub)
     return residual
+
+
+@wp.func
+def keep_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """Start a correction Newton iteration from here: its solve continues from the multipliers
+    reached (mu), and the iterate is kept (x in warm_force) in case the iteration does not improve
+    it. The iterate is on its surfaces, so no contact has a projection depth."""
+    e = sub.e
+    for i in range(sub.n - 1):
+        scratch.mu[e, i] = scratch.rhs[e, i] * sub.inv_dt2
+    for p in range(sub.n):
+        scratch.depth[e, p] = 0.0
+        scratch.warm_force[e, p] = x[e, p]
+
+
+@wp.func
+def restore_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """Undo a correction iteration that did not improve the iterate."""
+    e = sub.e
+    for p in range(sub.n):
+        x[e, p] = scratch.warm_force[e, p]
+    for i in range(sub.n - 1):
+        scratch.rhs[e, i] = scratch.mu[e, i] * sub.dt * sub.dt
+
+
+@wp.func
+def take_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, ring: RingGeom,
+              sub: Substep, solves: wp.array(dtype=int)) -> float:
+    """One XPBD substep of length dt: warm start, prediction with contacts, then Newton iterations
+    of (exact solve with an active set, trust region, correction and friction, new contacts,
+    stretch sweeps, stretch repair), and the velocity update.
+
+    Returns the largest remaining stretch-constraint residual |C + alpha lambda| [m] so that the
+    caller can reject the step and retry with a shorter one. ``sub.last_resort`` is 1 when the
+    caller cannot split any further: a step the trust region shortened then gets the stretch repair.
+    """
+    e = sub.e
+    tolerance = RESIDUAL_TOLERANCE * sub.rest_length
+    warm_start(x, scratch, sub)
+    touching = predict(x, v, scratch, ring, sub)
+    residual = float(0.0)
+    previous_residual = float(1.0e9)
+    for newton in range(NEWTON_ITERATIONS):
+        first_pass = int(0)
+        if newton > 0:
+            # the step's residual is too large: one more Newton iteration from here, before the
+            # caller splits the step; it keeps the contacts it starts with (one solve)
+            keep_iterate(x, scratch, sub)
+            first_pass = ACTIVE_SET_PASSES - 1
+        # the rows are linearised once at x; the active-set passes change only W
+        build_jacobian(x, scratch, sub)
+        solve_active_set(scratch, sub, first_pass, solves)
+        shortened = trust_region(scratch, sub)
+        apply_correction(x, scratch, sub)
+        if newton == 0:
+            coulomb_friction(x, scratch, sub)
+        if project_new_contacts(x, scratch, ring, sub) != 0:
+            touching = 1
+        stretch_sweeps(x, scratch, sub)
+        residual = stretch_residual(x, scratch, sub)
+        if shortened != 0 and sub.last_resort != 0:
+            residual = stretch_repair(x, scratch, sub, residual)
+        if newton > 0:
+            if positions_finite(x, e, sub.n) == 0 or not (residual < previous_residual):
+                # no improvement (or float32 breakdown of a near-singular system): keep the iterate
+                restore_iterate(x, scratch, sub)
+                residual = previous_residual
+                break
+        if touching == 0 or residual <= tolerance:
+            break  # converged, or contact-free (its residual is fast rotation, which splitting handles)
+        if newton > 0 and residual > 0.5 * previous_residual:
+            break  # not converging fast enough: splitting does better
+        previous_residual = residual
+    for p in range(sub.n):
+        v[e, p] = (x[e, p] - scratch.x_start[e, p]) * sub.inv_dt
+    # keep the multipliers as forces for the next step's warm start
+    for i in range(sub.n - 1):
+        scratch.mu[e, i] = scratch.rhs[e, i] * sub.inv_dt2
+    return residual
+
+
+@wp.func
+def reject_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """Return to the substep's start; the rejected step's multipliers are no warm start."""
+    e = sub.e
+    for p in range(sub.n):
+        x[e, p] = scratch.x_start[e, p]
+        v[e, p] = scratch.v_start[e, p]
+    for i in range(sub.n - 1):
+        scratch.mu[e, i] = wp.vec3(0.0)
+
+
+@wp.func
+def longest_segment(x: wp.array2d(dtype=wp.vec3), e: int, n: int) -> float:
+    """Length of the longest segment [m]."""
+    worst = float(0.0)  # squared
+    for i in range(n - 1):
+        seg = x[e, i + 1] - x[e, i]
+        worst = wp.max(worst, wp.dot(seg, seg))
+    return wp.sqrt(worst)
 
 
 @wp.kernel
 def simulate_frames(
     model: RopeModel,
+    scratch: StepScratch,
     gripper: wp.array2d(dtype=wp.vec4),  # [env, frame] (x, y, z, pitch) at frame boundaries
     frame_begin: int,
     frame_count: int,
     substeps: int,
-    dt: float,
+    dt: float,  # nominal substep [s]
     n: int,
     env_offset: int,
     x: wp.array2d(dtype=wp.vec3),  # [env, particle] positions [m], updated in place
     v: wp.array2d(dtype=wp.vec3),  # velocities [m/s], updated in place
-    x_prev: wp.array2d(dtype=wp.vec3),  # scratch from here: state at substep start
-    v_prev: wp.array2d(dtype=wp.vec3),
-    normal_1: wp.array2d(dtype=wp.vec3),  # contact normals, zero when free
-    normal_2: wp.array2d(dtype=wp.vec3),
-    depth: wp.array2d(dtype=float),  # contact projection depth, then normal load [m]
-    force: wp.array2d(dtype=wp.vec3),  # J^T dlambda
-    tangent: wp.array2d(dtype=wp.vec3),  # [env, segment] unit tangent and (length, 1 / length); also
-    # stretch_newton's scratch (tangent, elimination coefficients) once the solve no longer needs them
-    lengths: wp.array2d(dtype=wp.vec2),
-    jac: wp.array2d(dtype=wp.mat33),  # [env, 3 * block + slot] gradients of the block's rows
-    cval: wp.array2d(dtype=wp.vec3),  # [env, block] -C of the block's rows
-    lower_1: wp.array2d(dtype=wp.mat33),  # [env, block] factor blocks L_{i,i-1}, L_{i,i-2}, L_ii^-1
-    lower_2: wp.array2d(dtype=wp.mat33),
-    diag_inv: wp.array2d(dtype=wp.mat33),
-    rhs: wp.array2d(dtype=wp.vec3),  # [env, block] -C, then lambda, per row (stretch, bend_1, bend_2)
-    comp: wp.array2d(dtype=wp.vec3),  # [env, block] alpha / dt^2
-    mu: wp.array2d(dtype=wp.vec3),  # [env, block] last step's multipliers / dt^2 (warm start)
-    warm: wp.array2d(dtype=wp.vec3),  # [env, particle] J^T mu
-    record: wp.array3d(dtype=wp.vec3),  # [env, k, particle] state after frame (k + 1) * record_every
+    record: wp.array3d(dtype=wp.vec3),  # [env, k, particle] positions after frame (k + 1) * record_every
     record_every: int,
     max_stretch: wp.array(dtype=float),  # running max of |segment| / l
     diverged: wp.array(dtype=int),  # 1 once any particle left the finite, bounded world
@@ -834,13 +1041,7 @@ def simulate_frames(
     solves: wp.array(dtype=int),  # exact solves taken (active-set passes included)
 ):
     e = wp.tid() + env_offset
-    g = model.grasp_index[e]
-    clamped = model.clamped[e]
-    radius = model.radius[e]
     rest_length = model.rest_length[e]
-    w_interior = model.inv_mass[e]
-    friction = model.friction[e]
-    wall_step = model.wall_step[e]
     ring = load_ring(model, e)
     tolerance = RESIDUAL_TOLERANCE * rest_length
     split = int(1)
@@ -855,26 +1056,17 @@ def simulate_frames(
             while k < split and diverged[e] == 0:
                 h = dt / float(split)
                 alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
-                pose = gripper_pose(gripper, e, frame, alpha)
-                residual = take_step(x, v, x_prev, v_prev, normal_1, normal_2, depth, force, tangent, lengths,
-                                     jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, warm, solves, ring, e, n,
-                                     g, clamped, pose, h, model, w_interior, rest_length, radius, friction, wall_step, int(split >= MAX_SPLIT))
+                sub = substep_constants(model, e, n, gripper_pose(gripper, e, frame, alpha), h,
+                                        int(split >= MAX_SPLIT))
+                residual = take_step(x, v, scratch, ring, sub, solves)
                 if residual > tolerance and split < MAX_SPLIT:
-                    for p in range(n):
-                        x[e, p] = x_prev[e, p]
-                        v[e, p] = v_prev[e, p]
-                    for i in range(n - 1):
-                        mu[e, i] = wp.vec3(0.0)  # the rejected step's multipliers are no warm start
+                    reject_step(x, v, scratch, sub)
                     split = split * 2
                     k = k * 2
                     splits[e] = splits[e] + 1
                 else:
                     k = k + 1
-                    worst = float(0.0)  # longest segment, squared
-                    for i in range(n - 1):
-                        seg = x[e, i + 1] - x[e, i]
-                        worst = wp.max(worst, wp.dot(seg, seg))
-                    max_stretch[e] = wp.max(max_stretch[e], wp.sqrt(worst) / rest_length)
+                    max_stretch[e] = wp.max(max_stretch[e], longest_segment(x, e, n) / rest_length)
                     if positions_finite(x, e, n) == 0:
                         diverged[e] = 1
         if record_every > 0:

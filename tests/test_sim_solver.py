@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 from sim import xpbd_kernels as K
+from sim.rope_sim import alloc_scratch
 
 N = 12
 DT2 = (1.0 / 120.0) ** 2
@@ -16,19 +17,22 @@ REST_LENGTH_M = 0.012
 
 
 @wp.kernel
-def _solve_once(x: wp.array2d(dtype=wp.vec3), normal_1: wp.array2d(dtype=wp.vec3),
-                normal_2: wp.array2d(dtype=wp.vec3), force: wp.array2d(dtype=wp.vec3),
-                tangent: wp.array2d(dtype=wp.vec3), lengths: wp.array2d(dtype=wp.vec2),
-                jac: wp.array2d(dtype=wp.mat33), cval: wp.array2d(dtype=wp.vec3),
-                lower_1: wp.array2d(dtype=wp.mat33), lower_2: wp.array2d(dtype=wp.mat33),
-                diag_inv: wp.array2d(dtype=wp.mat33), rhs: wp.array2d(dtype=wp.vec3),
-                comp: wp.array2d(dtype=wp.vec3), mu: wp.array2d(dtype=wp.vec3), n: int, g: int, clamped: int,
+def _solve_once(x: wp.array2d(dtype=wp.vec3), scratch: K.StepScratch, n: int, g: int, clamped: int,
                 stretch_alpha: float, bend_alpha: float, w_interior: float, rest_length: float, dt2: float):
-    e = wp.tid()
-    K.build_jacobian(x, tangent, lengths, jac, cval, comp, e, n, g, clamped, rest_length, stretch_alpha,
-                     bend_alpha, wp.vec3(1.0, 0.0, 0.0))
-    K.solve_constraints(normal_1, normal_2, force, jac, cval, lower_1, lower_2, diag_inv, rhs, comp, mu, e, n, g,
-                        clamped, w_interior, dt2)
+    sub = K.Substep()  # what build_jacobian and solve_constraints read of it
+    sub.e = wp.tid()
+    sub.n = n
+    sub.g = g
+    sub.clamped = clamped
+    sub.stretch_alpha = stretch_alpha
+    sub.bend_alpha = bend_alpha
+    sub.w_interior = w_interior
+    sub.pivot_floor = 1.0e-6 * w_interior
+    sub.rest_length = rest_length
+    sub.dt2 = dt2
+    sub.clamp_tangent = wp.vec3(1.0, 0.0, 0.0)
+    K.build_jacobian(x, scratch, sub)
+    K.solve_constraints(scratch, sub)
 
 
 def _run(g: int, clamped: int):
@@ -43,17 +47,14 @@ def _run(g: int, clamped: int):
     n2[7] = (1.0, 0.0, 0.0)
     mu = rng.normal(0.0, 50.0, (N - 1, 3))
     nb = N - 1
-    f32 = lambda a, dtype=wp.vec3: wp.array(np.asarray(a, np.float32)[None], dtype=dtype)  # noqa: E731
-    zeros = lambda shape, dtype: wp.zeros((1,) + shape, dtype=dtype)  # noqa: E731
-    arrays = dict(x=f32(x), normal_1=f32(n1), normal_2=f32(n2), force=zeros((N,), wp.vec3),
-                  tangent=zeros((nb,), wp.vec3), lengths=zeros((nb,), wp.vec2), jac=zeros((3 * nb,), wp.mat33),
-                  cval=zeros((nb,), wp.vec3), lower_1=zeros((nb,), wp.mat33), lower_2=zeros((nb,), wp.mat33),
-                  diag_inv=zeros((nb,), wp.mat33), rhs=zeros((nb,), wp.vec3), comp=zeros((nb,), wp.vec3),
-                  mu=f32(mu))
+    scratch = alloc_scratch(1, N, "cpu")
+    for name, value in (("normal_1", n1), ("normal_2", n2), ("mu", mu)):
+        getattr(scratch, name).assign(np.asarray(value, np.float32)[None])
     stretch_alpha, bend_alpha = 1e-6 / DT2, 0.012 / 1e-4 / DT2
-    wp.launch(_solve_once, dim=1, inputs=[*arrays.values(), N, g, clamped, stretch_alpha, bend_alpha, W_INTERIOR,
-                                           REST_LENGTH_M, DT2], device="cpu")
-    out = {k: v.numpy()[0].astype(np.float64) for k, v in arrays.items()}
+    wp.launch(_solve_once, dim=1, device="cpu",
+              inputs=[wp.array(np.asarray(x, np.float32)[None], dtype=wp.vec3), scratch, N, g, clamped, stretch_alpha,
+                      bend_alpha, W_INTERIOR, REST_LENGTH_M, DT2])
+    out = {name: getattr(scratch, name).numpy()[0].astype(np.float64) for name in K.StepScratch.vars}
     # the same system, dense: rows (block, row), columns (particle, xyz)
     jac = out["jac"].reshape(nb, 3, 3, 3)  # [block, slot, row, xyz]
     J = np.zeros((3 * nb, 3 * N))
@@ -67,9 +68,9 @@ def _run(g: int, clamped: int):
     for p in range(N):
         w = 0.0 if (clamped and p == g) else (2.0 if p in (0, N - 1) else 1.0) * W_INTERIOR
         W[3 * p:3 * p + 3, 3 * p:3 * p + 3] = w * (np.eye(3) - np.outer(n1[p], n1[p]) - np.outer(n2[p], n2[p]))
-    A = J @ W @ J.T + np.diag(out["comp"].ravel())
+    A = J @ W @ J.T + np.diag(out["compliance"].ravel())
     A[np.diag_indices_from(A)] = np.maximum(np.diag(A), 1e-6 * W_INTERIOR)
-    b = out["cval"].ravel() - out["comp"].ravel() * mu.ravel().astype(np.float32) * DT2
+    b = out["minus_c"].ravel() - out["compliance"].ravel() * mu.ravel().astype(np.float32) * DT2
     dlam = np.linalg.solve(A, b)
     return out, J, dlam, mu
 
@@ -82,4 +83,4 @@ def test_block_cholesky_solves_the_same_system_as_a_dense_solve(g, clamped):
     scale = np.abs(dlam).max()
     assert scale > 0.0
     np.testing.assert_allclose(got, dlam, atol=2e-4 * scale)
-    np.testing.assert_allclose(out["force"].ravel(), J.T @ got, atol=2e-4 * np.abs(J.T @ dlam).max())
+    np.testing.assert_allclose(out["correction"].ravel(), J.T @ got, atol=2e-4 * np.abs(J.T @ dlam).max())
