@@ -66,3 +66,40 @@ def test_bench_sim_reports_one_entry_per_configuration():
     for r in result["results"]:
         assert r["device"] == "cpu" and r["rollouts_per_s"] > 0 and r["sim_seconds_per_s"] > 0
         assert r["diverged"] == 0 and r["max_stretch_ratio"] < 1.02
+
+
+def test_every_command_group_is_one_module_of_workbench_cli_registered_the_same_way():
+    """One package, one module per group, each with register(subparsers); no CLI module elsewhere."""
+    import pathlib
+    import pkgutil
+
+    import workbench.cli as cli
+
+    modules = {m.name for m in pkgutil.iter_modules(cli.__path__) if not m.name.startswith("_")}
+    assert modules == {g.__name__.rsplit(".", 1)[1] for g in cli.GROUPS}
+    assert all(callable(g.register) for g in cli.GROUPS)
+    top = pathlib.Path(cli.__file__).resolve().parent.parent
+    assert not sorted(top.glob("*_cli.py")) and not (top / "reproduce.py").exists()
+
+
+def test_every_command_has_a_runner_and_a_help():
+    import argparse
+
+    from workbench.cli import build_parser
+
+    def leaves(parser, path, func=None):
+        """(command, parser, runner) of every command; `dlo perceive render` runs `dlo perceive`'s."""
+        func = parser.get_default("func") or func
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs or not subs[0].required:  # `dlo perceive` runs without a subcommand too
+            yield " ".join(path), parser, func
+        for a in subs:
+            for name, child in a.choices.items():
+                yield from leaves(child, path + [name], func)
+
+    found = {name: (parser, func) for name, parser, func in leaves(build_parser(), [])}
+    assert {"workbench", "sim hang", "flex train", "policy reach", "reproduce", "perceive", "perceive render",
+            "bench sim", "bench workbench", "bridge", "trial"} <= set(found)
+    for name, (parser, func) in found.items():
+        assert callable(func), name
+        assert parser.format_help().startswith(f"usage: dlo {name}"), name

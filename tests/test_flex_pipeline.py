@@ -12,7 +12,7 @@ from models.flex_data import augment, collect, load_dataset, save_dataset
 from models.flex_estimators import (AnalyticEstimator, NetworkEstimator, load_checkpoint, load_estimator,
                                     validate_points)
 from models.flex_train import TrainConfig, train
-from workbench import flex_cli
+from workbench.cli import flex as flex_cli
 
 
 @pytest.fixture(scope="module")

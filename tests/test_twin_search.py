@@ -127,7 +127,7 @@ def test_where_the_policy_misses_a_robust_region_nearby_is_found(policy):
 
 @pytest.fixture(scope="module")
 def arm_plannable():
-    from workbench.policy_cli import arm_plannable as make
+    from workbench.policy_reach import arm_plannable as make
 
     return make("arm")
 

@@ -1,25 +1,25 @@
-"""How many of a policy's primitives the bridge's planner accepts: ``dlo policy reach``.
+"""Policy primitives on the arm's planner: ``arm_plannable`` (what the twin search, the Policy
+panel and the trial ask of every candidate) and how many of a policy's primitives the planner
+accepts (``scene_primitives`` and ``plan_all``, the analysis behind ``dlo policy reach``).
 
-Draws scenes of the insertion task (``sim.env.DLOInsertionEnv(N, TaskConfig(theta, flexibility))``,
-``reset_batch(seed)``), takes the policy's deterministic actions (or, with ``--uniform``, actions
-drawn uniformly in [-1, 1]^7), decodes them (``sim.primitive.decode_action``), builds the bridge's
-primitive and ring exactly as the workbench does (``workbench.app.robot.suggestion_primitive`` and
-``ring_obstacle``) and plans each in-process from the ready pose with the default ``T_base_sim``.
-Prints the number planned and the refusals grouped by code, segment and colliding pair.
+``dlo policy reach`` draws scenes of the insertion task (``sim.env.DLOInsertionEnv(N,
+TaskConfig(theta, flexibility))``, ``reset_batch(seed)``), takes the policy's deterministic actions
+(or, with ``--uniform``, actions drawn uniformly in [-1, 1]^7), decodes them
+(``sim.primitive.decode_action``), builds the bridge's primitive and ring exactly as the workbench
+does (``workbench.app.robot.suggestion_primitive`` and ``ring_obstacle``) and plans each in-process
+from the ready pose with the default ``T_base_sim``; it prints the number planned and the refusals
+grouped by code, segment and colliding pair.
 
-A policy decodes correctly only with the sim/ conventions it was trained with (the ring angle
-changed in commit 966e403, the task's layout - rope head towards the ring, hand rotations from
-the grasp - for the arm). An analysis of the policies, not part of the bridge: it imports sim/,
-models/, the app's primitive conversion and the bridge's planner, and counts refusals by their
-structured details (``ProtocolError.details``), never by parsing their words.
+A policy decodes correctly only with the sim/ conventions it was trained with (the ring angle,
+the arm layout). An analysis of the policies, not part of the bridge: it imports sim/, models/, the
+app's primitive conversion and the bridge's planner, and counts refusals by their structured
+details (``ProtocolError.details``), never by parsing their words. The command line is
+``workbench.cli.policy``'s.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
-import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -28,6 +28,37 @@ from workbench.bridge.frames import default_T_base_sim
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.planner import Planner, Primitive, ring_from_message
 from workbench.bridge.protocol import ProtocolError
+
+
+def arm_plannable(layout: str = "arm"):
+    """``plannable(knowledge, action) -> bool`` for ``models.twin_search``: the bridge's planner
+    (Panda, default ``T_base_sim``, from the ready pose, the measured ring as an obstacle) on the
+    primitive exactly as the workbench sends it (``workbench.app.robot.suggestion_primitive``); None
+    for the paper layout, which is not an arm."""
+    if layout != "arm":
+        return None
+    from sim.env import NUM_PARTICLES
+    from sim.primitive import decode_action, layout_config
+    from sim.ring import Ring
+    from workbench.app.robot import ring_obstacle, suggestion_primitive
+
+    planner, T = Planner(Kinematics(robot_spec("panda"))), default_T_base_sim().tolist()
+    config = layout_config(layout)
+
+    def plannable(know, action) -> bool:
+        d = decode_action(np.asarray(action)[None], know.ring_centre_m, know.ring_angle_rad, NUM_PARTICLES, config)
+        suggestion = SimpleNamespace(rope_m=know.rope_m, grasp_index=int(d["grasp_index"][0]),
+                                     start_pose=d["start_pose"][0], end_pose=d["end_pose"][0])
+        ring = Ring(centre_m=tuple(know.ring_centre_m), angle_rad=float(know.ring_angle_rad),
+                    inner_radius_m=float(know.ring_radius_m))
+        try:
+            planner.plan_primitive(Primitive.from_message({**suggestion_primitive(suggestion), "T_base_sim": T}),
+                                   READY_Q, ring=ring_from_message(ring_obstacle(ring)))
+        except ProtocolError:
+            return False
+        return True
+
+    return plannable
 
 
 def refusal_reason(err: ProtocolError) -> str:
@@ -86,29 +117,3 @@ def plan_all(cases, T_base_sim: np.ndarray, with_ring: bool = True, planner: Pla
         except ProtocolError as err:
             reasons[refusal_reason(err)] += 1
     return ok, reasons
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", help="exported .pt actor or SB3 .zip (not with --uniform)")
-    p.add_argument("--uniform", action="store_true", help="uniform random actions instead of a policy")
-    p.add_argument("--theta", choices=("rand", "fix"), default="rand")
-    p.add_argument("--scenes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=123)
-    p.add_argument("--no-ring", action="store_true", help="plan without the ring obstacle")
-    p.add_argument("--json", action="store_true")
-
-
-def run(args) -> int:
-    if not args.uniform and not args.policy:
-        print("dlo policy reach: error: give --policy PATH or --uniform", file=sys.stderr)
-        return 2
-    cases = scene_primitives(args.policy, args.theta, args.scenes, args.seed, args.uniform)
-    ok, reasons = plan_all(cases, default_T_base_sim(), not args.no_ring, Planner(Kinematics(robot_spec("panda"))))
-    result = {"planned": ok, "scenes": len(cases), "refusals": dict(reasons.most_common())}
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        print(f"{ok}/{len(cases)} planned")
-        for reason, n in result["refusals"].items():
-            print(f"  {n:4d}  {reason}")
-    return 0

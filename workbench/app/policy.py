@@ -18,7 +18,7 @@ Preflight's env rolls it out.
   each scene's outcome.
 * ``search``: the twin search (``models.twin_search``, issue 16): candidates around and beyond the
   policy's action rolled out in perturbed twins of the scene, only ones the bridge's planner accepts
-  (``workbench.policy_cli.arm_plannable``; none in the paper layout, which is not an arm); the
+  (``workbench.policy_reach.arm_plannable``; none in the paper layout, which is not an arm); the
   chosen action decoded as a Suggestion, with the search's ``Decision`` (predicted success and its
   Wilson interval, every candidate's success rate).
 * ``sweep``: success against ring angle for one rope: the policy's suggestion at each angle,
@@ -218,7 +218,7 @@ class PolicyAdvisor:
         with self._lock:
             if self._twin_search is None:
                 from models.twin_search import SearchConfig, TwinSearch
-                from workbench.policy_cli import arm_plannable
+                from workbench.policy_reach import arm_plannable
 
                 self._twin_search = TwinSearch(self.model, self.search_config or SearchConfig(), layout=self.layout,
                                                plannable=arm_plannable(self.layout))

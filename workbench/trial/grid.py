@@ -56,7 +56,7 @@ _WORKER: dict = {}
 def make_searcher(model):
     """The twin searcher of a policy, checking every candidate with the arm's planner."""
     from models.twin_search import TwinSearch
-    from workbench.policy_cli import arm_plannable
+    from workbench.policy_reach import arm_plannable
 
     return TwinSearch(model, plannable=arm_plannable("arm"))
 

@@ -19,7 +19,13 @@ import pathlib
 import sys
 import time
 
+from workbench.cli._shared import command
+
 HELP = "camera frames -> rope particles, flexibility and ring pose (also: render, eval)"
+
+
+def register(sub) -> None:
+    command(sub, "perceive", add_arguments, run, HELP)
 
 
 def add_arguments(p) -> None:

@@ -24,11 +24,20 @@ import subprocess
 import sys
 import time
 
+from workbench.cli._shared import command
+
+HELP = ("the paper's whole pipeline (Table I, SAC x 4 settings x 3 seeds, Table II, figures) into one folder "
+        "with a report; --quick for a minutes-long check")
+
 FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0, 1, 2], "episodes": 12288,
         "envs": 64, "eval_every": 1024, "train_eval_episodes": 128, "table_episodes": 512, "angle_episodes": 192}
 QUICK = {"flex_samples": 96, "flex_epochs": 3, "eval_bank": 48, "seeds": [0], "episodes": 64, "envs": 16,
          "eval_every": 64, "train_eval_episodes": 16, "table_episodes": 16, "angle_episodes": 16}
 SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "false")]
+
+
+def register(sub) -> None:
+    command(sub, "reproduce", add_arguments, run, HELP)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,8 +1,8 @@
-"""``dlo flex collect|train|eval|estimate|bench``: argument builders and runners for workbench/cli.py to wire.
+"""``dlo flex collect|train|eval|estimate|bench``: the flexibility dataset, the estimators and Table I.
 
-Each ``add_arguments_<cmd>(parser)`` fills an argparse parser; ``run_<cmd>(args)`` returns an exit code.
-With ``--json`` a command prints exactly one JSON object on stdout (progress bars go to stderr and
-are hidden).
+Implementations live in models.flex_data / models.flex_estimators / models.flex_train /
+models.flex_eval. With ``--json`` a command prints exactly one JSON object on stdout (progress bars
+go to stderr and are hidden).
 """
 
 from __future__ import annotations
@@ -13,13 +13,25 @@ import pathlib
 import sys
 import time
 
+from workbench.cli._shared import command, group, print_json_or_table
+
+
+def register(sub) -> None:
+    flex_sub = group(sub, "flex", "flexibility: data, estimators and Table I")
+    command(flex_sub, "collect", add_arguments_collect, run_collect,
+            "simulate the flexibility dataset (labels from settled ropes, augmented inputs)")
+    command(flex_sub, "train", add_arguments_train, run_train,
+            "train the GNN, MLP or GNN without augmentation; checkpoint plus training curve")
+    command(flex_sub, "eval", add_arguments_eval, run_eval,
+            "Table I: d_pp of every estimator on the held-out real-like set, table and figure")
+    command(flex_sub, "estimate", add_arguments_estimate, run_estimate,
+            "estimate the flexibility of one observed rope from a JSON file of points")
+    command(flex_sub, "bench", add_arguments_bench, run_bench, "estimator inference latency")
+
+
 DEFAULT_DIR = pathlib.Path("runs/flex")
 DEFAULT_DATASET = DEFAULT_DIR / "flex_dataset.npz"
 DEFAULT_EVAL_SET = DEFAULT_DIR / "flex_eval_set.npz"
-
-
-def _emit(obj: dict, as_json: bool, lines: list[str]) -> None:
-    print(json.dumps(obj, allow_nan=False) if as_json else "\n".join(lines))  # strict JSON: no NaN/Infinity
 
 
 def _fail(message: str) -> int:
@@ -49,7 +61,7 @@ def run_collect(args) -> int:
     obj = {"dataset": str(npz), "metadata": str(meta), "samples": len(ds.flexibility), "seed": args.seed,
            "version": ds.meta["version"], "f_range_per_m": [float(ds.flexibility.min()), float(ds.flexibility.max())],
            "wall_s": round(time.perf_counter() - t0, 2)}
-    _emit(obj, args.json, [f"wrote {npz} ({obj['samples']} ropes, f {obj['f_range_per_m'][0]:.2f}.."
+    print_json_or_table(obj, args.json, [f"wrote {npz} ({obj['samples']} ropes, f {obj['f_range_per_m'][0]:.2f}.."
                            f"{obj['f_range_per_m'][1]:.1f} 1/m) in {obj['wall_s']} s"])
     return 0
 
@@ -102,7 +114,7 @@ def run_train(args) -> int:
         results[kind] = {**paths, "final_train_loss": result.train_loss[-1],
                          "final_val_loss": result.val_loss[-1], "first_train_loss": result.train_loss[0],
                          "wall_s": round(time.perf_counter() - t0, 2)}
-    _emit({"models": results}, args.json,
+    print_json_or_table({"models": results}, args.json,
           [f"{k}: val loss {r['final_val_loss']:.3e}, checkpoint {r['checkpoint']}, curve {r['curve']} "
            f"({r['wall_s']} s)" for k, r in results.items()])
     return 0
@@ -162,7 +174,7 @@ def run_eval(args) -> int:
     obj = {"rows": result["rows"], "oracle_true_f": result["oracle_true_f"], "noise_mm": result["noise_mm"],
            "noise_sweep": result["noise_sweep"], "frames": result["frames"], "materials": result["materials"],
            "bank": result["bank"], "eval_set": str(args.eval_set), "table": str(md), "figure": str(fig)}
-    _emit(obj, args.json, [markdown_table(result), f"wrote {md} and {fig}"])
+    print_json_or_table(obj, args.json, [markdown_table(result), f"wrote {md} and {fig}"])
     return 0
 
 
@@ -208,7 +220,7 @@ def run_estimate(args) -> int:
     if extra:
         lines.append(f"(eq. (2) at the grasp of the observed n = 40 rope: {extra['grasp_flexibility_per_m']:.4f} 1/m, "
                      "mapped to the label through the simulated reference bank)")
-    _emit({"flexibility": f, "model": args.model, "points": given, **extra}, args.json, lines)
+    print_json_or_table({"flexibility": f, "model": args.model, "points": given, **extra}, args.json, lines)
     return 0
 
 
@@ -240,6 +252,6 @@ def run_bench(args) -> int:
             est.predict(x)
             times.append(time.perf_counter() - t0)
         rows.append({"batch": b, "median_ms": round(1e3 * float(np.median(times)), 4)})
-    _emit({"model": args.model, "rows": rows}, args.json,
+    print_json_or_table({"model": args.model, "rows": rows}, args.json,
           [f"{args.model} batch {r['batch']}: {r['median_ms']} ms per call (median)" for r in rows])
     return 0

@@ -11,7 +11,14 @@ import pathlib
 import sys
 import time
 
-from workbench.trial.cell import EVALUATION_SEED
+from workbench.cli._shared import command
+
+HELP = ("the paper's real-robot experiment (Table III) end to end on the simulated cell: camera frame -> "
+        "perception -> policy -> bridge -> arm -> rope")
+
+
+def register(sub) -> None:
+    command(sub, "trial", add_arguments, run, HELP)
 
 
 def _list(text: str, cast, what: str):
@@ -25,6 +32,8 @@ def _list(text: str, cast, what: str):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from workbench.trial.cell import EVALUATION_SEED
+
     p.add_argument("--dlos", default="paper",
                    help="'paper' (Table III's seven: wire rope, rubber rope, thick, medium, thin and soaked thin "
                         "nylon, silk) or a comma-separated list of sim.materials presets")

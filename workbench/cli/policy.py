@@ -11,7 +11,24 @@ import json
 import pathlib
 import sys
 
-import numpy as np
+from workbench.cli._shared import command, group
+
+
+def register(sub) -> None:
+    policy_sub = group(sub, "policy", "SAC insertion policies: train and evaluate")
+    command(policy_sub, "train", add_arguments_train, run_train,
+            "train SAC on the insertion task (progress bar, TensorBoard, curve)")
+    command(policy_sub, "export", add_arguments_export, run_export,
+            "write the small actor-only file of a trained SAC (what ships and what eval loads)")
+    command(policy_sub, "eval", add_arguments_eval, run_eval,
+            "Table II: success rate and average distance of the policies and baselines")
+    command(policy_sub, "angles", add_arguments_angles, run_angles,
+            "the ring-angle figure: rand-theta methods on low, mid and high angles")
+    command(policy_sub, "ceiling", add_arguments_ceiling, run_ceiling,
+            "how many scenes of a flexibility band any hand-built primitive inserts, per ring angle")
+    command(policy_sub, "reach", add_arguments_reach, run_reach,
+            "how many of a policy's primitives the bridge's planner accepts on the arm, refusals by kind")
+
 
 SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "none")]
 LAYOUT_HELP = ("task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
@@ -190,43 +207,6 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
               f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)")
 
 
-def arm_plannable(layout: str = "arm"):
-    """``plannable(knowledge, action) -> bool`` for ``models.twin_search``: the bridge's planner
-    (Panda, default ``T_base_sim``, from the ready pose, the measured ring as an obstacle) on the
-    primitive exactly as the workbench sends it (``workbench.app.robot.suggestion_primitive``); None
-    for the paper layout, which is not an arm."""
-    if layout != "arm":
-        return None
-    from types import SimpleNamespace
-
-    from sim.env import NUM_PARTICLES
-    from sim.primitive import decode_action, layout_config
-    from sim.ring import Ring
-    from workbench.app.robot import ring_obstacle, suggestion_primitive
-    from workbench.bridge.frames import default_T_base_sim
-    from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
-    from workbench.bridge.planner import Planner, Primitive, ring_from_message
-    from workbench.bridge.protocol import ProtocolError
-
-    planner, T = Planner(Kinematics(robot_spec("panda"))), default_T_base_sim().tolist()
-    config = layout_config(layout)
-
-    def plannable(know, action) -> bool:
-        d = decode_action(np.asarray(action)[None], know.ring_centre_m, know.ring_angle_rad, NUM_PARTICLES, config)
-        suggestion = SimpleNamespace(rope_m=know.rope_m, grasp_index=int(d["grasp_index"][0]),
-                                     start_pose=d["start_pose"][0], end_pose=d["end_pose"][0])
-        ring = Ring(centre_m=tuple(know.ring_centre_m), angle_rad=float(know.ring_angle_rad),
-                    inner_radius_m=float(know.ring_radius_m))
-        try:
-            planner.plan_primitive(Primitive.from_message({**suggestion_primitive(suggestion), "T_base_sim": T}),
-                                   READY_Q, ring=ring_from_message(ring_obstacle(ring)))
-        except ProtocolError:
-            return False
-        return True
-
-    return plannable
-
-
 def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int:
     from models.policy_eval import success_by_flexibility, twin_search_evaluator
 
@@ -234,6 +214,8 @@ def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int
     for t in thetas:
         policy = on_step = None
         if search:
+            from workbench.policy_reach import arm_plannable
+
             log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl"
             policy, on_step = twin_search_evaluator(models[0], args.seed, args.layout, arm_plannable(args.layout),
                                                     log_path=log)
@@ -257,6 +239,7 @@ def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int
 def _run_search_row(args, thetas) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
     from models.policy_eval import SEARCH_METHOD, evaluate_method
+    from workbench.policy_reach import arm_plannable
 
     try:
         if args.model:
@@ -334,7 +317,11 @@ def run_eval(args) -> int:
     methods = METHODS + ((SEARCH_METHOD,) if args.search else ())
     jobs = [(m, t) for t in thetas for m in methods
             if m.startswith("VB") or (t, "none" if m == "Ours w/o f" else "true") in policies]
-    plannable = arm_plannable(args.layout) if args.search else None
+    plannable = None
+    if args.search:
+        from workbench.policy_reach import arm_plannable
+
+        plannable = arm_plannable(args.layout)
     rows = []
     for method, theta in tqdm(jobs, desc="Table II", disable=args.json):
         rows.append(evaluate_method(method, policies, theta, args.episodes, args.seed, args.ring_radius,
@@ -430,12 +417,31 @@ def run_ceiling(args) -> int:
 
 
 def add_arguments_reach(p: argparse.ArgumentParser) -> None:
-    from workbench.policy_reach import add_arguments
-
-    add_arguments(p)
+    p.add_argument("--policy", help="exported .pt actor or SB3 .zip (not with --uniform)")
+    p.add_argument("--uniform", action="store_true", help="uniform random actions instead of a policy")
+    p.add_argument("--theta", choices=("rand", "fix"), default="rand")
+    p.add_argument("--scenes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=123)
+    p.add_argument("--no-ring", action="store_true", help="plan without the ring obstacle")
+    p.add_argument("--json", action="store_true")
 
 
 def run_reach(args) -> int:
-    from workbench.policy_reach import run
+    from workbench.bridge.frames import default_T_base_sim
+    from workbench.bridge.kinematics import Kinematics, robot_spec
+    from workbench.bridge.planner import Planner
+    from workbench.policy_reach import plan_all, scene_primitives
 
-    return run(args)
+    if not args.uniform and not args.policy:
+        print("dlo policy reach: error: give --policy PATH or --uniform", file=sys.stderr)
+        return 2
+    cases = scene_primitives(args.policy, args.theta, args.scenes, args.seed, args.uniform)
+    ok, reasons = plan_all(cases, default_T_base_sim(), not args.no_ring, Planner(Kinematics(robot_spec("panda"))))
+    result = {"planned": ok, "scenes": len(cases), "refusals": dict(reasons.most_common())}
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"{ok}/{len(cases)} planned")
+        for reason, n in result["refusals"].items():
+            print(f"  {n:4d}  {reason}")
+    return 0

@@ -1,0 +1,47 @@
+"""What every command group of ``dlo`` registers with: a command, a group of commands, a command
+whose arguments live in another package, and the one-JSON-object-or-lines output."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from typing import Callable
+
+
+def command(sub, name: str, add_arguments: Callable[[argparse.ArgumentParser], None],
+            run: Callable[[argparse.Namespace], int], help_text: str,
+            description: str | None = None) -> argparse.ArgumentParser:
+    """``dlo [GROUP] NAME``: a parser filled by ``add_arguments``, run by ``run(args) -> exit code``;
+    its --help shows ``description`` (default: ``help_text``)."""
+    p = sub.add_parser(name, help=help_text, description=help_text if description is None else description)
+    add_arguments(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def group(sub, name: str, help_text: str):
+    """``dlo NAME CMD``: the subparsers that the group's commands are added to."""
+    return sub.add_parser(name, help=help_text).add_subparsers(dest=f"{name}_command", required=True)
+
+
+def delegated(sub, name: str, module: str, help_text: str) -> None:
+    """A command whose ``add_arguments`` and ``run`` live in ``module`` because another entry point
+    (``python -m workbench.app``, ``python -m workbench.bridge``) shares them. When it cannot be
+    imported (a missing optional part), only this command says so; the rest of the CLI works."""
+    try:
+        impl = importlib.import_module(module)
+    except ImportError as exc:
+        def missing(_args, exc=exc):
+            print(f"dlo {name}: unavailable ({exc}); reinstall with: pip install -e .", file=sys.stderr)
+            return 2
+
+        sub.add_parser(name, help=help_text, description=help_text).set_defaults(func=missing)
+        return
+    command(sub, name, impl.add_arguments, impl.run, help_text)
+
+
+def print_json_or_table(obj: dict, as_json: bool, lines: list[str]) -> None:
+    """With --json exactly one strict JSON object (no NaN or Infinity) on stdout, else ``lines``."""
+    print(json.dumps(obj, allow_nan=False) if as_json else "\n".join(lines))
