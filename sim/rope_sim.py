@@ -87,7 +87,8 @@ def _alloc(shape, dtype, device):
     return wp.zeros(shape, dtype=dtype, device=device)
 
 
-_PARTICLE_SCRATCH = ("x_start", "v_start", "normal_1", "normal_2", "depth", "correction", "warm_force")
+_PARTICLE_SCRATCH = ("x_start", "v_start", "normal_1", "normal_2", "contact_depth", "correction", "warm_force",
+                     "x_kept")
 _SLOT_SCRATCH = ("jac",)
 """Fields of ``xpbd_kernels.StepScratch`` with a row per particle, and per block and particle slot;
 the others have one per segment (constraint block)."""

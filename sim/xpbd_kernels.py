@@ -121,19 +121,20 @@ class StepScratch:
     """(E, n) unit normal of a particle's first contact (table or ring), zero when free."""
     normal_2: wp.array2d(dtype=wp.vec3)
     """(E, n) unit normal of a second contact, orthogonal to normal_1; zero unless normal_1 is set."""
-    depth: wp.array2d(dtype=float)
-    """(E, n) how far the prediction was projected out of a surface [m], then, after the solve,
-    the normal load for friction [m]."""
+    contact_depth: wp.array2d(dtype=float)
+    """(E, n) how far the prediction was projected out of the surface [m]; zero when free, for a
+    released contact, and in a correction iteration (whose iterate is on its surfaces)."""
     correction: wp.array2d(dtype=wp.vec3)
     """(E, n) J^T dlambda of the last solve [N s^2]; W times it is the particle's correction [m]."""
     warm_force: wp.array2d(dtype=wp.vec3)
-    """(E, n) J^T mu, last substep's constraint forces at the current positions [N]; also the
-    iterate that a correction Newton iteration starts from [m]."""
+    """(E, n) J^T mu, last substep's constraint forces at the current positions [N]."""
+    x_kept: wp.array2d(dtype=wp.vec3)
+    """(E, n) the iterate a correction Newton iteration starts from [m], restored if it does not
+    improve it."""
     tangent: wp.array2d(dtype=wp.vec3)
     """(E, n - 1) unit tangent of each segment at the current iterate."""
     lengths: wp.array2d(dtype=wp.vec2)
-    """(E, n - 1) (length [m], 1 / length [1/m]) of each segment; also the stretch repair's
-    elimination coefficients."""
+    """(E, n - 1) (length [m], 1 / length [1/m]) of each segment at the current iterate."""
     jac: wp.array2d(dtype=wp.mat33)
     """(E, 3 (n - 1)) [e, 3 i + slot]: gradients of block i's rows with respect to particle
     block_base(i) + slot, one row per constraint (stretch [-], bend [1/m])."""
@@ -147,11 +148,21 @@ class StepScratch:
     """(E, n - 1) Cholesky factor block L_{i,i-2}."""
     diag_inv: wp.array2d(dtype=wp.mat33)
     """(E, n - 1) inverse of the diagonal factor block, L_ii^-1."""
-    rhs: wp.array2d(dtype=wp.vec3)
-    """(E, n - 1) the forward substitution's values, then dlambda, then lambda, per row."""
+    forward: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) y = L^-1 b of the block solve's forward substitution, per row."""
+    dlambda: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) the Newton step of the multipliers, per row (stretch [N s^2], bend [N m s^2])."""
+    lam: wp.array2d(dtype=wp.vec3)
+    """(E, n - 1) the multipliers lambda reached, per row (stretch [N s^2], bend [N m s^2]):
+    lambda_0 + dlambda after a solve, continued by the stretch sweeps and repair."""
     mu: wp.array2d(dtype=wp.vec3)
     """(E, n - 1) the multipliers the next solve starts from, / dt^2 (stretch [N], bend [N m]):
     last substep's at a substep's start (the warm start)."""
+    thomas: wp.array2d(dtype=wp.vec2)
+    """(E, n - 1) (c'_i, d'_i) of the stretch repair's forward elimination (Thomas algorithm):
+    c' [-], d' [N s^2]."""
+    stretch_dlambda: wp.array2d(dtype=float)
+    """(E, n - 1) the stretch repair's Newton step of the stretch multipliers [N s^2]."""
 
 
 @wp.struct
@@ -537,8 +548,8 @@ def assemble_block_row(scratch: StepScratch, sub: Substep, i: int):
 def solve_constraints(scratch: StepScratch, sub: Substep):
     """One exact Newton step on all constraints of env e (rows from ``build_jacobian``, contacts
     from the normals), starting from the multipliers lambda_0 = mu dt^2 (already applied in the
-    prediction). Writes J^T dlambda into ``correction`` and leaves the total multipliers
-    lambda_0 + dlambda in ``rhs``.
+    prediction). Writes dlambda, J^T dlambda into ``correction`` and the total multipliers
+    lambda_0 + dlambda into ``lam``.
 
     J W J^T + alpha / dt^2 is block banded: 3x3 blocks (one per segment), block i coupled to
     i - 1 and i - 2 only. One pass over the blocks assembles block row i, factors it (block
@@ -566,7 +577,7 @@ def solve_constraints(scratch: StepScratch, sub: Substep):
         scratch.lower_1[e, i] = l1
         scratch.lower_2[e, i] = l2
         scratch.diag_inv[e, i] = inv_0
-        scratch.rhs[e, i] = y
+        scratch.forward[e, i] = y
         lower_prev = l1
         inv_2 = inv_1
         inv_1 = inv_0
@@ -577,19 +588,19 @@ def solve_constraints(scratch: StepScratch, sub: Substep):
     d_2 = wp.vec3(0.0)
     for ii in range(nb):
         i = nb - 1 - ii
-        y = scratch.rhs[e, i]
+        y = scratch.forward[e, i]
         if i + 1 < nb:
             y = y - wp.transpose(scratch.lower_1[e, i + 1]) @ d_1
         if i + 2 < nb:
             y = y - wp.transpose(scratch.lower_2[e, i + 2]) @ d_2
         d_0 = wp.transpose(scratch.diag_inv[e, i]) @ y
-        scratch.rhs[e, i] = d_0
+        scratch.dlambda[e, i] = d_0
         d_2 = d_1
         d_1 = d_0
     # J^T dlambda per particle
-    jacobian_transpose_times(scratch.jac, scratch.rhs, scratch.correction, sub)
+    jacobian_transpose_times(scratch.jac, scratch.dlambda, scratch.correction, sub)
     for i in range(nb):
-        scratch.rhs[e, i] = scratch.rhs[e, i] + scratch.mu[e, i] * dt2
+        scratch.lam[e, i] = scratch.dlambda[e, i] + scratch.mu[e, i] * dt2
 
 
 @wp.func
@@ -607,7 +618,7 @@ def stretch_residual(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
     e = sub.e
     residual = float(0.0)
     for i in range(sub.n - 1):
-        gap = sub.rest_length - wp.length(x[e, i + 1] - x[e, i]) - sub.stretch_alpha * scratch.rhs[e, i][0]
+        gap = sub.rest_length - wp.length(x[e, i + 1] - x[e, i]) - sub.stretch_alpha * scratch.lam[e, i][0]
         residual = wp.max(residual, wp.abs(gap))
     return residual
 
@@ -615,16 +626,15 @@ def stretch_residual(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
 @wp.func
 def stretch_newton(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """One Newton iteration on the stretch rows alone: their J W J^T is tridiagonal (segments
-    share one particle), solved exactly by the Thomas algorithm; the multipliers continue in rhs."""
+    share one particle), solved exactly by the Thomas algorithm; the multipliers continue in lam."""
     e = sub.e
     n = sub.n
-    tridiag = scratch.lengths
     for i in range(n - 1):
         seg = x[e, i + 1] - x[e, i]
         length = wp.length(seg)
         scratch.tangent[e, i] = seg / wp.max(length, 1.0e-12)
-        tridiag[e, i] = wp.vec2(length, 0.0)
-    # forward elimination, tridiag[i] = (c'_i, d'_i)
+        scratch.lengths[e, i] = wp.vec2(length, 1.0 / wp.max(length, 1.0e-12))
+    # forward elimination of the rows sub_diag dlambda_{i-1} + diag dlambda_i + sup dlambda_{i+1} = gap_i
     prev_c = float(0.0)
     prev_d = float(0.0)
     for i in range(n - 1):
@@ -640,26 +650,26 @@ def stretch_newton(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Subs
         sup = float(0.0)  # coupling with segment i + 1 through particle i + 1
         if i + 1 < n - 1:
             sup = -wp.dot(scratch.tangent[e, i + 1], wtb)
-        gap = sub.rest_length - tridiag[e, i][0] - sub.stretch_alpha * scratch.rhs[e, i][0]
+        gap = sub.rest_length - scratch.lengths[e, i][0] - sub.stretch_alpha * scratch.lam[e, i][0]
         pivot = diag - sub_diag * prev_c
         prev_c = sup / pivot
         prev_d = (gap - sub_diag * prev_d) / pivot
-        tridiag[e, i] = wp.vec2(prev_c, prev_d)
-    # back substitution (dlambda into tridiag[i][1]), then x_i -= W_i t_i dlambda_i and
-    # x_{i+1} += W_{i+1} t_i dlambda_i with the tangents the system was built from
+        scratch.thomas[e, i] = wp.vec2(prev_c, prev_d)
+    # back substitution, then x_i -= W_i t_i dlambda_i and x_{i+1} += W_{i+1} t_i dlambda_i with the
+    # tangents the system was built from
     dlam_next = float(0.0)
     for ii in range(n - 1):
         i = n - 2 - ii
-        cd = tridiag[e, i]
+        cd = scratch.thomas[e, i]
         dlam_next = cd[1] - cd[0] * dlam_next
-        tridiag[e, i] = wp.vec2(0.0, dlam_next)
+        scratch.stretch_dlambda[e, i] = dlam_next
     for i in range(n - 1):
-        dlam = tridiag[e, i][1]
+        dlam = scratch.stretch_dlambda[e, i]
         t = scratch.tangent[e, i]
         wa = particle_inv_mass(sub, i)
         wb = particle_inv_mass(sub, i + 1)
-        lam_block = scratch.rhs[e, i]
-        scratch.rhs[e, i] = wp.vec3(lam_block[0] + dlam, lam_block[1], lam_block[2])
+        lam_block = scratch.lam[e, i]
+        scratch.lam[e, i] = wp.vec3(lam_block[0] + dlam, lam_block[1], lam_block[2])
         x[e, i] = x[e, i] - apply_inverse_mass(wa, scratch.normal_1[e, i], scratch.normal_2[e, i], t) * dlam
         wtb = apply_inverse_mass(wb, scratch.normal_1[e, i + 1], scratch.normal_2[e, i + 1], t)
         x[e, i + 1] = x[e, i + 1] + wtb * dlam
@@ -709,7 +719,7 @@ def predict(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch:
         scratch.v_start[e, p] = v[e, p]
         scratch.normal_1[e, p] = zero
         scratch.normal_2[e, p] = zero
-        scratch.depth[e, p] = 0.0
+        scratch.contact_depth[e, p] = 0.0
         if sub.clamped != 0 and p == sub.g:
             x[e, p] = sub.clamp_position
             continue
@@ -735,7 +745,7 @@ def predict(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch:
             touching = 1
         scratch.normal_1[e, p] = n1
         scratch.normal_2[e, p] = n2
-        scratch.depth[e, p] = dep
+        scratch.contact_depth[e, p] = dep
     return touching
 
 
@@ -744,7 +754,7 @@ def release_pulling_contacts(scratch: StepScratch, sub: Substep) -> int:
     """Drop the contacts that the last solve pulls away from their surface; returns how many.
 
     n . J^T dlambda is the solve's normal impulse on the particle (W^-1 times its normal
-    correction [N s^2]), and depth / w the impulse with which the projection pressed it out. A
+    correction [N s^2]), and contact_depth / w the impulse with which the projection pressed it out. A
     contact is released only when the solve pulls harder than the projection pressed (its total
     normal impulse turns negative): a resting contact whose small correction points outwards keeps
     its contact instead of chattering. A released particle is not remembered: the warm start
@@ -757,7 +767,7 @@ def release_pulling_contacts(scratch: StepScratch, sub: Substep) -> int:
         n1 = scratch.normal_1[e, p]
         n2 = scratch.normal_2[e, p]
         fp = scratch.correction[e, p]
-        thr = scratch.depth[e, p] / wp.max(particle_inv_mass(sub, p), 1.0e-20)
+        thr = scratch.contact_depth[e, p] / wp.max(particle_inv_mass(sub, p), 1.0e-20)
         pull2 = wp.dot(n2, fp) > thr
         pull1 = wp.dot(n1, fp) > thr
         if pull2:
@@ -768,7 +778,7 @@ def release_pulling_contacts(scratch: StepScratch, sub: Substep) -> int:
             scratch.normal_2[e, p] = zero
             released = released + 1
         if wp.length(scratch.normal_1[e, p]) == 0.0:
-            scratch.depth[e, p] = 0.0
+            scratch.contact_depth[e, p] = 0.0
     return released
 
 
@@ -805,15 +815,31 @@ def trust_region(scratch: StepScratch, sub: Substep) -> int:
             scratch.correction[e, p] = scratch.correction[e, p] * shrink
         for i in range(n - 1):
             warm_lambda = scratch.mu[e, i] * sub.dt2
-            scratch.rhs[e, i] = warm_lambda + (scratch.rhs[e, i] - warm_lambda) * shrink
+            scratch.lam[e, i] = warm_lambda + (scratch.lam[e, i] - warm_lambda) * shrink
         return 1
     return 0
 
 
 @wp.func
-def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
-    """x += W J^T dlambda. Each contact's normal load [m] is its projection depth plus the normal
-    correction with which the solve pushed the particle against the surface (both as distances)."""
+def coulomb_friction(x: wp.vec3, x_start: wp.vec3, n1: wp.vec3, n2: wp.vec3, load: float,
+                     friction: float) -> wp.vec3:
+    """Coulomb friction on a particle's tangential travel over the substep, with its normal load
+    [m]: travel up to friction * load is cancelled (sticking), longer travel shortened by that
+    much (sliding)."""
+    travel = x - x_start
+    tangential = travel - n1 * wp.dot(n1, travel) - n2 * wp.dot(n2, travel)
+    tl = wp.length(tangential)
+    limit = friction * load
+    if tl <= limit:
+        return x - tangential
+    return x - tangential * (limit / tl)
+
+
+@wp.func
+def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep, with_friction: int):
+    """x += W J^T dlambda, then (``with_friction``: in the first Newton iteration) Coulomb
+    friction at each contact. A contact's normal load [m] is its projection depth plus the normal
+    correction with which the solve pressed the particle against the surface, both distances."""
     e = sub.e
     for p in range(sub.n):
         w = particle_inv_mass(sub, p)
@@ -821,31 +847,13 @@ def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
             n1 = scratch.normal_1[e, p]
             n2 = scratch.normal_2[e, p]
             fp = scratch.correction[e, p]
-            x[e, p] = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
-            load = scratch.depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w - wp.min(wp.dot(n2, fp), 0.0) * w
-            scratch.depth[e, p] = load  # from here on: the normal load for friction [m]
-
-
-@wp.func
-def coulomb_friction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
-    """Coulomb friction on the substep's tangential travel with the normal load from the solve:
-    travel up to friction * load is cancelled (sticking), longer travel shortened by that much
-    (sliding)."""
-    e = sub.e
-    for p in range(sub.n):
-        load = scratch.depth[e, p]
-        n1 = scratch.normal_1[e, p]
-        if load > 0.0 and wp.length(n1) > 0.0 and particle_inv_mass(sub, p) > 0.0:
-            n2 = scratch.normal_2[e, p]
-            xn = x[e, p]
-            travel = xn - scratch.x_start[e, p]
-            tangential = travel - n1 * wp.dot(n1, travel) - n2 * wp.dot(n2, travel)
-            tl = wp.length(tangential)
-            limit = sub.friction * load
-            if tl <= limit:
-                x[e, p] = xn - tangential
-            else:
-                x[e, p] = xn - tangential * (limit / tl)
+            xn = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
+            if with_friction != 0:
+                load = (scratch.contact_depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w
+                        - wp.min(wp.dot(n2, fp), 0.0) * w)
+                if load > 0.0 and wp.length(n1) > 0.0:
+                    xn = coulomb_friction(xn, scratch.x_start[e, p], n1, n2, load, sub.friction)
+            x[e, p] = xn
 
 
 @wp.func
@@ -895,11 +903,11 @@ def stretch_sweeps(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Subs
             t = seg / wp.max(seg_len, 1.0e-12)
             wta = apply_inverse_mass(wa, scratch.normal_1[e, i], scratch.normal_2[e, i], t)
             wtb = apply_inverse_mass(wb, scratch.normal_1[e, i + 1], scratch.normal_2[e, i + 1], t)
-            lam_block = scratch.rhs[e, i]
+            lam_block = scratch.lam[e, i]
             lam = lam_block[0]
             gap = sub.rest_length - seg_len - sub.stretch_alpha * lam
             dlam = gap / (wp.dot(t, wta) + wp.dot(t, wtb) + sub.stretch_alpha + sub.pivot_floor)
-            scratch.rhs[e, i] = wp.vec3(lam + dlam, lam_block[1], lam_block[2])
+            scratch.lam[e, i] = wp.vec3(lam + dlam, lam_block[1], lam_block[2])
             x[e, i] = x[e, i] - wta * dlam
             x[e, i + 1] = x[e, i + 1] + wtb * dlam
 
@@ -923,14 +931,14 @@ def stretch_repair(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Subs
 @wp.func
 def keep_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """Start a correction Newton iteration from here: its solve continues from the multipliers
-    reached (mu), and the iterate is kept (x in warm_force) in case the iteration does not improve
-    it. The iterate is on its surfaces, so no contact has a projection depth."""
+    reached (mu), and the iterate is kept in case the iteration does not improve it. The iterate
+    is on its surfaces, so no contact has a projection depth."""
     e = sub.e
     for i in range(sub.n - 1):
-        scratch.mu[e, i] = scratch.rhs[e, i] * sub.inv_dt2
+        scratch.mu[e, i] = scratch.lam[e, i] * sub.inv_dt2
     for p in range(sub.n):
-        scratch.depth[e, p] = 0.0
-        scratch.warm_force[e, p] = x[e, p]
+        scratch.contact_depth[e, p] = 0.0
+        scratch.x_kept[e, p] = x[e, p]
 
 
 @wp.func
@@ -938,9 +946,9 @@ def restore_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Sub
     """Undo a correction iteration that did not improve the iterate."""
     e = sub.e
     for p in range(sub.n):
-        x[e, p] = scratch.warm_force[e, p]
+        x[e, p] = scratch.x_kept[e, p]
     for i in range(sub.n - 1):
-        scratch.rhs[e, i] = scratch.mu[e, i] * sub.dt * sub.dt
+        scratch.lam[e, i] = scratch.mu[e, i] * sub.dt * sub.dt
 
 
 @wp.func
@@ -971,9 +979,7 @@ def take_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratc
         build_jacobian(x, scratch, sub)
         solve_active_set(scratch, sub, first_pass, solves)
         shortened = trust_region(scratch, sub)
-        apply_correction(x, scratch, sub)
-        if newton == 0:
-            coulomb_friction(x, scratch, sub)
+        apply_correction(x, scratch, sub, int(newton == 0))
         if project_new_contacts(x, scratch, ring, sub) != 0:
             touching = 1
         stretch_sweeps(x, scratch, sub)
@@ -995,7 +1001,7 @@ def take_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratc
         v[e, p] = (x[e, p] - scratch.x_start[e, p]) * sub.inv_dt
     # keep the multipliers as forces for the next step's warm start
     for i in range(sub.n - 1):
-        scratch.mu[e, i] = scratch.rhs[e, i] * sub.inv_dt2
+        scratch.mu[e, i] = scratch.lam[e, i] * sub.inv_dt2
     return residual
 
 

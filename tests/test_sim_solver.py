@@ -78,9 +78,9 @@ def _run(g: int, clamped: int):
 @pytest.mark.parametrize("g, clamped", [(5, 1), (0, 0)])
 def test_block_cholesky_solves_the_same_system_as_a_dense_solve(g, clamped):
     out, J, dlam, mu = _run(g, clamped)
-    lam = out["rhs"].ravel()  # lambda_0 + dlambda
-    got = lam - mu.ravel() * DT2
+    got = out["dlambda"].ravel()
     scale = np.abs(dlam).max()
     assert scale > 0.0
     np.testing.assert_allclose(got, dlam, atol=2e-4 * scale)
+    np.testing.assert_allclose(out["lam"].ravel(), mu.ravel() * DT2 + got, atol=1e-6 * np.abs(out["lam"]).max())
     np.testing.assert_allclose(out["correction"].ravel(), J.T @ got, atol=2e-4 * np.abs(J.T @ dlam).max())
