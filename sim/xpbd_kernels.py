@@ -42,8 +42,8 @@ half-width 2.
 Code layout: ``simulate_frames`` (one thread per environment) runs the error control over the
 substeps of a frame; ``take_step`` is one substep and reads top-down as the physics does:
 ``warm_start``, ``predict``, then per Newton iteration ``build_jacobian``, ``solve_active_set``
-(``solve_constraints``, ``release_pulling_contacts``), ``trust_region``, ``apply_correction``,
-``coulomb_friction``, ``project_new_contacts``, ``stretch_sweeps`` and ``stretch_repair``. The
+(``solve_constraints``, ``release_pulling_contacts``), ``trust_region``, ``apply_correction``
+(with ``coulomb_friction``), ``project_new_contacts``, ``stretch_sweeps`` and ``stretch_repair``. The
 per-environment constants are a ``RopeModel``, what one substep derives from them a ``Substep``,
 and its working arrays a ``StepScratch``.
 
@@ -196,6 +196,8 @@ class Substep:
 
 @wp.func
 def substep_constants(model: RopeModel, e: int, n: int, pose: wp.vec4, dt: float, last_resort: int) -> Substep:
+    """Environment e's Substep for a step of length dt [s] that ends with the gripper at ``pose``
+    (x, y, z, pitch); ``last_resort`` is 1 when the step cannot be split further."""
     sub = Substep()
     sub.e = e
     sub.n = n
@@ -988,7 +990,7 @@ def take_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratc
             residual = stretch_repair(x, scratch, sub, residual)
         if newton > 0:
             if positions_finite(x, e, sub.n) == 0 or not (residual < previous_residual):
-                # no improvement (or float32 breakdown of a near-singular system): keep the iterate
+                # no improvement (or float32 breakdown of a near-singular system): back to the kept iterate
                 restore_iterate(x, scratch, sub)
                 residual = previous_residual
                 break
