@@ -32,7 +32,7 @@ FAST = BridgeOptions(speed_scale=1.0)
 REACHABLE_GRASP_X_M = -0.04
 REACHABLE_START = (0.0, 0.0, 0.3, 0.2)
 REACHABLE_END = (0.05, 0.0, 0.25, 0.3)
-"""Bridge poses (hand pitch 0 = from above) of a primitive the bridge plans from the ready pose
+"""Bridge poses (x, y, z, hand rotation: 0 = from above) of a primitive the bridge plans from the ready pose
 with the default ring; the suggestion carries them as task poses (clamp pitch + GRASP_PITCH_RAD). The untrained policy's
 own (grasp near the rope's middle, 0.29 m in front of the base; start pitched -87 deg) gets "no IK
 solution" from the bridge, which is what a refusal looks like, not what this test is about."""
@@ -222,16 +222,17 @@ def test_plan_sends_the_policy_suggestion_and_says_which_primitive_is_planned(vi
     assert plan is not None and link.plan_source == POLICY_SOURCE, link.notice
     assert "**policy suggestion**" in panel.plan_info.content and plan.plan_id in panel.plan_info.content
     sent = link.plan_primitive
-    assert sent == suggestion_primitive(suggested)
-    assert sent["grasp"] == pytest.approx(suggested.rope_m[suggested.grasp_index].tolist())
-    assert sent["start"] == pytest.approx(list(REACHABLE_START)) and sent["end"] == pytest.approx(list(REACHABLE_END))
-    assert sent["lift_height_m"] == pytest.approx(0.30)  # sim.primitive's lift
+    assert sent == suggestion_primitive(suggested, viewer.policy.primitive)  # decoded and sent in one layout
+    assert sent["grasp_m"] == pytest.approx(suggested.rope_m[suggested.grasp_index].tolist())
+    for key, pose in (("start", REACHABLE_START), ("end", REACHABLE_END)):
+        assert sent[key] == {"position_m": pytest.approx(list(pose[:3])), "hand_rotation_rad": pytest.approx(pose[3])}
+    assert sent["lift_height_m"] == viewer.policy.primitive.lift_height_m == pytest.approx(0.30)  # the layout's lift
     # The bridge planned exactly these poses (simulator frame, through T_base_sim and back): the
     # descent ends above the grasp particle, where the finger pads clear the table (10.5 mm), the
     # insertion starts at the start pose and ends at the end.
     starts = {s["name"]: s["t_start_s"] for s in plan.steps if s["type"] == "segment"}
     at = lambda t: plan.tcp_sim[int(np.argmin(np.abs(plan.t - t)))]  # noqa: E731
-    grasp_tcp = [sent["grasp"][0], sent["grasp"][1], max(sent["grasp"][2], 0.0105)]
+    grasp_tcp = [sent["grasp_m"][0], sent["grasp_m"][1], max(sent["grasp_m"][2], 0.0105)]
     assert np.allclose(at(starts["lift"])[:3], grasp_tcp, atol=2e-3)
     assert np.allclose(at(starts["insert"]), REACHABLE_START, atol=2e-3)
     assert np.allclose(plan.tcp_sim[-1], REACHABLE_END, atol=2e-3)

@@ -75,13 +75,13 @@ def test_gripper_move_and_open(client):
 def test_a_primitive_is_planned_executed_and_reaches_the_plans_end(client):
     client.wait_motion(client.home(speed_scale=0.3), timeout_s=30)
     np.testing.assert_allclose(client.status().q, READY_Q, atol=1e-2)
-    plan = client.plan(**REFERENCE_PRIMITIVE, speed_scale=0.5)
+    plan = client.plan(REFERENCE_PRIMITIVE, speed_scale=0.5)
     final = client.wait_motion(client.execute(plan.plan_id), timeout_s=60)
     assert final.motion["state"] == "succeeded", (final.motion, final.last_error)
     error = np.max(np.abs(final.q - plan.q_end))
     print(f"franky-sim primitive: reached the plan's end within {error:.1e} rad")
     assert error < 1e-2
-    np.testing.assert_allclose(final.tcp_sim[:3], REFERENCE_PRIMITIVE["end"][:3], atol=5e-3)
+    np.testing.assert_allclose(final.tcp_sim[:3], REFERENCE_PRIMITIVE.end.position_m, atol=5e-3)
 
 
 def test_a_franky_fault_is_reported_and_recovered(franky_sim, client):

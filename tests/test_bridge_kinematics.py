@@ -84,16 +84,16 @@ def test_each_thread_gets_its_own_pinocchio_data(panda):
 
 
 def test_sim_pose_contract():
-    """Pitch rotates about world +y; the held rope's tangent is (cos p, 0, -sin p)."""
-    for pitch in (-0.4, 0.0, 0.3):
-        M = tcp_in_sim((0.1, 0.0, 0.2, pitch))
+    """The hand rotation r turns about world +y; the held rope runs along TCP x = (cos r, 0, -sin r)."""
+    for rotation in (-0.4, 0.0, 0.3):
+        M = tcp_in_sim((0.1, 0.0, 0.2, rotation))
         tangent = M.rotation[:, 0]
-        np.testing.assert_allclose(tangent, [math.cos(pitch), 0.0, -math.sin(pitch)], atol=1e-12)
-        if pitch == 0.0:
+        np.testing.assert_allclose(tangent, [math.cos(rotation), 0.0, -math.sin(rotation)], atol=1e-12)
+        if rotation == 0.0:
             np.testing.assert_allclose(M.rotation[:, 2], [0, 0, -1], atol=1e-12)  # approach
         assert abs(M.rotation[1, 1]) == pytest.approx(1.0)  # fingers close across the plane
-        np.testing.assert_allclose(sim_pose_of_tcp(M), (0.1, 0.0, 0.2, pitch), atol=1e-12)
-    assert tcp_in_sim((0, 0, 0, 0.3)).rotation[2, 0] < 0  # positive pitch: rope tilts down
+        np.testing.assert_allclose(sim_pose_of_tcp(M), (0.1, 0.0, 0.2, rotation), atol=1e-12)
+    assert tcp_in_sim((0, 0, 0, 0.3)).rotation[2, 0] < 0  # a positive rotation tilts the rope's +x end down
 
 
 def test_default_T_base_sim_lays_the_insertion_plane_in_front_of_the_base():
@@ -109,12 +109,14 @@ def test_default_T_base_sim_lays_the_insertion_plane_in_front_of_the_base():
         as_transform(np.diag([1.0, 1.0, -1.0, 1.0]))  # a reflection is not a pose
 
 
-def test_ring_axis_follows_the_pitch_convention():
-    ring = Ring(np.zeros(3), 0.3, 0.01)
-    np.testing.assert_allclose(ring.axis, [math.cos(0.3), 0, -math.sin(0.3)], atol=1e-12)
+def test_ring_axis_is_the_papers_theta():
+    """The ring's angle is the simulator's theta: insertion direction (sin theta, 0, -cos theta)."""
+    ring = Ring(np.zeros(3), 0.3, 0.01, 0.04, 0.04)
+    np.testing.assert_allclose(ring.axis, [math.sin(0.3), 0, -math.cos(0.3)], atol=1e-12)
+    np.testing.assert_allclose(Ring(np.zeros(3), 0.0, 0.01, 0.04, 0.04).axis, [0, 0, -1], atol=1e-12)  # down
     np.testing.assert_allclose(ring.placement_in_sim().rotation[:, 2], ring.axis, atol=1e-12)
     with pytest.raises(ValueError, match="inner radius"):
-        Ring(np.zeros(3), 0.0, 0.05)
+        Ring(np.zeros(3), 0.0, 0.05, 0.04, 0.04)
 
 
 def test_srdf_pairs_are_disabled_but_others_checked(panda):
@@ -143,9 +145,9 @@ def test_table_and_ring_collisions_are_detected(panda):
     assert any("table" in (c.first, c.second) for c in contacts)
 
     tcp_sim = base.inverse() * panda.fk(READY_Q)
-    ring = Ring(tcp_sim.translation, 0.0, 0.015)
+    ring = Ring(tcp_sim.translation, math.pi / 2, 0.015, 0.04, 0.04)
     contacts = CollisionChecker(panda, base, ring).contacts(READY_Q)
     assert any("ring" in (c.first, c.second) for c in contacts)
-    assert CollisionChecker(panda, base, Ring(np.array([0.3, 0.3, 0.1]), 0.0, 0.015)).contacts(
+    assert CollisionChecker(panda, base, Ring(np.array([0.3, 0.3, 0.1]), math.pi / 2, 0.015, 0.04, 0.04)).contacts(
         READY_Q
     ) == []

@@ -1,12 +1,15 @@
 """Planning: primitives become checked trajectories within Franka's limits, or are refused."""
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 
 from workbench.bridge.frames import Ring, as_transform, sim_pose_of_tcp
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.planner import GripperAction, Planner, PlannerConfig, Primitive, preview
-from workbench.bridge.protocol import ErrorCode, ProtocolError
+from workbench.bridge.protocol import ErrorCode, GripperPose, ProtocolError
 from workbench.bridge.timing import finite_difference_derivatives, time_segment
 
 
@@ -20,6 +23,11 @@ def planner(kin):
     return Planner(kin)
 
 
+def primitive(grasp_m, lift_height_m, start, end) -> Primitive:
+    """A primitive of TCP poses given as (x, y, z, hand rotation)."""
+    return Primitive(tuple(grasp_m), lift_height_m, GripperPose(start[:3], start[3]), GripperPose(end[:3], end[3]))
+
+
 def random_primitive(rng) -> Primitive:
     """A primitive in the region the insertion task uses (the ring 0.4-0.7 m from the base)."""
     start = (rng.uniform(-0.08, 0.08), 0.0, rng.uniform(0.08, 0.25), rng.uniform(-0.3, 0.4))
@@ -30,7 +38,7 @@ def random_primitive(rng) -> Primitive:
         start[3] + rng.uniform(-0.2, 0.2),
     )
     grasp = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), 0.005])
-    return Primitive(grasp, rng.uniform(0.08, 0.2), start, end, None)
+    return primitive(grasp, rng.uniform(0.08, 0.2), start, end)
 
 
 def assert_within_limits(segment, limits, kin):
@@ -58,7 +66,7 @@ def test_every_planned_primitive_respects_the_joint_limits(kin, planner):
             n_segments += 1
         # The plan ends at the requested end pose.
         reached = sim_pose_of_tcp(plan.baseMsim.inverse() * kin.fk(plan.q_end))
-        np.testing.assert_allclose(reached, prim.end, atol=1e-4)
+        np.testing.assert_allclose(reached, prim.end.as_tuple(), atol=1e-4)
         # Segments join without jumps, and the gripper grasps after the descent.
         for a, b in zip(plan.segments, plan.segments[1:]):
             np.testing.assert_allclose(a.q[-1], b.q[0], atol=1e-12)
@@ -114,14 +122,11 @@ def refusal(fn, *args, **kwargs) -> ProtocolError:
 
 
 def test_out_of_workspace_targets_are_refused(planner):
-    prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.1, 0.0),
-                     (0.7, 0.0, 0.1, 0.0), None)
+    prim = primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.1, 0.0), (0.7, 0.0, 0.1, 0.0))
     assert refusal(planner.plan_primitive, prim, READY_Q).code == ErrorCode.OUT_OF_WORKSPACE
-    below = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.0, 0.0, 0.1, 0.0),
-                      (0.1, 0.0, -0.1, 0.0), None)
+    below = primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.0, 0.0, 0.1, 0.0), (0.1, 0.0, -0.1, 0.0))
     assert refusal(planner.plan_primitive, below, READY_Q).code == ErrorCode.OUT_OF_WORKSPACE
-    under_table = Primitive(np.array([0.0, 0.0, -0.1]), 0.1, (0.0, 0.0, 0.1, 0.0),
-                            (0.1, 0.0, 0.1, 0.0), None)
+    under_table = primitive(np.array([0.0, 0.0, -0.1]), 0.1, (0.0, 0.0, 0.1, 0.0), (0.1, 0.0, 0.1, 0.0))
     err = refusal(planner.plan_primitive, under_table, READY_Q)
     assert err.code == ErrorCode.COLLISION and "below the table top" in err.message
 
@@ -137,16 +142,14 @@ def test_out_of_limit_joint_targets_are_refused(kin, planner):
 
 def test_unreachable_targets_are_refused(kin):
     roomy = Planner(kin, PlannerConfig(workspace_min_m=(-2, -2, -2), workspace_max_m=(2, 2, 2)))
-    far = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.3, 0.0),
-                    (0.7, 0.0, 0.3, 0.0), None)
+    far = primitive(np.array([0.0, 0.0, 0.005]), 0.1, (0.6, 0.0, 0.3, 0.0), (0.7, 0.0, 0.3, 0.0))
     assert refusal(roomy.plan_primitive, far, READY_Q).code == ErrorCode.UNREACHABLE
 
 
 def test_colliding_plans_are_refused(planner):
-    prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.15, (-0.1, 0.0, 0.15, 0.0),
-                     (0.05, 0.0, 0.15, 0.0), None)
+    prim = primitive(np.array([0.0, 0.0, 0.005]), 0.15, (-0.1, 0.0, 0.15, 0.0), (0.05, 0.0, 0.15, 0.0))
     planner.plan_primitive(prim, READY_Q)  # free without a ring
-    ring_on_path = Ring(np.array([-0.02, 0.0, 0.15]), 0.0, 0.015)
+    ring_on_path = Ring(np.array([-0.02, 0.0, 0.15]), math.pi / 2, 0.015, 0.04, 0.04)  # inserting along +x
     err = refusal(planner.plan_primitive, prim, READY_Q, ring_on_path)
     assert err.code == ErrorCode.COLLISION and "ring" in err.message
 
@@ -160,15 +163,14 @@ def test_self_colliding_joint_targets_are_refused(kin):
 
 
 def test_the_cells_T_base_sim_moves_the_whole_primitive_and_a_request_cannot(kin, planner):
-    prim = Primitive(np.array([0.0, 0.0, 0.005]), 0.1, (-0.1, 0.0, 0.15, 0.1),
-                     (0.0, 0.0, 0.15, 0.1), None)
+    prim = primitive(np.array([0.0, 0.0, 0.005]), 0.1, (-0.1, 0.0, 0.15, 0.1), (0.0, 0.0, 0.15, 0.1))
     T = np.eye(4)
     T[:3, 3] = (0.5, 0.1, 0.0)
     cell = Planner(kin, PlannerConfig(T_base_sim=tuple(map(tuple, T))))
     plan = cell.plan_primitive(prim, READY_Q)
     np.testing.assert_allclose(kin.fk(plan.q_end).translation, [0.5, 0.1, 0.15], atol=1e-4)
     assert plan.baseMsim.isApprox(as_transform(T))
-    repeated = Primitive(prim.grasp, prim.lift_height_m, prim.start, prim.end, T)
+    repeated = dataclasses.replace(prim, T_base_sim=tuple(map(tuple, T)))
     assert cell.plan_primitive(repeated, READY_Q).baseMsim.isApprox(as_transform(T))
     err = refusal(planner.plan_primitive, repeated, READY_Q)  # not this planner's cell
     assert err.code == ErrorCode.INVALID_REQUEST and "cell" in err.message

@@ -59,8 +59,8 @@ def test_a_planned_primitive_ends_at_the_suggested_pose(planner, cases):
         except ProtocolError:
             continue
         reached = sim_pose_of_tcp(plan.baseMsim.inverse() * planner.kin.fk(plan.q_end))
-        np.testing.assert_allclose(reached[:3], primitive.end[:3], atol=1e-4)
-        assert abs(np.angle(np.exp(1j * (reached[3] - primitive.end[3])))) < 1e-4
+        np.testing.assert_allclose(reached[:3], primitive.end.position_m, atol=1e-4)
+        assert abs(np.angle(np.exp(1j * (reached[3] - primitive.end.hand_rotation_rad)))) < 1e-4
         return
     pytest.fail("no primitive planned")
 
@@ -83,10 +83,10 @@ def test_a_refusal_names_the_segment_the_pair_and_where(planner, cases):
 
 def test_scene_primitives_are_what_the_workbench_sends():
     drawn = scene_primitives(None, "rand", 2, 0, uniform=True)
-    assert len(drawn) == 2 and set(drawn[0][0]) == {"grasp", "lift_height_m", "start", "end"}
-    assert set(drawn[0][1]) >= {"center", "axis_angle_rad", "inner_radius_m"}
-    # bridge pitches are the hand's rotation from its grasp from above: within a quarter turn
-    assert all(abs(msg[key][3]) <= np.pi / 2 + 1e-9 for msg, _ in drawn for key in ("start", "end"))
+    assert len(drawn) == 2 and set(drawn[0][0]) == {"grasp_m", "lift_height_m", "start", "end"}
+    assert set(drawn[0][1]) == {"centre_m", "angle_rad", "inner_radius_m", "outer_radius_m", "depth_m"}
+    # the hand's rotations from its grasp from above: within a quarter turn
+    assert all(abs(msg[key]["hand_rotation_rad"]) <= np.pi / 2 + 1e-9 for msg, _ in drawn for key in ("start", "end"))
 
 
 def test_policy_reach_prints_planned_and_refusals(capsys):

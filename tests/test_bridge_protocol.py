@@ -16,7 +16,10 @@ from workbench.bridge.protocol import (
     MAX_REQUEST_BYTES,
     PROTOCOL_VERSION,
     ErrorCode,
+    GripperPose,
+    PrimitiveMessage,
     ProtocolError,
+    RingMessage,
     encode,
     parse_request,
 )
@@ -24,11 +27,13 @@ from workbench.bridge.protocol import (
 PROTOCOL_MD = pathlib.Path(workbench.bridge.__file__).with_name("PROTOCOL.md")
 
 VALID_PRIMITIVE = {
-    "grasp": [0.0, 0.0, 0.005],
+    "grasp_m": [0.0, 0.0, 0.005],
     "lift_height_m": 0.1,
-    "start": [-0.05, 0.0, 0.15, 0.1],
-    "end": [0.05, 0.0, 0.15, 0.1],
+    "start": {"position_m": [-0.05, 0.0, 0.15], "hand_rotation_rad": 0.1},
+    "end": {"position_m": [0.05, 0.0, 0.15], "hand_rotation_rad": 0.1},
 }
+VALID_RING = {"centre_m": [0.2, 0.0, 0.15], "angle_rad": 1.2, "inner_radius_m": 0.015, "outer_radius_m": 0.04,
+              "depth_m": 0.04}
 
 
 def code_of(raw) -> str:
@@ -42,11 +47,48 @@ def code_of(raw) -> str:
 
 
 def test_valid_requests_parse():
-    r = parse_request(json.dumps({"cmd": "plan", "v": 1, "id": "7",
-                                  "primitive": VALID_PRIMITIVE}).encode())
+    r = parse_request(json.dumps({"cmd": "plan", "v": PROTOCOL_VERSION, "id": "7",
+                                  "primitive": VALID_PRIMITIVE, "ring": VALID_RING}).encode())
     assert r.cmd == "plan" and r.id == "7"
-    assert r.args["primitive"]["start"] == (-0.05, 0.0, 0.15, 0.1)
+    assert r.args["primitive"].start == GripperPose((-0.05, 0.0, 0.15), 0.1)
+    assert r.args["ring"] == RingMessage((0.2, 0.0, 0.15), 1.2, 0.015, 0.04, 0.04)
     assert parse_request(b'{"cmd": "status"}').cmd == "status"
+
+
+def test_typed_messages_round_trip_through_their_json():
+    primitive = PrimitiveMessage.from_message(VALID_PRIMITIVE)
+    assert primitive.grasp_m == (0.0, 0.0, 0.005) and primitive.end.hand_rotation_rad == 0.1
+    assert primitive.to_message() == VALID_PRIMITIVE
+    assert PrimitiveMessage.from_message(json.loads(json.dumps(primitive.to_message()))) == primitive
+    ring = RingMessage.from_message(VALID_RING)
+    assert ring.to_message() == VALID_RING
+    np.testing.assert_allclose(ring.axis, [np.sin(1.2), 0.0, -np.cos(1.2)])  # the paper's theta
+    with pytest.raises(ProtocolError, match="ring: missing field .outer_radius_m."):  # no default of its own
+        RingMessage.from_message({k: v for k, v in VALID_RING.items() if k != "outer_radius_m"})
+
+
+@pytest.mark.parametrize("field, old, fix", [
+    ("ring", {"center": [0.2, 0.0, 0.15], "axis_angle_rad": 0.3, "inner_radius_m": 0.015},
+     "angle_rad = pi/2 - axis_angle_rad"),
+    ("ring", {**{k: v for k, v in VALID_RING.items() if k != "centre_m"}, "center": [0.2, 0.0, 0.15]},
+     "centre_m"),
+    ("primitive", {**VALID_PRIMITIVE, "start": [-0.05, 0.0, 0.15, 0.1]}, "hand_rotation_rad"),
+    ("primitive", {**{k: v for k, v in VALID_PRIMITIVE.items() if k != "grasp_m"}, "grasp": [0.0, 0.0, 0.005]},
+     "grasp_m"),
+])
+def test_a_protocol_1_message_is_refused_with_the_fix(field, old, fix):
+    body = {"cmd": "plan", "primitive": VALID_PRIMITIVE, field: old}
+    with pytest.raises(ProtocolError) as info:
+        parse_request(json.dumps(body).encode())
+    assert info.value.code == ErrorCode.INVALID_REQUEST
+    assert "protocol 1" in info.value.message and fix in info.value.message, info.value.message
+
+
+def test_a_protocol_1_client_is_told_what_changed():
+    with pytest.raises(ProtocolError) as info:
+        parse_request(json.dumps({"cmd": "status", "v": 1}).encode())
+    assert info.value.code == ErrorCode.VERSION_MISMATCH
+    assert "theta" in info.value.message and "hand_rotation_rad" in info.value.message
 
 
 @pytest.mark.parametrize(
@@ -60,7 +102,7 @@ def test_valid_requests_parse():
         ({}, "invalid_request"),
         ({"cmd": "dance"}, "unknown_command"),
         ({"cmd": "status", "extra": 1}, "invalid_request"),
-        ({"cmd": "status", "v": 2}, "version_mismatch"),
+        ({"cmd": "status", "v": PROTOCOL_VERSION + 1}, "version_mismatch"),
         ({"cmd": "execute"}, "invalid_request"),
         ({"cmd": "execute", "plan_id": 3}, "invalid_request"),
         ({"cmd": "plan_joints", "q": [0.0] * 6}, "invalid_request"),
@@ -98,9 +140,15 @@ def test_protocol_md_documents_every_command_and_error_code():
     codes = set(re.findall(r"^\| `(\w+)` \|", text, re.M))
     assert {c.value for c in ErrorCode} <= codes
     assert f"(version {PROTOCOL_VERSION})" in text
-    for field in ("grasp", "lift_height_m", "start", "end", "T_base_sim", "axis_angle_rad",
-                  "inner_radius_m", "speed_scale", "sample_dt", "plan_id", "width_m"):
+    for field in ("grasp_m", "lift_height_m", "start", "end", "position_m", "hand_rotation_rad", "T_base_sim",
+                  "centre_m", "angle_rad", "inner_radius_m", "outer_radius_m", "depth_m", "speed_scale",
+                  "sample_dt", "plan_id", "width_m"):
         assert f"`{field}`" in text or f".{field}`" in text, field
+
+
+def vector_of(primitive: dict, key: str) -> list:
+    """The numbers of a primitive's field: the grasp point, or a pose's position."""
+    return primitive[key] if key == "grasp_m" else primitive[key]["position_m"]
 
 
 def random_invalid_message(rng: random.Random) -> bytes:
@@ -120,15 +168,16 @@ def random_invalid_message(rng: random.Random) -> bytes:
                            f"x{rng.randrange(99)}": 1}).encode()
     if kind == 5:  # a primitive with one number replaced by garbage
         prim = json.loads(json.dumps(VALID_PRIMITIVE))
-        key = rng.choice(["grasp", "start", "end"])
-        prim[key][rng.randrange(len(prim[key]))] = rng.choice(
+        vector = vector_of(prim, rng.choice(["grasp_m", "start", "end"]))
+        vector[rng.randrange(len(vector))] = rng.choice(
             ["NaN", "Infinity", "1e999", '"a"', "null", "true", "[]", "{}"]
         )
         text = json.dumps({"cmd": "plan", "primitive": prim})
         return re.sub(r'"(NaN|Infinity|1e999|\\"a\\"|null|true|\[\]|\{\})"', r"\1", text).encode()
     if kind == 6:  # wrong vector lengths
-        prim = dict(VALID_PRIMITIVE)
-        prim[rng.choice(["grasp", "start", "end"])] = [0.1] * rng.choice([0, 1, 2, 5, 9])
+        prim = json.loads(json.dumps(VALID_PRIMITIVE))
+        vector = vector_of(prim, rng.choice(["grasp_m", "start", "end"]))
+        vector[:] = [0.1] * rng.choice([0, 1, 2, 5, 9])
         return json.dumps({"cmd": "plan", "primitive": prim}).encode()
     if kind == 7:  # a missing required field
         prim = dict(VALID_PRIMITIVE)
@@ -172,7 +221,7 @@ def test_fuzz_1000_bad_messages_change_nothing_then_a_primitive_runs():
         np.testing.assert_array_equal(state.q, q_before)
         assert bridge.server._plans == {}
 
-        plan = client.plan(**{k: VALID_PRIMITIVE[k] for k in VALID_PRIMITIVE}, speed_scale=1.0)
+        plan = client.plan(PrimitiveMessage.from_message(VALID_PRIMITIVE), speed_scale=1.0)
         motion = client.execute(plan.plan_id)
         final = client.wait_motion(motion, timeout_s=30)
         assert final.motion["state"] == "succeeded"

@@ -1,6 +1,7 @@
 """Issue 13: nothing a client sends can block STOP, move the arm where it must not go, or
 exhaust the bridge. Each test reproduces a request that defeated the bridge before."""
 
+import dataclasses
 import json
 import os
 import resource
@@ -28,7 +29,7 @@ from workbench.bridge.backends.sim import SimBackend
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.local import LocalBridge, spawn_bridge
 from workbench.bridge.planner import Planner, PlannerConfig
-from workbench.bridge.protocol import MAX_PLAN_DURATION_S, MAX_PREVIEW_SAMPLES, ProtocolError
+from workbench.bridge.protocol import MAX_PLAN_DURATION_S, MAX_PREVIEW_SAMPLES, GripperPose, ProtocolError
 from workbench.bridge.server import ServerConfig
 from workbench.bridge.timing import TimedSegment
 
@@ -75,7 +76,7 @@ def test_a_plan_longer_than_the_duration_bound_is_refused_before_it_is_sampled(c
 
 
 def test_a_preview_beyond_the_sample_bound_is_refused_and_nothing_is_kept(bridge, client):
-    err = error_of(client.plan, **REFERENCE_PRIMITIVE, speed_scale=0.05, sample_dt=0.001)
+    err = error_of(client.plan, REFERENCE_PRIMITIVE, speed_scale=0.05, sample_dt=0.001)
     assert err.code == "too_many_samples" and str(MAX_PREVIEW_SAMPLES) in err.message
     assert bridge.server._plans == {}
 
@@ -84,7 +85,7 @@ def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
     config = ServerConfig(port=0, state_port=0, max_pending_plans=1)
     with LocalBridge(server_config=config) as bridge:
         clients = [bridge.client(timeout_s=10.0) for _ in range(3)]
-        heavy = {"primitive": HEAVIEST_PRIMITIVE, "speed_scale": HEAVIEST_SPEED_SCALE,
+        heavy = {"primitive": HEAVIEST_PRIMITIVE.to_message(), "speed_scale": HEAVIEST_SPEED_SCALE,
                  "sample_dt": 0.1}
         replies = [None] * 3
 
@@ -143,14 +144,16 @@ def test_a_joint_motion_whose_path_leaves_the_box_is_refused_at_its_first_offend
 def test_a_request_cannot_move_the_table(client):
     lowered = default_T_base_sim()
     lowered[2, 3] -= 0.5
-    below_table = dict(REFERENCE_PRIMITIVE, end=[0.05, 0.0, -0.48, 0.2])
-    err = error_of(client.plan, **below_table, T_base_sim=lowered)
+    below_table = dataclasses.replace(REFERENCE_PRIMITIVE, end=GripperPose((0.05, 0.0, -0.48), 0.2),
+                                      T_base_sim=tuple(map(tuple, lowered)))
+    err = error_of(client.plan, below_table)
     assert err.code == "invalid_request" and "cell" in err.message
-    client.plan(**REFERENCE_PRIMITIVE, T_base_sim=default_T_base_sim())  # repeating it is fine
+    repeated = dataclasses.replace(REFERENCE_PRIMITIVE, T_base_sim=tuple(map(tuple, default_T_base_sim())))
+    client.plan(repeated)  # repeating it is fine
 
 
 def test_a_grasp_below_the_table_top_is_refused(client):
-    err = error_of(client.plan, **dict(REFERENCE_PRIMITIVE, grasp=[0.0, 0.0, -0.02]))
+    err = error_of(client.plan, dataclasses.replace(REFERENCE_PRIMITIVE, grasp_m=(0.0, 0.0, -0.02)))
     assert err.code == "collision" and "below the table top" in err.message
 
 
@@ -167,7 +170,7 @@ def test_the_fingers_are_checked_against_the_table(bridge, client):
 
 
 def test_a_grasp_on_the_table_descends_to_where_the_pads_clear_it(bridge, client):
-    plan = client.plan(**REFERENCE_PRIMITIVE)  # grasp point 5 mm above the table
+    plan = client.plan(REFERENCE_PRIMITIVE)  # grasp point 5 mm above the table
     descend = next(s for s in plan.steps if s.get("name") == "descend")
     i = np.searchsorted(plan.t, descend["t_start_s"] + descend["duration_s"] - 1e-9)
     assert plan.tcp_sim[i][2] == pytest.approx(bridge.planner.grasp_tcp_min_z_m, abs=1e-4)
@@ -184,7 +187,7 @@ def test_a_slow_plan_during_a_motion_does_not_lose_the_heartbeat(bridge, client)
     t0 = time.monotonic()
     # No other request while this one (about 0.5 s with its 3,000-sample preview, five
     # heartbeat timeouts) is being planned.
-    client.plan(**HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE)
+    client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE)
     assert time.monotonic() - t0 > 2 * bridge.server.config.heartbeat_timeout_s
     state = client.status()
     assert state.motion["id"] == motion_id and state.motion["state"] == "running"
@@ -266,7 +269,7 @@ def _rss_peak_kib(pid: int) -> int:
     b'{"cmd": "status", "token": "\\ud800"}',
     b'{"cmd": "status", "id": "\\udfff"}',
     b'{"cmd": "stop", "cmd": "hello"}',
-    b'{"cmd": "plan", "primitive": {"grasp": [0, 0, 0], "grasp": [1, 1, 1]}}',
+    b'{"cmd": "plan", "primitive": {"grasp_m": [0, 0, 0], "grasp_m": [1, 1, 1]}}',
 ])
 def test_huge_integers_lone_surrogates_and_duplicate_keys_are_malformed(raw):
     config = ServerConfig(port=0, state_port=0, token="s3cret")
@@ -303,7 +306,7 @@ def _fuzz_message(rng: np.random.Generator, plan_ids: list[str]) -> bytes:
         return json.dumps({"cmd": rng.choice(["execute", "gripper", "home"]),
                            "plan_id": rng.choice(plan_ids or ["p1"]), "action": "open"}).encode()
     if kind == 5:  # a valid primitive plan, sometimes with a wrong cell or an awful speed
-        msg = {"cmd": "plan", "primitive": dict(REFERENCE_PRIMITIVE)}
+        msg = {"cmd": "plan", "primitive": REFERENCE_PRIMITIVE.to_message()}
         if rng.random() < 0.3:
             msg["speed_scale"] = float(rng.choice([1e-4, 1e-3]))
         if rng.random() < 0.3:
@@ -318,7 +321,7 @@ def _fuzz_message(rng: np.random.Generator, plan_ids: list[str]) -> bytes:
     if kind == 7:
         return json.dumps({"cmd": "status", "v": int(rng.integers(0, 3))}).encode()
     if kind == 8:
-        return b'{"cmd": "plan", "primitive": {"grasp": [NaN, 0, 0]}}'
+        return b'{"cmd": "plan", "primitive": {"grasp_m": [NaN, 0, 0]}}'
     if kind == 9:
         return b"[" * int(rng.integers(1, 20000))
     if kind == 10:

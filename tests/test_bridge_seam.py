@@ -65,8 +65,11 @@ def trial_messages(s, planner):
     return bridge_primitive(grasp, s.start_pose, s.end_pose, lift, below), ring_obstacle(s.ring)
 
 
-def plan(planner, primitive: dict, ring: dict):
-    return planner.plan_primitive(Primitive.from_message(primitive), READY_Q, ring=ring_from_message(ring))
+def plan(planner, primitive, ring):
+    """Plan a primitive and ring (typed messages or their JSON objects) from the ready pose."""
+    if not isinstance(primitive, Primitive):
+        primitive = Primitive.from_message(primitive)
+    return planner.plan_primitive(primitive, READY_Q, ring=ring_from_message(ring))
 
 
 def tcp_sim(planner, q) -> np.ndarray:
@@ -142,3 +145,42 @@ def test_a_ring_in_the_way_is_refused_where_it_was(planner):
     assert (d["segment"], d["pairs"]) == REFUSAL[:2]
     assert d["t_s"] == pytest.approx(REFUSAL[2], abs=TOL_S)
 
+
+
+# --- the conversions themselves (workbench.bridge_messages) ----------------------------------------
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.7, np.pi / 2, 2.3, -3.0])
+def test_the_bridge_collides_with_the_ring_the_simulator_simulates(theta):
+    from workbench.bridge_messages import ring_message
+
+    ring = Ring(centre_m=(0.2, 0.0, 0.28), angle_rad=theta, inner_radius_m=0.012, outer_radius_m=0.05, depth_m=0.03)
+    geometry = ring_from_message(ring_message(ring).to_message())
+    np.testing.assert_allclose(geometry.axis, ring.axis, atol=1e-15)  # one theta, one formula
+    np.testing.assert_allclose(geometry.centre_m, ring.centre_m)
+    assert (geometry.inner_radius_m, geometry.outer_radius_m, geometry.depth_m) == (0.012, 0.05, 0.03)
+
+
+@pytest.mark.parametrize("pitch", [np.pi, np.pi / 2, 3 * np.pi / 2, np.pi + 0.3])
+def test_a_clamp_pose_is_the_hand_holding_the_same_line(pitch):
+    from workbench.bridge.frames import tcp_in_sim
+    from workbench.bridge_messages import clamp_pose, gripper_pose
+
+    clamp = np.array([0.1, 0.0, 0.2, pitch])
+    pose = gripper_pose(clamp)
+    assert pose.position_m == (0.1, 0.0, 0.2)
+    assert pose.hand_rotation_rad == pytest.approx(pitch - np.pi)  # a quarter turn either way from above
+    tangent = np.array([np.cos(pitch), 0.0, -np.sin(pitch)])  # sim.primitive's clamp tangent
+    np.testing.assert_allclose(tcp_in_sim(pose.as_tuple()).rotation[:, 0], -tangent, atol=1e-12)  # the same line
+    np.testing.assert_allclose(clamp_pose(pose), clamp, atol=1e-12)
+
+
+def test_the_lift_is_the_one_of_the_config_that_decoded_the_action():
+    import dataclasses
+
+    from workbench.bridge_messages import suggestion_message
+
+    s = scene(RING, ACTION)
+    other = dataclasses.replace(PrimitiveConfig(), lift_height_m=0.2)
+    assert suggestion_message(s, other).lift_height_m == 0.2
+    assert suggestion_message(s, PrimitiveConfig()).lift_height_m == PrimitiveConfig().lift_height_m

@@ -1,6 +1,8 @@
 """The bridge server over ZeroMQ on loopback: commands, safety rules, state, the CLI."""
 
+import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -14,6 +16,7 @@ from workbench.bridge.bench import main as bench_main
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeUnavailable
 from workbench.bridge.kinematics import READY_Q
 from workbench.bridge.local import LocalBridge, spawn_bridge
+from workbench.bridge.protocol import PROTOCOL_VERSION, GripperPose, RingMessage
 from workbench.bridge.server import ServerConfig
 
 FAR_TARGET = (READY_Q + np.array([0.8, 0.3, 0.0, 0.3, 0.0, -0.3, 0.5])).tolist()
@@ -39,7 +42,7 @@ def error_code(fn, *args, **kwargs) -> str:
 
 def test_hello_reports_protocol_backend_and_model(client):
     hello = client.hello()
-    assert hello["protocol_version"] == 1
+    assert hello["protocol_version"] == PROTOCOL_VERSION == 2
     assert hello["backend"] == "sim" and hello["robot_model"] == "panda"
     assert hello["tcp_frame"] == "panda_hand_tcp"
     assert len(hello["joint_names"]) == 7 and len(hello["limits"]["j_max"]) == 7
@@ -47,15 +50,15 @@ def test_hello_reports_protocol_backend_and_model(client):
 
 def test_plan_moves_nothing_and_execute_runs_it(client):
     before = client.status()
-    plan = client.plan(**REFERENCE_PRIMITIVE, speed_scale=1.0)
+    plan = client.plan(REFERENCE_PRIMITIVE, speed_scale=1.0)
     assert plan.t[-1] == pytest.approx(plan.duration_s)
-    np.testing.assert_allclose(plan.tcp_sim[-1], REFERENCE_PRIMITIVE["end"], atol=1e-4)
+    np.testing.assert_allclose(plan.tcp_sim[-1], REFERENCE_PRIMITIVE.end.as_tuple(), atol=1e-4)
     after = client.status()
     np.testing.assert_array_equal(before.q, after.q)
     assert after.mode == "idle"
     final = client.wait_motion(client.execute(plan.plan_id))
     assert final.motion["state"] == "succeeded" and final.mode == "idle"
-    np.testing.assert_allclose(final.tcp_sim, REFERENCE_PRIMITIVE["end"], atol=1e-4)
+    np.testing.assert_allclose(final.tcp_sim, REFERENCE_PRIMITIVE.end.as_tuple(), atol=1e-4)
     assert final.gripper_width_m == pytest.approx(0.0)  # grasped (nothing to feel in sim)
 
 
@@ -71,18 +74,18 @@ def test_a_second_motion_while_one_runs_is_busy(client):
 
 def test_refusals_over_the_wire(client):
     assert error_code(client.execute, "p999") == "no_such_plan"
-    bad = dict(REFERENCE_PRIMITIVE, start=[2.0, 0.0, 0.15, 0.0])
-    assert error_code(client.plan, **bad) == "out_of_workspace"
+    bad = dataclasses.replace(REFERENCE_PRIMITIVE, start=GripperPose((2.0, 0.0, 0.15), 0.0))
+    assert error_code(client.plan, bad) == "out_of_workspace"
     assert error_code(client.plan_joints, [0.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0]) == "out_of_limits"
-    nan = dict(REFERENCE_PRIMITIVE, end=[0.05, 0.0, float("nan"), 0.2])
-    assert error_code(client.plan, **nan) == "not_finite"
-    ring = {"center": [-0.02, 0.0, 0.15], "axis_angle_rad": 0.0, "inner_radius_m": 0.015}
-    assert error_code(client.plan, **REFERENCE_PRIMITIVE, ring=ring) == "collision"
+    nan = dataclasses.replace(REFERENCE_PRIMITIVE, end=GripperPose((0.05, 0.0, float("nan")), 0.2))
+    assert error_code(client.plan, nan) == "not_finite"
+    ring = RingMessage((-0.02, 0.0, 0.15), math.pi / 2, 0.015, 0.04, 0.04)
+    assert error_code(client.plan, REFERENCE_PRIMITIVE, ring=ring) == "collision"
     assert client.status().motion["id"] == 0
 
 
 def test_a_plan_is_stale_once_the_arm_has_moved(client):
-    first = client.plan(**REFERENCE_PRIMITIVE)
+    first = client.plan(REFERENCE_PRIMITIVE)
     client.wait_motion(client.execute(client.plan_joints(FAR_TARGET, speed_scale=1.0).plan_id))
     assert error_code(client.execute, first.plan_id) == "stale_plan"
 
@@ -144,7 +147,7 @@ def test_slow_requests_do_not_count_as_silence(client):
     motion = client.execute(plan.plan_id)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.8 * plan.duration_s:
-        client.plan(**REFERENCE_PRIMITIVE)
+        client.plan(REFERENCE_PRIMITIVE)
     state = client.wait_motion(motion)
     assert state.motion["state"] == "succeeded" and state.last_error is None
 

@@ -169,14 +169,14 @@ class ArmHolder:
 
     def joints_for(self, clamp_pose, seed_q) -> np.ndarray | None:
         """(7,) joints [rad] whose TCP holds the clamp pose (x, y, z [m], clamp pitch [rad]), or None."""
-        from workbench.app.robot import bridge_pose
         from workbench.bridge.frames import tcp_in_sim
+        from workbench.bridge_messages import gripper_pose
 
         key = tuple(np.round(np.asarray(clamp_pose, dtype=float), self.CACHE_DECIMALS))
         if key == self._key:
             return None if self._q is None else self._q.copy()
         seed = self._q if self._q is not None else np.asarray(seed_q, dtype=float)[:7]
-        target = self._base_from_sim * tcp_in_sim(tuple(bridge_pose(clamp_pose)))
+        target = self._base_from_sim * tcp_in_sim(gripper_pose(clamp_pose).as_tuple())
         result = self.kin.ik(target, seed, restarts=0 if self._q is not None else 4)
         ok = result.success or result.position_error_m < self.POSITION_TOL_M
         self._key = key

@@ -17,6 +17,11 @@ holding the rope (``place_arm``), so that the arm the bridge plans from is the a
 While a motion runs, the motion thread polls ``status`` through ``BridgeClient.wait_motion``, which
 is the client's heartbeat. The motion's state says only whether the arm finished its motion; the
 insertion's verdict (``verdict``) is the viewer's, from the simulated rope.
+
+What is planned is built by ``workbench.bridge_messages`` (the simulator's primitive, ring and clamp
+poses as the bridge's messages, and the bridge's TCP poses back); ``suggestion_primitive``,
+``ring_obstacle``, ``bridge_pose`` and ``task_pose`` here are that module's conversions in the JSON
+shapes the viewer and the policy checks (``workbench.policy_reach``) use.
 """
 
 from __future__ import annotations
@@ -29,18 +34,20 @@ from typing import Callable
 
 import numpy as np
 
-from sim.primitive import GRASP_PITCH_RAD, PrimitiveConfig, hand_rotation_rad
+from sim.primitive import PrimitiveConfig, layout_config
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeState, PlanPreview, StateSubscriber
 from workbench.bridge.frames import default_T_base_sim
 from workbench.bridge.local import BridgeProcess, spawn_bridge
+from workbench.bridge.protocol import GripperPose, PrimitiveMessage, RingMessage
+from workbench.bridge_messages import clamp_pose, gripper_pose, ring_message, suggestion_message
 
 STATE_STALE_S = 1.0
 """No state message for this long means the bridge is shown as disconnected."""
 LIFT_HEIGHT_M = 0.1
 END_DROP_M = 0.10
 """The demo primitive, planned while the Policy panel has no suggestion: end = start lowered by
-10 cm, bridge pitch -90 deg (the hand turned a quarter turn from its grasp from above)."""
-END_PITCH_RAD = -math.pi / 2
+10 cm, the hand turned a quarter turn from its grasp from above (``END_HAND_ROTATION_RAD``)."""
+END_HAND_ROTATION_RAD = -math.pi / 2
 """Negative: the head goes down and the wrist away from the ring (towards -x)."""
 POLICY_SOURCE = "policy suggestion"
 DEMO_SOURCE = "demo primitive"
@@ -83,49 +90,36 @@ def layout_refusal(layout: str) -> str | None:
     return None if layout == "arm" else PAPER_LAYOUT_REFUSAL
 
 
-def demo_primitive(held_position_m, gripper_pose) -> dict:
+def demo_primitive(held_position_m, gripper_pose_now) -> PrimitiveMessage:
     """The primitive the Robot panel plans while there is no policy suggestion (module constants):
-    pick the held particle where it is, start at the gripper's pose (``bridge_pose``), end lower
-    and pitched down."""
-    start = bridge_pose(gripper_pose)
-    end = [start[0], start[1], start[2] - END_DROP_M, END_PITCH_RAD]
-    return {"grasp": [float(v) for v in held_position_m], "lift_height_m": LIFT_HEIGHT_M,
-            "start": start, "end": end}
+    pick the held particle where it is, start at the gripper's pose (a clamp pose), end lower with
+    the hand turned."""
+    start = gripper_pose(gripper_pose_now)
+    x, y, z = start.position_m
+    return PrimitiveMessage(grasp_m=tuple(float(v) for v in held_position_m), lift_height_m=LIFT_HEIGHT_M,
+                            start=start, end=GripperPose((x, y, z - END_DROP_M), END_HAND_ROTATION_RAD))
 
 
 def bridge_pose(task_pose) -> list[float]:
-    """A gripper pose of the insertion task (x, y, z [m], clamp pitch p: held tangent
-    (cos p, 0, -sin p)) as the bridge's TCP pose (PROTOCOL.md: pitch 0 is the hand from above
-    with TCP x along +x). The task grasps from above at ``GRASP_PITCH_RAD`` (tangent -x); a
-    parallel gripper holds the same line either way, so the bridge's pitch is the hand's rotation
-    from that grasp, p - GRASP_PITCH_RAD, and the hand stays above the rope."""
-    x, y, z, pitch = (float(v) for v in task_pose)
-    return [x, y, z, hand_rotation_rad(pitch)]
+    """A clamp pose of the insertion task as the bridge's gripper pose [x, y, z, hand rotation]
+    (``workbench.bridge_messages.gripper_pose``)."""
+    return list(gripper_pose(task_pose).as_tuple())
 
 
 def task_pose(bridge_tcp_pose) -> np.ndarray:
-    """Inverse of ``bridge_pose``: the bridge's TCP pose (simulator frame) as a clamp pose."""
-    x, y, z, pitch = (float(v) for v in bridge_tcp_pose)
-    return np.array([x, y, z, pitch + GRASP_PITCH_RAD])
+    """Inverse of ``bridge_pose``: the bridge's TCP pose (the state's ``tcp_sim``) as a clamp pose."""
+    return clamp_pose(bridge_tcp_pose)
 
 
-def suggestion_primitive(suggestion, lift_height_m: float = PrimitiveConfig().lift_height_m) -> dict:
-    """The policy's primitive (a ``workbench.app.policy.Suggestion``) as the bridge's ``plan``
-    message (PROTOCOL.md), in the simulator frame: grasp = the suggested particle of the rope on
-    the table, start / end = the suggestion's poses (``bridge_pose``), lift = ``sim.primitive``'s
-    lift (the bridge lifts that far above the grasp point, as the simulated primitive does); the
-    bridge maps them to its base with ``T_base_sim``."""
-    return {"grasp": [float(v) for v in suggestion.rope_m[suggestion.grasp_index]],
-            "lift_height_m": float(lift_height_m),
-            "start": bridge_pose(suggestion.start_pose), "end": bridge_pose(suggestion.end_pose)}
+def suggestion_primitive(suggestion, config: PrimitiveConfig = layout_config("arm")) -> dict:
+    """The ``plan`` message's primitive (JSON) for a policy suggestion decoded with ``config`` (the
+    arm layout's unless said; ``workbench.bridge_messages.suggestion_message``)."""
+    return suggestion_message(suggestion, config).to_message()
 
 
 def ring_obstacle(ring) -> dict:
-    """The protocol's ring object for a ``sim.ring.Ring``."""
-    axis = ring.axis  # the protocol's axis angle turns +x about +y: axis = (cos, 0, -sin)
-    return {"center": [float(v) for v in ring.centre_m], "axis_angle_rad": float(math.atan2(-axis[2], axis[0])),
-            "inner_radius_m": float(ring.inner_radius_m), "outer_radius_m": float(ring.outer_radius_m),
-            "depth_m": float(ring.depth_m)}
+    """The ``plan`` message's ring (JSON) for a ``sim.ring.Ring``."""
+    return ring_message(ring).to_message()
 
 
 def scene_changes(planned: dict | None, now: dict | None) -> str:
@@ -169,7 +163,7 @@ class RobotLink:
         """Why the last start failed (the bridge's own output), None if it did not."""
         self.plan: PlanPreview | None = None
         self.plan_primitive: dict | None = None
-        """The primitive message of ``plan`` (simulator frame, PROTOCOL.md)."""
+        """The primitive of ``plan`` as sent (its JSON object, simulator frame, PROTOCOL.md)."""
         self.plan_source = ""
         """``POLICY_SOURCE`` or ``DEMO_SOURCE``: which primitive ``plan`` is."""
         self.plan_version = 0
@@ -343,7 +337,7 @@ class RobotLink:
         if self.backend != "sim" or s is None or not self.connected:
             return None
         if self.motion_active or s.mode == "moving":
-            return task_pose(s.tcp_sim)
+            return clamp_pose(s.tcp_sim)
         return None
 
     def status_line(self) -> str:
@@ -422,9 +416,9 @@ class RobotLink:
         if placer is not None and placer is not threading.current_thread():
             placer.join(timeout_s)
 
-    def make_plan(self, primitive: dict, ring: dict | None = None, source: str = DEMO_SOURCE,
+    def make_plan(self, primitive: PrimitiveMessage, ring: RingMessage | None = None, source: str = DEMO_SOURCE,
                   scene_key: dict | None = None, client_id: int | None = None) -> PlanPreview | None:
-        """Ask the bridge to plan ``primitive`` (protocol fields; ``source`` says where it came from,
+        """Ask the bridge to plan ``primitive`` around ``ring`` (``source`` says where it came from,
         for the page) for the scene ``scene_key`` describes; None, with a notice, if refused."""
         self._acting(client_id)
         cmd = self._client()
@@ -433,15 +427,14 @@ class RobotLink:
             return None
         self.settle_placement()  # the plan starts where the arm is drawn
         try:
-            plan = cmd.plan(primitive["grasp"], primitive["lift_height_m"], primitive["start"],
-                            primitive["end"], T_base_sim=self.T_base_sim, ring=ring,
-                            speed_scale=self.options.speed_scale)
+            sent = dataclasses.replace(primitive, T_base_sim=tuple(map(tuple, self.T_base_sim)))
+            plan = cmd.plan(sent, ring=ring, speed_scale=self.options.speed_scale)
         except BridgeError as err:
             self._notify(f"plan refused by the bridge: {err}")
             return None
         with self._lock:
             self.plan = plan
-            self.plan_primitive, self.plan_source = primitive, source
+            self.plan_primitive, self.plan_source = primitive.to_message(), source
             self.plan_scene = scene_key
             self.plan_version += 1
             self._disarm()  # arming confirms one plan: a new one needs a new confirmation

@@ -18,16 +18,20 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from workbench.app.robot import (DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, layout_refusal,
-                                 ring_obstacle, suggestion_primitive)
+from sim.primitive import layout_config
+from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, layout_refusal
+from workbench.bridge.protocol import PrimitiveMessage
+from workbench.bridge_messages import ring_message, suggestion_message
 
 
 class RobotPanel:
     def __init__(self, server, link: RobotLink, controller, on_plan=None, suggestion: Callable | None = None,
                  layout: str = "arm"):
-        """``suggestion()`` gives the Policy panel's suggestion for the current scene, or None.
-        In the paper layout (``layout``) Plan and Run refuse: its picker is not an arm."""
+        """``suggestion()`` gives the Policy panel's suggestion for the current scene, or None,
+        decoded in ``layout`` (whose primitive, and so whose lift, Plan sends). In the paper layout
+        Plan and Run refuse: its picker is not an arm."""
         self.refusal = layout_refusal(layout)
+        self._primitive_config = layout_config(layout)
         self._server = server
         self._link = link
         self._controller = controller
@@ -85,12 +89,12 @@ class RobotPanel:
         suggestion = self._suggestion() if self._suggestion is not None else None
         return {"ring": s.ring, "rope": s.material, "suggestion": suggestion}
 
-    def primitive(self) -> tuple[dict, str]:
+    def primitive(self) -> tuple[PrimitiveMessage, str]:
         """The primitive Plan sends and where it comes from: the policy's suggestion when the Policy
         panel has one, else the demo primitive from the viewer's state."""
         suggestion = self._suggestion() if self._suggestion is not None else None
         if suggestion is not None:
-            return suggestion_primitive(suggestion), POLICY_SOURCE
+            return suggestion_message(suggestion, self._primitive_config), POLICY_SOURCE
         s = self._controller.snapshot()
         return demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose), DEMO_SOURCE
 
@@ -106,7 +110,7 @@ class RobotPanel:
         if self.refused("Plan"):
             return None
         primitive, source = self.primitive()
-        plan = self._link.make_plan(primitive, ring=ring_obstacle(self._controller.state.ring), source=source,
+        plan = self._link.make_plan(primitive, ring=ring_message(self._controller.state.ring), source=source,
                                     scene_key=self.scene_key(), client_id=client_id)
         if self._on_plan is not None:
             self._on_plan()
@@ -153,7 +157,7 @@ def _source_detail(link: RobotLink) -> str:
     prim = link.plan_primitive
     if prim is None:
         return ""
-    g, e = prim["grasp"], prim["end"]
+    g, e = prim["grasp_m"], prim["end"]["position_m"]
     where = (f": grasp at x {100 * g[0]:.1f} cm, end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, "
-             f"pitch {math.degrees(e[3]):.0f}°")
+             f"hand {math.degrees(prim['end']['hand_rotation_rad']):.0f}°")
     return where + ("" if link.plan_source == POLICY_SOURCE else " (no suggestion: press Suggest in Policy)")

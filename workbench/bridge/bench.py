@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import statistics
 import threading
@@ -22,22 +23,18 @@ import numpy as np
 
 from .kinematics import READY_Q
 from .local import LocalBridge
-from .protocol import MAX_PREVIEW_SAMPLES
+from .protocol import MAX_PREVIEW_SAMPLES, GripperPose, PrimitiveMessage, RingMessage
 
-REFERENCE_PRIMITIVE = {
-    "grasp": [0.0, 0.0, 0.005],
-    "lift_height_m": 0.15,
-    "start": [-0.1, 0.0, 0.15, 0.2],
-    "end": [0.05, 0.0, 0.12, 0.2],
-}
-REFERENCE_RING = {"center": [0.2, 0.0, 0.12], "axis_angle_rad": 0.0, "inner_radius_m": 0.015}
+REFERENCE_PRIMITIVE = PrimitiveMessage(
+    grasp_m=(0.0, 0.0, 0.005), lift_height_m=0.15,
+    start=GripperPose((-0.1, 0.0, 0.15), 0.2), end=GripperPose((0.05, 0.0, 0.12), 0.2))
+REFERENCE_RING = RingMessage(centre_m=(0.2, 0.0, 0.12), angle_rad=math.pi / 2, inner_radius_m=0.015,
+                             outer_radius_m=0.04, depth_m=0.04)
+"""Inserting along +x (theta = pi/2), the paper's ring."""
 
-HEAVIEST_PRIMITIVE = {
-    "grasp": [0.3, 0.0, 0.005],
-    "lift_height_m": 0.5,
-    "start": [-0.45, 0.0, 0.5, 0.0],
-    "end": [0.3, 0.0, 0.1, 0.0],
-}
+HEAVIEST_PRIMITIVE = PrimitiveMessage(
+    grasp_m=(0.3, 0.0, 0.005), lift_height_m=0.5,
+    start=GripperPose((-0.45, 0.0, 0.5), 0.0), end=GripperPose((0.3, 0.0, 0.1), 0.0))
 """The most expensive request the bounds allow, near enough: a primitive across the whole
 workspace with the highest lift, planned from the ready pose at ``HEAVIEST_SPEED_SCALE`` (just
 under the 60 s duration bound: the most samples to time and check) with its preview at just
@@ -57,7 +54,7 @@ def stop_latencies(bridge: LocalBridge, n: int = 10) -> list[dict]:
     (every joint velocity zero), and whether the plan was still computing at the reply."""
     control, planner_client, watcher = (bridge.client(timeout_s=10.0) for _ in range(3))
     duration = planner_client.plan(
-        **HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
+        HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
     sample_dt = heaviest_sample_dt(duration)
     trials = []
     for _ in range(n):
@@ -93,7 +90,7 @@ def stop_latencies(bridge: LocalBridge, n: int = 10) -> list[dict]:
 
 def _plan_quietly(client, sample_dt: float) -> None:
     try:
-        client.plan(**HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE, sample_dt=sample_dt)
+        client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE, sample_dt=sample_dt)
     except Exception:
         pass  # from a moving arm it may be refused; what it costs the bridge is the point
 
@@ -119,7 +116,7 @@ def run_bench(n_plans: int = 30, n_status: int = 500, n_stops: int = 10) -> dict
         planning, plan_requests = [], []
         for _ in range(n_plans):
             t0 = time.perf_counter()
-            preview = client.plan(**REFERENCE_PRIMITIVE, ring=REFERENCE_RING)
+            preview = client.plan(REFERENCE_PRIMITIVE, ring=REFERENCE_RING)
             plan_requests.append(time.perf_counter() - t0)
             planning.append(preview.planning_time_s)
         rtt = []

@@ -19,12 +19,12 @@ import json
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 import zmq
 
-from .protocol import PROTOCOL_VERSION
+from .protocol import PROTOCOL_VERSION, PrimitiveMessage, RingMessage
 from .security import connect_curve
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5755"
@@ -66,7 +66,7 @@ class PlanPreview:
     q: np.ndarray
     """Preview joint positions, shape (N, 7) [rad]."""
     tcp_sim: np.ndarray
-    """Preview gripper poses (x, y, z, pitch) in the simulator frame, shape (N, 4)."""
+    """Preview TCP poses (x, y, z [m], hand rotation [rad]) in the simulator frame, shape (N, 4)."""
     planning_time_s: float
 
     @classmethod
@@ -93,6 +93,7 @@ class BridgeState:
     q: np.ndarray
     dq: np.ndarray
     tcp_sim: tuple[float, float, float, float]
+    """The TCP (x, y, z [m], hand rotation [rad]) in the simulator frame."""
     gripper_width_m: float
     motion: dict[str, Any]
     last_error: dict[str, Any] | None
@@ -194,23 +195,16 @@ class BridgeClient:
 
     def plan(
         self,
-        grasp: Sequence[float],
-        lift_height_m: float,
-        start: Sequence[float],
-        end: Sequence[float],
-        T_base_sim: np.ndarray | None = None,
-        ring: dict[str, Any] | None = None,
+        primitive: PrimitiveMessage | Mapping[str, Any],
+        ring: RingMessage | Mapping[str, Any] | None = None,
         speed_scale: float | None = None,
         sample_dt: float | None = None,
     ) -> PlanPreview:
-        primitive: dict[str, Any] = {
-            "grasp": [float(x) for x in grasp],
-            "lift_height_m": float(lift_height_m),
-            "start": [float(x) for x in start],
-            "end": [float(x) for x in end],
-        }
-        if T_base_sim is not None:
-            primitive["T_base_sim"] = np.asarray(T_base_sim, dtype=float).tolist()
+        """Plan a primitive (a typed message, or its JSON object as it is) around the ring."""
+        if isinstance(primitive, PrimitiveMessage):
+            primitive = primitive.to_message()
+        if isinstance(ring, RingMessage):
+            ring = ring.to_message()
         reply = self.request(
             "plan", primitive=primitive, ring=ring, speed_scale=speed_scale, sample_dt=sample_dt
         )

@@ -1,11 +1,12 @@
 """The frames contract between the simulator and the robot (ARCHITECTURE.md, PROTOCOL.md "Frames").
 
 Simulator frame: SI units, z up, table surface at z = 0, insertion plane = world x-z plane
-(plane normal +y). A gripper pose is (x, y, z, pitch): the TCP position and a rotation by
-``pitch`` about world +y. At pitch 0 the approach axis (TCP z) is world -z and the TCP x axis,
-the direction of the held rope, is world +x; in general the rope's clamped tangent is
-R_y(pitch) (1, 0, 0) = (cos pitch, 0, -sin pitch), so positive pitch tilts the rope below
-horizontal. The fingers close along TCP y = world -y, across the insertion plane.
+(plane normal +y). A gripper pose is (x, y, z, hand rotation r): a point of the hand and the
+hand's rotation by r about world +y from the grasp from above. At r = 0 the approach axis (TCP z)
+is world -z and TCP x, along which the held rope runs, is world +x; in general TCP x is
+R_y(r) (1, 0, 0) = (cos r, 0, -sin r), so a positive rotation tilts the rope's +x end down. The
+fingers close along TCP y = world -y, across the insertion plane. (The simulator's clamp pitch p,
+whose held tangent is the same line turned the other way, is r + pi: ``sim.primitive``.)
 
 ``T_base_sim`` maps simulator coordinates to robot base coordinates:
 p_base = T_base_sim @ p_sim. By default the insertion plane is the base's y-z plane 0.5 m in
@@ -16,8 +17,9 @@ between the rope (lying along sim -x from its head at x 0.00 +- 0.05, so x -0.52
 the ring (x 0.20 +- 0.05, 0.25-0.35 m above the table). The task spans about 0.8 m along sim x;
 laid along base y it stays within the Panda's reach.
 
-The ring is an annulus of the simulator frame: centre, axis direction
-R_y(axis_angle) (1, 0, 0) in the x-z plane, inner radius, outer radius and depth.
+The ring is an annulus of the simulator frame, in the simulator's convention (``sim.ring``):
+centre, the paper's ring angle theta, whose insertion direction (the ring's axis) is
+(sin theta, 0, -cos theta), inner radius, outer radius and depth.
 
 Pure numpy and pinocchio's SE3; must not import anything else of the bridge.
 """
@@ -34,10 +36,7 @@ DEFAULT_SIM_ORIGIN_IN_BASE_M = (0.5, 0.1, 0.0)
 DEFAULT_SIM_ROTATION_IN_BASE = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 """Columns: the simulator's x, y, z axes in the base frame (a rotation by +90 deg about z)."""
 
-RING_OUTER_RADIUS_M = 0.04
-RING_DEPTH_M = 0.04
-
-# TCP orientation at pitch 0: x = world +x, y = world -y, z = world -z.
+# TCP orientation at hand rotation 0: x = world +x, y = world -y, z = world -z.
 _R_PITCH0 = np.diag([1.0, -1.0, -1.0])
 
 
@@ -68,29 +67,31 @@ def as_transform(T: np.ndarray | None) -> pin.SE3:
 
 
 def tcp_in_sim(pose: tuple[float, float, float, float]) -> pin.SE3:
-    """The TCP placement in the simulator frame for a gripper pose (x, y, z, pitch)."""
-    x, y, z, pitch = pose
-    return pin.SE3(rot_y(pitch) @ _R_PITCH0, np.array([x, y, z], dtype=float))
+    """The TCP placement in the simulator frame for a TCP pose (x, y, z [m], hand rotation [rad])."""
+    x, y, z, hand_rotation = pose
+    return pin.SE3(rot_y(hand_rotation) @ _R_PITCH0, np.array([x, y, z], dtype=float))
 
 
 def sim_pose_of_tcp(simMtcp: pin.SE3) -> tuple[float, float, float, float]:
-    """Inverse of :func:`tcp_in_sim`: (x, y, z, pitch), projecting out any roll or yaw."""
-    M = simMtcp.rotation @ _R_PITCH0.T  # = R_y(pitch) when the pose obeys the contract
-    pitch = math.atan2(M[0, 2], M[0, 0])
+    """Inverse of :func:`tcp_in_sim`: (x, y, z, hand rotation), projecting out any roll or yaw."""
+    M = simMtcp.rotation @ _R_PITCH0.T  # = R_y(hand rotation) when the pose obeys the contract
+    hand_rotation = math.atan2(M[0, 2], M[0, 0])
     x, y, z = simMtcp.translation
-    return float(x), float(y), float(z), float(pitch)
+    return float(x), float(y), float(z), float(hand_rotation)
 
 
 @dataclass(frozen=True)
 class Ring:
-    """The insertion ring in the simulator frame."""
+    """The insertion ring in the simulator frame (the fields of ``sim.ring.Ring``; no defaults: the
+    ring is the one the request names)."""
 
-    center: np.ndarray
+    centre_m: np.ndarray
     """Centre, shape (3,) [m]."""
-    axis_angle_rad: float
+    angle_rad: float
+    """The paper's ring angle theta [rad] (module docstring)."""
     inner_radius_m: float
-    outer_radius_m: float = RING_OUTER_RADIUS_M
-    depth_m: float = RING_DEPTH_M
+    outer_radius_m: float
+    depth_m: float
 
     def __post_init__(self):
         if not 0.0 < self.inner_radius_m < self.outer_radius_m:
@@ -101,11 +102,12 @@ class Ring:
 
     @property
     def axis(self) -> np.ndarray:
-        return rot_y(self.axis_angle_rad) @ np.array([1.0, 0.0, 0.0])
+        """The insertion direction (sin theta, 0, -cos theta), shape (3,)."""
+        return np.array([math.sin(self.angle_rad), 0.0, -math.cos(self.angle_rad)])
 
     def placement_in_sim(self) -> pin.SE3:
         """A frame at the ring centre whose z axis is the ring axis (coal cylinders lie on z)."""
         z = self.axis
         y = np.array([0.0, 1.0, 0.0])
         x = np.cross(y, z)
-        return pin.SE3(np.column_stack([x, y, z]), np.asarray(self.center, dtype=float))
+        return pin.SE3(np.column_stack([x, y, z]), np.asarray(self.centre_m, dtype=float))

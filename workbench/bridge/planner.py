@@ -1,9 +1,9 @@
 """Planning: a primitive becomes Cartesian waypoints, joint waypoints, checks and a timed plan.
 
-The primitive (issue 5): pick the rope particle at ``grasp`` (on the table), lift it by
-``lift_height_m``, carry it to the ``start`` gripper pose and move in a straight line to the
-``end`` pose, all in the simulator's frame (frames.py) with ``T_base_sim`` mapping it to the
-robot base. Its steps:
+The primitive (issue 5; ``protocol.PrimitiveMessage``): pick the rope particle at ``grasp_m``
+(on the table), lift it by ``lift_height_m``, carry it to the ``start`` gripper pose and move in a
+straight line to the ``end`` pose, all in the simulator's frame (frames.py) with ``T_base_sim``
+mapping it to the robot base. Its steps:
 
     open gripper, approach (current TCP -> above the grasp point), descend, grasp,
     lift, transfer (-> start pose), insert (start -> end pose)
@@ -45,7 +45,9 @@ from .protocol import (
     MAX_PLANNING_TIME_S,
     MAX_PREVIEW_SAMPLES,
     ErrorCode,
+    PrimitiveMessage,
     ProtocolError,
+    RingMessage,
 )
 from .timing import TimedSegment, TooLong, time_segment
 
@@ -140,43 +142,19 @@ class Plan:
         return sum(s.duration_s for s in self.segments)
 
 
-@dataclass(frozen=True)
-class Primitive:
-    grasp: np.ndarray
-    """Rope particle to pick, simulator frame, shape (3,) [m]."""
-    lift_height_m: float
-    start: tuple[float, float, float, float]
-    """Gripper pose (x, y, z, pitch) where the insertion starts, simulator frame [m, rad]."""
-    end: tuple[float, float, float, float]
-    T_base_sim: np.ndarray | None
-    """Simulator-to-base transform, shape (4, 4), if the request named one (it must be the
-    cell's: ``PlannerConfig.T_base_sim``)."""
-
-    @classmethod
-    def from_message(cls, msg: dict[str, Any]) -> "Primitive":
-        T = msg.get("T_base_sim")
-        return cls(
-            grasp=np.array(msg["grasp"], dtype=float),
-            lift_height_m=float(msg["lift_height_m"]),
-            start=tuple(msg["start"]),
-            end=tuple(msg["end"]),
-            T_base_sim=np.array(T, dtype=float) if T is not None else None,
-        )
+Primitive = PrimitiveMessage
+"""What ``plan_primitive`` plans: the ``plan`` request's primitive (``Primitive.from_message``
+validates a JSON object into one)."""
 
 
-def ring_from_message(msg: dict[str, Any] | None) -> Ring | None:
+def ring_from_message(msg: RingMessage | dict[str, Any] | None) -> Ring | None:
+    """The collision geometry of a ``plan`` request's ring (a ``RingMessage`` or its JSON object)."""
     if msg is None:
         return None
-    kwargs = {
-        "center": np.array(msg["center"], dtype=float),
-        "axis_angle_rad": msg["axis_angle_rad"],
-        "inner_radius_m": msg["inner_radius_m"],
-    }
-    for k in ("outer_radius_m", "depth_m"):
-        if k in msg:
-            kwargs[k] = msg[k]
+    ring = msg if isinstance(msg, RingMessage) else RingMessage.from_message(msg)
     try:
-        return Ring(**kwargs)
+        return Ring(np.array(ring.centre_m), ring.angle_rad, ring.inner_radius_m, ring.outer_radius_m,
+                    ring.depth_m)
     except ValueError as exc:
         raise ProtocolError(ErrorCode.INVALID_REQUEST, f"ring: {exc}") from None
 
@@ -217,11 +195,11 @@ class Planner:
         budget = _Budget(cfg.max_plan_duration_s, cfg.max_planning_time_s)
         self._check_cell(primitive.T_base_sim)
         baseMsim = self.baseMsim
-        gx, gy, gz = primitive.grasp
+        gx, gy, gz = primitive.grasp_m
         if gz < 0.0:
             raise ProtocolError(
                 ErrorCode.COLLISION,
-                f"grasp: the point {np.round(primitive.grasp, 4).tolist()} m (simulator frame) is "
+                f"grasp: the point {np.round(primitive.grasp_m, 4).tolist()} m (simulator frame) is "
                 f"{-100 * gz:.1f} cm below the table top; a rope on the table lies above z = 0",
                 {"segment": "grasp", "pairs": [["grasp point", "table"]]},
             )
@@ -230,8 +208,8 @@ class Planner:
         targets_sim = {
             "above grasp": (gx, gy, gz + lift, 0.0),
             "grasp": (gx, gy, grasp_z, 0.0),
-            "start": primitive.start,
-            "end": primitive.end,
+            "start": primitive.start.as_tuple(),
+            "end": primitive.end.as_tuple(),
         }
         targets = {k: baseMsim * tcp_in_sim(p) for k, p in targets_sim.items()}
         for label, oM in targets.items():
@@ -313,7 +291,7 @@ class Planner:
                 {"segment": label, "link": "tcp"},
             )
 
-    def _check_cell(self, T_base_sim: np.ndarray | None) -> None:
+    def _check_cell(self, T_base_sim) -> None:
         """A request may repeat the cell's transform; a different one would move the table."""
         if T_base_sim is None:
             return
@@ -424,14 +402,15 @@ class Planner:
             k, contacts = hit
             i = int(samples[k])
             pose = sim_pose_of_tcp(checker.baseMsim.inverse() * self.kin.fk(q[i]))
-            x, y, z, pitch = (round(v, 3) + 0.0 for v in pose)  # + 0.0: no "-0.000"
+            x, y, z, rotation = (round(v, 3) + 0.0 for v in pose)  # + 0.0: no "-0.000"
             where = (
                 f" at t = {i * segment.dt:.2f} of {segment.duration_s:.2f} s, TCP at "
-                f"[{x:.3f}, {y:.3f}, {z:.3f}] m, pitch {math.degrees(pitch):.0f} deg (simulator frame)"
+                f"[{x:.3f}, {y:.3f}, {z:.3f}] m, hand rotation {math.degrees(rotation):.0f} deg "
+                "(simulator frame)"
             )
             ring = checker.ring
             if ring is not None and any("ring" in (c.first, c.second) for c in contacts):
-                d = np.array([x, y, z]) - ring.center
+                d = np.array([x, y, z]) - ring.centre_m
                 s = float(d @ ring.axis)
                 where += (
                     f", {100 * s:+.1f} cm along the ring axis from its centre (the ring is "

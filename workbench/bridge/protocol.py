@@ -9,6 +9,11 @@ Validation is strict: unknown commands, unknown fields, missing fields, wrong ty
 infinite numbers and requests larger than ``MAX_REQUEST_BYTES`` are all refused before anything
 else happens, so a refused request never changes the bridge's state.
 
+The typed messages of a plan (``GripperPose``, ``PrimitiveMessage``, ``RingMessage``) are built
+here by the same schemas that check the wire: ``from_message`` validates a JSON object into one,
+``to_message`` gives the JSON object back. A program that speaks the simulator's types (the
+workbench, the trial) builds them in one place outside the bridge (``workbench.bridge_messages``).
+
 This module must not import the kinematics, the backends or zmq: it is pure data handling, and
 the client imports it too.
 """
@@ -20,10 +25,18 @@ import json
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
-PROTOCOL_VERSION = 1
-"""Bumped on any incompatible change of a message; ``hello`` reports it."""
+PROTOCOL_VERSION = 2
+"""Bumped on any incompatible change of a message; ``hello`` reports it (PROTOCOL.md "Changes")."""
+
+VERSION_CHANGES = {
+    1: "protocol 2 takes the ring's angle as the paper's theta (ring.angle_rad = pi/2 - protocol 1's "
+       "axis_angle_rad; insertion direction (sin theta, 0, -cos theta)) and a gripper pose as "
+       '{"position_m": [x, y, z], "hand_rotation_rad": r} (r = protocol 1\'s pitch); update the client '
+       "(PROTOCOL.md, Changes)",
+}
+"""What changed since each older version, and the fix: a client that speaks it is told."""
 
 MAX_REQUEST_BYTES = 64 * 1024
 """Largest request accepted [bytes]; a plan request is about 1 KiB."""
@@ -197,7 +210,7 @@ class Vector:
     item: Number = Number()
 
     def check(self, value: Any, path: str) -> tuple[float, ...]:
-        if not isinstance(value, list):
+        if not isinstance(value, (list, tuple)):
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an array of {self.n}")
         if len(value) != self.n:
             raise ProtocolError(
@@ -214,7 +227,7 @@ class Matrix:
     cols: int
 
     def check(self, value: Any, path: str) -> tuple[tuple[float, ...], ...]:
-        if not isinstance(value, list) or len(value) != self.rows:
+        if not isinstance(value, (list, tuple)) or len(value) != self.rows:
             raise ProtocolError(
                 ErrorCode.INVALID_REQUEST, f"{path}: expected {self.rows} rows of {self.cols}"
             )
@@ -224,16 +237,28 @@ class Matrix:
 
 @dataclass(frozen=True)
 class Obj:
-    """A JSON object with known fields; ``optional`` fields may be absent, no others present."""
+    """A JSON object with known fields; ``optional`` fields may be absent, no others present.
+
+    ``make`` turns the checked fields into a typed message; ``retired`` names fields of an older
+    protocol and what replaced them, ``not_an_object`` what an older protocol sent instead, so
+    that an old client is told the fix rather than only that it is wrong."""
 
     required: Mapping[str, Any]
     optional: Mapping[str, Any] = None  # type: ignore[assignment]
+    make: Callable[[dict[str, Any]], Any] | None = None
+    retired: Mapping[str, str] = None  # type: ignore[assignment]
+    not_an_object: str = ""
 
-    def check(self, value: Any, path: str) -> dict[str, Any]:
+    def check(self, value: Any, path: str) -> Any:
         if not isinstance(value, dict):
+            if self.not_an_object and isinstance(value, list):
+                raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: {self.not_an_object}")
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an object")
         optional = self.optional or {}
         unknown = sorted(set(value) - set(self.required) - set(optional))
+        retired = [name for name in unknown if name in (self.retired or {})]
+        if retired:
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}.{retired[0]}: {self.retired[retired[0]]}")
         if unknown:
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: unknown field(s) {unknown}")
         out: dict[str, Any] = {}
@@ -244,36 +269,155 @@ class Obj:
         for name, spec in optional.items():
             if name in value:
                 out[name] = spec.check(value[name], f"{path}.{name}")
-        return out
+        return self.make(out) if self.make is not None else out
 
 
-# --- the messages ---------------------------------------------------------------------------
+# --- the messages of a plan -----------------------------------------------------------------
+# Simulator frame (PROTOCOL.md "Frames"): SI units, z up, the table top at z = 0, the insertion
+# plane x-z. Typed, so that a convention is a name: ``hand_rotation_rad``, the ring's ``angle_rad``.
 
 SIM_POSITION = Vector(3)
 """(x, y, z) in the simulator's frame [m]."""
 
-SIM_POSE = Vector(4)
-"""(x, y, z, pitch) in the simulator's frame [m, m, m, rad]; pitch is about world +y."""
+
+def _floats(values, n: int) -> tuple[float, ...]:
+    out = tuple(float(v) for v in values)
+    if len(out) != n:
+        raise ValueError(f"expected {n} numbers, got {len(out)}")
+    return out
+
+
+@dataclass(frozen=True)
+class GripperPose:
+    """The TCP's position in the simulator frame and the hand's rotation about world +y."""
+
+    position_m: tuple[float, float, float]
+    """(x, y, z) [m]."""
+    hand_rotation_rad: float
+    """The hand's rotation about world +y from the grasp from above [rad]: at 0 the approach axis
+    (TCP z) points down (world -z) and TCP x, along which the held rope runs, is world +x; in
+    general TCP x is (cos r, 0, -sin r), so a positive rotation tilts the rope's +x end down. The
+    simulator's clamp pitch p holds the same line: r = p - pi (``sim.primitive.hand_rotation_rad``)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "position_m", _floats(self.position_m, 3))
+        object.__setattr__(self, "hand_rotation_rad", float(self.hand_rotation_rad))
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        """(x, y, z, hand rotation): the gripper pose of ``frames.tcp_in_sim``."""
+        return (*self.position_m, self.hand_rotation_rad)
+
+    def to_message(self) -> dict[str, Any]:
+        return {"position_m": list(self.position_m), "hand_rotation_rad": self.hand_rotation_rad}
+
+    @classmethod
+    def from_message(cls, msg: Any, path: str = "pose") -> "GripperPose":
+        return POSE.check(msg, path)
+
+
+@dataclass(frozen=True)
+class PrimitiveMessage:
+    """The primitive a ``plan`` carries: everything the arm needs to do what the simulated
+    primitive does (PROTOCOL.md ``plan``)."""
+
+    grasp_m: tuple[float, float, float]
+    """The rope particle to pick, on the table [m]."""
+    lift_height_m: float
+    """How far above the grasp point the hand lifts the rope (and approaches it from) [m]."""
+    start: GripperPose
+    """The TCP pose where the insertion starts."""
+    end: GripperPose
+    """The TCP pose where it ends."""
+    T_base_sim: tuple[tuple[float, ...], ...] | None = None
+    """The cell's simulator-to-base transform (4x4, row-major) if the request repeats it."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "grasp_m", _floats(self.grasp_m, 3))
+        object.__setattr__(self, "lift_height_m", float(self.lift_height_m))
+        if self.T_base_sim is not None:
+            object.__setattr__(self, "T_base_sim", tuple(_floats(row, 4) for row in self.T_base_sim))
+
+    def to_message(self) -> dict[str, Any]:
+        msg: dict[str, Any] = {"grasp_m": list(self.grasp_m), "lift_height_m": self.lift_height_m,
+                               "start": self.start.to_message(), "end": self.end.to_message()}
+        if self.T_base_sim is not None:
+            msg["T_base_sim"] = [list(row) for row in self.T_base_sim]
+        return msg
+
+    @classmethod
+    def from_message(cls, msg: Any, path: str = "primitive") -> "PrimitiveMessage":
+        return PRIMITIVE.check(msg, path)
+
+
+@dataclass(frozen=True)
+class RingMessage:
+    """The ring as an obstacle: the simulator's ``sim.ring.Ring``, field for field (every field is
+    required: the arm must avoid the ring the policy saw, so the bridge has no defaults of its own)."""
+
+    centre_m: tuple[float, float, float]
+    """Centre in the simulator frame [m]."""
+    angle_rad: float
+    """The paper's ring angle theta [rad]: the insertion direction (the ring's axis) is
+    (sin theta, 0, -cos theta); 0 inserts straight down, pi/2 along +x."""
+    inner_radius_m: float
+    outer_radius_m: float
+    depth_m: float
+    """Length of the hole along its axis [m]."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "centre_m", _floats(self.centre_m, 3))
+        for name in ("angle_rad", "inner_radius_m", "outer_radius_m", "depth_m"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @property
+    def axis(self) -> tuple[float, float, float]:
+        """The insertion direction, a unit vector in the x-z plane."""
+        return (math.sin(self.angle_rad), 0.0, -math.cos(self.angle_rad))
+
+    def to_message(self) -> dict[str, Any]:
+        return {"centre_m": list(self.centre_m), "angle_rad": self.angle_rad,
+                "inner_radius_m": self.inner_radius_m, "outer_radius_m": self.outer_radius_m,
+                "depth_m": self.depth_m}
+
+    @classmethod
+    def from_message(cls, msg: Any, path: str = "ring") -> "RingMessage":
+        return RING.check(msg, path)
+
+
+POSE = Obj(
+    required={"position_m": SIM_POSITION, "hand_rotation_rad": Number()},
+    make=lambda f: GripperPose(**f),
+    not_an_object='a gripper pose is {"position_m": [x, y, z], "hand_rotation_rad": r} since protocol 2; '
+                  "[x, y, z, pitch] was protocol 1's, whose pitch is hand_rotation_rad",
+)
+"""A gripper pose in the simulator's frame [m, rad] (``GripperPose``)."""
 
 PRIMITIVE = Obj(
     required={
-        "grasp": SIM_POSITION,
+        "grasp_m": SIM_POSITION,
         "lift_height_m": Number(0.0, 0.5),
-        "start": SIM_POSE,
-        "end": SIM_POSE,
+        "start": POSE,
+        "end": POSE,
     },
     optional={"T_base_sim": Matrix(4, 4)},
+    make=lambda f: PrimitiveMessage(**f),
+    retired={"grasp": "protocol 1's name of grasp_m (the same point) [m]"},
 )
 
 RING = Obj(
     required={
-        "center": SIM_POSITION,
-        "axis_angle_rad": Number(-math.pi, math.pi),
+        "centre_m": SIM_POSITION,
+        "angle_rad": Number(-math.pi, math.pi),
         "inner_radius_m": Number(0.0, 0.04, lo_open=True),
-    },
-    optional={
         "outer_radius_m": Number(0.0, 0.2, lo_open=True),
         "depth_m": Number(0.0, 0.2, lo_open=True),
+    },
+    make=lambda f: RingMessage(**f),
+    retired={
+        "axis_angle_rad": "protocol 1's ring angle a, axis (cos a, 0, -sin a); protocol 2 takes the "
+                          "paper's theta, insertion direction (sin theta, 0, -cos theta): send "
+                          "angle_rad = pi/2 - axis_angle_rad",
+        "center": "protocol 1's name of centre_m (the same point) [m]",
     },
 )
 
@@ -390,9 +534,11 @@ def parse_request(raw: bytes) -> Request:
         {k: v for k, v in message.items() if k in ENVELOPE}, "request"
     )
     if "v" in envelope and envelope["v"] != PROTOCOL_VERSION:
+        change = VERSION_CHANGES.get(envelope["v"])
         raise ProtocolError(
             ErrorCode.VERSION_MISMATCH,
-            f"client speaks protocol {envelope['v']}, this bridge speaks {PROTOCOL_VERSION}",
+            f"client speaks protocol {envelope['v']}, this bridge speaks {PROTOCOL_VERSION}"
+            + (f": {change}" if change else ""),
         )
     body = {k: v for k, v in message.items() if k != "cmd" and k not in ENVELOPE}
     args = schema.check(body, cmd)

@@ -42,7 +42,6 @@ from .planner import (
     GripperAction,
     Plan,
     Planner,
-    Primitive,
     check_preview_size,
     preview,
     ring_from_message,
@@ -363,7 +362,7 @@ class BridgeServer:
         return {}
 
     def _cmd_plan(self, args) -> dict[str, Any]:
-        primitive = Primitive.from_message(args["primitive"])
+        primitive = args["primitive"]  # a PrimitiveMessage: parse_request built it
         ring = ring_from_message(args.get("ring"))
         t0 = time.perf_counter()
         plan = self.planner.plan_primitive(

@@ -135,8 +135,9 @@ def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: Pr
 
 
 # ---- 3-4. plan and execute on the bridge ----------------------------------------------------------
-def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float, held_below_tcp_m: float = 0.0) -> dict:
-    """The bridge's ``plan`` primitive for the simulated primitive's clamp poses.
+def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float, held_below_tcp_m: float = 0.0):
+    """The bridge's ``plan`` primitive (``workbench.bridge_messages.primitive_message``) for the
+    simulated primitive's clamp poses.
 
     The simulated clamp holds the particle itself; the hand cannot: its pads close above the
     table (the bridge raises the grasp TCP until they clear it), above a rope lying on it, so the
@@ -144,17 +145,9 @@ def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float, 
     are the clamp's shifted by that offset turned with the hand, so that the rope (not the TCP)
     reaches where the policy put it: 8 mm is most of a 1 cm hole's radius (uncompensated, a medium
     nylon at 90 degrees that the simulated primitive inserts ended 8 mm low and missed)."""
-    from workbench.app.robot import bridge_pose
-    from workbench.bridge.frames import rot_y
+    from workbench.bridge_messages import primitive_message
 
-    above = np.array([0.0, 0.0, float(held_below_tcp_m)])
-
-    def tcp(pose):
-        x, y, z, pitch = bridge_pose(pose)
-        return [*(np.array([x, y, z]) + rot_y(pitch) @ above).tolist(), pitch]
-
-    return {"grasp": [float(v) for v in grasp_point_m], "lift_height_m": float(lift_height_m),
-            "start": tcp(start_pose), "end": tcp(end_pose)}
+    return primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m, held_below_tcp_m)
 
 
 def grasp_tcp_height_m(preview) -> float:
@@ -199,9 +192,10 @@ def home_arm(endpoint: str, timeout_s: float = 30.0) -> None:
 
 
 def plan_and_execute(endpoint: str, state_endpoint: str, grasp_point_m, start_pose, end_pose, lift_height_m: float,
-                     ring: dict, timeout_s: float = 60.0) -> tuple[Recording, float]:
+                     ring, timeout_s: float = 60.0) -> tuple[Recording, float]:
     """Plan (refusal -> ``plan``), execute while recording the state stream, wait for the end
     (anything but success -> ``execution``). Returns the recording of this motion and its duration.
+    ``ring``: the obstacle, a ``RingMessage`` (``workbench.bridge_messages.ring_message``) or its JSON.
 
     Planned twice: the first plan says how high above the rope the hand closes
     (``grasp_tcp_height_m``), the second carries the start and end poses compensated for it
@@ -210,9 +204,9 @@ def plan_and_execute(endpoint: str, state_endpoint: str, grasp_point_m, start_po
 
     with BridgeClient(endpoint) as client, StateSubscriber(state_endpoint) as sub:
         try:
-            preview = client.plan(**bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m), ring=ring)
+            preview = client.plan(bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m), ring=ring)
             below = max(grasp_tcp_height_m(preview) - float(grasp_point_m[2]), 0.0)
-            preview = client.plan(**bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m, below),
+            preview = client.plan(bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m, below),
                                   ring=ring)
         except BridgeError as exc:
             raise TrialRefused("plan", f"{exc.code}: {exc}") from exc
@@ -333,7 +327,7 @@ def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInserti
     ``judge(scene) -> (inserted, distance_cm or None)`` decides the outcome instead of the simulated
     rope (a real arm: ``operator_judge``); the simulated rope's verdict is then kept as the twin's.
     ``searcher``: choose the primitive by the twin search (``decide``)."""
-    from workbench.app.robot import ring_obstacle
+    from workbench.bridge_messages import ring_message
 
     times, t0 = {}, time.perf_counter()
     result = TrialResult(scene, False, None)
@@ -355,7 +349,7 @@ def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInserti
         times["policy"] = time.perf_counter() - t0 - sum(times.values())
         home_arm(bridge[0])
         recording, result.executed_s = plan_and_execute(*bridge, table[grasp], start, end, config.lift_height_m,
-                                                        ring_obstacle(ring))
+                                                        ring_message(ring))
         times["execution"] = time.perf_counter() - t0 - sum(times.values())
         clamp, result.state_rate_hz = clamp_trajectory(recording, env._start[0][grasp], env.timing.frame_dt_s)
         metrics = rope_outcome(env, scene, grasp, clamp)
