@@ -41,11 +41,11 @@ import pathlib
 import numpy as np
 
 from sim.flexibility import flexibility, project_to_gripper_plane
-from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, PRESETS, SAMPLED_DENSITY_RANGE_KG_PER_M, RopeMaterial
+from sim.materials import (PRESET_STIFFNESS_RATIO_RANGE, PRESETS, SAMPLED_DENSITY_RANGE_KG_PER_M, SEGMENT_LENGTH_M,
+                           RopeMaterial)
 from sim.statics import HangSpec, settle_hanging
 
 DATASET_VERSION = 1
-SEGMENT_LENGTH_M = 0.012
 LABEL_PARTICLES, LABEL_GRASP = 20, 9
 INPUT_PARTICLES, INPUT_GRASP = 40, 9
 INPUT_FIRST = 20

@@ -21,7 +21,7 @@ import time
 import numpy as np
 import warp as wp
 
-from sim.materials import PRESETS
+from sim.materials import PRESETS, SEGMENT_LENGTH_M
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
 from sim.trajectory import standard_insertion
@@ -91,7 +91,7 @@ def bench_rollouts(envs: int, device: str | None = None, threads: int | None = N
                    repeats: int = 3, workload: str = "standard") -> BenchResult:
     if workload == "standard":
         sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
-        start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, 0.012)
+        start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
     elif workload == "insertion":
         sim, start, trajectory = make_insertion_batch(envs, device=device, threads=threads)
     else:

@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from sim.materials import PARTICLE_COUNT_RANGE, SEGMENT_LENGTH_RANGE_M, RopeMaterial, check_range
+from sim.materials import PARTICLE_COUNT_RANGE, SEGMENT_LENGTH_M, SEGMENT_LENGTH_RANGE_M, RopeMaterial, check_range
 from sim.rope_sim import GRAVITY_M_PER_S2, BatchedRopeSim, Timing, straight_rope
 
 SETTLE_DAMPING_PER_S = 8.0
@@ -41,7 +41,7 @@ class HangSpec:
     num_particles: int = 40
     grasp_index: int = 10
     clamp_angle_rad: float = 0.0
-    segment_length_m: float = 0.012
+    segment_length_m: float = SEGMENT_LENGTH_M
     clamp_height_m: float = 1.0
     """Clamp height above the table [m]; ``settle_hanging`` raises it for a rope long enough to reach
     the table (a rope lying on the table slides on for minutes and is not hanging)."""

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.materials import SEGMENT_LENGTH_M
+
 
 def min_jerk(s: np.ndarray) -> np.ndarray:
     """Minimum-jerk time scaling 10 s^3 - 15 s^4 + 6 s^5 on [0, 1]: starts and ends at rest."""
@@ -39,7 +41,7 @@ def waypoint_trajectory(waypoints: np.ndarray, durations_s, frame_dt_s: float) -
 
 
 def standard_insertion(ring_centre_m=(0.15, 0.0, 0.15), rope_start_x_m: float = -0.40,
-                       grasp_index: int = 10, segment_length_m: float = 0.012,
+                       grasp_index: int = 10, segment_length_m: float = SEGMENT_LENGTH_M,
                        frame_dt_s: float = 1.0 / 60.0) -> np.ndarray:
     """The benchmark's 3 s primitive for a ring whose hole faces up (angle 0) and a 40-particle rope.
 

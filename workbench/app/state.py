@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 
-from sim.materials import RopeMaterial
+from sim.materials import SEGMENT_LENGTH_M, RopeMaterial
 from sim.primitive import GRASP_PITCH_RAD
 from sim.ring import Ring
 
@@ -23,7 +23,7 @@ class ViewerConfig:
 
     num_particles: int = 40
     grasp_index: int = 10
-    segment_length_m: float = 0.012
+    segment_length_m: float = SEGMENT_LENGTH_M
     substeps: int = 8
     """Solver steps per 1/60 s frame. Statics do not depend on it, but a stiff rope caught in the
     ring after a preset jump (silk -> wire) diverged at 1-2 substeps and never at 8; 8 still costs

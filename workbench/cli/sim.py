@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from sim.materials import SEGMENT_LENGTH_M
 from workbench.cli._shared import command, group, print_json_or_table
 
 HANG_PARTICLES = (3, 80)
@@ -26,8 +27,8 @@ def add_arguments_hang(hang) -> None:
                       help="bending stiffness EI [N m^2], e.g. 1e-2 (steel wire) to 1e-7 (silk)")
     hang.add_argument("--linear-density", type=float, required=True, metavar="RHO",
                       help="mass per length [kg/m]")
-    hang.add_argument("--segment-length", type=float, default=0.012, metavar="L",
-                      help="segment rest length [m] (default 0.012, the paper's 1.2 cm)")
+    hang.add_argument("--segment-length", type=float, default=SEGMENT_LENGTH_M, metavar="L",
+                      help=f"segment rest length [m] (default {SEGMENT_LENGTH_M:g}, the paper's 1.2 cm)")
     hang.add_argument("--particles", type=int, default=40, metavar="N",
                       help=f"particle count, {HANG_PARTICLES[0]} to {HANG_PARTICLES[1]} (longer ropes do not "
                            "reliably settle; default 40)")

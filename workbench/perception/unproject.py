@@ -15,10 +15,11 @@ import dataclasses
 import numpy as np
 
 from sim.flexibility import UP, project_to_gripper_plane
+from sim.materials import SEGMENT_LENGTH_M
 from workbench.perception.camera import Camera, open_storage
 from workbench.perception.errors import GripperPlaneBehindCamera, RopeTooShort
 
-PARTICLE_SPACING_M = 0.012
+PARTICLE_SPACING_M = SEGMENT_LENGTH_M
 """Resampling interval along the rope [m]: the estimators' 1.2 cm segments."""
 
 
