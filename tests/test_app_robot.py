@@ -26,6 +26,8 @@ from workbench.app import WorkbenchViewer, cli
 from test_app_models import untrained_policy
 from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive, task_pose
 import workbench.app.robot as robot_module
+from workbench.bridge.frames import held_point
+from workbench.bridge_messages import clamp_pose
 
 FAST = BridgeOptions(speed_scale=1.0)
 """Plans at Franka's full limits: the demo primitive then takes about 4 s instead of 10."""
@@ -228,14 +230,16 @@ def test_plan_sends_the_policy_suggestion_and_says_which_primitive_is_planned(vi
         assert sent[key] == {"position_m": pytest.approx(list(pose[:3])), "hand_rotation_rad": pytest.approx(pose[3])}
     assert sent["lift_height_m"] == viewer.policy.primitive.lift_height_m == pytest.approx(0.30)  # the layout's lift
     # The bridge planned exactly these poses (simulator frame, through T_base_sim and back): the
-    # descent ends above the grasp particle, where the finger pads clear the table (10.5 mm), the
-    # insertion starts at the start pose and ends at the end.
+    # descent ends above the grasp particle, where the finger pads clear the table (10.5 mm), and
+    # the rope, held that much below the TCP, starts the insertion at the start pose and ends at the
+    # end, as a trial's would (tests/test_bridge_seam.py).
     starts = {s["name"]: s["t_start_s"] for s in plan.steps if s["type"] == "segment"}
     at = lambda t: plan.tcp_sim[int(np.argmin(np.abs(plan.t - t)))]  # noqa: E731
     grasp_tcp = [sent["grasp_m"][0], sent["grasp_m"][1], max(sent["grasp_m"][2], 0.0105)]
     assert np.allclose(at(starts["lift"])[:3], grasp_tcp, atol=2e-3)
-    assert np.allclose(at(starts["insert"]), REACHABLE_START, atol=2e-3)
-    assert np.allclose(plan.tcp_sim[-1], REACHABLE_END, atol=2e-3)
+    assert plan.held_below_tcp_m == pytest.approx(0.0105 - sent["grasp_m"][2], abs=1e-3)
+    assert np.allclose(held_point(at(starts["insert"]), plan.held_below_tcp_m), REACHABLE_START, atol=2e-3)
+    assert np.allclose(held_point(plan.tcp_sim[-1], plan.held_below_tcp_m), REACHABLE_END, atol=2e-3)
 
     viewer.panels.ring_x.value = viewer.panels.ring_x.value + 1.0  # the suggestion no longer fits the scene:
     press(panel.plan_button)  # Plan asks the policy anew (its own poses may then be refused, with a notice)
@@ -255,7 +259,9 @@ def test_running_the_planned_suggestion_moves_the_arm_and_the_rope_to_its_end_po
     assert link.motion_active, link.notice
     wait_idle(link)
     assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
-    end = np.array(REACHABLE_END) + [0.0, 0.0, 0.0, GRASP_PITCH_RAD]  # the clamp pose of the bridge's end
+    # the page's clamp follows the rope the arm's hand holds, 8 mm below its TCP: to the suggestion's end
+    assert link.plan.held_below_tcp_m > 0.005
+    end = np.array(REACHABLE_END) + [0.0, 0.0, 0.0, GRASP_PITCH_RAD]  # the suggestion's end clamp pose
     assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, end, atol=2e-3), timeout_s=2)
     held = viewer.state.positions_m[viewer.state.grasp_index]
     assert np.allclose(held, REACHABLE_END[:3], atol=2e-3)
@@ -351,7 +357,7 @@ def test_the_shipped_policys_suggestions_plan_on_the_arm_and_one_runs_to_its_end
         assert link.motion_active, link.notice
         wait_idle(link)
         assert link.state.motion["state"] == "succeeded", (link.result, link.state.last_error)
-        end = task_pose(link.plan.tcp_sim[-1])
+        end = clamp_pose(link.plan.tcp_sim[-1], link.plan.held_below_tcp_m)  # the rope the hand holds
         assert np.allclose(end, v.policy_panel.suggestion.end_pose, atol=2e-3)
     finally:
         v.stop()

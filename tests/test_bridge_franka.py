@@ -81,7 +81,7 @@ def test_a_primitive_is_planned_executed_and_reaches_the_plans_end(client):
     error = np.max(np.abs(final.q - plan.q_end))
     print(f"franky-sim primitive: reached the plan's end within {error:.1e} rad")
     assert error < 1e-2
-    np.testing.assert_allclose(final.tcp_sim[:3], REFERENCE_PRIMITIVE.end.position_m, atol=5e-3)
+    np.testing.assert_allclose(final.tcp_sim[:3], plan.tcp_sim[-1][:3], atol=5e-3)  # the TCP at the plan's end
 
 
 def test_a_franky_fault_is_reported_and_recovered(franky_sim, client):

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from workbench.bridge.frames import Ring, as_transform, sim_pose_of_tcp
+from workbench.bridge.frames import Ring, as_transform, held_point, sim_pose_of_tcp
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.planner import GripperAction, Planner, PlannerConfig, Primitive, preview
 from workbench.bridge.protocol import ErrorCode, GripperPose, ProtocolError
@@ -66,7 +66,7 @@ def test_every_planned_primitive_respects_the_joint_limits(kin, planner):
             n_segments += 1
         # The plan ends at the requested end pose.
         reached = sim_pose_of_tcp(plan.baseMsim.inverse() * kin.fk(plan.q_end))
-        np.testing.assert_allclose(reached, prim.end.as_tuple(), atol=1e-4)
+        np.testing.assert_allclose(held_point(reached, plan.held_below_tcp_m), prim.end.as_tuple(), atol=1e-4)
         # Segments join without jumps, and the gripper grasps after the descent.
         for a, b in zip(plan.segments, plan.segments[1:]):
             np.testing.assert_allclose(a.q[-1], b.q[0], atol=1e-12)
@@ -113,6 +113,27 @@ def test_plan_preview_is_plain_data(kin, planner):
     )
     assert np.all(np.diff(out["trajectory"]["t"]) >= 0)
     assert out["duration_s"] == pytest.approx(plan.duration_s + 2 * 0.5)
+
+
+def test_the_rope_held_below_the_tcp_goes_where_the_primitive_says(kin, planner):
+    """The pads close above the table, so a rope lying on it hangs below the TCP: the start and end
+    poses are the rope's, and the TCP is that far above them on the turned hand's approach axis."""
+    on_table = primitive((0.0, 0.0, 0.003), 0.1, (-0.1, 0.0, 0.15, 0.4), (0.0, 0.0, 0.15, -0.3))
+    plan = planner.plan_primitive(on_table, READY_Q)
+    assert plan.held_below_tcp_m == pytest.approx(planner.grasp_tcp_min_z_m - 0.003)
+    descend = next(s for s in plan.segments if s.name == "descend")
+    tcp_at_grasp = sim_pose_of_tcp(plan.baseMsim.inverse() * kin.fk(descend.q[-1]))
+    assert tcp_at_grasp[2] - 0.003 == pytest.approx(plan.held_below_tcp_m, abs=1e-4)  # what the hand holds
+    for segment, rope in (("transfer", on_table.start), ("insert", on_table.end)):
+        q = next(s for s in plan.segments if s.name == segment).q[-1]
+        tcp = sim_pose_of_tcp(plan.baseMsim.inverse() * kin.fk(q))
+        np.testing.assert_allclose(held_point(tcp, plan.held_below_tcp_m), rope.as_tuple(), atol=1e-4)
+        rotation = rope.hand_rotation_rad
+        np.testing.assert_allclose(np.subtract(tcp[:3], rope.position_m),
+                                   plan.held_below_tcp_m * np.array([np.sin(rotation), 0.0, np.cos(rotation)]),
+                                   atol=1e-4)
+    in_the_air = primitive((0.0, 0.0, 0.05), 0.1, (-0.1, 0.0, 0.15, 0.4), (0.0, 0.0, 0.15, -0.3))
+    assert planner.plan_primitive(in_the_air, READY_Q).held_below_tcp_m == 0.0  # the TCP at the rope
 
 
 def refusal(fn, *args, **kwargs) -> ProtocolError:
@@ -168,7 +189,9 @@ def test_the_cells_T_base_sim_moves_the_whole_primitive_and_a_request_cannot(kin
     T[:3, 3] = (0.5, 0.1, 0.0)
     cell = Planner(kin, PlannerConfig(T_base_sim=tuple(map(tuple, T))))
     plan = cell.plan_primitive(prim, READY_Q)
-    np.testing.assert_allclose(kin.fk(plan.q_end).translation, [0.5, 0.1, 0.15], atol=1e-4)
+    oM = kin.fk(plan.q_end)  # the held rope, below the TCP on its approach axis (z), is at the end
+    np.testing.assert_allclose(oM.translation + plan.held_below_tcp_m * oM.rotation[:, 2], [0.5, 0.1, 0.15],
+                               atol=1e-4)
     assert plan.baseMsim.isApprox(as_transform(T))
     repeated = dataclasses.replace(prim, T_base_sim=tuple(map(tuple, T)))
     assert cell.plan_primitive(repeated, READY_Q).baseMsim.isApprox(as_transform(T))

@@ -17,7 +17,7 @@ cylinder of the outer radius), never the table or the arm's reach.
 import numpy as np
 import pytest
 
-from workbench.bridge.frames import default_T_base_sim, sim_pose_of_tcp
+from workbench.bridge.frames import default_T_base_sim, held_point, sim_pose_of_tcp
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.planner import Planner, Primitive, ring_from_message
 from workbench.bridge.protocol import ErrorCode, ProtocolError
@@ -58,7 +58,8 @@ def test_a_planned_primitive_ends_at_the_suggested_pose(planner, cases):
             plan = planner.plan_primitive(primitive, READY_Q, ring=ring_from_message(ring))
         except ProtocolError:
             continue
-        reached = sim_pose_of_tcp(plan.baseMsim.inverse() * planner.kin.fk(plan.q_end))
+        reached = held_point(sim_pose_of_tcp(plan.baseMsim.inverse() * planner.kin.fk(plan.q_end)),
+                             plan.held_below_tcp_m)  # the rope held below the TCP
         np.testing.assert_allclose(reached[:3], primitive.end.position_m, atol=1e-4)
         assert abs(np.angle(np.exp(1j * (reached[3] - primitive.end.hand_rotation_rad)))) < 1e-4
         return

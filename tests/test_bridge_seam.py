@@ -1,8 +1,9 @@
 """The seam between the simulator and the arm, pinned (issue 14 item 1): for one scene (a rope
 lying on the table, a ring at theta = 1.43 rad, one action decoded by ``sim.primitive``), the joint
-path the bridge's planner makes of the primitive as the workbench sends it and as a trial sends it,
-and the refusal of a scene whose ring is in the arm's way. The numbers were recorded before the
-seam was restructured: a change of convention that moved the arm moves them."""
+path the bridge's planner makes of the primitive as a trial sends it and as the workbench sends it
+(the same: one conversion, ``workbench.bridge_messages``), and the refusal of a scene whose ring is
+in the arm's way. The plan was recorded before the seam was restructured: a change of convention
+that moved the arm moves it. Then the conversions themselves."""
 
 from __future__ import annotations
 
@@ -51,18 +52,13 @@ def workbench_messages(s):
     return suggestion_primitive(s), ring_obstacle(s.ring)
 
 
-def trial_messages(s, planner):
-    """What ``workbench.trial.run.plan_and_execute`` plans: the primitive compensated for the rope held
-    below the TCP, measured on a first plan."""
-    from workbench.app.robot import ring_obstacle
+def trial_messages(s):
+    """What ``workbench.trial.run.plan_and_execute`` plans."""
+    from workbench.bridge_messages import ring_message
     from workbench.trial.run import bridge_primitive
 
     grasp = s.rope_m[s.grasp_index]
-    lift = PrimitiveConfig().lift_height_m
-    first = plan(planner, bridge_primitive(grasp, s.start_pose, s.end_pose, lift), ring_obstacle(s.ring))
-    descend = next(seg for seg in first.segments if seg.name == "descend")
-    below = max(tcp_sim(planner, descend.q[-1])[2] - float(grasp[2]), 0.0)
-    return bridge_primitive(grasp, s.start_pose, s.end_pose, lift, below), ring_obstacle(s.ring)
+    return bridge_primitive(grasp, s.start_pose, s.end_pose, PrimitiveConfig().lift_height_m), ring_message(s.ring)
 
 
 def plan(planner, primitive, ring):
@@ -90,25 +86,7 @@ def assert_pinned(p, pinned) -> None:
         np.testing.assert_allclose(got[name][2], end, atol=TOL_RAD, err_msg=f"{name}: end")
 
 
-# (duration [s], joints halfway [rad], joints at the end [rad]) per segment, recorded at efcc8e7
-WORKBENCH_PLAN = {
-    "approach": (4.3810,
-        (0.2170220, -0.4693867, -0.1302534, -2.3805012, -0.0624296, 1.9139194, 0.0816655),
-        (0.3394169, -0.1075294, -0.2311474, -2.2606880, -0.0294952, 2.1557970, -0.6595497)),
-    "descend": (2.4430,
-        (0.3341195, 0.1689007, -0.2255648, -2.3889728, 0.0677307, 2.5526130, -0.7300845),
-        (0.2592753, 0.5242081, -0.1224967, -2.3357203, 0.2146397, 2.8503519, -0.8381630)),
-    "lift": (2.4390,
-        (0.3413058, 0.1686458, -0.2326290, -2.3889009, 0.0696453, 2.5519651, -0.7314509),
-        (0.3496576, -0.1077923, -0.2411784, -2.2606799, -0.0308255, 2.1557656, -0.6585476)),
-    "transfer": (2.7470,
-        (0.4027983, -0.1093898, -0.2730701, -2.2551462, 0.4246599, 2.1582356, -0.8912002),
-        (0.4498286, -0.0772372, -0.2952291, -2.2506173, 0.8748264, 2.1069180, -1.1267499)),
-    "insert": (0.5170,
-        (0.4761796, -0.0677626, -0.2571089, -2.2407987, 0.8124215, 2.1654948, -1.0433274),
-        (0.5001621, -0.0526566, -0.2230318, -2.2256769, 0.7447889, 2.2113332, -0.9566430)),
-}
-TRIAL_PLAN = {
+PLAN = {
     "approach": (4.3810,
         (0.2170220, -0.4693867, -0.1302534, -2.3805012, -0.0624296, 1.9139194, 0.0816655),
         (0.3394169, -0.1075294, -0.2311474, -2.2606880, -0.0294952, 2.1557970, -0.6595497)),
@@ -125,16 +103,24 @@ TRIAL_PLAN = {
         (0.4715578, -0.0794212, -0.2644931, -2.2368739, 0.7995571, 2.1492289, -1.0367759),
         (0.4952712, -0.0650203, -0.2287666, -2.2218287, 0.7322382, 2.1948704, -0.9496667)),
 }
-REFUSAL = ("insert", [["panda_link7", "ring"], ["panda_hand", "ring"]], 1.389)
-"""(segment, colliding pairs, time into the segment [s]) of the refusal, recorded at efcc8e7."""
-
-
-def test_the_workbench_plans_the_suggestion_as_it_did(planner):
-    assert_pinned(plan(planner, *workbench_messages(scene(RING, ACTION))), WORKBENCH_PLAN)
+"""(duration [s], joints halfway [rad], joints at the end [rad]) per segment: the trial's plan, recorded
+at efcc8e7, where the trial planned twice (the second time with the start and end TCP poses raised by
+how far below the TCP the first plan's hand held the rope). The workbench's plan of the same scene
+was the first of those, 8 mm low; both are now this plan."""
+REFUSAL = ("insert", [["panda_hand", "ring"]], 1.448)
+"""(segment, colliding pairs, time into the segment [s]) of the refusal of the plan the arm would run.
+At efcc8e7 the trial refused this scene already on its first, uncompensated plan
+(("insert", [link7 and hand against the ring], 1.389)), and so did the workbench."""
 
 
 def test_a_trial_plans_the_primitive_as_it_did(planner):
-    assert_pinned(plan(planner, *trial_messages(scene(RING, ACTION), planner)), TRIAL_PLAN)
+    assert_pinned(plan(planner, *trial_messages(scene(RING, ACTION))), PLAN)
+
+
+def test_the_workbench_plans_the_suggestion_as_a_trial_does(planner):
+    p = plan(planner, *workbench_messages(scene(RING, ACTION)))
+    assert_pinned(p, PLAN)
+    assert p.held_below_tcp_m == pytest.approx(0.0105 - ROPE_M[0, 2], abs=5e-4)  # the pads clear the table
 
 
 def test_a_ring_in_the_way_is_refused_where_it_was(planner):

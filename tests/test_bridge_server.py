@@ -14,6 +14,7 @@ import pytest
 from workbench.bridge.bench import REFERENCE_PRIMITIVE
 from workbench.bridge.bench import main as bench_main
 from workbench.bridge.client import BridgeClient, BridgeError, BridgeUnavailable
+from workbench.bridge.frames import held_point
 from workbench.bridge.kinematics import READY_Q
 from workbench.bridge.local import LocalBridge, spawn_bridge
 from workbench.bridge.protocol import PROTOCOL_VERSION, GripperPose, RingMessage
@@ -52,13 +53,15 @@ def test_plan_moves_nothing_and_execute_runs_it(client):
     before = client.status()
     plan = client.plan(REFERENCE_PRIMITIVE, speed_scale=1.0)
     assert plan.t[-1] == pytest.approx(plan.duration_s)
-    np.testing.assert_allclose(plan.tcp_sim[-1], REFERENCE_PRIMITIVE.end.as_tuple(), atol=1e-4)
+    assert plan.held_below_tcp_m > 0.005  # grasped on the table: the rope hangs below the TCP
+    end = REFERENCE_PRIMITIVE.end.as_tuple()  # where the rope goes
+    np.testing.assert_allclose(held_point(plan.tcp_sim[-1], plan.held_below_tcp_m), end, atol=1e-4)
     after = client.status()
     np.testing.assert_array_equal(before.q, after.q)
     assert after.mode == "idle"
     final = client.wait_motion(client.execute(plan.plan_id))
     assert final.motion["state"] == "succeeded" and final.mode == "idle"
-    np.testing.assert_allclose(final.tcp_sim, REFERENCE_PRIMITIVE.end.as_tuple(), atol=1e-4)
+    np.testing.assert_allclose(final.tcp_sim, plan.tcp_sim[-1], atol=1e-4)
     assert final.gripper_width_m == pytest.approx(0.0)  # grasped (nothing to feel in sim)
 
 

@@ -8,7 +8,10 @@ world +y from its grasp from above. A parallel gripper holds the same line eithe
 r = p - pi, wrapped into [-pi, pi] (``sim.primitive.hand_rotation_rad``), and the hand stays above
 the rope. The ring is the simulator's in both: the paper's theta, every field carried. The lift
 height is the one of the ``PrimitiveConfig`` the action was decoded with: what the simulated
-primitive lifted is what the arm lifts.
+primitive lifted is what the arm lifts. The clamp holds the particle itself, the hand holds the rope
+below its TCP (its pads close above the table): a primitive's poses say where the rope goes, the
+bridge raises the TCP by the hold, and ``clamp_pose`` with the plan's ``held_below_tcp_m`` maps the
+TCP stream back to the rope.
 
 Imports ``sim.primitive``, ``sim.ring`` and the bridge's ``protocol`` (pure data, no Pinocchio).
 The bridge imports nothing of the simulator (tests/test_layers.py), so the conversion lives on the
@@ -29,33 +32,30 @@ from sim.ring import Ring
 from workbench.bridge.protocol import GripperPose, PrimitiveMessage, RingMessage
 
 
-def gripper_pose(clamp_pose, held_below_tcp_m: float = 0.0) -> GripperPose:
+def gripper_pose(clamp_pose) -> GripperPose:
     """A clamp pose (x, y, z [m], clamp pitch [rad]) as the bridge's gripper pose: the same point
-    (raised by ``held_below_tcp_m`` along the hand's approach axis: the TCP of a hand that holds the
-    rope that far below it) and the hand's rotation from the grasp from above."""
+    and the hand's rotation from the grasp from above."""
     x, y, z, pitch = (float(v) for v in clamp_pose)
-    rotation = hand_rotation_rad(pitch)
-    h = float(held_below_tcp_m)
-    return GripperPose((x + h * math.sin(rotation), y, z + h * math.cos(rotation)), rotation)
+    return GripperPose((x, y, z), hand_rotation_rad(pitch))
 
 
 def clamp_pose(pose: GripperPose | Sequence[float], held_below_tcp_m: float = 0.0) -> np.ndarray:
     """Inverse of ``gripper_pose``: a bridge gripper pose (a ``GripperPose`` or the state's
-    ``tcp_sim``, x, y, z, hand rotation) as a clamp pose, shape (4,)."""
+    ``tcp_sim``, x, y, z, hand rotation) as a clamp pose, shape (4,); with ``held_below_tcp_m`` (a
+    plan's), the pose of the rope a TCP at ``pose`` holds that far below it on its approach axis."""
     x, y, z, rotation = pose.as_tuple() if isinstance(pose, GripperPose) else (float(v) for v in pose)
     h = float(held_below_tcp_m)
     return np.array([x - h * math.sin(rotation), y, z - h * math.cos(rotation), rotation + GRASP_PITCH_RAD])
 
 
-def primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m: float,
-                      held_below_tcp_m: float = 0.0) -> PrimitiveMessage:
+def primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m: float) -> PrimitiveMessage:
     """The simulated primitive as the bridge's: grasp the particle at ``grasp_point_m`` (on the
-    table), lift it by ``lift_height_m`` (the ``PrimitiveConfig``'s that decoded the action), carry it
-    to the clamp pose ``start_pose`` and insert it to ``end_pose``; the TCP poses raised by
-    ``held_below_tcp_m``."""
+    table), lift it by ``lift_height_m`` (the ``PrimitiveConfig``'s that decoded the action), carry
+    it to the clamp pose ``start_pose`` and insert it to ``end_pose``. The clamp holds the particle
+    itself, so its poses are where the held rope goes, which is what the message says: the bridge
+    raises the TCP by how far below it the hand holds the rope (PROTOCOL.md ``plan``)."""
     return PrimitiveMessage(grasp_m=tuple(float(v) for v in grasp_point_m), lift_height_m=float(lift_height_m),
-                            start=gripper_pose(start_pose, held_below_tcp_m),
-                            end=gripper_pose(end_pose, held_below_tcp_m))
+                            start=gripper_pose(start_pose), end=gripper_pose(end_pose))
 
 
 def suggestion_message(suggestion, config: PrimitiveConfig) -> PrimitiveMessage:

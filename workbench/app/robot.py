@@ -184,6 +184,8 @@ class RobotLink:
         """The last run's insertion verdict, set by the viewer from the simulated rope."""
         self.motion_active = False
         """True from ``run()`` until the motion thread saw the motion end."""
+        self._held_below_tcp_m = 0.0
+        """How far below the TCP the running plan's hand holds the rope (``follow_pose``) [m]."""
         self.result = "no motion yet"
         self._last_run_failed = False
         self.notice = ""
@@ -332,12 +334,15 @@ class RobotLink:
 
     @property
     def follow_pose(self) -> np.ndarray | None:
-        """The TCP pose the simulated gripper should follow now: with the sim backend, while a motion runs."""
+        """The clamp pose the simulated gripper should follow now: with the sim backend, while a motion
+        runs, the rope the arm's hand holds: a Run's plan holds it ``held_below_tcp_m`` below the TCP,
+        so the page's rope goes where the arm's would; during a trial the TCP itself, since the
+        trial judges its own rope (``workbench.trial.run.clamp_trajectory``)."""
         s = self.state
         if self.backend != "sim" or s is None or not self.connected:
             return None
         if self.motion_active or s.mode == "moving":
-            return clamp_pose(s.tcp_sim)
+            return clamp_pose(s.tcp_sim, self._held_below_tcp_m)
         return None
 
     def status_line(self) -> str:
@@ -518,6 +523,7 @@ class RobotLink:
                 self._disarm()
                 return False
             self.trial_active = False
+            self._held_below_tcp_m = self.plan.held_below_tcp_m
             self._begin_motion()
             plan_id = self.plan.plan_id
             endpoint = self._cmd.endpoint
@@ -533,6 +539,7 @@ class RobotLink:
             if not self._may_move("Trial", client_id):
                 return False
             self.trial_active = True
+            self._held_below_tcp_m = 0.0
             self._begin_motion()
         self.result = "trial running"
         return True

@@ -68,6 +68,9 @@ class PlanPreview:
     tcp_sim: np.ndarray
     """Preview TCP poses (x, y, z [m], hand rotation [rad]) in the simulator frame, shape (N, 4)."""
     planning_time_s: float
+    held_below_tcp_m: float = 0.0
+    """How far below the TCP the hand holds the rope it grasped [m]: ``tcp_sim`` less that along
+    the approach axis is the held rope (``workbench.bridge_messages.clamp_pose``)."""
 
     @classmethod
     def from_reply(cls, r: dict[str, Any]) -> "PlanPreview":
@@ -82,6 +85,7 @@ class PlanPreview:
             q=np.array(tr["q"]),
             tcp_sim=np.array(tr["tcp_sim"]),
             planning_time_s=r["planning_time_s"],
+            held_below_tcp_m=r["held_below_tcp_m"],
         )
 
 

@@ -17,6 +17,9 @@ between the rope (lying along sim -x from its head at x 0.00 +- 0.05, so x -0.52
 the ring (x 0.20 +- 0.05, 0.25-0.35 m above the table). The task spans about 0.8 m along sim x;
 laid along base y it stays within the Panda's reach.
 
+A hand that grasps a rope lying on the table holds it below its TCP (its pads close above the
+table top): ``tcp_holding`` and ``held_point`` turn the held rope's pose into the TCP's and back.
+
 The ring is an annulus of the simulator frame, in the simulator's convention (``sim.ring``):
 centre, the paper's ring angle theta, whose insertion direction (the ring's axis) is
 (sin theta, 0, -cos theta), inner radius, outer radius and depth.
@@ -70,6 +73,19 @@ def tcp_in_sim(pose: tuple[float, float, float, float]) -> pin.SE3:
     """The TCP placement in the simulator frame for a TCP pose (x, y, z [m], hand rotation [rad])."""
     x, y, z, hand_rotation = pose
     return pin.SE3(rot_y(hand_rotation) @ _R_PITCH0, np.array([x, y, z], dtype=float))
+
+
+def tcp_holding(pose, held_below_tcp_m: float) -> tuple[float, float, float, float]:
+    """The TCP pose (x, y, z, hand rotation) of a hand that holds the rope point ``pose`` (the same
+    four numbers) ``held_below_tcp_m`` below its TCP on the approach axis, R_y(r) (0, 0, -1)."""
+    x, y, z, rotation = (float(v) for v in pose)
+    dx, _, dz = rot_y(rotation) @ np.array([0.0, 0.0, float(held_below_tcp_m)])
+    return (x + dx, y, z + dz, rotation)
+
+
+def held_point(tcp_pose, held_below_tcp_m: float) -> tuple[float, float, float, float]:
+    """Inverse of :func:`tcp_holding`: the rope point a TCP at ``tcp_pose`` holds."""
+    return tcp_holding(tcp_pose, -float(held_below_tcp_m))
 
 
 def sim_pose_of_tcp(simMtcp: pin.SE3) -> tuple[float, float, float, float]:

@@ -21,6 +21,10 @@ table come from ``PlannerConfig``; a request may add the ring, never move the ta
 fingers are checked against the table too, so the grasp's TCP height is raised to where the
 finger pads clear the table top (a particle lying on the table is then between the pads).
 
+The hand then holds the rope that far below its TCP (``Plan.held_below_tcp_m``), so ``start``
+and ``end``, which say where the held rope goes, are reached with the TCP that much above them
+along the hand's approach axis: the rope, not the TCP, goes where the simulated primitive put it.
+
 Every plan is bounded (protocol.py): its duration, and the time it takes to compute.
 
 Must not import the server or the backends.
@@ -38,7 +42,7 @@ import numpy as np
 import pinocchio as pin
 
 from .collision import CollisionChecker
-from .frames import Ring, as_transform, default_T_base_sim, sim_pose_of_tcp, tcp_in_sim
+from .frames import Ring, as_transform, default_T_base_sim, sim_pose_of_tcp, tcp_holding, tcp_in_sim
 from .kinematics import Kinematics
 from .protocol import (
     MAX_PLAN_DURATION_S,
@@ -132,6 +136,8 @@ class Plan:
     q_end: np.ndarray
     baseMsim: pin.SE3
     planning_time_s: float = 0.0
+    held_below_tcp_m: float = 0.0
+    """How far below the TCP, along its approach axis, the hand holds the rope it grasped [m]."""
 
     @property
     def segments(self) -> list[TimedSegment]:
@@ -204,12 +210,13 @@ class Planner:
                 {"segment": "grasp", "pairs": [["grasp point", "table"]]},
             )
         grasp_z = max(gz, self.grasp_tcp_min_z_m)
+        held = grasp_z - gz  # the pads close that far above the point: the rope hangs below the TCP
         lift = primitive.lift_height_m
         targets_sim = {
             "above grasp": (gx, gy, gz + lift, 0.0),
             "grasp": (gx, gy, grasp_z, 0.0),
-            "start": primitive.start.as_tuple(),
-            "end": primitive.end.as_tuple(),
+            "start": tcp_holding(primitive.start.as_tuple(), held),
+            "end": tcp_holding(primitive.end.as_tuple(), held),
         }
         targets = {k: baseMsim * tcp_in_sim(p) for k, p in targets_sim.items()}
         for label, oM in targets.items():
@@ -237,7 +244,7 @@ class Planner:
             if name == "descend":
                 steps.append(grasp)
             q, oM = qs[-1], oMtarget
-        return Plan(self._next_id(), "primitive", steps, q0, q, baseMsim)
+        return Plan(self._next_id(), "primitive", steps, q0, q, baseMsim, held_below_tcp_m=held)
 
     def plan_joints(
         self,
@@ -550,6 +557,7 @@ def preview(plan: Plan, kin: Kinematics, sample_dt: float, dwell_s: float) -> di
         "motion_duration_s": plan.duration_s,
         "q_start": plan.q_start.tolist(),
         "q_end": plan.q_end.tolist(),
+        "held_below_tcp_m": plan.held_below_tcp_m,
         "steps": steps,
         "trajectory": {"t": t.tolist(), "q": q.tolist(), "tcp_sim": tcp_sim},
     }

@@ -33,8 +33,9 @@ PROTOCOL_VERSION = 2
 VERSION_CHANGES = {
     1: "protocol 2 takes the ring's angle as the paper's theta (ring.angle_rad = pi/2 - protocol 1's "
        "axis_angle_rad; insertion direction (sin theta, 0, -cos theta)) and a gripper pose as "
-       '{"position_m": [x, y, z], "hand_rotation_rad": r} (r = protocol 1\'s pitch); update the client '
-       "(PROTOCOL.md, Changes)",
+       '{"position_m": [x, y, z], "hand_rotation_rad": r} (r = protocol 1\'s pitch), and a primitive\'s '
+       "start and end are where the held rope goes (the bridge adds the hold, held_below_tcp_m); update "
+       "the client (PROTOCOL.md, Changes)",
 }
 """What changed since each older version, and the fix: a client that speaks it is told."""
 
@@ -289,7 +290,9 @@ def _floats(values, n: int) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class GripperPose:
-    """The TCP's position in the simulator frame and the hand's rotation about world +y."""
+    """A point of the hand in the simulator frame and the hand's rotation about world +y; each
+    message says which point (a primitive's ``start`` and ``end``: the rope the hand holds; the
+    state's ``tcp_sim``: the TCP)."""
 
     position_m: tuple[float, float, float]
     """(x, y, z) [m]."""
@@ -325,9 +328,10 @@ class PrimitiveMessage:
     lift_height_m: float
     """How far above the grasp point the hand lifts the rope (and approaches it from) [m]."""
     start: GripperPose
-    """The TCP pose where the insertion starts."""
+    """Where the held rope is when the insertion starts (the bridge puts the TCP above it by how far
+    below the TCP the hand holds the rope: ``held_below_tcp_m`` of the plan's reply)."""
     end: GripperPose
-    """The TCP pose where it ends."""
+    """Where the held rope is when it ends."""
     T_base_sim: tuple[tuple[float, ...], ...] | None = None
     """The cell's simulator-to-base transform (4x4, row-major) if the request repeats it."""
 

@@ -135,28 +135,19 @@ def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: Pr
 
 
 # ---- 3-4. plan and execute on the bridge ----------------------------------------------------------
-def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float, held_below_tcp_m: float = 0.0):
-    """The bridge's ``plan`` primitive (``workbench.bridge_messages.primitive_message``) for the
-    simulated primitive's clamp poses.
+def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float):
+    """The bridge's ``plan`` primitive for the simulated primitive's clamp poses: the one conversion
+    (``workbench.bridge_messages.primitive_message``) the workbench's Plan uses too.
 
     The simulated clamp holds the particle itself; the hand cannot: its pads close above the
-    table (the bridge raises the grasp TCP until they clear it), above a rope lying on it, so the
-    rope is held ``held_below_tcp_m`` below the TCP in the hand frame. The start and end TCP poses
-    are the clamp's shifted by that offset turned with the hand, so that the rope (not the TCP)
-    reaches where the policy put it: 8 mm is most of a 1 cm hole's radius (uncompensated, a medium
-    nylon at 90 degrees that the simulated primitive inserts ended 8 mm low and missed)."""
+    table, above a rope lying on it, so the rope is held below the TCP in the hand frame. The
+    message says where the rope goes and the bridge, which raises the grasp TCP until the pads
+    clear the table, raises the start and end TCP poses by as much, turned with the hand: 8 mm is
+    most of a 1 cm hole's radius (uncompensated, a medium nylon at 90 degrees that the simulated
+    primitive inserts ended 8 mm low and missed)."""
     from workbench.bridge_messages import primitive_message
 
-    return primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m, held_below_tcp_m)
-
-
-def grasp_tcp_height_m(preview) -> float:
-    """Height of the TCP when the plan's ``grasp`` gripper step closes the hand (simulator frame)."""
-    step = next((s for s in preview.steps if s.get("type") == "gripper" and s.get("action") == "grasp"), None)
-    if step is None:
-        raise TrialRefused("plan", "the bridge's plan has no grasp step")
-    k = int(np.clip(np.searchsorted(preview.t, float(step["t_start_s"])), 0, len(preview.t) - 1))
-    return float(preview.tcp_sim[k, 2])
+    return primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m)
 
 
 @dataclasses.dataclass
@@ -195,19 +186,12 @@ def plan_and_execute(endpoint: str, state_endpoint: str, grasp_point_m, start_po
                      ring, timeout_s: float = 60.0) -> tuple[Recording, float]:
     """Plan (refusal -> ``plan``), execute while recording the state stream, wait for the end
     (anything but success -> ``execution``). Returns the recording of this motion and its duration.
-    ``ring``: the obstacle, a ``RingMessage`` (``workbench.bridge_messages.ring_message``) or its JSON.
-
-    Planned twice: the first plan says how high above the rope the hand closes
-    (``grasp_tcp_height_m``), the second carries the start and end poses compensated for it
-    (``bridge_primitive``)."""
+    ``ring``: the obstacle, a ``RingMessage`` (``workbench.bridge_messages.ring_message``) or its JSON."""
     from workbench.bridge.client import BridgeClient, BridgeError, StateSubscriber
 
     with BridgeClient(endpoint) as client, StateSubscriber(state_endpoint) as sub:
         try:
             preview = client.plan(bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m), ring=ring)
-            below = max(grasp_tcp_height_m(preview) - float(grasp_point_m[2]), 0.0)
-            preview = client.plan(bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m, below),
-                                  ring=ring)
         except BridgeError as exc:
             raise TrialRefused("plan", f"{exc.code}: {exc}") from exc
         recording, stop = Recording(), threading.Event()
