@@ -16,7 +16,7 @@ import pytest
 from browser import free_port, wait_until
 from sim.materials import PRESETS
 from sim.ring import Ring
-from workbench.app.policy import PreflightConfig, PreflightResult, SweepPoint, Suggestion
+from workbench.app.policy import PreflightConfig, PreflightResult, Suggestion, SweepPoint
 from workbench.app.policy_panel import SEARCH_METHOD, FlexibilitySource, PolicyPanel
 from workbench.app.sweep_panel import SweepPanel
 
