@@ -158,6 +158,8 @@ class RobotLink:
         self.state: BridgeState | None = None
         self.state_time = 0.0
         """``time.monotonic()`` of the last state received."""
+        self.unreadable_states = 0
+        """State messages the page could not read (not JSON, or not a state message), skipped."""
         self.starting = False
         self.start_error: str | None = None
         """Why the last start failed (the bridge's own output), None if it did not."""
@@ -303,11 +305,19 @@ class RobotLink:
             thread.join(timeout_s)
 
     def _subscribe(self, generation: int, endpoint: str) -> None:
+        """Take the bridge's state messages until the link restarts or closes. One the page cannot
+        read is skipped, counted and said (the first time, with what was wrong): a malformed message
+        must not end the page's view of the arm. Anything else ends this thread with its traceback,
+        and the page then shows the bridge as disconnected (no state)."""
         with StateSubscriber(endpoint) as sub:
             while generation == self._generation:
                 try:
                     state = sub.recv(timeout_s=0.2)
-                except Exception:  # a malformed message must not end the page's view of the arm
+                except (ValueError, KeyError, TypeError) as err:  # not JSON, or not a state message
+                    self.unreadable_states += 1
+                    if self.unreadable_states == 1:
+                        self._notify(f"the bridge sent a state message the page cannot read "
+                                     f"({type(err).__name__}: {err}); such messages are skipped")
                     continue
                 if state is not None and generation == self._generation:
                     self._take_state(state)
