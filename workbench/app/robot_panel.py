@@ -124,7 +124,7 @@ class RobotPanel:
         self.refresh()  # the Arm tick clears at once, refused or not
 
     @staticmethod
-    def _set(key, handle, attr, value) -> None:
+    def _set(handle, attr, value) -> None:
         """Assign only on change (each assignment is a message to every browser). Compared with the
         handle's own value, which a browser may have changed (the Arm tick)."""
         if getattr(handle, attr) != value:
@@ -132,9 +132,9 @@ class RobotPanel:
 
     def refresh(self) -> None:
         link = self._link
-        self._set("status", self.status, "content", link.status_line())
+        self._set(self.status, "content", link.status_line())
         plan = link.plan
-        self._set("plan", self.plan_info, "content", f"**{self.refusal}**" if self.refusal else "no plan" if plan is None else
+        self._set(self.plan_info, "content", f"**{self.refusal}**" if self.refusal else "no plan" if plan is None else
                   f"**{link.plan_source}**{_source_detail(link)}  \n"
                   f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
                   f"(planned in {1000 * plan.planning_time_s:.0f} ms)")
@@ -142,14 +142,14 @@ class RobotPanel:
             self._disarms = link.disarms  # is the user's, and a refresh racing it must not undo it
             for client_id, arm in list(self._arms.items()):
                 if link.armed_by != client_id:
-                    self._set("armed", arm, "value", False)
+                    self._set(arm, "value", False)
         text, progress = link.motion_line()
-        self._set("motion", self.motion, "content", text)
-        self._set("progress", self.progress, "value", round(100.0 * progress, 1))
-        self._set("joints", self.joints, "content", link.joints_line())
+        self._set(self.motion, "content", text)
+        self._set(self.progress, "value", round(100.0 * progress, 1))
+        self._set(self.joints, "content", link.joints_line())
         verdict = f"  \n**verdict: {link.verdict}**" if link.verdict else ""
-        self._set("result", self.result, "content", f"result: {link.result}{verdict}")
-        self._set("restart", self.restart, "disabled", link.starting)
+        self._set(self.result, "content", f"result: {link.result}{verdict}")
+        self._set(self.restart, "disabled", link.starting)
 
 
 def _source_detail(link: RobotLink) -> str:
