@@ -2,11 +2,11 @@
 
 ``InsertionVecEnv`` adapts ``sim.env.DLOInsertionEnv`` (E scenes, one batched rollout per step) to
 SB3's ``VecEnv``: every episode is one decision, so every step ends all E episodes and the next
-observations come from freshly randomised scenes. Flexibility observations: ``"true"`` is the
-label of ``models.flex_data`` (eq. (2) on the settled n = 20 rope), looked up from a table over
-EI / rho because the static shape depends on that ratio only; ``"none"`` is Ours w/o f;
-``"random"`` shows a uniformly random f: the paper's Random f baseline is a policy trained with
-the true f and evaluated this way.
+observations come from freshly randomised scenes. Flexibility observations (``sim.env.Flexibility``):
+``GIVEN`` is the label of ``models.flex_data`` (eq. (2) on the settled n = 20 rope), looked up from
+a table over EI / rho because the static shape depends on that ratio only; ``NONE`` is Ours w/o f;
+``RANDOM`` shows a uniformly random f: the paper's Random f baseline is a policy trained with the
+true f and evaluated this way. ``SETTINGS`` are the four trained settings (theta x with/without f).
 
 The workbench loads the shipped policy with ``load_policy`` and builds its input with
 ``sim.env.observation``.
@@ -21,30 +21,39 @@ import pathlib
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from sim.env import DLOInsertionEnv, TaskConfig
-from sim.primitive import layout_config
+from sim.env import DLOInsertionEnv, Flexibility, TaskConfig, observation_dim, observation_has_flexibility
+from sim.primitive import ACTION_DIM, layout_config
 
 _F_TABLE: dict | None = None
 
 SHIPPED_POLICY_DIR = pathlib.Path(__file__).resolve().parent.parent / "static" / "models" / "policies"
 """Small actor-only exports of the trained policies (`dlo policy export`), one per setting and seed."""
-DEFAULT_POLICY_PATH = SHIPPED_POLICY_DIR / "arm_theta-rand_flex-true_seed-1.pt"
-"""The shipped "Ours w/ f, rand theta" policy the workbench loads: of the three seeds, the one with
-the best validation success (83 % of 128 validation scenes, `dlo reproduce`'s history.json), chosen
-on the validation scenes, never on Table II's."""
 EXPORT_FORMAT = "dlo-sac-actor/1"
+THETAS = ("rand", "fix")
+"""The ring-angle settings: random in [0, 3 pi / 4], or fixed at pi / 2 (``sim.env.TaskConfig.theta``)."""
+SETTINGS = tuple((theta, flex) for theta in THETAS for flex in (Flexibility.GIVEN, Flexibility.NONE))
+"""The four trained settings (theta, flexibility input), in Table II's order; `dlo reproduce`
+trains each and `dlo policy eval` loads each."""
 
 
 class PolicyLoadError(ValueError):
     """A policy checkpoint is missing, corrupt or was trained for another observation."""
 
 
-def shipped_policy_path(theta: str, flex: str, seed: int, folder=SHIPPED_POLICY_DIR,
+def shipped_policy_path(theta: str, flex, seed: int, folder=SHIPPED_POLICY_DIR,
                         layout: str = "arm") -> pathlib.Path:
-    """The exported policy of one task layout, setting (flex 'true', or 'none' / 'false') and seed in
-    ``folder`` (default: the shipped one); the one naming `dlo policy export`, eval and reproduce
-    share. The layout leads the name: an arm policy's actions mean other poses in the paper layout."""
-    return pathlib.Path(folder) / f"{layout}_theta-{theta}_flex-{'true' if flex == 'true' else 'false'}_seed-{seed}.pt"
+    """The exported policy of one task layout, setting (the flexibility input a policy was trained
+    with, any spelling of ``Flexibility``) and seed in ``folder`` (default: the shipped one); the one
+    naming `dlo policy export`, eval and reproduce share. The layout leads the name: an arm
+    policy's actions mean other poses in the paper layout."""
+    word = Flexibility.parse(flex).trained.flag_word
+    return pathlib.Path(folder) / f"{layout}_theta-{theta}_flex-{word}_seed-{seed}.pt"
+
+
+DEFAULT_POLICY_PATH = shipped_policy_path("rand", Flexibility.GIVEN, 1)
+"""The shipped "Ours w/ f, rand theta" policy the workbench loads: of the three seeds, the one with
+the best validation success (83 % of 128 validation scenes, `dlo reproduce`'s history.json), chosen
+on the validation scenes, never on Table II's."""
 
 
 def policy_layout(model) -> str:
@@ -73,18 +82,18 @@ def _load_export(path: pathlib.Path):
     import torch
     from stable_baselines3.sac.policies import SACPolicy
 
-    from sim.env import NUM_PARTICLES, observation_space
+    from sim.env import observation_space
 
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(blob, dict) or blob.get("format") != EXPORT_FORMAT:
         raise PolicyLoadError(f"{path} is not a policy written by `dlo policy export` (format {EXPORT_FORMAT})")
-    obs_dim = int(blob["observation_dim"])
-    if obs_dim not in (2 * NUM_PARTICLES + 4, 2 * NUM_PARTICLES + 5):
-        raise PolicyLoadError(f"policy {path} expects observations of size {obs_dim}; this task has "
-                              f"{2 * NUM_PARTICLES + 4} (+1 with f)")
+    try:
+        with_f = observation_has_flexibility(int(blob["observation_dim"]))
+    except ValueError as exc:
+        raise PolicyLoadError(f"policy {path} expects {exc}") from None
     import gymnasium as gym
 
-    policy = SACPolicy(observation_space(obs_dim == 2 * NUM_PARTICLES + 5), gym.spaces.Box(-1.0, 1.0, (7,)),
+    policy = SACPolicy(observation_space(with_f), gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,)),
                        lr_schedule=lambda _: 0.0, net_arch=blob["net_arch"])
     policy.actor.load_state_dict({k: v.float() for k, v in blob["actor"].items()})
     policy.set_training_mode(False)
@@ -98,8 +107,6 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
     Returns an object with SB3's ``predict(obs, deterministic=True)`` and ``observation_space``;
     raises PolicyLoadError saying what to do when the file is missing, corrupt or mismatched.
     """
-    from sim.env import NUM_PARTICLES
-
     path = pathlib.Path(path)
     if not path.is_file():
         raise PolicyLoadError(f"policy checkpoint {path} does not exist: train one with `dlo policy train` "
@@ -116,12 +123,13 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
     except Exception as exc:  # a truncated file, a foreign pickle: say which file
         raise PolicyLoadError(f"cannot load policy {path}: {type(exc).__name__}: {exc}") from exc
     dim = model.observation_space.shape[0]
-    base = 2 * NUM_PARTICLES + 4
-    if dim not in (base, base + 1) or model.action_space.shape != (7,):
+    if dim not in (observation_dim(False), observation_dim(True)) or model.action_space.shape != (ACTION_DIM,):
         raise PolicyLoadError(f"policy {path} expects observations of size {dim} and actions "
-                              f"{model.action_space.shape}; this task has {base} (+1 with f) and (7,)")
-    if expect_flexibility is not None and (dim == base + 1) != expect_flexibility:
-        raise PolicyLoadError(f"policy {path} was trained {'with' if dim == base + 1 else 'without'} the "
+                              f"{model.action_space.shape}; this task has {observation_dim(False)} (+1 with f) and "
+                              f"({ACTION_DIM},)")
+    with_f = observation_has_flexibility(dim)
+    if expect_flexibility is not None and with_f != expect_flexibility:
+        raise PolicyLoadError(f"policy {path} was trained {'with' if with_f else 'without'} the "
                               f"flexibility input, but {'with' if expect_flexibility else 'without'} was asked for")
     if path.suffix == ".zip":  # a training checkpoint: its run's history.json names the layout
         try:
@@ -139,9 +147,7 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
 
 def observes_flexibility(model) -> bool:
     """Whether a loaded policy takes f as its last input."""
-    from sim.env import NUM_PARTICLES
-
-    return model.observation_space.shape[0] == 2 * NUM_PARTICLES + 5
+    return model.observation_space.shape[0] == observation_dim(True)
 
 
 def true_flexibility(materials) -> np.ndarray:
@@ -156,18 +162,17 @@ def true_flexibility(materials) -> np.ndarray:
     return np.interp(ratio, grid, np.asarray(_F_TABLE["f_grid"]))
 
 
-def make_task(theta: str, flex: str) -> tuple[TaskConfig, object]:
-    """Task config and flexibility provider for theta in {fix, rand}, flex in {true, none, random}."""
-    if flex not in ("true", "none", "random"):
-        raise ValueError(f"flex = {flex!r}: choose 'true', 'none' or 'random'")
-    mode = {"true": "given", "none": "none", "random": "random"}[flex]
-    return TaskConfig(theta=theta, flexibility=mode), (true_flexibility if flex == "true" else None)
+def make_task(theta: str, flex) -> tuple[TaskConfig, object]:
+    """Task config and flexibility provider for theta in {fix, rand} and a ``Flexibility`` (any
+    spelling): GIVEN observes the true label."""
+    flex = Flexibility.parse(flex)
+    return TaskConfig(theta=theta, flexibility=flex), (true_flexibility if flex is Flexibility.GIVEN else None)
 
 
 class InsertionVecEnv(VecEnv):
     """SB3 VecEnv whose E sub-environments are the scenes of one batched simulator."""
 
-    def __init__(self, num_envs: int, theta: str = "rand", flex: str = "true", seed: int = 0,
+    def __init__(self, num_envs: int, theta: str = "rand", flex=Flexibility.GIVEN, seed: int = 0,
                  reset_options: dict | None = None, layout: str = "arm"):
         task, provider = make_task(theta, flex)
         self.env = DLOInsertionEnv(num_envs, task=task, primitive=layout_config(layout), flexibility_fn=provider)

@@ -63,7 +63,7 @@ def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, 
     """The scenes of a flexibility band among ``scenes`` drawn as `dlo policy eval` draws them
     (batches of EVAL_BATCH_SCENES from one seeded stream), and the band's f range [1/m]."""
     from models.insertion_policy import true_flexibility
-    from sim.env import DLOInsertionEnv, TaskConfig
+    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
 
     low, high = float(band[0]), float(band[1])
     if not 0.0 <= low < high <= 1.0:
@@ -73,7 +73,7 @@ def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, 
     options = {"ring_radius_m": ring_radius_m}
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    probe = DLOInsertionEnv(min(EVAL_BATCH_SCENES, scenes), TaskConfig(theta=theta, flexibility="given"),
+    probe = DLOInsertionEnv(min(EVAL_BATCH_SCENES, scenes), TaskConfig(theta=theta, flexibility=Flexibility.GIVEN),
                             flexibility_fn=true_flexibility)
     drawn: dict = {}
     while not drawn or len(drawn["materials"]) < scenes:
@@ -94,12 +94,12 @@ def ceiling(theta: str = "rand", scenes: int = 512, seed: int = 12345, band=(0.8
     of ``random_actions`` uniform actions inserts, and (with ``model``, a policy trained with f) the
     fraction the policy inserts."""
     from models.insertion_policy import true_flexibility
-    from sim.env import DLOInsertionEnv, TaskConfig
+    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
 
     cut = band_scenes(theta, scenes, seed, band, ring_radius_m, angle_range_rad)
     picked = cut["scenes"]
     E = len(picked["materials"])
-    env = DLOInsertionEnv(E, TaskConfig(theta=theta, flexibility="given"), flexibility_fn=true_flexibility)
+    env = DLOInsertionEnv(E, TaskConfig(theta=theta, flexibility=Flexibility.GIVEN), flexibility_fn=true_flexibility)
     members = [hang_and_lower_actions(picked["ring_angle_rad"], *m) for m in family()]
     rng = np.random.default_rng(seed)
     randoms = [rng.uniform(-1.0, 1.0, (E, 7)).astype(np.float32) for _ in range(int(random_actions))]

@@ -13,7 +13,9 @@ Methods (the paper's Table II columns):
   rollouts per hard scene, so the CLI adds it on request.
 Every method sees the same scenes for a given seed; the ring radius is the paper's 1 cm. Every
 function takes the task layout (``sim.primitive.LAYOUTS``: "arm", the default, or "paper"); rows
-carry it.
+carry it. ``METHOD_FLEXIBILITY`` says which flexibility input (``sim.env.Flexibility``) each
+policy column shows its policies, ``trained_with`` which one they were trained with; ``policies``
+dicts are keyed by (theta, the Flexibility a policy was trained with).
 """
 
 from __future__ import annotations
@@ -21,10 +23,22 @@ from __future__ import annotations
 import numpy as np
 
 from models.insertion_policy import InsertionVecEnv
+from sim.env import Flexibility
 
 METHODS = ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
 SEARCH_METHOD = "Ours w/ f + twin search"
 ALL_METHODS = METHODS + (SEARCH_METHOD,)
+METHOD_FLEXIBILITY = {"Ours w/ f": Flexibility.GIVEN, "Ours w/o f": Flexibility.NONE, "Random f": Flexibility.RANDOM}
+"""The SAC policy columns of Table II by the flexibility input their policies are shown."""
+
+
+def trained_with(method: str) -> Flexibility | None:
+    """The flexibility input a method's policies were trained with; None for the visual baselines,
+    which are not trained (the twin search starts from the Ours w/ f policy)."""
+    if method == SEARCH_METHOD:
+        return Flexibility.GIVEN
+    shown = METHOD_FLEXIBILITY.get(method)
+    return None if shown is None else shown.trained
 ANGLE_RANGES_RAD = {"low": (0.0, np.pi / 4), "mid": (np.pi / 4, np.pi / 2), "high": (np.pi / 2, 0.75 * np.pi)}
 """The paper's angle figure: low, mid and high ring angles within rand theta."""
 EVAL_BATCH_SCENES = 64
@@ -32,7 +46,7 @@ EVAL_BATCH_SCENES = 64
 seeded stream, a batch at a time), so whatever must see the same scenes draws them in these batches."""
 
 
-def evaluate(model, theta: str, flex: str, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
+def evaluate(model, theta: str, flex, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
              num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None, layout: str = "arm",
              on_step=None) -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
@@ -70,7 +84,7 @@ def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, p
     return successes[:episodes], distances[:episodes], materials[:episodes]
 
 
-def success_by_flexibility(model, theta: str, flex: str, episodes: int, seed: int, bins: int = 5,
+def success_by_flexibility(model, theta: str, flex, episodes: int, seed: int, bins: int = 5,
                            ring_radius_m: float | None = 0.01, layout: str = "arm", policy=None,
                            on_step=None) -> list[dict]:
     """Success rate per quantile bin of the scenes' true flexibility f [1/m]: where a policy fails
@@ -101,7 +115,7 @@ def twin_search_evaluator(model, seed: int, layout: str = "arm", plannable=None,
 def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed: int,
                     ring_radius_m: float = 0.01, angle_range_rad=None, layout: str = "arm", plannable=None,
                     search_config=None, log_dir=None) -> dict:
-    """One Table II cell: mean and std over the training seeds of ``policies[(theta, flex)]``.
+    """One Table II cell: mean and std over the training seeds of ``policies[(theta, trained_with(method))]``.
 
     ``plannable``, ``search_config`` and ``log_dir`` (a folder for one JSONL log per seed) are the
     twin search's (``SEARCH_METHOD``)."""
@@ -109,28 +123,29 @@ def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed
 
     if method not in ALL_METHODS:
         raise ValueError(f"method {method!r}: choose one of {ALL_METHODS}")
+    policies = {(t, Flexibility.parse(f)): models for (t, f), models in policies.items()}
     kw = dict(ring_radius_m=ring_radius_m, angle_range_rad=angle_range_rad, layout=layout)
     if method == SEARCH_METHOD:
         import pathlib
 
-        models = policies.get((theta, "true"), [])
+        models = policies.get((theta, Flexibility.GIVEN), [])
         if not models:
             raise ValueError(f"{method} at theta {theta}: no policy trained with flex 'true' was given")
         runs = []
         for k, m in enumerate(models):
             log = None if log_dir is None else pathlib.Path(log_dir) / f"{layout}_theta-{theta}_policy-{k}.jsonl"
             searcher, on_step = twin_search_evaluator(m, seed, layout, plannable, search_config, log)
-            runs.append(evaluate(m, theta, "true", episodes, seed, policy=searcher, on_step=on_step, **kw))
+            runs.append(evaluate(m, theta, Flexibility.GIVEN, episodes, seed, policy=searcher, on_step=on_step, **kw))
     elif method.startswith("VB"):
         with_f = method == "VB w/ f"
-        runs = [evaluate(None, theta, "true" if with_f else "none", episodes, seed,
+        runs = [evaluate(None, theta, Flexibility.GIVEN if with_f else Flexibility.NONE, episodes, seed,
                          policy=lambda obs, env: visual_baseline_actions(env, with_f, env.primitive), **kw)]
     else:
-        trained = "none" if method == "Ours w/o f" else "true"
-        shown = {"Ours w/ f": "true", "Ours w/o f": "none", "Random f": "random"}[method]
-        models = policies.get((theta, trained), [])
+        shown = METHOD_FLEXIBILITY[method]
+        models = policies.get((theta, shown.trained), [])
         if not models:
-            raise ValueError(f"{method} at theta {theta}: no policy trained with flex {trained!r} was given")
+            raise ValueError(f"{method} at theta {theta}: no policy trained with flex {shown.trained.record_word!r} "
+                             "was given")
         runs = [evaluate(m, theta, shown, episodes, seed, **kw) for m in models]
     sr = np.array([r["success_rate"] for r in runs])
     dist = np.array([r["avg_distance_cm"] for r in runs])

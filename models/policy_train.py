@@ -18,6 +18,7 @@ import numpy as np
 
 from models.insertion_policy import InsertionVecEnv
 from models.policy_eval import evaluate
+from sim.env import Flexibility
 
 VALIDATION_SEED = 10_000
 """Seed of the scenes of the periodic evaluations (the validation set); Table II and the angle
@@ -30,8 +31,10 @@ class TrainConfig:
     layout: str = "arm"
     """Task layout (``sim.primitive.LAYOUTS``): "arm" or "paper"."""
     theta: str = "rand"
-    flex: str = "true"
-    """"true" (Ours w/ f) or "none" (Ours w/o f)."""
+    """Ring angle: "rand" or "fix" (``sim.env.TaskConfig.theta``)."""
+    flex: Flexibility = Flexibility.GIVEN
+    """The flexibility input: GIVEN (Ours w/ f) or NONE (Ours w/o f); any spelling
+    ``Flexibility.parse`` reads. Random f evaluates a GIVEN policy, it is never trained."""
     seed: int = 0
     episodes: int = 20000
     num_envs: int = 32
@@ -56,8 +59,15 @@ class TrainConfig:
     gradient steps and 39 % after them. A linear decay to zero (rl-zoo's ``lin_`` schedules) lets
     the last updates settle the policy instead of throwing it."""
 
+    def __post_init__(self):
+        self.flex = Flexibility.parse(self.flex)
+
     def run_name(self) -> str:
-        return f"sac_{self.layout}_theta-{self.theta}_flex-{self.flex}_seed-{self.seed}"
+        return f"sac_{self.layout}_theta-{self.theta}_flex-{self.flex.record_word}_seed-{self.seed}"
+
+    def record(self) -> dict:
+        """The settings as history.json keeps them (the flexibility as ``record_word``)."""
+        return {**dataclasses.asdict(self), "flex": self.flex.record_word}
 
 
 def train(config: TrainConfig, progress=None) -> dict:
@@ -66,8 +76,9 @@ def train(config: TrainConfig, progress=None) -> dict:
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
-    if config.flex not in ("true", "none"):
-        raise ValueError(f"flex = {config.flex!r}: train with 'true' or 'none' (Random f evaluates a 'true' policy)")
+    if config.flex is not config.flex.trained:
+        raise ValueError(f"flex = {config.flex.record_word!r}: train with 'true' or 'none' (Random f evaluates a "
+                         "'true' policy)")
     out = pathlib.Path(config.out_dir) / config.run_name()
     out.mkdir(parents=True, exist_ok=True)
     venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed, layout=config.layout)
@@ -110,9 +121,10 @@ def train(config: TrainConfig, progress=None) -> dict:
     model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
     model.save(out / "final")
     wall_s = time.time() - t0
-    (out / "history.json").write_text(json.dumps({"config": dataclasses.asdict(config), "history": history,
+    (out / "history.json").write_text(json.dumps({"config": config.record(), "history": history,
                                                  "wall_s": wall_s}, indent=1))
-    plot_curve(history, out / "training_curve.png", f"{config.layout} layout, theta {config.theta}, flex {config.flex}")
+    plot_curve(history, out / "training_curve.png",
+               f"{config.layout} layout, theta {config.theta}, flex {config.flex.record_word}")
     result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
     if history:  # the checkpoint best_checkpoint(out) would read back from history.json
         best = best_entry(history)

@@ -61,7 +61,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.env import NUM_PARTICLES, SEGMENT_LENGTH_M, DLOInsertionEnv, TaskConfig, observation
+from sim.env import NUM_PARTICLES, SEGMENT_LENGTH_M, DLOInsertionEnv, Flexibility, TaskConfig, observation
 from sim.materials import SAMPLED_DENSITY_RANGE_KG_PER_M, RopeMaterial
 from sim.primitive import ACTION_DIM, layout_config
 
@@ -309,7 +309,7 @@ class _Rollouts:
         if size not in self._envs:
             if len(self._envs) >= 6:
                 self._envs.pop(next(iter(self._envs)))
-            self._envs[size] = DLOInsertionEnv(size, TaskConfig(flexibility="none"), primitive=self.primitive,
+            self._envs[size] = DLOInsertionEnv(size, TaskConfig(flexibility=Flexibility.NONE), primitive=self.primitive,
                                                device=self.device)
         return self._envs[size]
 
@@ -651,7 +651,8 @@ def bench(scenes: int = 16, seed: int = 4242, theta: str = "rand", policy_path=N
     from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, true_flexibility
 
     policy = load_policy(policy_path or DEFAULT_POLICY_PATH, expect_flexibility=True, expect_layout=layout)
-    env = DLOInsertionEnv(scenes, TaskConfig(theta=theta, flexibility="given"), primitive=layout_config(layout),
+    env = DLOInsertionEnv(scenes, TaskConfig(theta=theta, flexibility=Flexibility.GIVEN),
+                          primitive=layout_config(layout),
                           flexibility_fn=true_flexibility)
     env.reset_batch(seed=seed, options={"ring_radius_m": 0.01})
     knows = observe(env.scenes, np.random.default_rng([seed, 1616]), estimator=load_estimator("gnn"))

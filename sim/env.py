@@ -7,18 +7,20 @@ runs every scene's primitive in one batched rollout. With ``num_envs = 1`` it is
 ``gymnasium.Env`` (registered as ``DLOInsertion-v0``); a vectorised adapter for SB3 builds on
 ``step_batch``.
 
-Observation (float32, ``observation()``): the rope's [x, z] per particle (2 n) [m], the ring's
-[x, z] [m], angle [rad] and inner radius [cm], and optionally the flexibility f in units of
-F_REF_PER_M (so that every feature is of order one for a network): ``"none"``, ``"random"``
-(uniform over the presets' range: the Random f baseline evaluates a policy trained with f on
-this) or ``"given"`` (the caller's ``flexibility_fn(materials)``, e.g. the ground-truth label or an
-estimator), so that sim/ needs no learning code. ``set_scenes`` poses explicit scenes (the
-workbench's preview and preflight) instead of random ones.
+Observation (float32, ``observation()``, ``observation_dim`` numbers): the rope's [x, z] per
+particle (2 n) [m], the ring's [x, z] [m], angle [rad] and inner radius [cm], and optionally the
+flexibility f in units of F_REF_PER_M (so that every feature is of order one for a network), as
+``TaskConfig.flexibility`` (a ``Flexibility``) says: none, a random f (uniform over the presets'
+range: the Random f baseline evaluates a policy trained with f on this) or the f given by the
+caller's ``flexibility_fn(materials)`` (e.g. the ground-truth label or an estimator), so that sim/
+needs no learning code. ``set_scenes`` poses explicit scenes (the workbench's preview and
+preflight) instead of random ones.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 from typing import Callable
 
 import gymnasium as gym
@@ -42,6 +44,79 @@ F_REF_PER_M = 30.0
 """The observation carries f / F_REF_PER_M."""
 RADIUS_REF_M = 0.01
 """The observation carries the ring's inner radius / RADIUS_REF_M (in cm)."""
+RING_FEATURES = 4
+"""The ring's part of the observation: centre [x, z], angle, inner radius."""
+
+
+class Flexibility(str, enum.Enum):
+    """What the observation's flexibility input holds; with the training input, the paper's
+    Table II columns: a policy trained and evaluated with ``GIVEN`` is Ours w/ f, with ``NONE`` Ours
+    w/o f, and one trained with ``GIVEN`` shown ``RANDOM`` is Random f.
+
+    The one vocabulary of the env, training, evaluation, reproduce, the trial and the page.
+    ``parse`` reads every spelling in use: the values, and ``true`` / ``false`` of the command line
+    (``--flex``) and the shipped policies' names. Written out, a setting keeps the words files
+    already carry: ``flag_word`` in ``--flex`` and the names ``*_flex-true_*.pt`` /
+    ``*_flex-false_*.pt``, ``record_word`` in training runs' folder names, history.json and export
+    metadata (``true`` / ``none``).
+    """
+
+    GIVEN = "given"
+    """The caller's f, ``flexibility_fn(materials)``: the label in training, an estimate on the arm."""
+    NONE = "none"
+    """No flexibility input."""
+    RANDOM = "random"
+    """A uniformly random f over ``F_RANGE_PER_M``."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    @classmethod
+    def parse(cls, word) -> "Flexibility":
+        """The setting a word of any spelling in use names; ValueError naming the choices."""
+        if isinstance(word, cls):
+            return word
+        member = _FLEXIBILITY_WORDS.get(word) if isinstance(word, str) else None
+        if member is None:
+            raise ValueError(f"flexibility = {word!r}: choose {', '.join(repr(w) for w in _FLEXIBILITY_WORDS)}")
+        return member
+
+    @property
+    def observed(self) -> bool:
+        """Whether the observation carries f (its last number)."""
+        return self is not Flexibility.NONE
+
+    @property
+    def trained(self) -> "Flexibility":
+        """The input a policy shown this was trained with (Random f shows random f to a policy
+        trained with f; training never sees random f)."""
+        return Flexibility.GIVEN if self is Flexibility.RANDOM else self
+
+    @property
+    def flag_word(self) -> str:
+        """``true`` / ``false`` / ``random``: ``--flex`` and the shipped policies' file names."""
+        return {Flexibility.GIVEN: "true", Flexibility.NONE: "false", Flexibility.RANDOM: "random"}[self]
+
+    @property
+    def record_word(self) -> str:
+        """``true`` / ``none`` / ``random``: training runs' folder names, history.json and export metadata."""
+        return {Flexibility.GIVEN: "true", Flexibility.NONE: "none", Flexibility.RANDOM: "random"}[self]
+
+
+_FLEXIBILITY_WORDS = {"given": Flexibility.GIVEN, "true": Flexibility.GIVEN, "none": Flexibility.NONE,
+                      "false": Flexibility.NONE, "random": Flexibility.RANDOM}
+
+
+def observation_dim(with_flexibility: bool) -> int:
+    """The length of ``observation()``: [x, z] per particle, the ring's features, f if observed."""
+    return 2 * NUM_PARTICLES + RING_FEATURES + int(bool(with_flexibility))
+
+
+def observation_has_flexibility(dim: int) -> bool:
+    """Whether an observation of length ``dim`` carries f; ValueError if it is not this task's."""
+    if int(dim) not in (observation_dim(False), observation_dim(True)):
+        raise ValueError(f"observations of size {dim}; this task has {observation_dim(False)} (+1 with f)")
+    return int(dim) == observation_dim(True)
 
 
 def observation(rope_m: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
@@ -78,8 +153,11 @@ class TaskConfig:
     stiffness_ratio_range: tuple[float, float] = PRESET_STIFFNESS_RATIO_RANGE
     """EI / rho [m^3/s^2], log-uniform over the presets' range (silk to wire rope)."""
     linear_density_range_kg_per_m: tuple[float, float] = SAMPLED_DENSITY_RANGE_KG_PER_M
-    flexibility: str = "none"
-    """"none", "random" or "given" (see the module docstring)."""
+    flexibility: Flexibility = Flexibility.NONE
+    """What the observation's flexibility input holds; any spelling ``Flexibility.parse`` reads."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "flexibility", Flexibility.parse(self.flexibility))
 
 
 def table_rope(head_x_m: float) -> np.ndarray:
@@ -110,16 +188,14 @@ class DLOInsertionEnv(gym.Env):
                  device: str | None = None):
         if task.theta not in ("fix", "rand"):
             raise ValueError(f"theta = {task.theta!r}: choose 'fix' or 'rand'")
-        if task.flexibility not in ("none", "random", "given"):
-            raise ValueError(f"flexibility = {task.flexibility!r}: choose 'none', 'random' or 'given'")
-        if task.flexibility == "given" and flexibility_fn is None:
+        if task.flexibility is Flexibility.GIVEN and flexibility_fn is None:
             raise ValueError("flexibility='given' needs flexibility_fn(materials) -> f, e.g. "
                              "models.flex_data.label_flexibility")
         self.num_envs = int(num_envs)
         self.task, self.primitive, self.timing = task, primitive, timing
         self.flexibility_fn = flexibility_fn
         self.sim = BatchedRopeSim(self.num_envs, NUM_PARTICLES, device=device, timing=timing)
-        self.observation_space = observation_space(task.flexibility != "none")
+        self.observation_space = observation_space(task.flexibility.observed)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._scenes: dict = {}
 
@@ -142,9 +218,9 @@ class DLOInsertionEnv(gym.Env):
                      for a, b in zip(log_ei, log_rho)]
         scenes = {"ring_centre_m": centre, "ring_angle_rad": angle, "ring_radius_m": radius,
                   "materials": materials, "head_x_m": head_x}
-        if t.flexibility == "random":
+        if t.flexibility is Flexibility.RANDOM:
             scenes["flexibility"] = rng.uniform(*F_RANGE_PER_M, E)
-        elif t.flexibility == "given":
+        elif t.flexibility is Flexibility.GIVEN:
             scenes["flexibility"] = np.asarray(self.flexibility_fn(materials), dtype=float).reshape(E)
         return scenes
 
@@ -162,7 +238,7 @@ class DLOInsertionEnv(gym.Env):
     def _observe(self) -> np.ndarray:
         s = self._scenes
         return observation(self._start, s["ring_centre_m"], s["ring_angle_rad"], s["ring_radius_m"],
-                           s.get("flexibility") if self.task.flexibility != "none" else None)
+                           s.get("flexibility") if self.task.flexibility.observed else None)
 
     @property
     def scenes(self) -> dict:
@@ -175,7 +251,7 @@ class DLOInsertionEnv(gym.Env):
         returns the observations. ``flexibility`` is required when the task observes it."""
         E = self.num_envs
         need = ["ring_centre_m", "ring_angle_rad", "ring_radius_m", "materials", "head_x_m"]
-        if self.task.flexibility != "none":
+        if self.task.flexibility.observed:
             need.append("flexibility")
         missing = [k for k in need if k not in scenes]
         if missing:

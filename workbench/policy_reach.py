@@ -75,20 +75,21 @@ def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int
     """(primitive message, ring message) per scene, built as the workbench builds them."""
     import torch
 
-    from models.insertion_policy import load_policy, true_flexibility
-    from sim.env import NUM_PARTICLES, DLOInsertionEnv, TaskConfig
-    from sim.primitive import decode_action
+    from models.insertion_policy import load_policy, observes_flexibility, true_flexibility
+    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
+    from sim.primitive import ACTION_DIM, decode_action
     from sim.ring import Ring
     from workbench.app.robot import ring_obstacle, suggestion_primitive
 
     torch.set_num_threads(1)
     policy = None if uniform else load_policy(policy_path)
-    with_f = policy is not None and policy.observation_space.shape[0] == 2 * NUM_PARTICLES + 5
-    env = DLOInsertionEnv(scenes, task=TaskConfig(theta=theta, flexibility="given" if with_f else "none"),
+    with_f = policy is not None and observes_flexibility(policy)
+    flexibility = Flexibility.GIVEN if with_f else Flexibility.NONE
+    env = DLOInsertionEnv(scenes, task=TaskConfig(theta=theta, flexibility=flexibility),
                           flexibility_fn=true_flexibility if with_f else None)
     obs = env.reset_batch(seed=seed)
     if policy is None:
-        actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (scenes, 7))
+        actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (scenes, ACTION_DIM))
     else:
         actions = policy.predict(obs, deterministic=True)[0]
     s = env.scenes

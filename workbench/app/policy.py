@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from sim.env import DLOInsertionEnv, TaskConfig, observation
+from sim.env import DLOInsertionEnv, Flexibility, TaskConfig, observation
 from sim.env import table_rope as env_table_rope
 from sim.materials import BEND_STIFFNESS_RANGE_NM2, RopeMaterial
 from sim.primitive import layout_config, primitive_trajectory
@@ -45,7 +45,7 @@ from sim.rope_sim import Timing
 MISSING_PREFIX = "policy missing: "
 
 
-DEFAULT_POLICY = dict(theta="rand", flex="true", seed=1)
+DEFAULT_POLICY = dict(theta="rand", flex=Flexibility.GIVEN, seed=1)
 """The shipped setting the page loads in each layout ("Ours w/ f, rand theta", seed 1: the arm
 layout's best validation seed, ``models.insertion_policy.DEFAULT_POLICY_PATH``)."""
 
@@ -249,9 +249,10 @@ class PolicyAdvisor:
             t0 = time.perf_counter()
             env = self._envs.get(config.scenes)
             if env is None:
-                # flexibility "none": every scene gets the same action, so the env need not observe f
+                # no flexibility input: every scene gets the same action, so the env need not observe f
                 env = self._envs[config.scenes] = DLOInsertionEnv(
-                    config.scenes, task=TaskConfig(flexibility="none"), primitive=self.primitive, timing=self.timing)
+                    config.scenes, task=TaskConfig(flexibility=Flexibility.NONE), primitive=self.primitive,
+                    timing=self.timing)
             scenes = self.perturbed_scenes(suggestion, config)
             env.set_scenes(scenes)
             _, infos = env.step_batch(np.tile(suggestion.action, (config.scenes, 1)))

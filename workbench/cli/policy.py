@@ -30,7 +30,6 @@ def register(sub) -> None:
             "how many of a policy's primitives the bridge's planner accepts on the arm, refusals by kind")
 
 
-SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "none")]
 LAYOUT_HELP = ("task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
                "turn of the hand, stopping 2 cm before the ring) or paper (SoftGym's picker as the paper uses "
                "it: up to the ring's entry face, no arm)")
@@ -41,9 +40,12 @@ def _layout_argument(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments_train(p: argparse.ArgumentParser) -> None:
+    from sim.env import Flexibility
+
     _layout_argument(p)
     p.add_argument("--theta", choices=["fix", "rand"], default="rand", help="ring angle pi/2 or random in [0, 3pi/4]")
-    p.add_argument("--flex", choices=["true", "false"], default="true", help="observe the flexibility f")
+    p.add_argument("--flex", choices=[f.flag_word for f in (Flexibility.GIVEN, Flexibility.NONE)],
+                   default=Flexibility.GIVEN.flag_word, help="observe the flexibility f")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=8192, help="training episodes (one primitive each)")
     p.add_argument("--envs", type=int, default=64, help="scenes simulated per batched step")
@@ -58,10 +60,6 @@ def add_arguments_train(p: argparse.ArgumentParser) -> None:
                    help="export to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt instead, replacing the shipped "
                         "policy the workbench and `dlo policy eval` load (as `dlo reproduce --ship`)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def _flex_name(flag: str) -> str:
-    return "true" if flag == "true" else "none"
 
 
 def _export_target(out: str | None, ship: bool, shipped: str, out_flag: str) -> pathlib.Path:
@@ -80,7 +78,7 @@ def run_train(args) -> int:
     from models.insertion_policy import export_policy, load_policy, shipped_policy_path
     from models.policy_train import TrainConfig, train
 
-    config = TrainConfig(layout=args.layout, theta=args.theta, flex=_flex_name(args.flex), seed=args.seed,
+    config = TrainConfig(layout=args.layout, theta=args.theta, flex=args.flex, seed=args.seed,
                          episodes=args.episodes,
                          num_envs=args.envs, eval_every_episodes=args.eval_every, eval_episodes=args.eval_episodes,
                          out_dir=args.out, updates_per_episode=args.updates_per_episode)
@@ -96,7 +94,7 @@ def run_train(args) -> int:
         if "best_episodes" in result:  # the run evaluated: ship its best checkpoint, not the last
             model = load_policy(pathlib.Path(result["out_dir"]) / "best.zip")
         result["exported"] = str(export_policy(model, export, {"layout": config.layout, "theta": config.theta,
-                                                              "flex": config.flex,
+                                                              "flex": config.flex.record_word,
                                                               "seed": config.seed, "episodes": config.episodes,
                                                               "episodes_selected": result.get("best_episodes")}))
     if args.json:
@@ -154,12 +152,14 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments_eval(p: argparse.ArgumentParser) -> None:
+    from sim.env import Flexibility
+
     _eval_arguments(p)
     p.add_argument("--model", action="append", metavar="PATH",
                    help="evaluate only these checkpoint(s) (.zip or .pt; repeat for seeds) with --theta/--flex")
     p.add_argument("--baseline", choices=["vb-wo-f", "vb-w-f"], help="evaluate only one visual baseline")
     p.add_argument("--theta", choices=["fix", "rand"], default=None, help="only this theta setting")
-    p.add_argument("--flex", choices=["true", "false", "random"], default="true",
+    p.add_argument("--flex", choices=[f.flag_word for f in Flexibility], default=Flexibility.GIVEN.flag_word,
                    help="with --model: flexibility shown to the policy (random = the Random f baseline)")
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
     p.add_argument("--by-flex", type=int, metavar="BINS", default=0,
@@ -182,13 +182,14 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
                         "--episodes scenes' f")
 
 
-def load_shipped(folder, seeds: list[int], settings=SETTINGS, layout: str = "arm") -> dict:
-    """{(theta, flex): [policy per seed]} of one task layout from a folder of exported policies;
+def load_shipped(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
+    """{(theta, flexibility trained with): [policy per seed]} of one task layout from a folder of
+    exported policies, for ``settings`` (default: all four, ``models.insertion_policy.SETTINGS``);
     missing ones are skipped."""
-    from models.insertion_policy import SHIPPED_POLICY_DIR, load_policy, shipped_policy_path
+    from models.insertion_policy import SETTINGS, SHIPPED_POLICY_DIR, load_policy, shipped_policy_path
 
     policies = {}
-    for theta, flex in settings:
+    for theta, flex in settings or SETTINGS:
         for seed in seeds:
             path = shipped_policy_path(theta, flex, seed, folder or SHIPPED_POLICY_DIR, layout=layout)
             if path.is_file():
@@ -207,7 +208,7 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
               f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)")
 
 
-def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int:
+def _print_by_flex(models, thetas, flex, args, search: bool = False) -> int:
     from models.policy_eval import success_by_flexibility, twin_search_evaluator
 
     rows = []
@@ -239,15 +240,17 @@ def _print_by_flex(models, thetas, flex: str, args, search: bool = False) -> int
 def _run_search_row(args, thetas) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
     from models.policy_eval import SEARCH_METHOD, evaluate_method
+    from sim.env import Flexibility
     from workbench.policy_reach import arm_plannable
 
+    given = Flexibility.GIVEN
     try:
         if args.model:
             models = [load_policy(p, expect_flexibility=True, expect_layout=args.layout) for p in args.model]
-            policies = {(t, "true"): models for t in thetas}
+            policies = {(t, given): models for t in thetas}
         else:
             policies = load_shipped(args.policies, [int(s) for s in args.seeds.split(",")],
-                                    [(t, "true") for t in thetas], layout=args.layout)
+                                    [(t, given) for t in thetas], layout=args.layout)
     except PolicyLoadError as exc:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
@@ -256,18 +259,20 @@ def _run_search_row(args, thetas) -> int:
             print(f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
                   "--model PATH", file=sys.stderr)
             return 2
-        return _print_by_flex(policies[(thetas[0], "true")], thetas, "true", args, search=True)
+        return _print_by_flex(policies[(thetas[0], given)], thetas, given, args, search=True)
     plannable = arm_plannable(args.layout)
     rows = [evaluate_method(SEARCH_METHOD, policies, t, args.episodes, args.seed, args.ring_radius,
                             layout=args.layout, plannable=plannable, log_dir=args.search_log)
-            for t in thetas if (t, "true") in policies]
+            for t in thetas if (t, given) in policies]
     _print_rows(rows, args.json)
     return 0
 
 
 def run_eval(args) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
-    from models.policy_eval import METHODS, SEARCH_METHOD, evaluate_method, table_markdown
+    from models.policy_eval import (METHOD_FLEXIBILITY, METHODS, SEARCH_METHOD, evaluate_method, table_markdown,
+                                    trained_with)
+    from sim.env import Flexibility
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
     if args.method == "twin-search" and args.from_log:
@@ -294,11 +299,11 @@ def run_eval(args) -> int:
         except PolicyLoadError as exc:
             print(f"dlo policy eval: error: {exc}", file=sys.stderr)
             return 2
-        method = {"true": "Ours w/ f", "false": "Ours w/o f", "random": "Random f"}[args.flex]
-        trained = "none" if args.flex == "false" else "true"
+        shown = Flexibility.parse(args.flex)
+        method = next(m for m, f in METHOD_FLEXIBILITY.items() if f is shown)
         if args.by_flex:
-            return _print_by_flex(models, thetas, trained if args.flex != "random" else "random", args)
-        rows = [evaluate_method(method, {(t, trained): models}, t, args.episodes, args.seed, args.ring_radius,
+            return _print_by_flex(models, thetas, shown, args)
+        rows = [evaluate_method(method, {(t, shown.trained): models}, t, args.episodes, args.seed, args.ring_radius,
                                 layout=args.layout) for t in thetas]
         _print_rows(rows, args.json)
         return 0
@@ -316,7 +321,7 @@ def run_eval(args) -> int:
         return 2
     methods = METHODS + ((SEARCH_METHOD,) if args.search else ())
     jobs = [(m, t) for t in thetas for m in methods
-            if m.startswith("VB") or (t, "none" if m == "Ours w/o f" else "true") in policies]
+            if trained_with(m) is None or (t, trained_with(m)) in policies]
     plannable = None
     if args.search:
         from workbench.policy_reach import arm_plannable
@@ -343,9 +348,11 @@ def add_arguments_angles(p: argparse.ArgumentParser) -> None:
 
 def run_angles(args) -> int:
     from models.policy_eval import angle_rows, plot_angles
+    from sim.env import Flexibility
 
     seeds = [int(s) for s in args.seeds.split(",")]
-    policies = load_shipped(args.policies, seeds, [("rand", "true"), ("rand", "none")], layout=args.layout)
+    policies = load_shipped(args.policies, seeds, [("rand", Flexibility.GIVEN), ("rand", Flexibility.NONE)],
+                            layout=args.layout)
     if len(policies) < 2:
         print("dlo policy angles: error: needs the exported rand-theta policies with and without f; run "
               "`dlo reproduce` or `dlo policy train --theta rand --export`", file=sys.stderr)

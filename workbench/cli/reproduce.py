@@ -33,7 +33,6 @@ FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0,
         "envs": 64, "eval_every": 1024, "train_eval_episodes": 128, "table_episodes": 512, "angle_episodes": 192}
 QUICK = {"flex_samples": 96, "flex_epochs": 3, "eval_bank": 48, "seeds": [0], "episodes": 64, "envs": 16,
          "eval_every": 64, "train_eval_episodes": 16, "table_episodes": 16, "angle_episodes": 16}
-SETTINGS = [(theta, flex) for theta in ("rand", "fix") for flex in ("true", "false")]
 
 
 def register(sub) -> None:
@@ -115,15 +114,15 @@ def run(args) -> int:
     table1 = stage.run("Table I", ["flex", "eval", "--make-set", "--bank-size", str(budget["eval_bank"]),
                                    "--eval-set", str(flex / "flex_eval_set.npz"), "--checkpoint-dir", str(flex),
                                    "--out-dir", str(flex), "--json"])
-    from models.insertion_policy import shipped_policy_path
+    from models.insertion_policy import SETTINGS, shipped_policy_path
 
     policies = out / "policies"
     runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]
             if not (args.resume and shipped_policy_path(t, f, s, policies, layout=args.layout).exists())]
     layout = ["--layout", args.layout]
     stage.run_many("SAC training", [
-        ["policy", "train", *layout, "--theta", t, "--flex", f, "--seed", str(s), "--episodes", str(budget["episodes"]),
-         "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
+        ["policy", "train", *layout, "--theta", t, "--flex", f.flag_word, "--seed", str(s),
+         "--episodes", str(budget["episodes"]), "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
          "--eval-episodes", str(budget["train_eval_episodes"]), "--out", str(out / "policy"),
          "--export", str(shipped_policy_path(t, f, s, policies, layout=args.layout)), "--json"]
         for t, f, s in runs], max(1, args.parallel))

@@ -67,13 +67,13 @@ def _start_cell(policy_path: str, bridge: BridgeCell, search: bool = False) -> N
     import atexit
 
     from models.insertion_policy import load_policy
-    from sim.env import DLOInsertionEnv, TaskConfig
+    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
     from workbench.bridge.local import spawn_bridge
 
     b = spawn_bridge(bridge.args())
     atexit.register(b.stop)
     model = load_policy(policy_path)
-    _WORKER.update(bridge=b, model=model, env=DLOInsertionEnv(1, TaskConfig(flexibility="none")), held={},
+    _WORKER.update(bridge=b, model=model, env=DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), held={},
                    searcher=make_searcher(model) if search else None)
 
 
@@ -114,9 +114,9 @@ def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, t
             progress(len(results), len(scenes), result)
 
     if cells == 1:
-        from sim.env import DLOInsertionEnv, TaskConfig
+        from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
 
-        b, env, held = spawn_bridge(bridge.args()), DLOInsertionEnv(1, TaskConfig(flexibility="none")), {}
+        b, env, held = spawn_bridge(bridge.args()), DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), {}
         searcher = make_searcher(model) if search else None
         try:
             for scene in scenes:
