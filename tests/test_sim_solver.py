@@ -1,5 +1,6 @@
 """The hand-written block Cholesky of ``sim.xpbd_kernels.solve_constraints`` against numpy's dense
-solve of the same system, for a bent rope with contacts, clamped in the middle and unclamped."""
+solve of the same system, for a bent rope with contacts, clamped in the middle and unclamped; and
+the contract of the kernel's scratch (``StepScratch``): only the warm start carries between substeps."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ import pytest
 import warp as wp
 
 from sim import xpbd_kernels as K
-from sim.rope_sim import alloc_scratch
+from sim.benchmark import ROPE_START_M, make_standard_batch
+from sim.materials import SEGMENT_LENGTH_M
+from sim.rope_sim import alloc_scratch, straight_rope
 
 N = 12
 DT2 = (1.0 / 120.0) ** 2
@@ -84,3 +87,26 @@ def test_block_cholesky_solves_the_same_system_as_a_dense_solve(g, clamped):
     np.testing.assert_allclose(got, dlam, atol=2e-4 * scale)
     np.testing.assert_allclose(out["lam"].ravel(), mu.ravel() * DT2 + got, atol=1e-6 * np.abs(out["lam"]).max())
     np.testing.assert_allclose(out["correction"].ravel(), J.T @ got, atol=2e-4 * np.abs(J.T @ dlam).max())
+
+
+def test_only_the_warm_start_multipliers_carry_from_one_substep_to_the_next():
+    """Every StepScratch field but mu is written before it is read within a substep: scratch
+    poisoned with NaN between two rollouts changes nothing (bit for bit), while forgetting mu
+    does change the rollout. The standard primitive's lift and carry: contacts, splits, release
+    of table contacts."""
+    sims = []
+    for _ in range(3):
+        sim, trajectory = make_standard_batch(7, threads=1)
+        sim.set_positions(straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M))
+        sim.simulate(trajectory[:61])
+        sims.append(sim)
+    plain, poisoned, forgetful = sims
+    scratch = poisoned._scratch  # the kernel's working arrays (private to the simulator)
+    for name in K.StepScratch.vars:
+        if name != "mu":
+            getattr(scratch, name).fill_(np.nan)
+    forgetful._scratch.mu.zero_()
+    after = [sim.simulate(trajectory[60:121]).positions_m for sim in sims]
+    assert np.all(np.isfinite(after[1]))
+    np.testing.assert_array_equal(after[1], after[0])
+    assert np.abs(after[2] - after[0]).max() > 1e-6, "the warm start should matter"
