@@ -4,6 +4,10 @@ Every episode is one decision (an open-loop primitive), so SAC here learns a con
 the discount never matters (every transition is terminal). SB3's defaults stand except three,
 each argued at its field of ``TrainConfig``: the update-to-data ratio, the initial entropy
 coefficient and a learning rate that decays to zero.
+
+``TrainConfig`` is the one place of a run's settings and their defaults: `dlo policy train`
+builds its flags from its fields, and `dlo reproduce` states its budgets as TrainConfigs. Importing
+this module loads no SB3 or torch (``train`` does), so the command line can read the defaults.
 """
 
 from __future__ import annotations
@@ -16,8 +20,6 @@ import time
 
 import numpy as np
 
-from models.insertion_policy import InsertionVecEnv
-from models.policy_eval import evaluate
 from sim.env import Flexibility
 
 VALIDATION_SEED = 10_000
@@ -28,6 +30,8 @@ not touch the reported figures."""
 
 @dataclasses.dataclass
 class TrainConfig:
+    """One SAC run; the defaults are `dlo policy train`'s."""
+
     layout: str = "arm"
     """Task layout (``sim.primitive.LAYOUTS``): "arm" or "paper"."""
     theta: str = "rand"
@@ -36,10 +40,14 @@ class TrainConfig:
     """The flexibility input: GIVEN (Ours w/ f) or NONE (Ours w/o f); any spelling
     ``Flexibility.parse`` reads. Random f evaluates a GIVEN policy, it is never trained."""
     seed: int = 0
-    episodes: int = 20000
-    num_envs: int = 32
-    eval_every_episodes: int = 2000
+    episodes: int = 8192
+    """Training episodes, one primitive each (`dlo reproduce` trains its policies for 12,288)."""
+    num_envs: int = 64
+    """Scenes simulated per batched step."""
+    eval_every_episodes: int = 2048
+    """Episodes between evaluations on the validation scenes (each one a checkpoint)."""
     eval_episodes: int = 256
+    """Validation scenes per evaluation."""
     out_dir: str = "runs/policy"
     updates_per_episode: float = 1.0
     """Gradient steps per collected episode. SB3's SAC default (train_freq 1, gradient_steps 1) is
@@ -75,6 +83,9 @@ def train(config: TrainConfig, progress=None) -> dict:
     logs, history.json and training_curve.png under ``out_dir/run_name``."""
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
+
+    from models.insertion_policy import InsertionVecEnv
+    from models.policy_eval import evaluate
 
     if config.flex is not config.flex.trained:
         raise ValueError(f"flex = {config.flex.record_word!r}: train with 'true' or 'none' (Random f evaluates a "

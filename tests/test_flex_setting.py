@@ -1,4 +1,5 @@
-"""One vocabulary for the flexibility input (sim.env.Flexibility) and one observation size."""
+"""One vocabulary for the flexibility input (sim.env.Flexibility), one observation size, and one
+set of SAC defaults (models.policy_train.TrainConfig) that `dlo policy train` is built from."""
 
 from __future__ import annotations
 
@@ -66,6 +67,23 @@ def test_the_observation_size_is_written_once(with_f):
     assert observation_has_flexibility(observation_dim(with_f)) is with_f
     with pytest.raises(ValueError, match=f"this task has {observation_dim(False)} \\(\\+1 with f\\)"):
         observation_has_flexibility(observation_dim(True) + 1)
+
+
+def test_policy_train_flags_take_their_defaults_and_types_from_train_config():
+    import argparse
+
+    from models.policy_train import TrainConfig
+    from workbench.cli.policy import TRAIN_FLAGS, add_arguments_train
+
+    p = argparse.ArgumentParser()
+    add_arguments_train(p)
+    args, defaults = p.parse_args([]), TrainConfig()
+    assert (args.layout, args.theta, Flexibility.parse(args.flex)) == (defaults.layout, defaults.theta, defaults.flex)
+    for flag, field, _ in TRAIN_FLAGS:
+        assert getattr(args, flag[2:].replace("-", "_")) == getattr(defaults, field), flag
+    assert (defaults.episodes, defaults.num_envs, defaults.eval_every_episodes, defaults.eval_episodes) == (
+        8192, 64, 2048, 256)  # `dlo policy train`'s defaults, unchanged
+    assert p.parse_args(["--envs", "8", "--updates-per-episode", "0.5"]).updates_per_episode == 0.5
 
 
 def test_a_run_records_its_setting_in_the_words_earlier_runs_used():

@@ -39,21 +39,37 @@ def _layout_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--layout", choices=["arm", "paper"], default="arm", help=LAYOUT_HELP)
 
 
+TRAIN_FLAGS = (
+    ("--seed", "seed", None),
+    ("--episodes", "episodes", "training episodes (one primitive each)"),
+    ("--envs", "num_envs", "scenes simulated per batched step"),
+    ("--updates-per-episode", "updates_per_episode",
+     "SAC gradient steps per collected episode (1 = SB3's default ratio per transition)"),
+    ("--eval-every", "eval_every_episodes", "episodes between evaluations"),
+    ("--eval-episodes", "eval_episodes", None),
+    ("--out", "out_dir", "output folder (model, TensorBoard logs, curve)"),
+)
+"""`dlo policy train`'s flags for ``models.policy_train.TrainConfig`` fields: (flag, field, help); each
+default and type is the field's, so the flags carry no numbers of their own."""
+
+
+def _flag_dest(flag: str) -> str:
+    return flag[2:].replace("-", "_")
+
+
 def add_arguments_train(p: argparse.ArgumentParser) -> None:
+    from models.policy_train import TrainConfig
     from sim.env import Flexibility
 
+    defaults = TrainConfig()
     _layout_argument(p)
-    p.add_argument("--theta", choices=["fix", "rand"], default="rand", help="ring angle pi/2 or random in [0, 3pi/4]")
+    p.add_argument("--theta", choices=["fix", "rand"], default=defaults.theta,
+                   help="ring angle pi/2 or random in [0, 3pi/4]")
     p.add_argument("--flex", choices=[f.flag_word for f in (Flexibility.GIVEN, Flexibility.NONE)],
-                   default=Flexibility.GIVEN.flag_word, help="observe the flexibility f")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=8192, help="training episodes (one primitive each)")
-    p.add_argument("--envs", type=int, default=64, help="scenes simulated per batched step")
-    p.add_argument("--updates-per-episode", type=float, default=1.0,
-                   help="SAC gradient steps per collected episode (1 = SB3's default ratio per transition)")
-    p.add_argument("--eval-every", type=int, default=2048, help="episodes between evaluations")
-    p.add_argument("--eval-episodes", type=int, default=256)
-    p.add_argument("--out", default="runs/policy", help="output folder (model, TensorBoard logs, curve)")
+                   default=defaults.flex.flag_word, help="observe the flexibility f")
+    for flag, field, help_text in TRAIN_FLAGS:
+        value = getattr(defaults, field)
+        p.add_argument(flag, type=None if isinstance(value, str) else type(value), default=value, help=help_text)
     p.add_argument("--export", metavar="PATH", nargs="?", const="",
                    help="also write the small actor-only file the workbench and `dlo policy eval` load to PATH")
     p.add_argument("--ship", action="store_true",
@@ -78,10 +94,8 @@ def run_train(args) -> int:
     from models.insertion_policy import export_policy, load_policy, shipped_policy_path
     from models.policy_train import TrainConfig, train
 
-    config = TrainConfig(layout=args.layout, theta=args.theta, flex=args.flex, seed=args.seed,
-                         episodes=args.episodes,
-                         num_envs=args.envs, eval_every_episodes=args.eval_every, eval_episodes=args.eval_episodes,
-                         out_dir=args.out, updates_per_episode=args.updates_per_episode)
+    config = TrainConfig(layout=args.layout, theta=args.theta, flex=args.flex,
+                         **{field: getattr(args, _flag_dest(flag)) for flag, field, _ in TRAIN_FLAGS})
     export = None
     if args.export is not None or args.ship:  # checked before hours of training, not after
         export = _export_target(args.export, args.ship,

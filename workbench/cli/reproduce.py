@@ -11,11 +11,15 @@ Stages (each one `dlo` command, so the report shows exactly what a person would 
 `--ship` copies the estimators and exported policies to static/models/ (what the workbench loads).
 `--layout paper` trains, evaluates and ships the paper layout's policies (``sim.primitive.LAYOUTS``;
 names carry the layout, so they sit beside the arm's); `--layout arm` is the default.
+
+A budget's SAC part names ``models.policy_train.TrainConfig`` fields; the training commands are
+written from that TrainConfig with `dlo policy train`'s own flags (``workbench.cli.policy.TRAIN_FLAGS``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -29,10 +33,19 @@ from workbench.cli._shared import command
 HELP = ("the paper's whole pipeline (Table I, SAC x 4 settings x 3 seeds, Table II, figures) into one folder "
         "with a report; --quick for a minutes-long check")
 
-FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0, 1, 2], "episodes": 12288,
-        "envs": 64, "eval_every": 1024, "train_eval_episodes": 128, "table_episodes": 512, "angle_episodes": 192}
-QUICK = {"flex_samples": 96, "flex_epochs": 3, "eval_bank": 48, "seeds": [0], "episodes": 64, "envs": 16,
-         "eval_every": 64, "train_eval_episodes": 16, "table_episodes": 16, "angle_episodes": 16}
+FULL = {"flex_samples": 2000, "flex_epochs": 150, "eval_bank": 400, "seeds": [0, 1, 2],
+        "sac": {"episodes": 12288, "num_envs": 64, "eval_every_episodes": 1024, "eval_episodes": 128},
+        "table_episodes": 512, "angle_episodes": 192}
+"""The budget the shipped policies were trained with: each SAC run 12,288 episodes of 64 scenes a
+step, validated every 1,024 episodes on 128 scenes (`dlo policy train` alone defaults to fewer
+episodes, ``TrainConfig``'s)."""
+QUICK = {"flex_samples": 96, "flex_epochs": 3, "eval_bank": 48, "seeds": [0],
+         "sac": {"episodes": 64, "num_envs": 16, "eval_every_episodes": 64, "eval_episodes": 16},
+         "table_episodes": 16, "angle_episodes": 16}
+"""A pipeline check of minutes: its numbers mean nothing."""
+REPORTED_SAC = {"episodes": "episodes", "num_envs": "envs", "eval_every_episodes": "eval_every",
+                "eval_episodes": "train_eval_episodes"}
+"""The report's names of the SAC budget's TrainConfig fields."""
 
 
 def register(sub) -> None:
@@ -95,10 +108,29 @@ class Stage:
         return results
 
 
+def _reported(budget: dict, sac) -> dict:
+    """The budget as REPORT.md prints it: the SAC part under its report names (``REPORTED_SAC``)."""
+    return {**{k: budget[k] for k in ("flex_samples", "flex_epochs", "eval_bank", "seeds")},
+            **{name: getattr(sac, field) for field, name in REPORTED_SAC.items()},
+            **{k: budget[k] for k in ("table_episodes", "angle_episodes")}}
+
+
+def _train_command(config, sets, export: pathlib.Path) -> list[str]:
+    """`dlo policy train` of one run: its setting, then the flags of the TrainConfig fields in
+    ``sets`` (the seed, the output folder and the budget's), in the CLI's order."""
+    from workbench.cli.policy import TRAIN_FLAGS
+
+    fields = [x for flag, field, _ in TRAIN_FLAGS if field in sets for x in (flag, str(getattr(config, field)))]
+    return ["policy", "train", "--layout", config.layout, "--theta", config.theta, "--flex", config.flex.flag_word,
+            *fields, "--export", str(export), "--json"]
+
+
 def run(args) -> int:
-    budget = dict(QUICK if args.quick else FULL)
-    if args.episodes:
-        budget["episodes"] = args.episodes
+    from models.policy_train import TrainConfig
+
+    budget = QUICK if args.quick else FULL
+    sac_budget = {**budget["sac"], **({"episodes": args.episodes} if args.episodes else {})}
+    sac = TrainConfig(**sac_budget)
     default_out = "runs/reproduce-quick" if args.quick else "runs/reproduce"
     out = pathlib.Path(args.out or (default_out if args.layout == "arm" else f"{default_out}-{args.layout}"))
     out.mkdir(parents=True, exist_ok=True)
@@ -117,15 +149,15 @@ def run(args) -> int:
     from models.insertion_policy import SETTINGS, shipped_policy_path
 
     policies = out / "policies"
-    runs = [(t, f, s) for t, f in SETTINGS for s in budget["seeds"]
-            if not (args.resume and shipped_policy_path(t, f, s, policies, layout=args.layout).exists())]
+    runs = [dataclasses.replace(sac, layout=args.layout, theta=t, flex=f, seed=s, out_dir=str(out / "policy"))
+            for t, f in SETTINGS for s in budget["seeds"]]
+    runs = [r for r in runs if not (args.resume and shipped_policy_path(r.theta, r.flex, r.seed, policies,
+                                                                        layout=r.layout).exists())]
     layout = ["--layout", args.layout]
+    sets = {"seed", "out_dir", *sac_budget}
     stage.run_many("SAC training", [
-        ["policy", "train", *layout, "--theta", t, "--flex", f.flag_word, "--seed", str(s),
-         "--episodes", str(budget["episodes"]), "--envs", str(budget["envs"]), "--eval-every", str(budget["eval_every"]),
-         "--eval-episodes", str(budget["train_eval_episodes"]), "--out", str(out / "policy"),
-         "--export", str(shipped_policy_path(t, f, s, policies, layout=args.layout)), "--json"]
-        for t, f, s in runs], max(1, args.parallel))
+        _train_command(r, sets, shipped_policy_path(r.theta, r.flex, r.seed, policies, layout=r.layout)) for r in runs],
+        max(1, args.parallel))
     seeds = ",".join(str(s) for s in budget["seeds"])
     table2 = stage.run("Table II", ["policy", "eval", *layout, "--policies", str(policies), "--seeds", seeds,
                                     "--episodes", str(budget["table_episodes"]), "--table", str(out / "table_ii.md"),
@@ -134,7 +166,7 @@ def run(args) -> int:
                                         "--episodes", str(budget["angle_episodes"]),
                                         "--out", str(out / "policy_angles.png"), "--json"])
     total = round(time.perf_counter() - t0, 1)
-    _write_report(out, budget, args.quick, table1, table2, angles, stage.times, total, args.layout)
+    _write_report(out, _reported(budget, sac), args.quick, table1, table2, angles, stage.times, total, args.layout)
     if args.ship:
         _ship(out)
     summary = {"out_dir": str(out), "report": str(out / "REPORT.md"), "wall_s": total, "stages_s": stage.times,
