@@ -10,10 +10,10 @@ Action ``(i_p, p0_s, p0_t, pT_s, pT_t, q0, qT)``:
 
 The rope lies on the table with its head towards the ring (``sim.env.table_rope``) and is grasped
 from above, clamp pitch ``GRASP_PITCH_RAD``. The action ranges keep every primitive within what a
-Franka arm can do (issue 6: the earlier layout, head away from the ring, needed a half turn of the
-hand and put the wrist under the fingers): the hand turns at most a quarter turn either way from
-the grasp, so the wrist stays above the fingers; the gripper stops 2 cm before the ring's entry
-face, room for the fingers; and it never goes below ``min_gripper_height_m`` above the table.
+Franka arm can do: the hand turns at most a quarter turn either way from the grasp, so the wrist
+stays above the fingers (with the head away from the ring the task would need a half turn, which
+puts the wrist under them); the gripper stops 2 cm before the ring's entry face, room for the
+fingers; and it never goes below ``min_gripper_height_m`` above the table.
 
 That is the ``"arm"`` task layout, the product's default. The ``"paper"`` layout (``LAYOUTS``) is
 SoftGym's picker as the paper uses it: a clamp on one particle that is not an arm (no reach, no hand
@@ -104,9 +104,9 @@ LAYOUTS = {
 square 10-30 cm before the ring's centre and pT a 10 cm square whose near side is the entry face
 (2 cm before the centre of the 4 cm deep ring); the picker stays 2 cm above the table. Rotations:
 the paper gives no range; both layouts turn a quarter turn either way from the grasp, which holds
-every pitch the task needs (``head_down_pitch`` for every ring angle). A half turn was tried
-first: of two SAC seeds at the reproduction's budget one learned (72 % validation) and one never
-inserted once in 12,288 episodes, four times the rotation area to search for the same poses."""
+every pitch the task needs (``head_down_pitch`` for every ring angle). A half turn gives SAC four
+times the rotation area to search for the same poses (measured at the reproduction's budget: one
+of two seeds never inserted once in 12,288 episodes)."""
 
 
 def layout_config(layout: str) -> PrimitiveConfig:
