@@ -44,6 +44,29 @@ def test_segmentation_covers_the_rope_and_little_else(frames, method):
         assert 0.5 * silhouette < (mask > 0).sum() < 1.6 * silhouette, frame.path.name
 
 
+def test_a_blurred_difference_finds_a_rope_barely_lighter_than_the_wall():
+    """The trial cell's grey wire rope: 17 grey levels above a grey wall, sensor noise 5 levels per
+    frame. Unblurred, a threshold above the noise misses most of it; blurred by 1 px, a threshold of
+    10 takes the rope and no wall."""
+    rng = np.random.default_rng(0)
+    wall = np.full((120, 160, 3), 88.0)
+    rope = wall.copy()
+    cv2.line(rope, (10, 60), (150, 40), (105, 105, 105), 3)
+    rope = cv2.GaussianBlur(rope, (0, 0), 0.8)  # the lens
+    frame, empty = ((x + rng.normal(0.0, 5.0, x.shape)).clip(0, 255).astype(np.uint8) for x in (rope, wall))
+    on = np.zeros((120, 160), np.uint8)
+    cv2.line(on, (10, 60), (150, 40), 255, 1)
+    near = cv2.dilate(cv2.line(np.zeros((120, 160), np.uint8), (10, 60), (150, 40), 255, 3), np.ones((9, 9), np.uint8))
+    plain = segment_rope(frame, SegmentConfig(method="background", difference_threshold=20, open_px=0, close_px=0), empty)
+    blurred = segment_rope(frame, SegmentConfig(method="background", difference_threshold=10, difference_blur_px=1.0,
+                                                open_px=0, close_px=0), empty)
+    assert (plain[on > 0] > 0).mean() < 0.7  # 0.61 with this noise
+    assert (blurred[on > 0] > 0).mean() > 0.9
+    assert (blurred[near == 0] > 0).sum() == 0
+    with pytest.raises(ValueError, match="difference_blur_px"):
+        SegmentConfig(method="background", difference_blur_px=-1.0)
+
+
 def test_segmentation_rejects_bad_settings():
     image = np.zeros((8, 8, 3), np.uint8)
     with pytest.raises(ValueError, match="method"):

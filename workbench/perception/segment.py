@@ -42,6 +42,11 @@ class SegmentConfig:
     """HSV value interval [0, 255]; the lower bound rejects dark pixels whose hue is noise."""
     difference_threshold: int = 40
     """Background method: max per-channel |frame - background| [0, 255] above which a pixel is rope."""
+    difference_blur_px: float = 0.0
+    """Background method: Gaussian sigma [px] applied to the signed difference before the threshold;
+    0 = none. Two frames' sensor noise adds up in a difference (sigma sqrt(2) that of one frame)
+    while a rope a few pixels wide loses little of its contrast to a 1 px blur, so a blurred
+    difference can take a threshold low enough for a rope barely lighter than the wall."""
     open_px: int = 3
     """Diameter of the opening kernel [px]; 0 or 1 disables it."""
     close_px: int = 5
@@ -60,6 +65,8 @@ class SegmentConfig:
             raise ValueError(f"min_chroma = {self.min_chroma} must lie in [0, 255]")
         if not 0 < self.difference_threshold < 255:
             raise ValueError(f"difference_threshold = {self.difference_threshold} must lie in (0, 255)")
+        if not 0.0 <= self.difference_blur_px <= 10.0:
+            raise ValueError(f"difference_blur_px = {self.difference_blur_px} must lie in [0, 10] px")
         if self.open_px < 0 or self.close_px < 0:
             raise ValueError("open_px and close_px are kernel diameters [px] and must be >= 0")
 
@@ -93,6 +100,11 @@ def difference_mask(image_bgr: np.ndarray, background_bgr: np.ndarray, config: S
     if background_bgr.shape != image_bgr.shape:
         raise ValueError(f"background frame is {background_bgr.shape[1]} x {background_bgr.shape[0]} px but the image is "
                          f"{image_bgr.shape[1]} x {image_bgr.shape[0]} px; use a background taken with the same camera")
+    if config.difference_blur_px > 0.0:
+        signed = cv2.GaussianBlur(image_bgr.astype(np.float32) - background_bgr.astype(np.float32), (0, 0),
+                                  config.difference_blur_px)
+        diff = np.abs(signed).max(axis=2)
+        return ((diff > config.difference_threshold) * 255).astype(np.uint8)
     b, g, r = cv2.split(cv2.absdiff(image_bgr, background_bgr))
     diff = cv2.max(cv2.max(b, g), r)
     return cv2.threshold(diff, config.difference_threshold, 255, cv2.THRESH_BINARY)[1]

@@ -56,13 +56,18 @@ def segmentation():
     """How the cell's camera finds the rope: the difference to the frame taken before the rope
     entered the view (``render_estimation_frame``'s background), since a grey wire rope, a black
     rubber one and a cream nylon have no colour to segment by (colour thresholds found 24 of the 42
-    tuning frames). Threshold 20 grey levels and a closing of 11 px join the dashes that a braid's
-    light stripes leave in the mask; measured on the tuning frames: 40 of 42 perceived (the two
-    misses: a 1.5 mm grey wire rope against a grey wall), against 30 with the pipeline's defaults
-    (40, 5 px)."""
+    tuning frames). The signed difference is blurred by 1 px first and thresholded at 10 grey
+    levels: a 1.5 mm grey wire rope in front of a grey wall is only 15-20 levels lighter than it
+    (median 17 along the rope in a tuning frame), under the unblurred threshold of 20 that the
+    sensor noise of two frames needs; blurred, the noise is about a quarter and 10 leaves no false
+    pixel away from the rope in any tuning frame, while the mask covers 92 % of the wire rope's
+    particles (76 % unblurred at 20). A closing of 11 px joins the dashes that a braid's light
+    stripes leave. Measured on the tuning frames: 41 of 42 perceived (the miss: a wire rope at 90
+    degrees whose mask breaks in two at the grasp), against 40 unblurred at 20 and 30 with the
+    pipeline's defaults (40, 5 px); a 15 px closing saved that frame but lost six others."""
     from workbench.perception.segment import SegmentConfig
 
-    return SegmentConfig(method="background", difference_threshold=20, close_px=11, open_px=1)
+    return SegmentConfig(method="background", difference_threshold=10, difference_blur_px=1.0, close_px=11, open_px=1)
 
 
 def dlo_material(name: str) -> RopeMaterial:
