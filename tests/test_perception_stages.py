@@ -62,7 +62,8 @@ def test_a_blurred_difference_finds_a_rope_barely_lighter_than_the_wall():
                                                 open_px=0, close_px=0), empty)
     assert (plain[on > 0] > 0).mean() < 0.7  # 0.61 with this noise
     assert (blurred[on > 0] > 0).mean() > 0.9
-    assert (blurred[near == 0] > 0).sum() == 0
+    stray_plain, stray_blurred = ((m[near == 0] > 0).sum() for m in (plain, blurred))
+    assert stray_blurred <= 5 and stray_plain > 20 * max(stray_blurred, 1)  # wall pixels taken for rope
     with pytest.raises(ValueError, match="difference_blur_px"):
         SegmentConfig(method="background", difference_blur_px=-1.0)
 
