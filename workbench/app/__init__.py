@@ -17,6 +17,7 @@ Layout (one concept per file):
 - ``camera_overlay``: the Camera folder's picture (the frame, the perceived rope and the ring's
   markers drawn over it) and the ring angle as the paper's theta.
 - ``plots``: labelled uPlot axes with room for their ticks.
+- ``worker``: ``Job``, one background job of the page (refused while running, its failure shown).
 - ``sweep_panel``: the Sweep folder: success against ring angle for the rope and policy, on a thread.
 - ``runs`` / ``runs_panel``: Previews and robot runs recorded, saved under ``runs/workbench`` (with
   viser's scene recording and an offline page) and replayed from the Runs folder.
@@ -32,7 +33,7 @@ Layout (one concept per file):
 - ``cli``: ``add_arguments`` / ``run`` for ``dlo workbench`` and ``python -m workbench.app``.
 
 Imports sim, viser, models (``load_estimator``, ``load_policy``, the flexibility data's settles,
-``twin_search`` for Suggest's twin search with ``workbench.policy_cli.arm_plannable`` as its planner
+``twin_search`` for Suggest's twin search with ``workbench.policy_reach.arm_plannable`` as its planner
 check; ``workbench.trial`` for the Trial folder;
 torch and SB3 come with them, imported when the folders are built, and a failed import only
 disables its folder), ``workbench.perception`` (cv2, for the Camera folder; imported when a frame
