@@ -39,7 +39,9 @@ HEAVIEST_PRIMITIVE = PrimitiveMessage(
 workspace with the highest lift, planned from the ready pose at ``HEAVIEST_SPEED_SCALE`` (just
 under the 60 s duration bound: the most samples to time and check) with its preview at just
 under the sample bound (``heaviest_sample_dt``). About 1 s of computing on this machine."""
-HEAVIEST_SPEED_SCALE = 0.0982
+HEAVIEST_SPEED_SCALE = 0.0985
+"""The heaviest primitive then lasts 59.85 s (its start and end TCP poses 5.5 mm above the rope's:
+the hand holds the rope, 5 mm up, that far below its TCP)."""
 STOP_MOTION_Q = (READY_Q + np.array([0.8, 0.3, 0.0, 0.3, 0.0, -0.3, 0.5])).tolist()
 """A joint motion from the ready pose that is running at speed when the stop is sent."""
 
