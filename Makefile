@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup run test test-fast bench chromium clean
+.PHONY: setup run test test-fast lint format bench chromium clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,7 +26,16 @@ chromium:
 	  else echo "browser tests need Chromium: sudo apt-get install -y chromium chromium-driver"; exit 1; fi; \
 	fi
 
-test: setup chromium
+# The style check (ruff, configured in pyproject.toml) runs before the tests: `make format` fixes it.
+lint: setup
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
+
+format: setup
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: setup chromium lint
 	$(BIN)/python -m pytest -q
 
 test-fast: setup

@@ -10,7 +10,6 @@ inserts) and ``twin_search`` (choosing the primitive by rollouts in perturbed tw
 """
 
 
-
 def load_estimator(kind: str = "gnn", path=None):
     """``models.flex_estimators.load_estimator``, imported lazily so ``import models`` loads no torch."""
     from models.flex_estimators import load_estimator as load

@@ -41,8 +41,13 @@ import pathlib
 import numpy as np
 
 from sim.flexibility import flexibility, project_to_gripper_plane
-from sim.materials import (PRESET_STIFFNESS_RATIO_RANGE, PRESETS, SAMPLED_DENSITY_RANGE_KG_PER_M, SEGMENT_LENGTH_M,
-                           RopeMaterial)
+from sim.materials import (
+    PRESET_STIFFNESS_RATIO_RANGE,
+    PRESETS,
+    SAMPLED_DENSITY_RANGE_KG_PER_M,
+    SEGMENT_LENGTH_M,
+    RopeMaterial,
+)
 from sim.statics import HangSpec, settle_hanging
 
 DATASET_VERSION = 1
@@ -89,7 +94,7 @@ def settle_batched(specs: list[HangSpec], batch_size: int = 256, progress=None) 
     """
     out = []
     for start in range(0, len(specs), batch_size):
-        out.append(settle_hanging(specs[start:start + batch_size]))
+        out.append(settle_hanging(specs[start : start + batch_size]))
         if progress is not None:
             progress(len(out[-1]))
     return np.concatenate(out)
@@ -180,26 +185,44 @@ def collect(num_samples: int, seed: int, batch_size: int = 256, progress=None) -
     labels = label_flexibility(materials, batch_size, progress)
     points = observed_points(materials, batch_size, progress)
     meta = {
-        "version": DATASET_VERSION, "seed": int(seed), "num_samples": int(num_samples),
-        "f_target_range_per_m": [f_lo, f_hi], "ratio_range_m3_per_s2": list(RATIO_RANGE),
-        "density_range_kg_per_m": list(DENSITY_RANGE_KG_PER_M), "presets_spanned": {k: m.bend_stiffness_nm2 / m.linear_density_kg_per_m for k, m in PRESETS.items()},
+        "version": DATASET_VERSION,
+        "seed": int(seed),
+        "num_samples": int(num_samples),
+        "f_target_range_per_m": [f_lo, f_hi],
+        "ratio_range_m3_per_s2": list(RATIO_RANGE),
+        "density_range_kg_per_m": list(DENSITY_RANGE_KG_PER_M),
+        "presets_spanned": {k: m.bend_stiffness_nm2 / m.linear_density_kg_per_m for k, m in PRESETS.items()},
         "label": {"particles": LABEL_PARTICLES, "grasp_index_0based": LABEL_GRASP},
-        "input": {"particles": INPUT_PARTICLES, "grasp_index_0based": INPUT_GRASP,
-                  "points_0based": [INPUT_FIRST, INPUT_PARTICLES - 1]},
-        "segment_length_m": SEGMENT_LENGTH_M, "clamp_angle_rad": 0.0, "table": table,
+        "input": {
+            "particles": INPUT_PARTICLES,
+            "grasp_index_0based": INPUT_GRASP,
+            "points_0based": [INPUT_FIRST, INPUT_PARTICLES - 1],
+        },
+        "segment_length_m": SEGMENT_LENGTH_M,
+        "clamp_angle_rad": 0.0,
+        "table": table,
     }
-    return FlexDataset(points.astype(np.float32), labels.astype(np.float32),
-                       np.array([m.bend_stiffness_nm2 for m in materials]), density, meta)
+    return FlexDataset(
+        points.astype(np.float32),
+        labels.astype(np.float32),
+        np.array([m.bend_stiffness_nm2 for m in materials]),
+        density,
+        meta,
+    )
 
 
 def save_dataset(path, ds: FlexDataset) -> tuple[pathlib.Path, pathlib.Path]:
     """Write ``path`` (.npz arrays) and its ``.json`` metadata next to it; return both paths."""
     path = pathlib.Path(path).with_suffix(".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, points_m=ds.points_m, flexibility=ds.flexibility,
-                        bend_stiffness_nm2=ds.bend_stiffness_nm2,
-                        linear_density_kg_per_m=ds.linear_density_kg_per_m,
-                        meta=np.array(json.dumps(ds.meta)))
+    np.savez_compressed(
+        path,
+        points_m=ds.points_m,
+        flexibility=ds.flexibility,
+        bend_stiffness_nm2=ds.bend_stiffness_nm2,
+        linear_density_kg_per_m=ds.linear_density_kg_per_m,
+        meta=np.array(json.dumps(ds.meta)),
+    )
     meta_path = path.with_suffix(".json")
     meta_path.write_text(json.dumps(ds.meta, indent=2) + "\n")
     return path, meta_path
@@ -212,19 +235,25 @@ def load_dataset(path) -> FlexDataset:
         raise FileNotFoundError(f"flexibility dataset {path} does not exist; create it with `dlo flex collect`")
     try:
         with np.load(path) as z:
-            arrays = {k: z[k] for k in ("points_m", "flexibility", "bend_stiffness_nm2",
-                                        "linear_density_kg_per_m", "meta")}
+            arrays = {
+                k: z[k] for k in ("points_m", "flexibility", "bend_stiffness_nm2", "linear_density_kg_per_m", "meta")
+            }
         meta = json.loads(str(arrays.pop("meta")))
     except Exception as exc:
-        raise ValueError(f"flexibility dataset {path} is unreadable ({exc}); recreate it with `dlo flex collect`") from exc
+        raise ValueError(
+            f"flexibility dataset {path} is unreadable ({exc}); recreate it with `dlo flex collect`"
+        ) from exc
     if meta.get("version") != DATASET_VERSION:
-        raise ValueError(f"flexibility dataset {path} has version {meta.get('version')!r}, this code reads "
-                         f"version {DATASET_VERSION}; recreate it with `dlo flex collect`")
+        raise ValueError(
+            f"flexibility dataset {path} has version {meta.get('version')!r}, this code reads "
+            f"version {DATASET_VERSION}; recreate it with `dlo flex collect`"
+        )
     return FlexDataset(meta=meta, **arrays)
 
 
-def augment(points_m: np.ndarray, rng: np.random.Generator, scale_range=AUG_SCALE_RANGE,
-            noise_std_m: float = AUG_NOISE_STD_M) -> np.ndarray:
+def augment(
+    points_m: np.ndarray, rng: np.random.Generator, scale_range=AUG_SCALE_RANGE, noise_std_m: float = AUG_NOISE_STD_M
+) -> np.ndarray:
     """p' = lambda (p + n): lambda ~ U(scale_range) per rope, n ~ N(0, noise_std_m) per coordinate."""
     p = np.asarray(points_m)
     lam = rng.uniform(*scale_range, size=p.shape[:-2] + (1, 1))

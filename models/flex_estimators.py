@@ -31,9 +31,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from models.flex_data import (
+    DATASET_VERSION,
+    NUM_GRASP_SIDE_POINTS,
+    NUM_INPUT_POINTS,
+    SEGMENT_LENGTH_M,
+    ReferenceBank,
+    reference_bank,
+)
 from sim.flexibility import flexibility
-from models.flex_data import (DATASET_VERSION, NUM_GRASP_SIDE_POINTS, NUM_INPUT_POINTS, SEGMENT_LENGTH_M,
-                              ReferenceBank, reference_bank)
 
 KINDS = ("analytic", "mlp", "gnn", "gnn-noaug")
 TRAINED_KINDS = ("mlp", "gnn", "gnn-noaug")
@@ -63,22 +69,30 @@ def validate_points(points_m) -> np.ndarray:
     if p.ndim == 2:
         p = p[None]
     if p.ndim != 3 or p.shape[-1] != 2:
-        raise ValueError(f"points must be [x, z] pairs of shape (n, 2) or (B, n, 2), n = {NUM_INPUT_POINTS} "
-                         f"or {NUM_GRASP_SIDE_POINTS}, got shape {p.shape}")
+        raise ValueError(
+            f"points must be [x, z] pairs of shape (n, 2) or (B, n, 2), n = {NUM_INPUT_POINTS} "
+            f"or {NUM_GRASP_SIDE_POINTS}, got shape {p.shape}"
+        )
     if p.shape[1] not in (NUM_INPUT_POINTS, NUM_GRASP_SIDE_POINTS):
-        raise ValueError(f"need {NUM_INPUT_POINTS} points (paper p_21..p_40) or {NUM_GRASP_SIDE_POINTS} "
-                         f"(p_10..p_40, grasp first), 1.2 cm apart, got {p.shape[1]}")
+        raise ValueError(
+            f"need {NUM_INPUT_POINTS} points (paper p_21..p_40) or {NUM_GRASP_SIDE_POINTS} "
+            f"(p_10..p_40, grasp first), 1.2 cm apart, got {p.shape[1]}"
+        )
     if not np.all(np.isfinite(p)):
         raise ValueError("points contain NaN or infinite coordinates")
     if np.abs(p).max() > POINT_RANGE_M:
-        raise ValueError(f"a point has a coordinate of {np.abs(p).max():.4g} m; give [x, z] in metres from the "
-                         f"grasp, each within +-{POINT_RANGE_M:g} m (the observed rope reaches 0.36 m)")
+        raise ValueError(
+            f"a point has a coordinate of {np.abs(p).max():.4g} m; give [x, z] in metres from the "
+            f"grasp, each within +-{POINT_RANGE_M:g} m (the observed rope reaches 0.36 m)"
+        )
     if p.shape[1] == NUM_GRASP_SIDE_POINTS:
         off = np.linalg.norm(p[:, 0], axis=-1).max()
         if off > GRASP_TOLERANCE_M:
-            raise ValueError(f"the first of {NUM_GRASP_SIDE_POINTS} points must be the grasp p_10 at the origin "
-                             f"(0, 0), but it is {1e3 * off:.1f} mm from it; give p_10..p_40 with the grasp first "
-                             "in the frame whose origin is the grasp")
+            raise ValueError(
+                f"the first of {NUM_GRASP_SIDE_POINTS} points must be the grasp p_10 at the origin "
+                f"(0, 0), but it is {1e3 * off:.1f} mm from it; give p_10..p_40 with the grasp first "
+                "in the frame whose origin is the grasp"
+            )
     return p
 
 
@@ -118,8 +132,7 @@ class MLP(nn.Module):
 
     def __init__(self, hidden: int = 8):
         super().__init__()
-        self.net = nn.Sequential(nn.Flatten(), nn.Linear(2 * NUM_INPUT_POINTS, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 1))
+        self.net = nn.Sequential(nn.Flatten(), nn.Linear(2 * NUM_INPUT_POINTS, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).squeeze(-1)
@@ -176,9 +189,17 @@ class NetworkEstimator:
     def save(self, path) -> pathlib.Path:
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "kind": self.kind,
-                    "normalisation": dataclasses.asdict(self.norm), "meta": self.meta,
-                    "state_dict": self.net.state_dict()}, path)
+        torch.save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "format_version": CHECKPOINT_VERSION,
+                "kind": self.kind,
+                "normalisation": dataclasses.asdict(self.norm),
+                "meta": self.meta,
+                "state_dict": self.net.state_dict(),
+            },
+            path,
+        )
         return path
 
 
@@ -221,9 +242,11 @@ class AnalyticEstimator:
         """Eq. (2) at the grasp of the observed rope [1/m] (before the mapping to a label)."""
         p = validate_points(points_m)
         if p.shape[1] != NUM_GRASP_SIDE_POINTS:
-            raise ValueError(f"the analytic estimator needs the {NUM_GRASP_SIDE_POINTS} points p_10..p_40 with the "
-                             f"grasp first (eq. (2) at the grasp reads p_10, p_11, p_13); got {p.shape[1]} "
-                             f"(p_21..p_40, the learned estimators' input)")
+            raise ValueError(
+                f"the analytic estimator needs the {NUM_GRASP_SIDE_POINTS} points p_10..p_40 with the "
+                f"grasp first (eq. (2) at the grasp reads p_10, p_11, p_13); got {p.shape[1]} "
+                f"(p_21..p_40, the learned estimators' input)"
+            )
         return flexibility(p, 0)
 
     def predict(self, points_m) -> np.ndarray:
@@ -231,8 +254,10 @@ class AnalyticEstimator:
         f_grasp = self.grasp_flexibility(points_m)
         g, label = self.bank.grasp_flexibility[::-1], self.bank.flexibility[::-1].astype(float)
         if not (np.all(np.diff(g) > 0) and np.all(np.diff(label) > 0) and g[0] > 0):
-            raise RuntimeError("the reference bank's eq. (2) at the grasp and its labels are not both positive and "
-                               "monotone in EI / rho; re-simulate it (`dlo flex eval --make-set`)")
+            raise RuntimeError(
+                "the reference bank's eq. (2) at the grasp and its labels are not both positive and "
+                "monotone in EI / rho; re-simulate it (`dlo flex eval --make-set`)"
+            )
         with np.errstate(invalid="ignore", divide="ignore"):
             x = np.log(np.clip(f_grasp, g[0], None))
         f = np.exp(np.interp(x, np.log(g), np.log(label)))
@@ -251,15 +276,19 @@ def load_checkpoint(path, expected_kind: str | None = None) -> NetworkEstimator:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"estimator checkpoint {path} is not a {CHECKPOINT_FORMAT} checkpoint")
     if ckpt.get("format_version") != CHECKPOINT_VERSION:
-        raise ValueError(f"estimator checkpoint {path} has format version {ckpt.get('format_version')!r}; "
-                         f"this code reads version {CHECKPOINT_VERSION}")
+        raise ValueError(
+            f"estimator checkpoint {path} has format version {ckpt.get('format_version')!r}; "
+            f"this code reads version {CHECKPOINT_VERSION}"
+        )
     kind = ckpt.get("kind")
     if expected_kind is not None and kind != expected_kind:
         raise ValueError(f"estimator checkpoint {path} holds a {kind!r} model, expected {expected_kind!r}")
     meta = ckpt.get("meta", {})
     if meta.get("dataset_version") != DATASET_VERSION:
-        raise ValueError(f"estimator checkpoint {path} was trained on dataset version "
-                         f"{meta.get('dataset_version')!r}, this code uses version {DATASET_VERSION}; retrain it")
+        raise ValueError(
+            f"estimator checkpoint {path} was trained on dataset version "
+            f"{meta.get('dataset_version')!r}, this code uses version {DATASET_VERSION}; retrain it"
+        )
     try:
         net = build_network(kind, int(meta["config"]["hidden"]))
         net.load_state_dict(ckpt["state_dict"])

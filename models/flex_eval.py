@@ -39,9 +39,18 @@ import pathlib
 
 import numpy as np
 
-from models.flex_data import (DEFAULT_BANK_SIZE, INPUT_GRASP, INPUT_PARTICLES, NUM_GRASP_SIDE_POINTS,
-                              OBSERVED_OFFSET, SEGMENT_LENGTH_M, ReferenceBank, clamp_points,
-                              label_flexibility, reference_bank)
+from models.flex_data import (
+    DEFAULT_BANK_SIZE,
+    INPUT_GRASP,
+    INPUT_PARTICLES,
+    NUM_GRASP_SIDE_POINTS,
+    OBSERVED_OFFSET,
+    SEGMENT_LENGTH_M,
+    ReferenceBank,
+    clamp_points,
+    label_flexibility,
+    reference_bank,
+)
 from sim.materials import RopeMaterial
 from sim.statics import HangSpec, settle_hanging
 
@@ -56,13 +65,13 @@ OBS_NOISE_STD_M = 0.002
 NOISE_LEVELS_M = (0.0, 0.0005, OBS_NOISE_STD_M)
 """Default noise sweep of Table I [m]: clean, a quarter of the set's, the set's."""
 EVAL_MATERIALS: dict[str, RopeMaterial] = {
-    "wet_silk_thread": RopeMaterial(4.0e-8, 3.0e-4),          # EI/rho 1.3e-4 (silk 1.0e-4)
-    "cotton_string": RopeMaterial(6.0e-7, 2.0e-3),            # 3.0e-4 (soaked nylon 2.1e-4)
+    "wet_silk_thread": RopeMaterial(4.0e-8, 3.0e-4),  # EI/rho 1.3e-4 (silk 1.0e-4)
+    "cotton_string": RopeMaterial(6.0e-7, 2.0e-3),  # 3.0e-4 (soaked nylon 2.1e-4)
     "elastic_cord": RopeMaterial(2.0e-5, 2.0e-2, stretch_compliance_m_per_n=1e-4),  # 1.0e-3
-    "paracord": RopeMaterial(8.0e-5, 1.0e-2),                 # 8.0e-3 (medium nylon 4e-3)
-    "usb_cable": RopeMaterial(1.0e-3, 1.5e-2),                # 6.7e-2 (thick nylon 2.5e-2)
-    "copper_wire": RopeMaterial(3.0e-3, 1.2e-2),              # 0.25
-    "steel_cable": RopeMaterial(8.0e-3, 1.0e-2),              # 0.8 (wire rope 1.67)
+    "paracord": RopeMaterial(8.0e-5, 1.0e-2),  # 8.0e-3 (medium nylon 4e-3)
+    "usb_cable": RopeMaterial(1.0e-3, 1.5e-2),  # 6.7e-2 (thick nylon 2.5e-2)
+    "copper_wire": RopeMaterial(3.0e-3, 1.2e-2),  # 0.25
+    "steel_cable": RopeMaterial(8.0e-3, 1.0e-2),  # 0.8 (wire rope 1.67)
 }
 
 
@@ -109,8 +118,10 @@ def make_eval_set(seed: int = 0, bank_size: int = DEFAULT_BANK_SIZE) -> EvalSet:
     angles = rng.uniform(-CLAMP_ANGLE_JITTER_RAD, CLAMP_ANGLE_JITTER_RAD, len(frame_names))
     n_fine = (INPUT_PARTICLES - 1) * FINE_FACTOR + 1
     grasp_fine = INPUT_GRASP * FINE_FACTOR
-    specs = [HangSpec(EVAL_MATERIALS[m], n_fine, grasp_fine, float(a), SEGMENT_LENGTH_M / FINE_FACTOR)
-             for m, a in zip(frame_names, angles)]
+    specs = [
+        HangSpec(EVAL_MATERIALS[m], n_fine, grasp_fine, float(a), SEGMENT_LENGTH_M / FINE_FACTOR)
+        for m, a in zip(frame_names, angles)
+    ]
     fine = clamp_points(settle_hanging(specs), grasp_fine)[:, grasp_fine:]
     coarse = np.stack([resample_polyline(p, SEGMENT_LENGTH_M, NUM_GRASP_SIDE_POINTS) for p in fine])
     clean = rng.uniform(*OBS_SCALE_RANGE, (len(coarse), 1, 1)) * coarse
@@ -118,25 +129,40 @@ def make_eval_set(seed: int = 0, bank_size: int = DEFAULT_BANK_SIZE) -> EvalSet:
     noise[:, OBSERVED_OFFSET:] = rng.normal(0.0, OBS_NOISE_STD_M, noise[:, OBSERVED_OFFSET:].shape)
     noise[:, 1:OBSERVED_OFFSET] = rng.normal(0.0, OBS_NOISE_STD_M, noise[:, 1:OBSERVED_OFFSET].shape)
     labels = dict(zip(names, label_flexibility([EVAL_MATERIALS[m] for m in names])))
-    meta = {"version": EVAL_SET_VERSION, "seed": int(seed), "frames": len(frame_names),
-            "materials": {m: dataclasses.asdict(EVAL_MATERIALS[m]) for m in names},
-            "frames_per_material": dict(zip(names, FRAMES_PER_MATERIAL)),
-            "fine_segment_length_m": SEGMENT_LENGTH_M / FINE_FACTOR, "resampled_at_m": SEGMENT_LENGTH_M,
-            "clamp_angle_jitter_rad": CLAMP_ANGLE_JITTER_RAD, "obs_scale_range": list(OBS_SCALE_RANGE),
-            "obs_noise_std_m": OBS_NOISE_STD_M, "noise_free_points_0based": [INPUT_GRASP],
-            "points_0based": [INPUT_GRASP, INPUT_PARTICLES - 1], "clamp_angles_rad": angles.tolist(),
-            "bank_size": bank_size}
-    return EvalSet(clean + noise, clean, frame_names, np.array([labels[m] for m in frame_names]),
-                   reference_bank(bank_size), meta)
+    meta = {
+        "version": EVAL_SET_VERSION,
+        "seed": int(seed),
+        "frames": len(frame_names),
+        "materials": {m: dataclasses.asdict(EVAL_MATERIALS[m]) for m in names},
+        "frames_per_material": dict(zip(names, FRAMES_PER_MATERIAL)),
+        "fine_segment_length_m": SEGMENT_LENGTH_M / FINE_FACTOR,
+        "resampled_at_m": SEGMENT_LENGTH_M,
+        "clamp_angle_jitter_rad": CLAMP_ANGLE_JITTER_RAD,
+        "obs_scale_range": list(OBS_SCALE_RANGE),
+        "obs_noise_std_m": OBS_NOISE_STD_M,
+        "noise_free_points_0based": [INPUT_GRASP],
+        "points_0based": [INPUT_GRASP, INPUT_PARTICLES - 1],
+        "clamp_angles_rad": angles.tolist(),
+        "bank_size": bank_size,
+    }
+    return EvalSet(
+        clean + noise, clean, frame_names, np.array([labels[m] for m in frame_names]), reference_bank(bank_size), meta
+    )
 
 
 def save_eval_set(path, es: EvalSet) -> pathlib.Path:
     path = pathlib.Path(path).with_suffix(".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, grasp_side_m=es.grasp_side_m, clean_grasp_side_m=es.clean_grasp_side_m,
-                        material=np.array(es.material), true_flexibility=es.true_flexibility,
-                        bank_grasp_side_m=es.bank.grasp_side_m, bank_flexibility=es.bank.flexibility,
-                        meta=np.array(json.dumps(es.meta)))
+    np.savez_compressed(
+        path,
+        grasp_side_m=es.grasp_side_m,
+        clean_grasp_side_m=es.clean_grasp_side_m,
+        material=np.array(es.material),
+        true_flexibility=es.true_flexibility,
+        bank_grasp_side_m=es.bank.grasp_side_m,
+        bank_flexibility=es.bank.flexibility,
+        meta=np.array(json.dumps(es.meta)),
+    )
     path.with_suffix(".json").write_text(json.dumps(es.meta, indent=2) + "\n")
     return path
 
@@ -151,14 +177,21 @@ def load_eval_set(path) -> EvalSet:
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
             if meta.get("version") == EVAL_SET_VERSION:
-                es = EvalSet(z["grasp_side_m"], z["clean_grasp_side_m"], z["material"].tolist(),
-                             z["true_flexibility"], ReferenceBank(z["bank_grasp_side_m"], z["bank_flexibility"]),
-                             meta)
+                es = EvalSet(
+                    z["grasp_side_m"],
+                    z["clean_grasp_side_m"],
+                    z["material"].tolist(),
+                    z["true_flexibility"],
+                    ReferenceBank(z["bank_grasp_side_m"], z["bank_flexibility"]),
+                    meta,
+                )
     except Exception as exc:
         raise ValueError(f"evaluation set {path} is unreadable ({exc}); {remake}") from exc
     if es is None:
-        raise ValueError(f"evaluation set {path} has version {meta.get('version')!r}, this code reads version "
-                         f"{EVAL_SET_VERSION}; {remake}")
+        raise ValueError(
+            f"evaluation set {path} has version {meta.get('version')!r}, this code reads version "
+            f"{EVAL_SET_VERSION}; {remake}"
+        )
     return es
 
 
@@ -189,16 +222,27 @@ def _score(estimators: dict, observed_m: np.ndarray, true_f: np.ndarray, bank: R
         d = d_pp_m(points, bank.points_m[idx]) * 1e3
         paper = PAPER_TABLE_I_MM.get(getattr(est, "kind", name))
         by_material = {m: round(float(d[names == m].mean()), 2) for m in dict.fromkeys(material)}
-        rows.append({"model": name, "d_pp_mm_mean": round(float(d.mean()), 3), "d_pp_mm_std": round(float(d.std()), 3),
-                     "paper_d_pp_mm_mean": paper and paper[0], "paper_d_pp_mm_std": paper and paper[1],
-                     "d_pp_mm_by_material": by_material})
-        details[name] = {"f": [v if np.isfinite(v) else None for v in f.tolist()], "bank_index": idx.tolist(),
-                         "d_pp_mm": d.tolist()}
+        rows.append(
+            {
+                "model": name,
+                "d_pp_mm_mean": round(float(d.mean()), 3),
+                "d_pp_mm_std": round(float(d.std()), 3),
+                "paper_d_pp_mm_mean": paper and paper[0],
+                "paper_d_pp_mm_std": paper and paper[1],
+                "d_pp_mm_by_material": by_material,
+            }
+        )
+        details[name] = {
+            "f": [v if np.isfinite(v) else None for v in f.tolist()],
+            "bank_index": idx.tolist(),
+            "d_pp_mm": d.tolist(),
+        }
         if hasattr(est, "grasp_flexibility"):  # the analytic row: eq. (2) at the grasp before the mapping
             g = est.grasp_flexibility(observed_m)
             details[name]["grasp_f"] = [v if np.isfinite(v) else None for v in g.tolist()]
             rows[-1]["grasp_flexibility_per_m_median_by_material"] = {
-                m: round(float(np.nanmedian(g[names == m])), 2) for m in dict.fromkeys(material)}
+                m: round(float(np.nanmedian(g[names == m])), 2) for m in dict.fromkeys(material)
+            }
     oracle = d_pp_m(points, bank.points_m[closest_reference(true_f, bank)]) * 1e3
     return rows, details, {"d_pp_mm_mean": round(float(oracle.mean()), 3), "d_pp_mm_std": round(float(oracle.std()), 3)}
 
@@ -216,16 +260,29 @@ def table_one(estimators: dict, es: EvalSet, noise_levels_m=NOISE_LEVELS_M) -> d
         r, _, o = _score(estimators, es.with_noise(std), es.true_flexibility, es.bank, es.material)
         sweep.append({"noise_mm": round(1e3 * std, 4), "rows": r, "oracle_true_f": o})
     g = es.bank.grasp_flexibility
-    bank = {"size": len(g), "grasp_flexibility_per_m_floppiest_stiffest": [round(float(g[0]), 3), round(float(g[-1]), 3)],
-            "label_per_m_floppiest_stiffest": [round(float(es.bank.flexibility[0]), 3),
-                                               round(float(es.bank.flexibility[-1]), 3)]}
-    return {"rows": rows, "oracle_true_f": oracle, "noise_mm": round(1e3 * float(es.meta["obs_noise_std_m"]), 4),
-            "noise_sweep": sweep, "bank": bank, "frames": len(es.material), "materials": sorted(set(es.material)),
-            "details": details}
+    bank = {
+        "size": len(g),
+        "grasp_flexibility_per_m_floppiest_stiffest": [round(float(g[0]), 3), round(float(g[-1]), 3)],
+        "label_per_m_floppiest_stiffest": [
+            round(float(es.bank.flexibility[0]), 3),
+            round(float(es.bank.flexibility[-1]), 3),
+        ],
+    }
+    return {
+        "rows": rows,
+        "oracle_true_f": oracle,
+        "noise_mm": round(1e3 * float(es.meta["obs_noise_std_m"]), 4),
+        "noise_sweep": sweep,
+        "bank": bank,
+        "frames": len(es.material),
+        "materials": sorted(set(es.material)),
+        "details": details,
+    }
 
 
 def markdown_table(result: dict) -> str:
     """Table I beside the paper's, then the noise sweep (mean ± std of d_pp [mm])."""
+
     def cell(row):
         return f"{row['d_pp_mm_mean']:.2f} ± {row['d_pp_mm_std']:.2f}"
 
@@ -248,6 +305,7 @@ def markdown_table(result: dict) -> str:
 def plot_table_one(result: dict, es: EvalSet, path) -> pathlib.Path:
     """Per material: the first observed frame (p_10..p_40) and each estimator's closest simulated rope."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

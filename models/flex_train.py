@@ -66,11 +66,18 @@ def train(ds: FlexDataset, config: TrainConfig, progress=None) -> TrainResult:
     val_idx, train_idx = order[:n_val], order[n_val:]
     x_train, f_train = ds.points_m[train_idx], ds.flexibility[train_idx]
     t_train = np.arcsinh(f_train / F_SCALE_PER_M)
-    norm = Normalisation(x_train.reshape(-1, 2).mean(0).tolist(), x_train.reshape(-1, 2).std(0).tolist(),
-                         float(t_train.mean()), float(t_train.std()) or 1.0)
-    meta = {"config": {**dataclasses.asdict(config), "hidden": config.resolved_hidden()},
-            "dataset_version": DATASET_VERSION, "dataset_seed": ds.meta.get("seed"),
-            "dataset_samples": n}
+    norm = Normalisation(
+        x_train.reshape(-1, 2).mean(0).tolist(),
+        x_train.reshape(-1, 2).std(0).tolist(),
+        float(t_train.mean()),
+        float(t_train.std()) or 1.0,
+    )
+    meta = {
+        "config": {**dataclasses.asdict(config), "hidden": config.resolved_hidden()},
+        "dataset_version": DATASET_VERSION,
+        "dataset_seed": ds.meta.get("seed"),
+        "dataset_samples": n,
+    }
     est = NetworkEstimator(config.kind, build_network(config.kind, config.resolved_hidden()), norm, meta)
     net = est.net.train()
     opt = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
@@ -87,7 +94,7 @@ def train(ds: FlexDataset, config: TrainConfig, progress=None) -> TrainResult:
         total = 0.0
         net.train()
         for start in range(0, len(perm), config.batch_size):
-            b = perm[start:start + config.batch_size]
+            b = perm[start : start + config.batch_size]
             loss = torch.mean((est.forward_normalised(x_epoch[b]) - z_train[b]) ** 2)
             opt.zero_grad()
             loss.backward()
@@ -108,6 +115,7 @@ def train(ds: FlexDataset, config: TrainConfig, progress=None) -> TrainResult:
 def write_training_outputs(result: TrainResult, out_dir, checkpoint_path=None) -> dict:
     """Write the checkpoint, the loss log (JSON) and the training curve (PNG); return their paths."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -116,8 +124,12 @@ def write_training_outputs(result: TrainResult, out_dir, checkpoint_path=None) -
     kind = result.estimator.kind
     ckpt = result.estimator.save(checkpoint_path or out_dir / f"flex_{kind}.pt")
     log_path = out_dir / f"flex_{kind}_losses.json"
-    log_path.write_text(json.dumps({"kind": kind, "train_loss": result.train_loss,
-                                    "val_loss": result.val_loss, "meta": result.estimator.meta}) + "\n")
+    log_path.write_text(
+        json.dumps(
+            {"kind": kind, "train_loss": result.train_loss, "val_loss": result.val_loss, "meta": result.estimator.meta}
+        )
+        + "\n"
+    )
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.semilogy(result.train_loss, label="train")
     ax.semilogy(result.val_loss, label="validation")

@@ -40,8 +40,7 @@ class PolicyLoadError(ValueError):
     """A policy checkpoint is missing, corrupt or was trained for another observation."""
 
 
-def shipped_policy_path(theta: str, flex, seed: int, folder=SHIPPED_POLICY_DIR,
-                        layout: str = "arm") -> pathlib.Path:
+def shipped_policy_path(theta: str, flex, seed: int, folder=SHIPPED_POLICY_DIR, layout: str = "arm") -> pathlib.Path:
     """The exported policy of one task layout, setting (the flexibility input a policy was trained
     with, any spelling of ``Flexibility``) and seed in ``folder`` (default: the shipped one); the one
     naming `dlo policy export`, eval and reproduce share. The layout leads the name: an arm
@@ -72,9 +71,18 @@ def export_policy(model, path, meta: dict) -> pathlib.Path:
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().to(torch.float16) for k, v in model.policy.actor.state_dict().items()}
-    torch.save({"format": EXPORT_FORMAT, "actor": state, "observation_dim": int(model.observation_space.shape[0]),
-                "net_arch": list(model.policy.net_arch) if isinstance(model.policy.net_arch, list) else model.policy.net_arch,
-                "meta": meta}, path)
+    torch.save(
+        {
+            "format": EXPORT_FORMAT,
+            "actor": state,
+            "observation_dim": int(model.observation_space.shape[0]),
+            "net_arch": list(model.policy.net_arch)
+            if isinstance(model.policy.net_arch, list)
+            else model.policy.net_arch,
+            "meta": meta,
+        },
+        path,
+    )
     return path
 
 
@@ -93,8 +101,12 @@ def _load_export(path: pathlib.Path):
         raise PolicyLoadError(f"policy {path} expects {exc}") from None
     import gymnasium as gym
 
-    policy = SACPolicy(observation_space(with_f), gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,)),
-                       lr_schedule=lambda _: 0.0, net_arch=blob["net_arch"])
+    policy = SACPolicy(
+        observation_space(with_f),
+        gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,)),
+        lr_schedule=lambda _: 0.0,
+        net_arch=blob["net_arch"],
+    )
     policy.actor.load_state_dict({k: v.float() for k, v in blob["actor"].items()})
     policy.set_training_mode(False)
     policy.meta = blob.get("meta", {})
@@ -109,8 +121,10 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
     """
     path = pathlib.Path(path)
     if not path.is_file():
-        raise PolicyLoadError(f"policy checkpoint {path} does not exist: train one with `dlo policy train` "
-                              f"(or `dlo reproduce`) and write it with `dlo policy export`")
+        raise PolicyLoadError(
+            f"policy checkpoint {path} does not exist: train one with `dlo policy train` "
+            f"(or `dlo reproduce`) and write it with `dlo policy export`"
+        )
     try:
         if path.suffix == ".zip":
             from stable_baselines3 import SAC
@@ -124,13 +138,17 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
         raise PolicyLoadError(f"cannot load policy {path}: {type(exc).__name__}: {exc}") from exc
     dim = model.observation_space.shape[0]
     if dim not in (observation_dim(False), observation_dim(True)) or model.action_space.shape != (ACTION_DIM,):
-        raise PolicyLoadError(f"policy {path} expects observations of size {dim} and actions "
-                              f"{model.action_space.shape}; this task has {observation_dim(False)} (+1 with f) and "
-                              f"({ACTION_DIM},)")
+        raise PolicyLoadError(
+            f"policy {path} expects observations of size {dim} and actions "
+            f"{model.action_space.shape}; this task has {observation_dim(False)} (+1 with f) and "
+            f"({ACTION_DIM},)"
+        )
     with_f = observation_has_flexibility(dim)
     if expect_flexibility is not None and with_f != expect_flexibility:
-        raise PolicyLoadError(f"policy {path} was trained {'with' if with_f else 'without'} the "
-                              f"flexibility input, but {'with' if expect_flexibility else 'without'} was asked for")
+        raise PolicyLoadError(
+            f"policy {path} was trained {'with' if with_f else 'without'} the "
+            f"flexibility input, but {'with' if expect_flexibility else 'without'} was asked for"
+        )
     if path.suffix == ".zip":  # a training checkpoint: its run's history.json names the layout
         try:
             import json
@@ -139,9 +157,11 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
         except (OSError, KeyError, ValueError, TypeError):
             model.meta = {}
     if expect_layout is not None and policy_layout(model) != expect_layout:
-        raise PolicyLoadError(f"policy {path} was trained in the {policy_layout(model)!r} task layout, not "
-                              f"{expect_layout!r}: its actions would mean other poses; pass --layout "
-                              f"{policy_layout(model)} or a {expect_layout} policy")
+        raise PolicyLoadError(
+            f"policy {path} was trained in the {policy_layout(model)!r} task layout, not "
+            f"{expect_layout!r}: its actions would mean other poses; pass --layout "
+            f"{policy_layout(model)} or a {expect_layout} policy"
+        )
     return model
 
 
@@ -172,8 +192,15 @@ def make_task(theta: str, flex) -> tuple[TaskConfig, object]:
 class InsertionVecEnv(VecEnv):
     """SB3 VecEnv whose E sub-environments are the scenes of one batched simulator."""
 
-    def __init__(self, num_envs: int, theta: str = "rand", flex=Flexibility.GIVEN, seed: int = 0,
-                 reset_options: dict | None = None, layout: str = "arm"):
+    def __init__(
+        self,
+        num_envs: int,
+        theta: str = "rand",
+        flex=Flexibility.GIVEN,
+        seed: int = 0,
+        reset_options: dict | None = None,
+        layout: str = "arm",
+    ):
         task, provider = make_task(theta, flex)
         self.env = DLOInsertionEnv(num_envs, task=task, primitive=layout_config(layout), flexibility_fn=provider)
         super().__init__(num_envs, self.env.observation_space, self.env.action_space)

@@ -31,8 +31,9 @@ HANG_ROTATION_RAD = np.pi / 2
 """The hand's rotation from the grasp from above that points the clamp up and the head down."""
 
 
-def hang_and_lower_actions(ring_angle_rad: np.ndarray, grasp_index: int, lateral_offset_m: float,
-                           stop_m: float) -> np.ndarray:
+def hang_and_lower_actions(
+    ring_angle_rad: np.ndarray, grasp_index: int, lateral_offset_m: float, stop_m: float
+) -> np.ndarray:
     """Actions (E, 7) of one family member for rings with the given angles."""
     from sim.env import NUM_PARTICLES
     from sim.primitive import PrimitiveConfig, unit_from_range
@@ -73,8 +74,11 @@ def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, 
     options = {"ring_radius_m": ring_radius_m}
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    probe = DLOInsertionEnv(min(EVAL_BATCH_SCENES, scenes), TaskConfig(theta=theta, flexibility=Flexibility.GIVEN),
-                            flexibility_fn=true_flexibility)
+    probe = DLOInsertionEnv(
+        min(EVAL_BATCH_SCENES, scenes),
+        TaskConfig(theta=theta, flexibility=Flexibility.GIVEN),
+        flexibility_fn=true_flexibility,
+    )
     drawn: dict = {}
     while not drawn or len(drawn["materials"]) < scenes:
         probe.reset_batch(seed=seed if not drawn else None, options=options)
@@ -87,9 +91,17 @@ def band_scenes(theta: str, scenes: int, seed: int, band, ring_radius_m: float, 
     return {"scenes": picked, "f_range_per_m": [float(f_low), float(f_high)], "band_width": high - low}
 
 
-def ceiling(theta: str = "rand", scenes: int = 512, seed: int = 12345, band=(0.8, 1.0),
-            ring_radius_m: float = 0.01, model=None, random_actions: int = 64, angle_range_rad=None,
-            progress=None) -> dict:
+def ceiling(
+    theta: str = "rand",
+    scenes: int = 512,
+    seed: int = 12345,
+    band=(0.8, 1.0),
+    ring_radius_m: float = 0.01,
+    model=None,
+    random_actions: int = 64,
+    angle_range_rad=None,
+    progress=None,
+) -> dict:
     """Per angle range: scenes of the band, the fraction a family member inserts, the fraction one
     of ``random_actions`` uniform actions inserts, and (with ``model``, a policy trained with f) the
     fraction the policy inserts."""
@@ -131,15 +143,25 @@ def ceiling(theta: str = "rand", scenes: int = 512, seed: int = 12345, band=(0.8
         m = (angle >= a0) & (angle < a1)
         if not m.any():
             continue
-        row = {"angle_range": name, "scenes": int(m.sum()), "distinct_family_members": float(distinct[m].mean()),
-               "any_family_success_rate": float(family_success[m].mean()),
-               "any_random_success_rate": float(random_success[m].mean()),
-               "any_tried_success_rate": float((family_success | random_success)[m].mean())}
+        row = {
+            "angle_range": name,
+            "scenes": int(m.sum()),
+            "distinct_family_members": float(distinct[m].mean()),
+            "any_family_success_rate": float(family_success[m].mean()),
+            "any_random_success_rate": float(random_success[m].mean()),
+            "any_tried_success_rate": float((family_success | random_success)[m].mean()),
+        }
         if policy_success is not None:
             row["policy_success_rate"] = float(policy_success[m].mean())
             row["policy_or_tried_success_rate"] = float((policy_success | family_success | random_success)[m].mean())
         rows.append(row)
     width = cut["band_width"]
-    return {"theta": theta, "band_quantiles": [float(band[0]), float(band[1])], "f_range_per_m": cut["f_range_per_m"],
-            "family_size": len(members), "random_actions": len(randoms), "rows": rows,
-            "band_rate_needed_for_85_6": float(max(0.0, (0.856 - (1.0 - width)) / width))}
+    return {
+        "theta": theta,
+        "band_quantiles": [float(band[0]), float(band[1])],
+        "f_range_per_m": cut["f_range_per_m"],
+        "family_size": len(members),
+        "random_actions": len(randoms),
+        "rows": rows,
+        "band_rate_needed_for_85_6": float(max(0.0, (0.856 - (1.0 - width)) / width)),
+    }

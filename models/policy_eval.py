@@ -39,6 +39,8 @@ def trained_with(method: str) -> Flexibility | None:
         return Flexibility.GIVEN
     shown = METHOD_FLEXIBILITY.get(method)
     return None if shown is None else shown.trained
+
+
 ANGLE_RANGES_RAD = {"low": (0.0, np.pi / 4), "mid": (np.pi / 4, np.pi / 2), "high": (np.pi / 2, 0.75 * np.pi)}
 """The paper's angle figure: low, mid and high ring angles within rand theta."""
 EVAL_BATCH_SCENES = 64
@@ -46,31 +48,47 @@ EVAL_BATCH_SCENES = 64
 seeded stream, a batch at a time), so whatever must see the same scenes draws them in these batches."""
 
 
-def evaluate(model, theta: str, flex, episodes: int, seed: int, ring_radius_m: float | None = 0.01,
-             num_envs: int = EVAL_BATCH_SCENES, policy=None, angle_range_rad=None, layout: str = "arm",
-             on_step=None) -> dict:
+def evaluate(
+    model,
+    theta: str,
+    flex,
+    episodes: int,
+    seed: int,
+    ring_radius_m: float | None = 0.01,
+    num_envs: int = EVAL_BATCH_SCENES,
+    policy=None,
+    angle_range_rad=None,
+    layout: str = "arm",
+    on_step=None,
+) -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
 
     ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
     baselines read the env's scenes, as a camera would see them); ``on_step(infos) -> infos`` sees
     (and may amend) each batch's outcomes.
     """
-    successes, distances, _ = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy,
-                                            angle_range_rad, layout, on_step)
-    return {"success_rate": float(np.mean(successes)), "avg_distance_cm": float(np.mean(distances)),
-            "episodes": episodes}
+    successes, distances, _ = _run_episodes(
+        model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout, on_step
+    )
+    return {
+        "success_rate": float(np.mean(successes)),
+        "avg_distance_cm": float(np.mean(distances)),
+        "episodes": episodes,
+    }
 
 
-def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout,
-                  on_step=None):
+def _run_episodes(
+    model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout, on_step=None
+):
     """Success, distance [cm] and material of each of ``episodes`` fresh scenes."""
     options = {}
     if ring_radius_m is not None:
         options["ring_radius_m"] = ring_radius_m
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    venv = InsertionVecEnv(min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None,
-                           layout=layout)
+    venv = InsertionVecEnv(
+        min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None, layout=layout
+    )
     obs = venv.reset()
     successes, distances, materials = [], [], []
     while len(successes) < episodes:
@@ -84,21 +102,38 @@ def _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, num_envs, p
     return successes[:episodes], distances[:episodes], materials[:episodes]
 
 
-def success_by_flexibility(model, theta: str, flex, episodes: int, seed: int, bins: int = 5,
-                           ring_radius_m: float | None = 0.01, layout: str = "arm", policy=None,
-                           on_step=None) -> list[dict]:
+def success_by_flexibility(
+    model,
+    theta: str,
+    flex,
+    episodes: int,
+    seed: int,
+    bins: int = 5,
+    ring_radius_m: float | None = 0.01,
+    layout: str = "arm",
+    policy=None,
+    on_step=None,
+) -> list[dict]:
     """Success rate per quantile bin of the scenes' true flexibility f [1/m]: where a policy fails
     (the same scenes as ``evaluate`` with the same seed)."""
     from models.insertion_policy import true_flexibility
 
-    successes, _, materials = _run_episodes(model, theta, flex, episodes, seed, ring_radius_m, EVAL_BATCH_SCENES,
-                                            policy, None, layout, on_step)
+    successes, _, materials = _run_episodes(
+        model, theta, flex, episodes, seed, ring_radius_m, EVAL_BATCH_SCENES, policy, None, layout, on_step
+    )
     f, successes = true_flexibility(materials), np.asarray(successes)
     edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
-    return [{"f_min_per_m": float(edges[b]), "f_max_per_m": float(edges[b + 1]),
-             "success_rate": float(successes[which == b].mean()), "episodes": int((which == b).sum())}
-            for b in range(bins) if np.any(which == b)]
+    return [
+        {
+            "f_min_per_m": float(edges[b]),
+            "f_max_per_m": float(edges[b + 1]),
+            "success_rate": float(successes[which == b].mean()),
+            "episodes": int((which == b).sum()),
+        }
+        for b in range(bins)
+        if np.any(which == b)
+    ]
 
 
 def twin_search_evaluator(model, seed: int, layout: str = "arm", plannable=None, config=None, log_path=None):
@@ -112,9 +147,19 @@ def twin_search_evaluator(model, seed: int, layout: str = "arm", plannable=None,
     return searcher, searcher.on_step
 
 
-def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed: int,
-                    ring_radius_m: float = 0.01, angle_range_rad=None, layout: str = "arm", plannable=None,
-                    search_config=None, log_dir=None) -> dict:
+def evaluate_method(
+    method: str,
+    policies: dict,
+    theta: str,
+    episodes: int,
+    seed: int,
+    ring_radius_m: float = 0.01,
+    angle_range_rad=None,
+    layout: str = "arm",
+    plannable=None,
+    search_config=None,
+    log_dir=None,
+) -> dict:
     """One Table II cell: mean and std over the training seeds of ``policies[(theta, trained_with(method))]``.
 
     ``plannable``, ``search_config`` and ``log_dir`` (a folder for one JSONL log per seed) are the
@@ -138,24 +183,44 @@ def evaluate_method(method: str, policies: dict, theta: str, episodes: int, seed
             runs.append(evaluate(m, theta, Flexibility.GIVEN, episodes, seed, policy=searcher, on_step=on_step, **kw))
     elif method.startswith("VB"):
         with_f = method == "VB w/ f"
-        runs = [evaluate(None, theta, Flexibility.GIVEN if with_f else Flexibility.NONE, episodes, seed,
-                         policy=lambda obs, env: visual_baseline_actions(env, with_f, env.primitive), **kw)]
+        runs = [
+            evaluate(
+                None,
+                theta,
+                Flexibility.GIVEN if with_f else Flexibility.NONE,
+                episodes,
+                seed,
+                policy=lambda obs, env: visual_baseline_actions(env, with_f, env.primitive),
+                **kw,
+            )
+        ]
     else:
         shown = METHOD_FLEXIBILITY[method]
         models = policies.get((theta, shown.trained), [])
         if not models:
-            raise ValueError(f"{method} at theta {theta}: no policy trained with flex {shown.trained.record_word!r} "
-                             "was given")
+            raise ValueError(
+                f"{method} at theta {theta}: no policy trained with flex {shown.trained.record_word!r} was given"
+            )
         runs = [evaluate(m, theta, shown, episodes, seed, **kw) for m in models]
     sr = np.array([r["success_rate"] for r in runs])
     dist = np.array([r["avg_distance_cm"] for r in runs])
-    return {"method": method, "theta": theta, "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
-            "avg_distance_cm": float(dist.mean()), "avg_distance_cm_std": float(dist.std()),
-            "seeds": len(runs), "episodes": episodes, "ring_radius_m": ring_radius_m, "layout": layout}
+    return {
+        "method": method,
+        "theta": theta,
+        "success_rate": float(sr.mean()),
+        "success_rate_std": float(sr.std()),
+        "avg_distance_cm": float(dist.mean()),
+        "avg_distance_cm_std": float(dist.std()),
+        "seeds": len(runs),
+        "episodes": episodes,
+        "ring_radius_m": ring_radius_m,
+        "layout": layout,
+    }
 
 
 def table_markdown(rows: list[dict]) -> str:
     """Table II in the paper's layout: methods as columns, success rate and distance per theta."""
+
     def cell(row, key, scale, fmt):
         value = f"{scale * row[key]:{fmt}}"
         return value + (f" ± {scale * row[key + '_std']:{fmt}}" if row["seeds"] > 1 else "")
@@ -166,8 +231,10 @@ def table_markdown(rows: list[dict]) -> str:
         by_method = {r["method"]: r for r in rows if r["theta"] == theta}
         if not by_method:
             continue
-        for key, label, scale, fmt in (("success_rate", "success rate (%)", 100.0, ".0f"),
-                                       ("avg_distance_cm", "avg. distance (cm)", 1.0, ".2f")):
+        for key, label, scale, fmt in (
+            ("success_rate", "success rate (%)", 100.0, ".0f"),
+            ("avg_distance_cm", "avg. distance (cm)", 1.0, ".2f"),
+        ):
             cells = [cell(by_method[m], key, scale, fmt) if m in by_method else "" for m in methods]
             lines.append(f"| {theta} θ | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -196,13 +263,22 @@ def plot_angles(rows: list[dict], path) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 3.4))
     for k, method in enumerate(methods):
         cells = [next(r for r in rows if r["method"] == method and r["angle_range"] == a) for a in ranges]
-        ax.bar(np.arange(len(ranges)) + (k - (len(methods) - 1) / 2) * width,
-               [100 * c["success_rate"] for c in cells], width,
-               yerr=[100 * c["success_rate_std"] for c in cells], label=method, capsize=2)
-    ax.set_xticks(np.arange(len(ranges)),
-                  [f"{a}\n[{ANGLE_RANGES_RAD[a][0] / np.pi:.2g}π, {ANGLE_RANGES_RAD[a][1] / np.pi:.2g}π]" for a in ranges])
+        ax.bar(
+            np.arange(len(ranges)) + (k - (len(methods) - 1) / 2) * width,
+            [100 * c["success_rate"] for c in cells],
+            width,
+            yerr=[100 * c["success_rate_std"] for c in cells],
+            label=method,
+            capsize=2,
+        )
+    ax.set_xticks(
+        np.arange(len(ranges)),
+        [f"{a}\n[{ANGLE_RANGES_RAD[a][0] / np.pi:.2g}π, {ANGLE_RANGES_RAD[a][1] / np.pi:.2g}π]" for a in ranges],
+    )
     layout = rows[0].get("layout", "arm") if rows else "arm"
-    ax.set(ylabel="success rate [%]", ylim=(0, 100), title=f"rand θ policies by ring angle (1 cm ring, {layout} layout)")
+    ax.set(
+        ylabel="success rate [%]", ylim=(0, 100), title=f"rand θ policies by ring angle (1 cm ring, {layout} layout)"
+    )
     ax.legend(fontsize=7, ncol=len(methods), loc="upper center", bbox_to_anchor=(0.5, -0.22))
     fig.tight_layout()
     fig.savefig(path, dpi=120)

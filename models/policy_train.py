@@ -88,15 +88,22 @@ def train(config: TrainConfig, progress=None) -> dict:
     from models.policy_eval import evaluate
 
     if config.flex is not config.flex.trained:
-        raise ValueError(f"flex = {config.flex.record_word!r}: train with 'true' or 'none' (Random f evaluates a "
-                         "'true' policy)")
+        raise ValueError(
+            f"flex = {config.flex.record_word!r}: train with 'true' or 'none' (Random f evaluates a 'true' policy)"
+        )
     out = pathlib.Path(config.out_dir) / config.run_name()
     out.mkdir(parents=True, exist_ok=True)
     venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed, layout=config.layout)
-    model = SAC("MlpPolicy", venv, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"),
-                gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
-                ent_coef=f"auto_{config.initial_entropy_coefficient}",
-                learning_rate=_learning_rate_schedule(config))
+    model = SAC(
+        "MlpPolicy",
+        venv,
+        seed=config.seed,
+        verbose=0,
+        tensorboard_log=str(out / "tb"),
+        gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
+        ent_coef=f"auto_{config.initial_entropy_coefficient}",
+        learning_rate=_learning_rate_schedule(config),
+    )
     history = []
 
     class EvalCallback(BaseCallback):
@@ -113,13 +120,21 @@ def train(config: TrainConfig, progress=None) -> dict:
             infos = self.locals.get("infos") or []
             if infos:  # every reward term of eq. (3), the success rate and distance of the batch
                 for name in sorted({k for i in infos for k in i["reward_terms"]}):
-                    self.logger.record(f"reward/{name}", float(np.mean([i["reward_terms"].get(name, 0.0) for i in infos])))
+                    self.logger.record(
+                        f"reward/{name}", float(np.mean([i["reward_terms"].get(name, 0.0) for i in infos]))
+                    )
                 self.logger.record("train/success_rate", float(np.mean([i["success"] for i in infos])))
                 self.logger.record("train/avg_distance_cm", float(np.mean([i["avg_distance_cm"] for i in infos])))
             if episodes >= self.next_eval:
                 self.next_eval += config.eval_every_episodes
-                r = evaluate(self.model, config.theta, config.flex, config.eval_episodes, seed=VALIDATION_SEED,
-                             layout=config.layout)
+                r = evaluate(
+                    self.model,
+                    config.theta,
+                    config.flex,
+                    config.eval_episodes,
+                    seed=VALIDATION_SEED,
+                    layout=config.layout,
+                )
                 r["episodes_trained"] = episodes
                 history.append(r)
                 self.logger.record("eval/success_rate", r["success_rate"])
@@ -132,10 +147,14 @@ def train(config: TrainConfig, progress=None) -> dict:
     model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
     model.save(out / "final")
     wall_s = time.time() - t0
-    (out / "history.json").write_text(json.dumps({"config": config.record(), "history": history,
-                                                 "wall_s": wall_s}, indent=1))
-    plot_curve(history, out / "training_curve.png",
-               f"{config.layout} layout, theta {config.theta}, flex {config.flex.record_word}")
+    (out / "history.json").write_text(
+        json.dumps({"config": config.record(), "history": history, "wall_s": wall_s}, indent=1)
+    )
+    plot_curve(
+        history,
+        out / "training_curve.png",
+        f"{config.layout} layout, theta {config.theta}, flex {config.flex.record_word}",
+    )
     result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
     if history:  # the checkpoint best_checkpoint(out) would read back from history.json
         best = best_entry(history)
@@ -153,7 +172,9 @@ def best_checkpoint(run_dir) -> tuple[pathlib.Path, dict]:
     try:
         history = json.loads((run_dir / "history.json").read_text())["history"]
     except (OSError, KeyError, ValueError) as exc:
-        raise ValueError(f"{run_dir}/history.json (written by `dlo policy train`) is missing or unreadable: {exc}")
+        raise ValueError(
+            f"{run_dir}/history.json (written by `dlo policy train`) is missing or unreadable: {exc}"
+        ) from exc
     if not history:
         raise ValueError(f"{run_dir}/history.json has no evaluations; train with --eval-every below --episodes")
     best = best_entry(history)
@@ -188,10 +209,15 @@ def plot_curve(history: list[dict], path: pathlib.Path, title: str) -> None:
     x = [h["episodes_trained"] for h in history]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     best = best_entry(history)
-    axes[0].plot(x, [100 * h["success_rate"] for h in history], marker="o",
-                 label=f"validation ({history[0].get('episodes', '?')} scenes, seed {VALIDATION_SEED})")
-    axes[0].plot([best["episodes_trained"]], [100 * best["success_rate"]], "r*", markersize=14,
-                 label="best: what --export ships")
+    axes[0].plot(
+        x,
+        [100 * h["success_rate"] for h in history],
+        marker="o",
+        label=f"validation ({history[0].get('episodes', '?')} scenes, seed {VALIDATION_SEED})",
+    )
+    axes[0].plot(
+        [best["episodes_trained"]], [100 * best["success_rate"]], "r*", markersize=14, label="best: what --export ships"
+    )
     axes[0].legend(fontsize=7, loc="lower right")
     axes[0].set(xlabel="episodes", ylabel="success rate [%]", title=title)
     axes[1].plot(x, [h["avg_distance_cm"] for h in history], marker="o", color="tab:orange")

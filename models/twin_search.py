@@ -57,7 +57,7 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -115,9 +115,16 @@ def gnn_error_by_flex(samples: int = 256, seed: int = 0, noise_m: float = 0.002,
     rel = f_hat / f - 1.0
     edges = np.quantile(f, np.linspace(0, 1, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
-    return [{"f_min_per_m": float(edges[b]), "f_max_per_m": float(edges[b + 1]),
-             "relative_bias": float(rel[which == b].mean()), "relative_std": float(rel[which == b].std()),
-             "abs_error_per_m": float(np.abs(f_hat - f)[which == b].mean())} for b in range(bins)]
+    return [
+        {
+            "f_min_per_m": float(edges[b]),
+            "f_max_per_m": float(edges[b + 1]),
+            "relative_bias": float(rel[which == b].mean()),
+            "relative_std": float(rel[which == b].std()),
+            "abs_error_per_m": float(np.abs(f_hat - f)[which == b].mean()),
+        }
+        for b in range(bins)
+    ]
 
 
 def _random_materials(rng, count):
@@ -125,8 +132,9 @@ def _random_materials(rng, count):
 
     log_ratio = rng.uniform(*np.log(PRESET_STIFFNESS_RATIO_RANGE), count)
     log_rho = rng.uniform(*np.log(SAMPLED_DENSITY_RANGE_KG_PER_M), count)
-    return [RopeMaterial(float(np.exp(a + b)), float(np.exp(b)), radius_m=ROPE_RADIUS_M)
-            for a, b in zip(log_ratio, log_rho)]
+    return [
+        RopeMaterial(float(np.exp(a + b)), float(np.exp(b)), radius_m=ROPE_RADIUS_M) for a, b in zip(log_ratio, log_rho)
+    ]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,8 +153,9 @@ class Knowledge:
     """f estimated by the GNN on the noisy estimation hang [1/m]."""
 
 
-def observe(scenes: dict, rng: np.random.Generator, uncertainty: Uncertainty = Uncertainty(),
-            estimator=None) -> list[Knowledge]:
+def observe(
+    scenes: dict, rng: np.random.Generator, uncertainty: Uncertainty = Uncertainty(), estimator=None
+) -> list[Knowledge]:
     """What a robot would know of each true scene (``DLOInsertionEnv.scenes``): noisy particles, the
     GNN's f on a noisy estimation hang of the true material, a noisy ring pose."""
     from models.flex_data import grasp_side_points
@@ -181,24 +190,35 @@ def material_gap(f_hat_per_m, uncertainty: Uncertainty = Uncertainty()) -> np.nd
     return uncertainty.elastica_gap * w
 
 
-def make_twins(know: Knowledge, count: int, rng: np.random.Generator,
-               uncertainty: Uncertainty = Uncertainty()) -> list[dict]:
+def make_twins(
+    know: Knowledge, count: int, rng: np.random.Generator, uncertainty: Uncertainty = Uncertainty()
+) -> list[dict]:
     """``count`` twin scenes (one dict each, ``set_scenes`` fields) of what the robot knows."""
     from models.flex_data import ratios_for_flexibility
 
     u = uncertainty
     table = _label_table()
-    log_f = (math.log(max(know.flexibility_per_m, 1e-6)) + rng.uniform(0.0, 1.0, count) * material_gap(
-        know.flexibility_per_m, u) + rng.normal(0.0, 1.0, count) * gnn_log_sigma(know.flexibility_per_m))
+    log_f = (
+        math.log(max(know.flexibility_per_m, 1e-6))
+        + rng.uniform(0.0, 1.0, count) * material_gap(know.flexibility_per_m, u)
+        + rng.normal(0.0, 1.0, count) * gnn_log_sigma(know.flexibility_per_m)
+    )
     ratio = ratios_for_flexibility(np.exp(log_f), table)
     rho = np.exp(rng.uniform(*np.log(SAMPLED_DENSITY_RANGE_KG_PER_M), count))
     centre = np.repeat(np.asarray(know.ring_centre_m, dtype=float)[None], count, axis=0)
     centre[:, [0, 2]] += rng.normal(0.0, u.ring_position_sigma_m, (count, 2))
     angle = know.ring_angle_rad + rng.normal(0.0, u.ring_angle_sigma_rad, count)
     head = head_x_estimate(know.rope_m)
-    return [{"ring_centre_m": centre[k], "ring_angle_rad": float(angle[k]), "ring_radius_m": know.ring_radius_m,
-             "materials": RopeMaterial(float(ratio[k] * rho[k]), float(rho[k]), radius_m=ROPE_RADIUS_M),
-             "head_x_m": head} for k in range(count)]
+    return [
+        {
+            "ring_centre_m": centre[k],
+            "ring_angle_rad": float(angle[k]),
+            "ring_radius_m": know.ring_radius_m,
+            "materials": RopeMaterial(float(ratio[k] * rho[k]), float(rho[k]), radius_m=ROPE_RADIUS_M),
+            "head_x_m": head,
+        }
+        for k in range(count)
+    ]
 
 
 @functools.lru_cache(maxsize=1)
@@ -250,8 +270,11 @@ class SearchConfig:
 
     def rollouts_per_decision(self) -> tuple[int, int]:
         """(screen only, full search) rollouts of one scene."""
-        rest = (self.explore_candidates * self.explore_twins + self.refine_candidates * self.refine_twins
-                + self.verify_candidates * self.verify_twins)
+        rest = (
+            self.explore_candidates * self.explore_twins
+            + self.refine_candidates * self.refine_twins
+            + self.verify_candidates * self.verify_twins
+        )
         return self.screen_twins, self.screen_twins + rest
 
 
@@ -309,8 +332,9 @@ class _Rollouts:
         if size not in self._envs:
             if len(self._envs) >= 6:
                 self._envs.pop(next(iter(self._envs)))
-            self._envs[size] = DLOInsertionEnv(size, TaskConfig(flexibility=Flexibility.NONE), primitive=self.primitive,
-                                               device=self.device)
+            self._envs[size] = DLOInsertionEnv(
+                size, TaskConfig(flexibility=Flexibility.NONE), primitive=self.primitive, device=self.device
+            )
         return self._envs[size]
 
     def run(self, twins: list[dict], actions: np.ndarray, between: Callable[[int], None]):
@@ -323,11 +347,15 @@ class _Rollouts:
             padded = size if size == self.batch_envs else int(16 * math.ceil(size / 16))
             idx = list(range(start, stop)) + [stop - 1] * (padded - size)
             env = self._env(padded)
-            env.set_scenes({"ring_centre_m": np.stack([twins[i]["ring_centre_m"] for i in idx]),
-                            "ring_angle_rad": np.array([twins[i]["ring_angle_rad"] for i in idx]),
-                            "ring_radius_m": np.array([twins[i]["ring_radius_m"] for i in idx]),
-                            "materials": [twins[i]["materials"] for i in idx],
-                            "head_x_m": np.array([twins[i]["head_x_m"] for i in idx])})
+            env.set_scenes(
+                {
+                    "ring_centre_m": np.stack([twins[i]["ring_centre_m"] for i in idx]),
+                    "ring_angle_rad": np.array([twins[i]["ring_angle_rad"] for i in idx]),
+                    "ring_radius_m": np.array([twins[i]["ring_radius_m"] for i in idx]),
+                    "materials": [twins[i]["materials"] for i in idx],
+                    "head_x_m": np.array([twins[i]["head_x_m"] for i in idx]),
+                }
+            )
             _, infos = env.step_batch(np.asarray(actions)[idx])
             success[start:stop] = [bool(i["success"]) for i in infos[:size]]
             distance[start:stop] = [float(i["avg_distance_cm"]) for i in infos[:size]]
@@ -377,9 +405,15 @@ class _Scene:
 class TwinSearch:
     """The twin searcher of one policy (trained with f) in one task layout."""
 
-    def __init__(self, policy, config: SearchConfig = SearchConfig(), uncertainty: Uncertainty = Uncertainty(),
-                 layout: str = "arm", plannable: Callable[[Knowledge, np.ndarray], bool] | None = None,
-                 device: str | None = None):
+    def __init__(
+        self,
+        policy,
+        config: SearchConfig = SearchConfig(),
+        uncertainty: Uncertainty = Uncertainty(),
+        layout: str = "arm",
+        plannable: Callable[[Knowledge, np.ndarray], bool] | None = None,
+        device: str | None = None,
+    ):
         from models.insertion_policy import observes_flexibility
 
         if not observes_flexibility(policy):
@@ -394,9 +428,13 @@ class TwinSearch:
         (so that a scene's decision does not depend on the batch it came in)."""
         import torch
 
-        obs = observation(np.stack([k.rope_m for k in knows]), np.stack([k.ring_centre_m for k in knows]),
-                          np.array([k.ring_angle_rad for k in knows]), np.array([k.ring_radius_m for k in knows]),
-                          np.array([k.flexibility_per_m for k in knows]))
+        obs = observation(
+            np.stack([k.rope_m for k in knows]),
+            np.stack([k.ring_centre_m for k in knows]),
+            np.array([k.ring_angle_rad for k in knows]),
+            np.array([k.ring_radius_m for k in knows]),
+            np.array([k.flexibility_per_m for k in knows]),
+        )
         actor = self.policy.actor
         means, stds = [], []
         with torch.inference_mode():  # one scene at a time: a batch's matmul rounds differently
@@ -411,19 +449,26 @@ class TwinSearch:
         fresh twins of what the robot knows (the Policy panel's Preflight on the search's twins)."""
         rng = np.random.default_rng([int(seed), 64])
         scenes = make_twins(know, int(twins), rng, self.uncertainty)
-        s, d = self._rollouts.run(scenes, np.repeat(np.asarray(action, float)[None], len(scenes), axis=0),
-                                  lambda done: None)
-        return {"success_rate": float(s.mean()), "interval": wilson(s.sum(), len(s)),
-                "avg_distance_cm": float(d.mean()), "twins": len(s)}
+        s, d = self._rollouts.run(
+            scenes, np.repeat(np.asarray(action, float)[None], len(scenes), axis=0), lambda done: None
+        )
+        return {
+            "success_rate": float(s.mean()),
+            "interval": wilson(s.sum(), len(s)),
+            "avg_distance_cm": float(d.mean()),
+            "twins": len(s),
+        }
 
     # ---- the search -----------------------------------------------------------------------------
-    def decide(self, know: Knowledge, seed: int = 0, time_budget_s: float | None = None, progress=None,
-               cancelled=None) -> Decision:
+    def decide(
+        self, know: Knowledge, seed: int = 0, time_budget_s: float | None = None, progress=None, cancelled=None
+    ) -> Decision:
         """The primitive to execute for one scene (see the module docstring)."""
         return self.decide_batch([know], [seed], time_budget_s, progress, cancelled)[0]
 
-    def decide_batch(self, knows: list[Knowledge], seeds, time_budget_s: float | None = None, progress=None,
-                     cancelled=None) -> list[Decision]:
+    def decide_batch(
+        self, knows: list[Knowledge], seeds, time_budget_s: float | None = None, progress=None, cancelled=None
+    ) -> list[Decision]:
         """``decide`` for many scenes at once (their rollouts share batched simulations); scene k's
         result depends only on its knowledge and seeds[k], not on the others in the batch."""
         t0 = time.perf_counter()
@@ -450,8 +495,9 @@ class TwinSearch:
             if not jobs:
                 return
             t = time.perf_counter()
-            s, d = self._rollouts.run([sc.twins[k] for sc, _, k in jobs],
-                                      np.stack([sc.actions[c] for sc, c, _ in jobs]), between)
+            s, d = self._rollouts.run(
+                [sc.twins[k] for sc, _, k in jobs], np.stack([sc.actions[c] for sc, c, _ in jobs]), between
+            )
             done[0] += len(jobs)
             rate[0] = (time.perf_counter() - t) / len(jobs)
             for (sc, c, k), si, di in zip(jobs, s, d):
@@ -491,7 +537,7 @@ class TwinSearch:
             stage[0] = "refine"
             jobs = []
             for sc in active:
-                order = self._ranked(sc)[:cfg.elite]
+                order = self._ranked(sc)[: cfg.elite]
                 elite = np.stack([sc.actions[c] for c in order])
                 mu, sd = elite.mean(0), np.maximum(elite.std(0), cfg.min_refine_sigma)
                 for a in mu + sd * sc.rng.standard_normal((cfg.refine_candidates, ACTION_DIM)):
@@ -529,17 +575,21 @@ class TwinSearch:
 
             members = family()
             pick = sc.rng.choice(len(members), size=min(cfg.family_members, len(members)), replace=False)
-            parts.append(np.concatenate([hang_and_lower_actions(np.array([sc.know.ring_angle_rad]), *members[i])
-                                         for i in pick]).astype(float))
+            parts.append(
+                np.concatenate(
+                    [hang_and_lower_actions(np.array([sc.know.ring_angle_rad]), *members[i]) for i in pick]
+                ).astype(float)
+            )
             n_family = len(pick)
         rest = max(cfg.explore_candidates - cfg.policy_samples - n_family, 0)
         uniform = int(round(cfg.uniform_fraction * rest))
         parts.append(sc.actions[0] + cfg.local_sigma * sc.rng.standard_normal((rest - uniform, ACTION_DIM)))
         parts.append(sc.rng.uniform(-1.0, 1.0, (uniform, ACTION_DIM)))
-        return np.concatenate(parts)[:cfg.explore_candidates]
+        return np.concatenate(parts)[: cfg.explore_candidates]
 
     def _ranked(self, sc: _Scene, smoothed: bool = False) -> list[int]:
         """Candidates best first: (success, distance) over their twins, or the smoothed score."""
+
         def key(c):
             s, d, _ = sc.rate(c)
             return (sc.smoothed(c) if smoothed else s, s, d)
@@ -570,17 +620,28 @@ class TwinSearch:
                 chosen = c
                 break
         rates = [sc.rate(c) for c in range(len(sc.actions))]
-        common = dict(policy_action=sc.actions[0], candidates=np.stack(sc.actions),
-                      candidate_success=np.array([r[0] for r in rates]),
-                      candidate_twins=np.array([r[2] for r in rates]),
-                      rollouts=int(sum(len(r) for r in sc.results)), seconds=seconds, stages=list(sc.stages),
-                      plan_checks=len(sc.plan_ok) if self.plannable else 0,
-                      plan_refusals=sum(not ok for ok in sc.plan_ok.values()))
+        common = dict(
+            policy_action=sc.actions[0],
+            candidates=np.stack(sc.actions),
+            candidate_success=np.array([r[0] for r in rates]),
+            candidate_twins=np.array([r[2] for r in rates]),
+            rollouts=int(sum(len(r) for r in sc.results)),
+            seconds=seconds,
+            stages=list(sc.stages),
+            plan_checks=len(sc.plan_ok) if self.plannable else 0,
+            plan_refusals=sum(not ok for ok in sc.plan_ok.values()),
+        )
         if chosen is None:
             return Decision(None, 0.0, (0.0, 1.0), 0, "none", **common)
         s, _, n = sc.rate(chosen, twins if chosen in sc.verified or sc.done else None)
-        return Decision(sc.actions[chosen].astype(np.float32), s, wilson(s * n, n), n,
-                        "policy" if chosen == 0 else "search", **common)
+        return Decision(
+            sc.actions[chosen].astype(np.float32),
+            s,
+            wilson(s * n, n),
+            n,
+            "policy" if chosen == 0 else "search",
+            **common,
+        )
 
 
 class EvalSearcher:
@@ -612,11 +673,11 @@ class EvalSearcher:
         seeds = [self.seed * 1_000_003 + self.batch * 4096 + e for e in range(len(knows))]
         decisions = self.search.decide_batch(knows, seeds)
         f = true_flexibility(env.scenes["materials"])
-        self._pending = [(d, k, float(fe), float(th)) for d, k, fe, th in
-                         zip(decisions, knows, f, env.scenes["ring_angle_rad"])]
+        self._pending = [
+            (d, k, float(fe), float(th)) for d, k, fe, th in zip(decisions, knows, f, env.scenes["ring_angle_rad"])
+        ]
         self.batch += 1
-        return np.stack([d.action if d.action is not None else d.policy_action
-                         for d in decisions]).astype(np.float32)
+        return np.stack([d.action if d.action is not None else d.policy_action for d in decisions]).astype(np.float32)
 
     def on_step(self, infos: list[dict]) -> list[dict]:
         import json
@@ -626,22 +687,44 @@ class EvalSearcher:
             if d.action is None:
                 info = {**info, "success": False, "unplannable": True}
             out.append(info)
-            lines.append(json.dumps({
-                "batch": self.batch - 1, "f_true_per_m": f, "f_estimate_per_m": k.flexibility_per_m,
-                "ring_angle_rad": theta, "source": d.source, "success": bool(info["success"]),
-                "avg_distance_cm": float(info["avg_distance_cm"]), "predicted_success": d.predicted_success,
-                "twins": d.twins, "rollouts": d.rollouts, "candidates": len(d.candidates), "stages": d.stages,
-                "plan_checks": d.plan_checks, "plan_refusals": d.plan_refusals,
-                "batch_seconds": d.seconds}))
+            lines.append(
+                json.dumps(
+                    {
+                        "batch": self.batch - 1,
+                        "f_true_per_m": f,
+                        "f_estimate_per_m": k.flexibility_per_m,
+                        "ring_angle_rad": theta,
+                        "source": d.source,
+                        "success": bool(info["success"]),
+                        "avg_distance_cm": float(info["avg_distance_cm"]),
+                        "predicted_success": d.predicted_success,
+                        "twins": d.twins,
+                        "rollouts": d.rollouts,
+                        "candidates": len(d.candidates),
+                        "stages": d.stages,
+                        "plan_checks": d.plan_checks,
+                        "plan_refusals": d.plan_refusals,
+                        "batch_seconds": d.seconds,
+                    }
+                )
+            )
         if self.log_path is not None:
             with open(self.log_path, "a") as fh:
                 fh.write("\n".join(lines) + "\n")
         return out
 
 
-def bench(scenes: int = 16, seed: int = 4242, theta: str = "rand", policy_path=None, layout: str = "arm",
-          device: str | None = None, plannable=None, config: SearchConfig = SearchConfig(),
-          time_budget_s: float | None = None) -> dict:
+def bench(
+    scenes: int = 16,
+    seed: int = 4242,
+    theta: str = "rand",
+    policy_path=None,
+    layout: str = "arm",
+    device: str | None = None,
+    plannable=None,
+    config: SearchConfig = SearchConfig(),
+    time_budget_s: float | None = None,
+) -> dict:
     """Seconds per decision (observation to chosen primitive) over ``scenes`` scenes drawn as the
     evaluation draws them (1 cm ring; a seed that is not Table II's), one ``decide`` at a time after
     one warm-up: what `dlo bench search` prints."""
@@ -651,9 +734,12 @@ def bench(scenes: int = 16, seed: int = 4242, theta: str = "rand", policy_path=N
     from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, true_flexibility
 
     policy = load_policy(policy_path or DEFAULT_POLICY_PATH, expect_flexibility=True, expect_layout=layout)
-    env = DLOInsertionEnv(scenes, TaskConfig(theta=theta, flexibility=Flexibility.GIVEN),
-                          primitive=layout_config(layout),
-                          flexibility_fn=true_flexibility)
+    env = DLOInsertionEnv(
+        scenes,
+        TaskConfig(theta=theta, flexibility=Flexibility.GIVEN),
+        primitive=layout_config(layout),
+        flexibility_fn=true_flexibility,
+    )
     env.reset_batch(seed=seed, options={"ring_radius_m": 0.01})
     knows = observe(env.scenes, np.random.default_rng([seed, 1616]), estimator=load_estimator("gnn"))
     search = TwinSearch(policy, config, layout=layout, plannable=plannable, device=device)
@@ -664,21 +750,32 @@ def bench(scenes: int = 16, seed: int = 4242, theta: str = "rand", policy_path=N
     rolls = np.array([d.rollouts for d in decisions])
     searched = np.array([len(d.stages) > 1 for d in decisions])
     screen_n, full_n = config.rollouts_per_decision()
-    return {"benchmark": "search", "device": device or "cpu", "layout": layout, "theta": theta, "decisions": scenes,
-            "seconds_median": float(np.median(secs)), "seconds_max": float(secs.max()),
-            "seconds_median_searched": float(np.median(secs[searched])) if searched.any() else None,
-            "searched_fraction": float(searched.mean()),
-            "rollouts_median": float(np.median(rolls)), "rollouts_max": int(rolls.max()),
-            "rollouts_per_s": float(rolls.sum() / secs.sum()),
-            "candidates_max": int(max(len(d.candidates) for d in decisions)),
-            "twins_screen": config.screen_twins, "twins_verify": config.verify_twins,
-            "rollouts_per_decision": {"screen_only": screen_n, "full_search": full_n},
-            "plan_checks_max": int(max(d.plan_checks for d in decisions)),
-            "time_budget_s": time_budget_s, "load_average_1_5_15": [list(load_before), list(os.getloadavg())]}
+    return {
+        "benchmark": "search",
+        "device": device or "cpu",
+        "layout": layout,
+        "theta": theta,
+        "decisions": scenes,
+        "seconds_median": float(np.median(secs)),
+        "seconds_max": float(secs.max()),
+        "seconds_median_searched": float(np.median(secs[searched])) if searched.any() else None,
+        "searched_fraction": float(searched.mean()),
+        "rollouts_median": float(np.median(rolls)),
+        "rollouts_max": int(rolls.max()),
+        "rollouts_per_s": float(rolls.sum() / secs.sum()),
+        "candidates_max": int(max(len(d.candidates) for d in decisions)),
+        "twins_screen": config.screen_twins,
+        "twins_verify": config.verify_twins,
+        "rollouts_per_decision": {"screen_only": screen_n, "full_search": full_n},
+        "plan_checks_max": int(max(d.plan_checks for d in decisions)),
+        "time_budget_s": time_budget_s,
+        "load_average_1_5_15": [list(load_before), list(os.getloadavg())],
+    }
 
 
-def log_by_flexibility(log_path, theta: str = "rand", episodes: int = 512, seed: int = 12345, bins: int = 5,
-                       ring_radius_m: float = 0.01) -> dict:
+def log_by_flexibility(
+    log_path, theta: str = "rand", episodes: int = 512, seed: int = 12345, bins: int = 5, ring_radius_m: float = 0.01
+) -> dict:
     """Success per fifth (``bins``) of f of the scenes an ``EvalSearcher`` log holds so far, the bins
     being the quantiles of the full evaluation's ``episodes`` scenes (what `dlo policy eval --by-flex`
     cuts), so that a run still going reports the same bins it will end with."""
@@ -692,10 +789,20 @@ def log_by_flexibility(log_path, theta: str = "rand", episodes: int = 512, seed:
     f = np.array([r["f_true_per_m"] for r in rows])
     s = np.array([r["success"] for r in rows], dtype=bool)
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
-    return {"log": str(log_path), "scenes_done": len(rows), "of": episodes,
-            "success_rate": float(s.mean()) if len(s) else None,
-            "sources": {k: sum(r["source"] == k for r in rows) for k in ("policy", "search", "none")},
-            "predicted_success_mean": float(np.mean([r["predicted_success"] for r in rows])) if rows else None,
-            "by_flexibility": [{"f_min_per_m": float(edges[b]), "f_max_per_m": float(edges[b + 1]),
-                                "success_rate": float(s[which == b].mean()) if np.any(which == b) else None,
-                                "episodes": int((which == b).sum())} for b in range(bins)]}
+    return {
+        "log": str(log_path),
+        "scenes_done": len(rows),
+        "of": episodes,
+        "success_rate": float(s.mean()) if len(s) else None,
+        "sources": {k: sum(r["source"] == k for r in rows) for k in ("policy", "search", "none")},
+        "predicted_success_mean": float(np.mean([r["predicted_success"] for r in rows])) if rows else None,
+        "by_flexibility": [
+            {
+                "f_min_per_m": float(edges[b]),
+                "f_max_per_m": float(edges[b + 1]),
+                "success_rate": float(s[which == b].mean()) if np.any(which == b) else None,
+                "episodes": int((which == b).sum()),
+            }
+            for b in range(bins)
+        ],
+    }

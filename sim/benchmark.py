@@ -51,8 +51,9 @@ class BenchResult:
         return dataclasses.asdict(self)
 
 
-def make_standard_batch(envs: int, device: str | None = None, threads: int | None = None,
-                        timing: Timing = Timing()) -> tuple[BatchedRopeSim, np.ndarray]:
+def make_standard_batch(
+    envs: int, device: str | None = None, threads: int | None = None, timing: Timing = Timing()
+) -> tuple[BatchedRopeSim, np.ndarray]:
     """A simulator holding the standard scene in every environment, and its gripper trajectory."""
     sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing)
     names = list(PRESETS)
@@ -67,8 +68,9 @@ WORKLOADS = ("standard", "insertion")
 INSERTION_SEED = 0
 
 
-def make_insertion_batch(envs: int, device: str | None = None, threads: int | None = None,
-                         seed: int = INSERTION_SEED) -> tuple[BatchedRopeSim, np.ndarray, np.ndarray]:
+def make_insertion_batch(
+    envs: int, device: str | None = None, threads: int | None = None, seed: int = INSERTION_SEED
+) -> tuple[BatchedRopeSim, np.ndarray, np.ndarray]:
     """The task's simulator with seeded random scenes and grasps, its start state and trajectories."""
     from sim.env import DLOInsertionEnv  # the task's scene sampling, imported only for this workload
     from sim.primitive import ACTION_DIM, primitive_trajectory
@@ -80,15 +82,17 @@ def make_insertion_batch(envs: int, device: str | None = None, threads: int | No
         sim.set_threads(threads)
     scenes = env.scenes
     actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (envs, ACTION_DIM))
-    grasp, poses, _ = primitive_trajectory(actions, env._start, scenes["ring_centre_m"],
-                                           scenes["ring_angle_rad"], env.timing.frame_dt_s, env.primitive)
+    grasp, poses, _ = primitive_trajectory(
+        actions, env._start, scenes["ring_centre_m"], scenes["ring_angle_rad"], env.timing.frame_dt_s, env.primitive
+    )
     for g in np.unique(grasp):
         sim.set_grasp(int(g), True, env_ids=np.flatnonzero(grasp == g))
     return sim, env._start.copy(), poses
 
 
-def bench_rollouts(envs: int, device: str | None = None, threads: int | None = None,
-                   repeats: int = 3, workload: str = "standard") -> BenchResult:
+def bench_rollouts(
+    envs: int, device: str | None = None, threads: int | None = None, repeats: int = 3, workload: str = "standard"
+) -> BenchResult:
     if workload == "standard":
         sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
         start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
@@ -113,10 +117,16 @@ def bench_rollouts(envs: int, device: str | None = None, threads: int | None = N
     substeps = frames * sim.timing.substeps * envs
     solves = float(sim.solves.numpy().sum())
     return BenchResult(
-        device=str(sim.device), envs=envs, threads=sim.threads, rollouts_per_s=envs / best,
-        sim_seconds_per_s=envs * sim_seconds / best, seconds_per_rollout_batch=best,
-        max_stretch_ratio=float(result.max_stretch_ratio.max()), diverged=int(result.diverged.sum()),
+        device=str(sim.device),
+        envs=envs,
+        threads=sim.threads,
+        rollouts_per_s=envs / best,
+        sim_seconds_per_s=envs * sim_seconds / best,
+        seconds_per_rollout_batch=best,
+        max_stretch_ratio=float(result.max_stretch_ratio.max()),
+        diverged=int(result.diverged.sum()),
         solves_per_substep=float(sim.solves.numpy().sum() / substeps),
         splits_per_substep=float(sim.splits.numpy().sum() / substeps),
-        workload=workload, us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
+        workload=workload,
+        us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
     )

@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Callable
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
 
 from sim.insertion import insertion_metrics
-from sim.materials import (PRESET_STIFFNESS_RATIO_RANGE, SAMPLED_DENSITY_RANGE_KG_PER_M, SEGMENT_LENGTH_M,
-                           RopeMaterial)
+from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, SAMPLED_DENSITY_RANGE_KG_PER_M, SEGMENT_LENGTH_M, RopeMaterial
 from sim.primitive import ACTION_DIM, PrimitiveConfig, primitive_trajectory
 from sim.ring import Ring
 from sim.rope_sim import BatchedRopeSim, Timing, straight_rope
@@ -72,7 +71,7 @@ class Flexibility(str, enum.Enum):
         return self.value
 
     @classmethod
-    def parse(cls, word) -> "Flexibility":
+    def parse(cls, word) -> Flexibility:
         """The setting a word of any spelling in use names; ValueError naming the choices."""
         if isinstance(word, cls):
             return word
@@ -87,7 +86,7 @@ class Flexibility(str, enum.Enum):
         return self is not Flexibility.NONE
 
     @property
-    def trained(self) -> "Flexibility":
+    def trained(self) -> Flexibility:
         """The input a policy shown this was trained with (Random f shows random f to a policy
         trained with f; training never sees random f)."""
         return Flexibility.GIVEN if self is Flexibility.RANDOM else self
@@ -103,8 +102,13 @@ class Flexibility(str, enum.Enum):
         return {Flexibility.GIVEN: "true", Flexibility.NONE: "none", Flexibility.RANDOM: "random"}[self]
 
 
-_FLEXIBILITY_WORDS = {"given": Flexibility.GIVEN, "true": Flexibility.GIVEN, "none": Flexibility.NONE,
-                      "false": Flexibility.NONE, "random": Flexibility.RANDOM}
+_FLEXIBILITY_WORDS = {
+    "given": Flexibility.GIVEN,
+    "true": Flexibility.GIVEN,
+    "none": Flexibility.NONE,
+    "false": Flexibility.NONE,
+    "random": Flexibility.RANDOM,
+}
 
 
 def observation_dim(with_flexibility: bool) -> int:
@@ -119,8 +123,13 @@ def observation_has_flexibility(dim: int) -> bool:
     return int(dim) == observation_dim(True)
 
 
-def observation(rope_m: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
-                ring_radius_m: np.ndarray, flexibility_per_m: np.ndarray | None = None) -> np.ndarray:
+def observation(
+    rope_m: np.ndarray,
+    ring_centre_m: np.ndarray,
+    ring_angle_rad: np.ndarray,
+    ring_radius_m: np.ndarray,
+    flexibility_per_m: np.ndarray | None = None,
+) -> np.ndarray:
     """Observations (E, obs_dim) float32 of ropes (E, n, 3) on the table and their rings.
 
     The one definition of what a policy sees; the workbench builds its policy input with it.
@@ -128,8 +137,15 @@ def observation(rope_m: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: n
     rope = np.asarray(rope_m, dtype=float)
     E = rope.shape[0]
     centre = np.asarray(ring_centre_m, dtype=float).reshape(E, 3)
-    ring = np.stack([centre[:, 0], centre[:, 2], np.asarray(ring_angle_rad, dtype=float).reshape(E),
-                     np.asarray(ring_radius_m, dtype=float).reshape(E) / RADIUS_REF_M], axis=1)
+    ring = np.stack(
+        [
+            centre[:, 0],
+            centre[:, 2],
+            np.asarray(ring_angle_rad, dtype=float).reshape(E),
+            np.asarray(ring_radius_m, dtype=float).reshape(E) / RADIUS_REF_M,
+        ],
+        axis=1,
+    )
     parts = [rope[:, :, [0, 2]].reshape(E, -1), ring]
     if flexibility_per_m is not None:
         parts.append(np.asarray(flexibility_per_m, dtype=float).reshape(E, 1) / F_REF_PER_M)
@@ -163,8 +179,9 @@ class TaskConfig:
 def table_rope(head_x_m: float) -> np.ndarray:
     """The rope as each episode starts: straight on the table from its head (towards the ring,
     +x) along -x, (n, 3) [m]; grasped from above at ``sim.primitive.GRASP_PITCH_RAD``."""
-    return straight_rope((float(head_x_m), 0.0, ROPE_RADIUS_M + 1e-4), (-1.0, 0.0, 0.0), NUM_PARTICLES,
-                         SEGMENT_LENGTH_M)
+    return straight_rope(
+        (float(head_x_m), 0.0, ROPE_RADIUS_M + 1e-4), (-1.0, 0.0, 0.0), NUM_PARTICLES, SEGMENT_LENGTH_M
+    )
 
 
 def observation_space(with_flexibility: bool) -> gym.spaces.Box:
@@ -182,15 +199,21 @@ class DLOInsertionEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, num_envs: int = 1, task: TaskConfig = TaskConfig(),
-                 primitive: PrimitiveConfig = PrimitiveConfig(), timing: Timing = Timing(),
-                 flexibility_fn: Callable[[list[RopeMaterial]], np.ndarray] | None = None,
-                 device: str | None = None):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        task: TaskConfig = TaskConfig(),
+        primitive: PrimitiveConfig = PrimitiveConfig(),
+        timing: Timing = Timing(),
+        flexibility_fn: Callable[[list[RopeMaterial]], np.ndarray] | None = None,
+        device: str | None = None,
+    ):
         if task.theta not in ("fix", "rand"):
             raise ValueError(f"theta = {task.theta!r}: choose 'fix' or 'rand'")
         if task.flexibility is Flexibility.GIVEN and flexibility_fn is None:
-            raise ValueError("flexibility='given' needs flexibility_fn(materials) -> f, e.g. "
-                             "models.flex_data.label_flexibility")
+            raise ValueError(
+                "flexibility='given' needs flexibility_fn(materials) -> f, e.g. models.flex_data.label_flexibility"
+            )
         self.num_envs = int(num_envs)
         self.task, self.primitive, self.timing = task, primitive, timing
         self.flexibility_fn = flexibility_fn
@@ -205,8 +228,11 @@ class DLOInsertionEnv(gym.Env):
         centre = np.zeros((E, 3))
         centre[:, 0] = t.ring_centre_m[0] + rng.uniform(-t.ring_box_half_m, t.ring_box_half_m, E)
         centre[:, 2] = t.ring_centre_m[1] + rng.uniform(-t.ring_box_half_m, t.ring_box_half_m, E)
-        angle = (np.full(E, np.pi / 2) if t.theta == "fix"
-                 else rng.uniform(*options.get("ring_angle_range_rad", THETA_RANGE_RAD), E))
+        angle = (
+            np.full(E, np.pi / 2)
+            if t.theta == "fix"
+            else rng.uniform(*options.get("ring_angle_range_rad", THETA_RANGE_RAD), E)
+        )
         radius = rng.uniform(*t.ring_radius_range_m, E)
         if "ring_radius_m" in options:
             radius[:] = float(options["ring_radius_m"])
@@ -214,10 +240,16 @@ class DLOInsertionEnv(gym.Env):
         log_rho = rng.uniform(*np.log(t.linear_density_range_kg_per_m), E)
         log_ei = log_ratio + log_rho
         head_x = t.rope_head_x_m + rng.uniform(-t.rope_shift_half_m, t.rope_shift_half_m, E)
-        materials = [RopeMaterial(float(np.exp(a)), float(np.exp(b)), radius_m=ROPE_RADIUS_M)
-                     for a, b in zip(log_ei, log_rho)]
-        scenes = {"ring_centre_m": centre, "ring_angle_rad": angle, "ring_radius_m": radius,
-                  "materials": materials, "head_x_m": head_x}
+        materials = [
+            RopeMaterial(float(np.exp(a)), float(np.exp(b)), radius_m=ROPE_RADIUS_M) for a, b in zip(log_ei, log_rho)
+        ]
+        scenes = {
+            "ring_centre_m": centre,
+            "ring_angle_rad": angle,
+            "ring_radius_m": radius,
+            "materials": materials,
+            "head_x_m": head_x,
+        }
         if t.flexibility is Flexibility.RANDOM:
             scenes["flexibility"] = rng.uniform(*F_RANGE_PER_M, E)
         elif t.flexibility is Flexibility.GIVEN:
@@ -228,17 +260,28 @@ class DLOInsertionEnv(gym.Env):
         start = np.zeros((self.num_envs, NUM_PARTICLES, 3))
         for e, material in enumerate(scenes["materials"]):
             self.sim.set_material(material, SEGMENT_LENGTH_M, env_ids=e, upload=False)
-            self.sim.set_ring(Ring(centre_m=tuple(scenes["ring_centre_m"][e]),
-                                   angle_rad=float(scenes["ring_angle_rad"][e]),
-                                   inner_radius_m=float(scenes["ring_radius_m"][e])), env_ids=e, upload=False)
+            self.sim.set_ring(
+                Ring(
+                    centre_m=tuple(scenes["ring_centre_m"][e]),
+                    angle_rad=float(scenes["ring_angle_rad"][e]),
+                    inner_radius_m=float(scenes["ring_radius_m"][e]),
+                ),
+                env_ids=e,
+                upload=False,
+            )
             start[e] = table_rope(scenes["head_x_m"][e])
         self.sim.upload()
         return start
 
     def _observe(self) -> np.ndarray:
         s = self._scenes
-        return observation(self._start, s["ring_centre_m"], s["ring_angle_rad"], s["ring_radius_m"],
-                           s.get("flexibility") if self.task.flexibility.observed else None)
+        return observation(
+            self._start,
+            s["ring_centre_m"],
+            s["ring_angle_rad"],
+            s["ring_radius_m"],
+            s.get("flexibility") if self.task.flexibility.observed else None,
+        )
 
     @property
     def scenes(self) -> dict:
@@ -264,8 +307,11 @@ class DLOInsertionEnv(gym.Env):
         for m in s["materials"]:
             m.validated()
         for e in range(E):  # the same checks as the simulator's, before anything is uploaded
-            Ring(centre_m=tuple(s["ring_centre_m"][e]), angle_rad=float(s["ring_angle_rad"][e]),
-                 inner_radius_m=float(s["ring_radius_m"][e])).validated(ROPE_RADIUS_M)
+            Ring(
+                centre_m=tuple(s["ring_centre_m"][e]),
+                angle_rad=float(s["ring_angle_rad"][e]),
+                inner_radius_m=float(s["ring_radius_m"][e]),
+            ).validated(ROPE_RADIUS_M)
         self._scenes = s
         self._start = self._apply_scenes(s)
         return self._observe()
@@ -284,8 +330,9 @@ class DLOInsertionEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         act = np.asarray(actions, dtype=float).reshape(self.num_envs, ACTION_DIM)
         s = self._scenes
-        grasp, poses, decoded = primitive_trajectory(act, self._start, s["ring_centre_m"], s["ring_angle_rad"],
-                                                     self.timing.frame_dt_s, self.primitive)
+        grasp, poses, decoded = primitive_trajectory(
+            act, self._start, s["ring_centre_m"], s["ring_angle_rad"], self.timing.frame_dt_s, self.primitive
+        )
         for g in np.unique(grasp):  # the grasp index is per-env data of the model
             self.sim.set_grasp(int(g), True, env_ids=np.flatnonzero(grasp == g))
         self.sim.set_positions(self._start)
@@ -294,11 +341,22 @@ class DLOInsertionEnv(gym.Env):
         rewards = np.zeros(self.num_envs)
         for e in range(self.num_envs):
             if result.diverged[e]:
-                info = {"success": False, "diverged": True, "reward": -10.0, "avg_distance_cm": -100.0,
-                        "reward_terms": {"divergence": -10.0}}
+                info = {
+                    "success": False,
+                    "diverged": True,
+                    "reward": -10.0,
+                    "avg_distance_cm": -100.0,
+                    "reward_terms": {"divergence": -10.0},
+                }
             else:
-                info = insertion_metrics(result.positions_m[e], s["ring_centre_m"][e], s["ring_angle_rad"][e],
-                                         s["ring_radius_m"][e], 0.04, result.max_stretch_ratio[e])
+                info = insertion_metrics(
+                    result.positions_m[e],
+                    s["ring_centre_m"][e],
+                    s["ring_angle_rad"][e],
+                    s["ring_radius_m"][e],
+                    0.04,
+                    result.max_stretch_ratio[e],
+                )
                 info["diverged"] = False
             info["grasp_index"] = int(grasp[e])
             infos.append(info)

@@ -36,8 +36,9 @@ CLAMP_PLANE_NORMAL = np.array([0.0, 1.0, 0.0])
 """Normal of the gripper plane used by ``sim.statics`` (the world x-z plane)."""
 
 
-def project_to_gripper_plane(points_m: np.ndarray, normal=CLAMP_PLANE_NORMAL,
-                             origin_m: np.ndarray | None = None) -> np.ndarray:
+def project_to_gripper_plane(
+    points_m: np.ndarray, normal=CLAMP_PLANE_NORMAL, origin_m: np.ndarray | None = None
+) -> np.ndarray:
     """Equation (1): world points (..., n, 3) [m] -> gripper-plane [x_proj, y_proj] (..., n, 2) [m].
 
     ``normal`` must be horizontal (the paper's ``[x_n, y_n, 0]``); it is normalised here.
@@ -71,13 +72,14 @@ def flexibility(points_2d_m: np.ndarray, grasp_index: int) -> np.ndarray:
         raise ValueError(f"points must have shape (..., m, 2), got {q.shape}")
     i = int(grasp_index)
     if i < 0 or i + 3 >= q.shape[-2]:
-        raise ValueError(f"equation (2) at grasp index {i} needs particles {i}..{i + 3}, "
-                         f"but only {q.shape[-2]} were given")
+        raise ValueError(
+            f"equation (2) at grasp index {i} needs particles {i}..{i + 3}, but only {q.shape[-2]} were given"
+        )
     x, y = q[..., 0], q[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
         s_near = _slope(x, y, i + 1, i)
         s_far = _slope(x, y, i + 3, i + 1)
-        return -(s_far - s_near) / ((x[..., i + 1] - x[..., i]) * (1.0 + s_near ** 2) ** 1.5)
+        return -(s_far - s_near) / ((x[..., i + 1] - x[..., i]) * (1.0 + s_near**2) ** 1.5)
 
 
 def rope_flexibility(positions_m: np.ndarray, grasp_index: int, normal=CLAMP_PLANE_NORMAL) -> np.ndarray:

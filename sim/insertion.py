@@ -38,8 +38,14 @@ def _crosses_inside(u: np.ndarray, rho: np.ndarray, plane_u: float, radius: floa
     return bool(rho_cross < radius)
 
 
-def insertion_metrics(positions_m: np.ndarray, ring_centre_m, ring_angle_rad: float, inner_radius_m: float,
-                      depth_m: float, max_stretch_ratio: float) -> dict:
+def insertion_metrics(
+    positions_m: np.ndarray,
+    ring_centre_m,
+    ring_angle_rad: float,
+    inner_radius_m: float,
+    depth_m: float,
+    max_stretch_ratio: float,
+) -> dict:
     """Metrics and reward terms for one rope (n, 3) and its ring."""
     p = np.asarray(positions_m, dtype=float)
     c = np.asarray(ring_centre_m, dtype=float)
@@ -65,9 +71,13 @@ def insertion_metrics(positions_m: np.ndarray, ring_centre_m, ring_angle_rad: fl
         "stretch_penalty": STRETCH_PENALTY if max_stretch_ratio >= STRETCH_PENALTY_RATIO else 0.0,
     }
     return {
-        "rope_in": rope_in, "rope_out": rope_out, "success": rope_out,
-        "d_ceil_m": d_ceil, "d_floor_m": d_floor,
+        "rope_in": rope_in,
+        "rope_out": rope_out,
+        "success": rope_out,
+        "d_ceil_m": d_ceil,
+        "d_floor_m": d_floor,
         "avg_distance_cm": 100.0 * (d_floor if rope_out else -d_floor),
         "max_stretch_ratio": float(max_stretch_ratio),
-        "reward_terms": terms, "reward": float(sum(terms.values())),
+        "reward_terms": terms,
+        "reward": float(sum(terms.values())),
     }

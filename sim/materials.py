@@ -41,11 +41,10 @@ class RopeMaterial:
     friction: float = 0.4
     """Coulomb friction coefficient against the table and the ring [-]."""
 
-    def validated(self) -> "RopeMaterial":
+    def validated(self) -> RopeMaterial:
         """Return self after checking every field; raise ValueError naming the bad one."""
         check_range("bend_stiffness_nm2", self.bend_stiffness_nm2, *BEND_STIFFNESS_RANGE_NM2, "N m^2")
-        check_range("linear_density_kg_per_m", self.linear_density_kg_per_m,
-                    *LINEAR_DENSITY_RANGE_KG_PER_M, "kg/m")
+        check_range("linear_density_kg_per_m", self.linear_density_kg_per_m, *LINEAR_DENSITY_RANGE_KG_PER_M, "kg/m")
         check_range("stretch_compliance_m_per_n", self.stretch_compliance_m_per_n, 0.0, 1.0, "m/N")
         check_range("radius_m", self.radius_m, *ROPE_RADIUS_RANGE_M, "m")
         check_range("damping_per_s", self.damping_per_s, 0.0, 100.0, "1/s")
@@ -66,8 +65,7 @@ def check_range(name: str, value: float, low: float, high: float, unit: str) -> 
 # EI spans iron wire (1e-2) to silk (1e-7): the flexibility range the estimators must cover.
 PRESETS: dict[str, RopeMaterial] = {
     "wire_rope": RopeMaterial(1.0e-2, 6.0e-3, radius_m=0.0015, friction=0.3),
-    "rubber_rope": RopeMaterial(6.0e-5, 2.0e-2, stretch_compliance_m_per_n=2.0e-4,
-                                radius_m=0.0025, friction=0.8),
+    "rubber_rope": RopeMaterial(6.0e-5, 2.0e-2, stretch_compliance_m_per_n=2.0e-4, radius_m=0.0025, friction=0.8),
     "thick_nylon": RopeMaterial(5.0e-4, 2.0e-2, radius_m=0.004),
     "medium_nylon": RopeMaterial(4.0e-5, 1.0e-2, radius_m=0.003),
     "thin_nylon": RopeMaterial(1.0e-5, 5.0e-3, radius_m=0.002),
@@ -78,7 +76,8 @@ PRESETS: dict[str, RopeMaterial] = {
 
 PRESET_STIFFNESS_RATIO_RANGE = (
     min(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()),
-    max(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()))
+    max(m.bend_stiffness_nm2 / m.linear_density_kg_per_m for m in PRESETS.values()),
+)
 """EI / rho [m^3/s^2] of the most and least flexible presets (silk, wire rope). A held inextensible
 rope's static shape depends on this ratio only, so sampled materials draw it in this range."""
 SAMPLED_DENSITY_RANGE_KG_PER_M = (1e-3, 2e-2)

@@ -95,10 +95,13 @@ LAYOUTS = {
     "arm": PrimitiveConfig(),
     "paper": PrimitiveConfig(
         layout="paper",
-        p0_s_range_m=(-0.30, -0.10), p0_t_range_m=(-0.10, 0.10),
-        pT_s_range_m=(-0.12, -0.02), pT_t_range_m=(-0.05, 0.05),
+        p0_s_range_m=(-0.30, -0.10),
+        p0_t_range_m=(-0.10, 0.10),
+        pT_s_range_m=(-0.12, -0.02),
+        pT_t_range_m=(-0.05, 0.05),
         min_gripper_height_m=0.02,
-        stop_at_entry_face=True),
+        stop_at_entry_face=True,
+    ),
 }
 """The two task layouts. paper: the action figure's two squares in the ring's frame, p0 a 20 cm
 square 10-30 cm before the ring's centre and pT a 10 cm square whose near side is the entry face
@@ -112,8 +115,10 @@ of two seeds never inserted once in 12,288 episodes)."""
 def layout_config(layout: str) -> PrimitiveConfig:
     """The primitive of a task layout by name ("arm" or "paper")."""
     if layout not in LAYOUTS:
-        raise ValueError(f"layout {layout!r}: choose one of {sorted(LAYOUTS)} (arm: what a Franka can do, "
-                         "the default; paper: SoftGym's picker as the paper uses it)")
+        raise ValueError(
+            f"layout {layout!r}: choose one of {sorted(LAYOUTS)} (arm: what a Franka can do, "
+            "the default; paper: SoftGym's picker as the paper uses it)"
+        )
     return LAYOUTS[layout]
 
 
@@ -151,8 +156,13 @@ def head_down_pitch(angle_rad: np.ndarray) -> np.ndarray:
     return GRASP_PITCH_RAD + wrap_angle(np.arctan2(a[..., 2], -a[..., 0]) - GRASP_PITCH_RAD)
 
 
-def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
-                  num_particles: int, config: PrimitiveConfig = PrimitiveConfig()) -> dict:
+def decode_action(
+    action: np.ndarray,
+    ring_centre_m: np.ndarray,
+    ring_angle_rad: np.ndarray,
+    num_particles: int,
+    config: PrimitiveConfig = PrimitiveConfig(),
+) -> dict:
     """Map actions (E, 7) in [-1, 1] to grasp indices and start/end poses (E, 4) in the world."""
     act = np.asarray(action, dtype=float).reshape(-1, ACTION_DIM)
     if not np.all(np.isfinite(act)):
@@ -161,8 +171,12 @@ def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad:
     angle = np.asarray(ring_angle_rad, dtype=float).reshape(-1)
     a, t = ring_plane_frame(angle)
     grasp = np.rint(_lerp(act[:, 0], (1, num_particles - 2))).astype(int)
-    p0 = centre + _lerp(act[:, 1], config.p0_s_range_m)[:, None] * a + _lerp(act[:, 2], config.p0_t_range_m)[:, None] * t
-    pT = centre + _lerp(act[:, 3], config.pT_s_range_m)[:, None] * a + _lerp(act[:, 4], config.pT_t_range_m)[:, None] * t
+    p0 = (
+        centre + _lerp(act[:, 1], config.p0_s_range_m)[:, None] * a + _lerp(act[:, 2], config.p0_t_range_m)[:, None] * t
+    )
+    pT = (
+        centre + _lerp(act[:, 3], config.pT_s_range_m)[:, None] * a + _lerp(act[:, 4], config.pT_t_range_m)[:, None] * t
+    )
     q0 = GRASP_PITCH_RAD + _lerp(act[:, 5], config.rotation_range_rad)
     qT = GRASP_PITCH_RAD + _lerp(act[:, 6], config.rotation_range_rad)
     start = np.concatenate([p0, q0[:, None]], axis=1)
@@ -173,8 +187,7 @@ def decode_action(action: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad:
     return {"grasp_index": grasp, "start_pose": start, "end_pose": end}
 
 
-def pd_trajectory(waypoints: np.ndarray, frame_dt_s: float,
-                  config: PrimitiveConfig = PrimitiveConfig()) -> np.ndarray:
+def pd_trajectory(waypoints: np.ndarray, frame_dt_s: float, config: PrimitiveConfig = PrimitiveConfig()) -> np.ndarray:
     """Track (E, K, 4) waypoints (the first is the initial pose), one phase per later waypoint.
 
     Returns poses (E, F + 1, 4) at frame boundaries. Velocities are clipped per frame to the
@@ -206,8 +219,13 @@ def pd_trajectory(waypoints: np.ndarray, frame_dt_s: float,
     return poses
 
 
-def stop_at_entry_face(poses: np.ndarray, ring_centre_m: np.ndarray, ring_angle_rad: np.ndarray,
-                       ring_depth_m: float, ring_outer_radius_m: float) -> np.ndarray:
+def stop_at_entry_face(
+    poses: np.ndarray,
+    ring_centre_m: np.ndarray,
+    ring_angle_rad: np.ndarray,
+    ring_depth_m: float,
+    ring_outer_radius_m: float,
+) -> np.ndarray:
     """Poses (E, F, 4) with every position inside the ring's cylinder (distance from the axis
     below the outer radius) and past its entry face (u > -depth / 2) moved back onto the face
     along the axis: the picker may touch the face, never enter the hole or the wall."""
@@ -221,10 +239,16 @@ def stop_at_entry_face(poses: np.ndarray, ring_centre_m: np.ndarray, ring_angle_
     return out
 
 
-def primitive_trajectory(action: np.ndarray, rope_positions_m: np.ndarray, ring_centre_m: np.ndarray,
-                         ring_angle_rad: np.ndarray, frame_dt_s: float,
-                         config: PrimitiveConfig = PrimitiveConfig(), ring_depth_m: float = 0.04,
-                         ring_outer_radius_m: float = 0.04):
+def primitive_trajectory(
+    action: np.ndarray,
+    rope_positions_m: np.ndarray,
+    ring_centre_m: np.ndarray,
+    ring_angle_rad: np.ndarray,
+    frame_dt_s: float,
+    config: PrimitiveConfig = PrimitiveConfig(),
+    ring_depth_m: float = 0.04,
+    ring_outer_radius_m: float = 0.04,
+):
     """Grasp indices (E,) and gripper poses (E, F + 1, 4) for actions on ropes lying on the table."""
     rope = np.asarray(rope_positions_m, dtype=float)
     decoded = decode_action(action, ring_centre_m, ring_angle_rad, rope.shape[1], config)

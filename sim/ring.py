@@ -53,15 +53,20 @@ class Ring:
     depth_m: float = 0.04
     """Length of the hole along its axis h [m]."""
 
-    def validated(self, rope_radius_m: float = 0.0) -> "Ring":
+    def validated(self, rope_radius_m: float = 0.0) -> Ring:
         """Check every field; the hole must leave room for a rope of the given radius."""
         for i, c in enumerate(self.centre_m):
             check_range(f"ring centre_m[{i}]", c, -5.0, 5.0, "m")
         check_range("ring angle_rad", self.angle_rad, *ANGLE_RANGE_RAD, "rad")
         low = max(INNER_RADIUS_RANGE_M[0], 1.5 * rope_radius_m)
         check_range("ring inner_radius_m", self.inner_radius_m, low, INNER_RADIUS_RANGE_M[1], "m")
-        check_range("ring outer_radius_m", self.outer_radius_m,
-                    max(OUTER_RADIUS_RANGE_M[0], self.inner_radius_m + 0.004), OUTER_RADIUS_RANGE_M[1], "m")
+        check_range(
+            "ring outer_radius_m",
+            self.outer_radius_m,
+            max(OUTER_RADIUS_RANGE_M[0], self.inner_radius_m + 0.004),
+            OUTER_RADIUS_RANGE_M[1],
+            "m",
+        )
         check_range("ring depth_m", self.depth_m, *DEPTH_RANGE_M, "m")
         return self
 
@@ -107,6 +112,9 @@ class Ring:
         import trimesh
 
         return trimesh.creation.annulus(
-            r_min=self.inner_radius_m, r_max=self.outer_radius_m, height=self.depth_m,
-            transform=self.world_from_ring(), sections=sections,
+            r_min=self.inner_radius_m,
+            r_max=self.outer_radius_m,
+            height=self.depth_m,
+            transform=self.world_from_ring(),
+            sections=sections,
         )

@@ -21,16 +21,26 @@ import numpy as np
 import warp as wp
 
 from sim import xpbd_kernels as K
-from sim.materials import (PARTICLE_COUNT_RANGE, SEGMENT_LENGTH_M, SEGMENT_LENGTH_RANGE_M, RopeMaterial,
-                           check_range)
+from sim.materials import PARTICLE_COUNT_RANGE, SEGMENT_LENGTH_M, SEGMENT_LENGTH_RANGE_M, RopeMaterial, check_range
 from sim.ring import Ring
 
 GRAVITY_M_PER_S2 = (0.0, 0.0, -9.81)
 TABLE_Z_M = 0.0
 
 
-FLOAT_FIELDS = ("rest_length", "inv_mass", "bend_compliance", "stretch_compliance", "radius", "damping",
-                "friction", "wall_step", "ring_inner", "ring_outer", "ring_depth")
+FLOAT_FIELDS = (
+    "rest_length",
+    "inv_mass",
+    "bend_compliance",
+    "stretch_compliance",
+    "radius",
+    "damping",
+    "friction",
+    "wall_step",
+    "ring_inner",
+    "ring_outer",
+    "ring_depth",
+)
 INT_FIELDS = ("ring_enabled", "grasp_index", "clamped")
 VEC3_FIELDS = ("ring_centre", "ring_axis")
 """The per-environment arrays of ``xpbd_kernels.RopeModel``."""
@@ -59,7 +69,8 @@ class SimulationDiverged(RuntimeError):
         super().__init__(
             f"simulation diverged in {len(self.env_ids)} environment(s) {self.env_ids[:8].tolist()}: "
             "positions became non-finite or left a 100 m box; reset those environments "
-            "(parameters are probably too extreme for the step size: raise Timing.substeps)")
+            "(parameters are probably too extreme for the step size: raise Timing.substeps)"
+        )
 
 
 @dataclasses.dataclass
@@ -87,8 +98,16 @@ def _alloc(shape, dtype, device):
     return wp.zeros(shape, dtype=dtype, device=device)
 
 
-_PARTICLE_SCRATCH = ("x_start", "v_start", "normal_1", "normal_2", "contact_depth", "correction", "warm_force",
-                     "x_kept")
+_PARTICLE_SCRATCH = (
+    "x_start",
+    "v_start",
+    "normal_1",
+    "normal_2",
+    "contact_depth",
+    "correction",
+    "warm_force",
+    "x_kept",
+)
 _SLOT_SCRATCH = ("jac",)
 """Fields of ``xpbd_kernels.StepScratch`` with a row per particle, and per block and particle slot;
 the others have one per segment (constraint block)."""
@@ -125,8 +144,15 @@ def _write(array, values: np.ndarray) -> None:
 class BatchedRopeSim:
     """E ropes advanced together by the direct-solve XPBD kernel of ``sim.xpbd_kernels``."""
 
-    def __init__(self, num_envs: int, num_particles: int = 40, *, device: str | None = None,
-                 timing: Timing = Timing(), threads: int | None = None):
+    def __init__(
+        self,
+        num_envs: int,
+        num_particles: int = 40,
+        *,
+        device: str | None = None,
+        timing: Timing = Timing(),
+        threads: int | None = None,
+    ):
         if num_envs < 1:
             raise ValueError(f"num_envs = {num_envs} must be at least 1")
         check_range("num_particles", num_particles, *PARTICLE_COUNT_RANGE, "")
@@ -158,8 +184,7 @@ class BatchedRopeSim:
         self._empty_record = wp.zeros((E, 0, n), dtype=wp.vec3, device=dev)
         self._rollout_buffers: dict = {}
         self._threads = max(1, min(threads or os.cpu_count() or 1, E)) if not dev.is_cuda else 1
-        self._pool = (concurrent.futures.ThreadPoolExecutor(self._threads)
-                      if self._threads > 1 else None)
+        self._pool = concurrent.futures.ThreadPoolExecutor(self._threads) if self._threads > 1 else None
         self._ring_wall = np.full(E, np.inf)
         self.set_material(RopeMaterial(1e-4, 1e-2))
         self.set_ring(None)
@@ -176,8 +201,7 @@ class BatchedRopeSim:
         if self._pool is not None:
             self._pool.shutdown()
         self._threads = max(1, min(threads or os.cpu_count() or 1, self.num_envs))
-        self._pool = (concurrent.futures.ThreadPoolExecutor(self._threads)
-                      if self._threads > 1 else None)
+        self._pool = concurrent.futures.ThreadPoolExecutor(self._threads) if self._threads > 1 else None
 
     def parameters(self) -> dict[str, np.ndarray]:
         """Copies of the per-environment parameters the kernel reads (inv_mass, bend_compliance,
@@ -191,8 +215,9 @@ class BatchedRopeSim:
             raise ValueError(f"env ids must be in [0, {self.num_envs - 1}], got {ids.tolist()[:8]}")
         return ids
 
-    def set_material(self, material: RopeMaterial, segment_length_m: float = SEGMENT_LENGTH_M, env_ids=None,
-                     upload: bool = True):
+    def set_material(
+        self, material: RopeMaterial, segment_length_m: float = SEGMENT_LENGTH_M, env_ids=None, upload: bool = True
+    ):
         """Set rope parameters for the given environments (all by default).
 
         ``upload=False`` defers the copy to the device until ``upload()`` (many envs at once)."""
@@ -200,10 +225,10 @@ class BatchedRopeSim:
         check_range("segment_length_m", segment_length_m, *SEGMENT_LENGTH_RANGE_M, "m")
         ids = self._env_ids(env_ids)
         h = self._host
-        l = float(segment_length_m)
-        h["rest_length"][ids] = l
-        h["inv_mass"][ids] = 1.0 / (material.linear_density_kg_per_m * l)
-        h["bend_compliance"][ids] = l / material.bend_stiffness_nm2
+        length_m = float(segment_length_m)
+        h["rest_length"][ids] = length_m
+        h["inv_mass"][ids] = 1.0 / (material.linear_density_kg_per_m * length_m)
+        h["bend_compliance"][ids] = length_m / material.bend_stiffness_nm2
         h["stretch_compliance"][ids] = material.stretch_compliance_m_per_n
         h["radius"][ids] = material.radius_m
         h["damping"][ids] = material.damping_per_s
@@ -283,8 +308,9 @@ class BatchedRopeSim:
         _write(self.v, v)
 
     # ---- time -------------------------------------------------------------------------------
-    def simulate(self, gripper_poses: np.ndarray, *, record_every: int = 0,
-                 on_divergence: str = "raise") -> RolloutResult:
+    def simulate(
+        self, gripper_poses: np.ndarray, *, record_every: int = 0, on_divergence: str = "raise"
+    ) -> RolloutResult:
         """Advance every environment through a gripper trajectory.
 
         gripper_poses: (E, F + 1, 4) or (F + 1, 4) poses (x, y, z, pitch_rad) at frame boundaries.
@@ -304,8 +330,11 @@ class BatchedRopeSim:
         key = (frames, record_every)
         if key not in self._rollout_buffers:
             gripper = _alloc((self.num_envs, frames + 1), wp.vec4, self.device)
-            record = (_alloc((self.num_envs, record_slots, self.num_particles), wp.vec3, self.device)
-                      if record_slots else self._empty_record)
+            record = (
+                _alloc((self.num_envs, record_slots, self.num_particles), wp.vec3, self.device)
+                if record_slots
+                else self._empty_record
+            )
             # control, record and (on CUDA) the captured graph, for one trajectory length at a time
             self._rollout_buffers = {key: [gripper, record, None]}
         entry = self._rollout_buffers[key]
@@ -338,16 +367,32 @@ class BatchedRopeSim:
             for offset, count in jobs:
                 self._launch(gripper, record, record_every, 0, frames, offset, count)
         else:
-            futures = [self._pool.submit(self._launch, gripper, record, record_every, 0, frames, o, c)
-                       for o, c in jobs]
+            futures = [self._pool.submit(self._launch, gripper, record, record_every, 0, frames, o, c) for o, c in jobs]
             for fut in futures:
                 fut.result()
 
     def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
         wp.launch(
-            K.simulate_frames, dim=env_count,
-            inputs=[self.model, self._scratch, gripper, frame_begin, frame_count, self.timing.substeps,
-                    self.timing.substep_dt_s, self.num_particles, env_offset, self.x, self.v,
-                    record, record_every, self.max_stretch, self.diverged, self.splits, self.solves],
+            K.simulate_frames,
+            dim=env_count,
+            inputs=[
+                self.model,
+                self._scratch,
+                gripper,
+                frame_begin,
+                frame_count,
+                self.timing.substeps,
+                self.timing.substep_dt_s,
+                self.num_particles,
+                env_offset,
+                self.x,
+                self.v,
+                record,
+                record_every,
+                self.max_stretch,
+                self.diverged,
+                self.splits,
+                self.solves,
+            ],
             device=self.device,
         )

@@ -29,8 +29,10 @@ class NotSettled(RuntimeError):
 
     def __init__(self, speed_m_per_s: float, max_time_s: float):
         self.speed_m_per_s, self.max_time_s = float(speed_m_per_s), float(max_time_s)
-        super().__init__(f"rope still moving at {speed_m_per_s:.2e} m/s after {max_time_s} s of simulated time; "
-                         "raise max_time_s or loosen speed_tol_m_per_s")
+        super().__init__(
+            f"rope still moving at {speed_m_per_s:.2e} m/s after {max_time_s} s of simulated time; "
+            "raise max_time_s or loosen speed_tol_m_per_s"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +52,7 @@ class HangSpec:
         """Rest length of the longer side of the rope from the clamp [m]."""
         return max(self.grasp_index, self.num_particles - 1 - self.grasp_index) * self.segment_length_m
 
-    def validated(self) -> "HangSpec":
+    def validated(self) -> HangSpec:
         """Return self after checking every field (before any simulation starts); raise ValueError
         naming the bad one. A rope that would stretch more than MAX_STATIC_STRAIN under its own
         weight is refused, naming stretch_compliance_m_per_n."""
@@ -66,13 +68,20 @@ class HangSpec:
             raise ValueError(
                 f"stretch_compliance_m_per_n = {m.stretch_compliance_m_per_n:g} m/N would stretch this rope by "
                 f"{100 * strain:.3g} % under its own weight; at most {100 * MAX_STATIC_STRAIN:g} % is a rope: give "
-                f"at most {limit:.3g} m/N (or a lower linear density)")
+                f"at most {limit:.3g} m/N (or a lower linear density)"
+            )
         return self
 
 
-def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time_s: float = 60.0,
-                   speed_tol_m_per_s: float = 1e-5, device: str | None = None,
-                   progress=None) -> np.ndarray:
+def settle_hanging(
+    specs: list[HangSpec],
+    *,
+    timing: Timing = Timing(),
+    max_time_s: float = 60.0,
+    speed_tol_m_per_s: float = 1e-5,
+    device: str | None = None,
+    progress=None,
+) -> np.ndarray:
     """Settle every spec (one environment each, batched) and return positions (E, n, 3) [m].
 
     Raises ValueError naming a bad field of a spec (``HangSpec.validated``) before simulating, and
@@ -95,8 +104,7 @@ def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time
         tangent = np.array([np.cos(s.clamp_angle_rad), 0.0, -np.sin(s.clamp_angle_rad)])
         height = max(s.clamp_height_m, (1 + MAX_STATIC_STRAIN) * s.reach_m() + TABLE_CLEARANCE_M)
         clamp = np.array([0.0, 0.0, height])
-        start[e] = straight_rope(clamp - s.grasp_index * s.segment_length_m * tangent, tangent, n,
-                                 s.segment_length_m)
+        start[e] = straight_rope(clamp - s.grasp_index * s.segment_length_m * tangent, tangent, n, s.segment_length_m)
         poses[e] = (*clamp, s.clamp_angle_rad)
     sim.set_positions(start)
     chunk_frames = 30
@@ -122,6 +130,6 @@ def settle_hanging(specs: list[HangSpec], *, timing: Timing = Timing(), max_time
 
 def clamp_plane_points(positions_m: np.ndarray, spec: HangSpec) -> np.ndarray:
     """[x, z] of particles grasp_index..n-1 in the clamp's vertical plane, origin at the clamp."""
-    p = np.asarray(positions_m)[spec.grasp_index:]
+    p = np.asarray(positions_m)[spec.grasp_index :]
     rel = p - p[0]
     return np.stack([rel[:, 0], rel[:, 2]], axis=-1)

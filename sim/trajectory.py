@@ -40,9 +40,13 @@ def waypoint_trajectory(waypoints: np.ndarray, durations_s, frame_dt_s: float) -
     return poses
 
 
-def standard_insertion(ring_centre_m=(0.15, 0.0, 0.15), rope_start_x_m: float = -0.40,
-                       grasp_index: int = 10, segment_length_m: float = SEGMENT_LENGTH_M,
-                       frame_dt_s: float = 1.0 / 60.0) -> np.ndarray:
+def standard_insertion(
+    ring_centre_m=(0.15, 0.0, 0.15),
+    rope_start_x_m: float = -0.40,
+    grasp_index: int = 10,
+    segment_length_m: float = SEGMENT_LENGTH_M,
+    frame_dt_s: float = 1.0 / 60.0,
+) -> np.ndarray:
     """The benchmark's 3 s primitive for a ring whose hole faces up (angle 0) and a 40-particle rope.
 
     Grasp particle ``grasp_index`` of the rope lying on the table along +x, lift 0.8 s, carry it

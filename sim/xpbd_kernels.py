@@ -467,8 +467,9 @@ def build_jacobian(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Subs
 
 
 @wp.func
-def jacobian_transpose_times(jac: wp.array2d(dtype=wp.mat33), values: wp.array2d(dtype=wp.vec3),
-                             out: wp.array2d(dtype=wp.vec3), sub: Substep):
+def jacobian_transpose_times(
+    jac: wp.array2d(dtype=wp.mat33), values: wp.array2d(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3), sub: Substep
+):
     """out[p] = sum over blocks i of J_i(p)^T values[i]: per-particle J^T v."""
     e = sub.e
     n = sub.n
@@ -705,8 +706,9 @@ def warm_start(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep)
 
 
 @wp.func
-def predict(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, ring: RingGeom,
-            sub: Substep) -> int:
+def predict(
+    x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, ring: RingGeom, sub: Substep
+) -> int:
     """The prediction x* = x + dt v' + dt^2 W J^T mu, with v' the damped velocity plus gravity's
     (capped at ``max_speed``), then every particle projected out of the table and the ring: the
     projection is part of x*, and its normal and depth set up the solve's contacts. The clamped
@@ -823,8 +825,7 @@ def trust_region(scratch: StepScratch, sub: Substep) -> int:
 
 
 @wp.func
-def coulomb_friction(x: wp.vec3, x_start: wp.vec3, n1: wp.vec3, n2: wp.vec3, load: float,
-                     friction: float) -> wp.vec3:
+def coulomb_friction(x: wp.vec3, x_start: wp.vec3, n1: wp.vec3, n2: wp.vec3, load: float, friction: float) -> wp.vec3:
     """Coulomb friction on a particle's tangential travel over the substep, with its normal load
     [m]: travel up to friction * load is cancelled (sticking), longer travel shortened by that
     much (sliding)."""
@@ -851,8 +852,7 @@ def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
             fp = scratch.correction[e, p]
             xn = x[e, p] + apply_inverse_mass(w, n1, n2, fp)
             if with_friction != 0:
-                load = (scratch.contact_depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w
-                        - wp.min(wp.dot(n2, fp), 0.0) * w)
+                load = scratch.contact_depth[e, p] - wp.min(wp.dot(n1, fp), 0.0) * w - wp.min(wp.dot(n2, fp), 0.0) * w
                 if load > 0.0 and wp.length(n1) > 0.0:
                     xn = coulomb_friction(xn, scratch.x_start[e, p], n1, n2, load, sub.friction)
             x[e, p] = xn
@@ -922,7 +922,7 @@ def stretch_repair(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Subs
     region would shorten again, whose corrections would become spurious velocity). Returns the
     stretch residual [m] reached."""
     tolerance = RESIDUAL_TOLERANCE * sub.rest_length
-    for repair in range(REPAIR_ITERATIONS):
+    for _repair in range(REPAIR_ITERATIONS):
         if not (residual > tolerance):
             break
         stretch_newton(x, scratch, sub)
@@ -954,8 +954,14 @@ def restore_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Sub
 
 
 @wp.func
-def take_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, ring: RingGeom,
-              sub: Substep, solves: wp.array(dtype=int)) -> float:
+def take_step(
+    x: wp.array2d(dtype=wp.vec3),
+    v: wp.array2d(dtype=wp.vec3),
+    scratch: StepScratch,
+    ring: RingGeom,
+    sub: Substep,
+    solves: wp.array(dtype=int),
+) -> float:
     """One XPBD substep of length dt: warm start, prediction with contacts, then Newton iterations
     of (exact solve with an active set, trust region, correction and friction, new contacts,
     stretch sweeps, stretch repair), and the velocity update.
@@ -1064,8 +1070,7 @@ def simulate_frames(
             while k < split and diverged[e] == 0:
                 h = dt / float(split)
                 alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
-                sub = substep_constants(model, e, n, gripper_pose(gripper, e, frame, alpha), h,
-                                        int(split >= MAX_SPLIT))
+                sub = substep_constants(model, e, n, gripper_pose(gripper, e, frame, alpha), h, int(split >= MAX_SPLIT))
                 residual = take_step(x, v, scratch, ring, sub, solves)
                 if residual > tolerance and split < MAX_SPLIT:
                     reject_step(x, v, scratch, sub)

@@ -20,8 +20,13 @@ import pytest
 
 CHROMIUM_PATH = "/usr/bin/chromium"
 CHROMIUM_FLAGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
     "--enable-unsafe-swiftshader",  # WebGL through SwiftShader: the scene renders without a GPU
 ]
 VIEWPORT = {"width": 1280, "height": 800}
@@ -30,13 +35,14 @@ VIEWPORT = {"width": 1280, "height": 800}
 def require_chromium() -> str:
     """The Chromium binary, or fail (not skip: CI must run these) saying how to install it."""
     if not os.access(CHROMIUM_PATH, os.X_OK):
-        pytest.fail(f"{CHROMIUM_PATH} not found: browser tests need the system Chromium; "
-                    "run `apt-get install -y chromium` (CI installs it). Never `playwright install`.")
+        pytest.fail(
+            f"{CHROMIUM_PATH} not found: browser tests need the system Chromium; "
+            "run `apt-get install -y chromium` (CI installs it). Never `playwright install`."
+        )
     try:
         import playwright.sync_api  # noqa: F401
     except ImportError:
-        pytest.fail("the Python package playwright is missing: install the test extra, "
-                    "`pip install -e '.[test]'`")
+        pytest.fail("the Python package playwright is missing: install the test extra, `pip install -e '.[test]'`")
     return CHROMIUM_PATH
 
 
@@ -56,7 +62,8 @@ def headless_page(viewport: dict = VIEWPORT):
     with tempfile.TemporaryDirectory(prefix="chromium-profile-") as profile, sync_playwright() as p:
         # launch_persistent_context is Playwright's way of passing a fresh --user-data-dir.
         context = p.chromium.launch_persistent_context(
-            profile, executable_path=executable, headless=True, args=CHROMIUM_FLAGS, viewport=viewport)
+            profile, executable_path=executable, headless=True, args=CHROMIUM_FLAGS, viewport=viewport
+        )
         try:
             yield context.new_page()
         finally:
@@ -90,8 +97,9 @@ def screenshot_pixels(page, path: str | None = None, scene_only: bool = False) -
 
     style = None
     if scene_only:
-        style = page.add_style_tag(content="body * { visibility: hidden !important; } "
-                                           "canvas { visibility: visible !important; }")
+        style = page.add_style_tag(
+            content="body * { visibility: hidden !important; } canvas { visibility: visible !important; }"
+        )
         page.wait_for_timeout(100)
     try:
         png = page.screenshot(path=path)

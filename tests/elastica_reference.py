@@ -23,6 +23,7 @@ def heavy_elastica(load: float, theta0_rad: float = 0.0, nodes: int = 4001):
     s = 1.0 - (1.0 - s) ** 1.0 if load < 100 else np.sinh(6.0 * s) / np.sinh(6.0)
     guess = np.vstack([np.full_like(s, theta0_rad), np.zeros_like(s)])
     for q in np.geomspace(min(load, 0.1), load, num=max(2, int(np.log10(max(load, 0.1) / 0.1) * 4) + 1)):
+
         def rhs(t, y, q=q):
             return np.vstack([y[1], -q * (1.0 - t) * np.cos(y[0])])
 

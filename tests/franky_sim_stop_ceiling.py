@@ -87,14 +87,19 @@ def one_run(backend: _Backend, variant: str, sign: float) -> dict:
     robot.recover_from_errors()
     _wait_rest(robot)
     q0 = np.array(robot.current_joint_positions)
-    segment = time_segment("joints", np.vstack([q0, q0 + sign * DELTA]),
-                           Kinematics(robot_spec("fr3")).limits.scaled(SPEED_SCALE))
+    segment = time_segment(
+        "joints", np.vstack([q0, q0 + sign * DELTA]), Kinematics(robot_spec("fr3")).limits.scaled(SPEED_SCALE)
+    )
     peak = float(np.max(np.abs(segment.dq)))
     if variant == "velocity_stop":
-        robot.move(franky.JointVelocityMotion((sign * peak * DELTA / 0.6).tolist(),
-                                              duration=franky.Duration(2000),
-                                              relative_dynamics_factor=SPEED_SCALE),
-                   asynchronous=True)
+        robot.move(
+            franky.JointVelocityMotion(
+                (sign * peak * DELTA / 0.6).tolist(),
+                duration=franky.Duration(2000),
+                relative_dynamics_factor=SPEED_SCALE,
+            ),
+            asynchronous=True,
+        )
     else:
         robot.move(FrankaBackend._motion(backend, segment), asynchronous=True)
     deadline = time.monotonic() + segment.duration_s
@@ -111,16 +116,17 @@ def one_run(backend: _Backend, variant: str, sign: float) -> dict:
         robot.move(FrankaBackend._braking_motion(backend), asynchronous=True)
     elif variant == "brake_measured":
         now = robot.state
-        target = np.array(now.q) + braking_distance(now.dq, np.zeros(7), backend._a_max,
-                                                    backend._j_max)
-        robot.move(franky.JointWaypointMotion([franky.JointWaypoint(
-            franky.JointState(target.tolist()))], relative_dynamics_factor=1.0),
-            asynchronous=True)
+        target = np.array(now.q) + braking_distance(now.dq, np.zeros(7), backend._a_max, backend._j_max)
+        robot.move(
+            franky.JointWaypointMotion(
+                [franky.JointWaypoint(franky.JointState(target.tolist()))], relative_dynamics_factor=1.0
+            ),
+            asynchronous=True,
+        )
     elif variant == "robot_stop":
         robot.stop()
     elif variant == "velocity_stop":
-        robot.move(franky.JointVelocityStopMotion(relative_dynamics_factor=1.0),
-                   asynchronous=True)
+        robot.move(franky.JointVelocityStopMotion(relative_dynamics_factor=1.0), asynchronous=True)
     rows = [(t0, t0_robot, s.q, s.q_d)]
     while rows[-1][1] < t0_robot + 0.8 and time.monotonic() < t0 + 10.0:  # robot clock
         s = robot.state
@@ -132,12 +138,15 @@ def one_run(backend: _Backend, variant: str, sign: float) -> dict:
         pass  # robot.stop() aborts the motion with a ControlException
     wall, t = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
     q, q_d = np.array([r[2] for r in rows]), np.array([r[3] for r in rows])
-    return {"variant": variant, "speed": speed, "lag": lag,
-            "rate": (t[-1] - t0_robot) / (wall[-1] - t0),
-            "command_ms": (rest_time(t, q_d) - t0_robot) * 1000,
-            "arm_ms": (rest_time(t, q) - t0_robot) * 1000,
-            "reversal": float(np.max(sign * np.sign(DELTA) * (q_d - q_d[-1])
-                                     * (np.abs(DELTA) > 0)))}
+    return {
+        "variant": variant,
+        "speed": speed,
+        "lag": lag,
+        "rate": (t[-1] - t0_robot) / (wall[-1] - t0),
+        "command_ms": (rest_time(t, q_d) - t0_robot) * 1000,
+        "arm_ms": (rest_time(t, q) - t0_robot) * 1000,
+        "reversal": float(np.max(sign * np.sign(DELTA) * (q_d - q_d[-1]) * (np.abs(DELTA) > 0))),
+    }
 
 
 def lower_bound_s(v0: float, a_max: float, tc: float, dt: float = 1e-4) -> float:
@@ -177,25 +186,30 @@ def main() -> int:
                 r = one_run(backend, variant, 1.0 if i % 2 == 0 else -1.0)
                 results.append(r)
                 reversal = max(r["reversal"], 0.0) * 1000 + 0.0
-                print(f"{variant:15s} joint speed {r['speed']:.2f} rad/s, arm {r['lag']:.3f} rad "
-                      f"behind its command; after the stop: command at rest "
-                      f"{r['command_ms']:4.0f} ms (reversing {reversal:4.1f} mrad), arm at rest "
-                      f"{r['arm_ms']:4.0f} ms (robot clock at {r['rate']:.2f} of wall time)",
-                      flush=True)
+                print(
+                    f"{variant:15s} joint speed {r['speed']:.2f} rad/s, arm {r['lag']:.3f} rad "
+                    f"behind its command; after the stop: command at rest "
+                    f"{r['command_ms']:4.0f} ms (reversing {reversal:4.1f} mrad), arm at rest "
+                    f"{r['arm_ms']:4.0f} ms (robot clock at {r['rate']:.2f} of wall time)",
+                    flush=True,
+                )
         a_max = np.array(robot.joint_acceleration_limit.get())
     print("\nfrom the stop call to rest, median (max) over the runs:")
     for variant in args.variants:
         arm = np.array([r["arm_ms"] for r in results if r["variant"] == variant])
         cmd = np.array([r["command_ms"] for r in results if r["variant"] == variant])
-        print(f"  {variant:15s} arm {np.median(arm):4.0f} ({arm.max():4.0f}) ms   "
-              f"command {np.median(cmd):4.0f} ({cmd.max():4.0f}) ms")
+        print(
+            f"  {variant:15s} arm {np.median(arm):4.0f} ({arm.max():4.0f}) ms   "
+            f"command {np.median(cmd):4.0f} ({cmd.max():4.0f}) ms"
+        )
     v0 = float(np.median([r["speed"] for r in results]))
-    print(f"\nno position command within FR3's acceleration limits brings franky-sim's arm to "
-          f"rest from {v0:.2f} rad/s sooner than:")
+    print(
+        f"\nno position command within FR3's acceleration limits brings franky-sim's arm to "
+        f"rest from {v0:.2f} rad/s sooner than:"
+    )
     for joint in (0, 6):
         bound = lower_bound_s(v0, float(a_max[joint]), float(tc[joint]))
-        print(f"  joint {joint + 1} ({a_max[joint]:.0f} rad/s^2): {bound * 1000:.0f} ms after the "
-              f"stop")
+        print(f"  joint {joint + 1} ({a_max[joint]:.0f} rad/s^2): {bound * 1000:.0f} ms after the stop")
     return 0
 
 

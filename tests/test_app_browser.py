@@ -5,14 +5,13 @@ Robot folder's Plan / Arm / Run on robot and STOP buttons drive the bridge."""
 from __future__ import annotations
 
 import dataclasses
-
 import math
 import re
 
 import numpy as np
 import pytest
-
 from browser import colour_count, free_port, headless_page, screenshot_pixels, slider, wait_for_scene, wait_until
+
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
 from workbench.app.scene import RING_COLOR, ROPE_COLOR
@@ -60,12 +59,14 @@ def test_keyboard_on_the_ring_angle_slider_turns_the_simulated_and_drawn_ring(pa
     for _ in range(3):
         thumb.press(key)
     expected = before_deg + (3 if key == "ArrowRight" else -3)
-    assert wait_until(lambda: abs(math.degrees(viewer.state.ring.angle_rad) - expected) < 1e-6), \
+    assert wait_until(lambda: abs(math.degrees(viewer.state.ring.angle_rad) - expected) < 1e-6), (
         f"ring angle stayed {math.degrees(viewer.state.ring.angle_rad):.1f} deg, expected {expected:.1f}"
+    )
     axis = viewer.controller.sim.parameters()["ring_axis"][0]
     assert np.allclose(axis, viewer.state.ring.axis, atol=1e-6)  # the simulator collides with it
-    assert wait_until(lambda: np.allclose(viewer.scene._ring.vertices, viewer.state.ring.mesh().vertices,
-                                          atol=1e-6))  # and the scene draws the same ring
+    assert wait_until(
+        lambda: np.allclose(viewer.scene._ring.vertices, viewer.state.ring.mesh().vertices, atol=1e-6)
+    )  # and the scene draws the same ring
 
 
 def test_keyboard_on_the_stiffness_slider_changes_the_simulated_material(page, viewer):
@@ -76,8 +77,9 @@ def test_keyboard_on_the_stiffness_slider_changes_the_simulated_material(page, v
     thumb.focus()
     for _ in range(4):
         thumb.press(key)
-    assert wait_until(lambda: abs(math.log10(viewer.state.material.bend_stiffness_nm2 / before_ei)) > 0.1), \
+    assert wait_until(lambda: abs(math.log10(viewer.state.material.bend_stiffness_nm2 / before_ei)) > 0.1), (
         "the simulated bending stiffness did not change"
+    )
     after_compliance = float(viewer.controller.sim.parameters()["bend_compliance"][0])
     assert math.isclose(after_compliance, 0.012 / viewer.state.material.bend_stiffness_nm2, rel_tol=1e-5)
     assert after_compliance != before_compliance

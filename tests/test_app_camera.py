@@ -14,9 +14,9 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-
 from browser import free_port
 from test_app_models import untrained_policy
+
 from workbench.app import WorkbenchViewer
 from workbench.app.camera import DEFAULT_FRAMES_DIR, IMAGE_ANCHOR_OFFSET_M, scene_from_image
 from workbench.app.scene import IMAGE_ROPE_COLOR, ROPE_COLOR
@@ -70,7 +70,7 @@ def test_load_perceives_the_first_shipped_frame_and_draws_it_beside_the_simulate
     # the true ones of the frame (its JSON), moved rigidly, within perception's 3 mm.
     anchor = np.asarray(viewer.controller.config.gripper_pose[:3]) + IMAGE_ANCHOR_OFFSET_M
     t = truth(SHIPPED_NAMES[0])
-    true_scene = np.asarray(t["particles_world_m"])[t["grasp_index"]:] - t["gripper"]["origin_m"] + anchor
+    true_scene = np.asarray(t["particles_world_m"])[t["grasp_index"] :] - t["gripper"]["origin_m"] + anchor
     rms = np.sqrt(np.mean(np.sum((reading.particles_scene_m - true_scene) ** 2, axis=1)))
     assert rms < 0.003 and np.allclose(reading.grasp_scene_m, anchor)
     ring = reading.ring_scene
@@ -101,8 +101,9 @@ def test_choosing_another_frame_perceives_that_frame(viewer):
     assert abs(reading.flexibility_per_m - label) < 0.15 * label + 0.15  # perception's own test bar
 
 
-def _shipped_copy(folder: pathlib.Path, image: np.ndarray | None = None,
-                  source: str = SHIPPED_NAMES[0]) -> pathlib.Path:
+def _shipped_copy(
+    folder: pathlib.Path, image: np.ndarray | None = None, source: str = SHIPPED_NAMES[0]
+) -> pathlib.Path:
     """``folder/frame.jpg`` (the shipped frame, or ``image``) with the shipped camera.yml beside it."""
     folder.mkdir()
     shutil.copy(DEFAULT_FRAMES_DIR / "camera.yml", folder / "camera.yml")
@@ -126,7 +127,7 @@ def _edited_frame(kind: str) -> np.ndarray:
         tip = uv[-1].round().astype(int)
         cv2.line(image, (int(tip[0]), int(tip[1])), (int(tip[0]), camera.height - 1), colour, width)
     else:
-        cv2.polylines(image, [(uv[t["grasp_index"]:] - (250, 0)).round().astype(np.int32)], False, colour, width)
+        cv2.polylines(image, [(uv[t["grasp_index"] :] - (250, 0)).round().astype(np.int32)], False, colour, width)
     return image
 
 
@@ -153,20 +154,24 @@ def _error_case(kind: str, tmp: pathlib.Path) -> tuple[pathlib.Path, str]:
     eye = cam.position_m
     away = Camera(cam.K, cam.dist, cam.width, cam.height, look_at(eye, 2 * eye - (0.27, 0.0, 0.84)))
     plane = GripperPlane.from_file(DEFAULT_FRAMES_DIR / "camera.yml")
-    calibration = save_camera(tmp / "turned_away.yml", away,
-                              {"gripper_origin_m": plane.origin_m, "gripper_normal": plane.normal})
+    calibration = save_camera(
+        tmp / "turned_away.yml", away, {"gripper_origin_m": plane.origin_m, "gripper_normal": plane.normal}
+    )
     return path, str(calibration)
 
 
-@pytest.mark.parametrize("kind, error, words", [
-    ("missing", "FileNotFoundError", "does not exist"),
-    ("undecodable", "ValueError", "could not be decoded"),
-    ("bad_calibration", "CalibrationError", "has no 'camera_matrix' field"),
-    ("no_rope", "NoRopeFound", "no rope-coloured region"),
-    ("several", "SeveralRopes", "other rope-like region"),
-    ("leaves", "RopeLeavesFrame", "touches the image border"),
-    ("behind", "GripperPlaneBehindCamera", "behind the camera"),
-])
+@pytest.mark.parametrize(
+    "kind, error, words",
+    [
+        ("missing", "FileNotFoundError", "does not exist"),
+        ("undecodable", "ValueError", "could not be decoded"),
+        ("bad_calibration", "CalibrationError", "has no 'camera_matrix' field"),
+        ("no_rope", "NoRopeFound", "no rope-coloured region"),
+        ("several", "SeveralRopes", "other rope-like region"),
+        ("leaves", "RopeLeavesFrame", "touches the image border"),
+        ("behind", "GripperPlaneBehindCamera", "behind the camera"),
+    ],
+)
 def test_a_failed_load_or_frame_shows_the_error_and_hides_the_drawn_rope(viewer, tmp_path, kind, error, words):
     panel, drawing = viewer.camera_panel, viewer.camera_panel._drawing
     assert load(viewer, DEFAULT_FRAMES_DIR).ok and drawing.tube.visible

@@ -11,6 +11,7 @@ import time
 import urllib.request
 
 from browser import free_port, wait_until
+
 from workbench.app import cli
 
 
@@ -24,16 +25,22 @@ def test_add_arguments_defaults_to_loopback_8080():
 
 def test_module_serves_the_page_and_stops_cleanly_on_ctrl_c():
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "workbench.app", "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workbench.app", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     try:
+
         def page_served():
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=1) as response:
                     return response.status == 200
             except OSError:
                 return proc.poll() is not None  # stop polling if it died
+
         assert wait_until(page_served, timeout_s=60, poll_s=0.2) and proc.poll() is None
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)

@@ -9,9 +9,9 @@ import json
 
 import numpy as np
 import pytest
-
 from browser import free_port, headless_page, wait_for_scene, wait_until
 from test_app_models import untrained_policy
+
 from workbench.app import WorkbenchViewer, cli
 from workbench.app.robot import PAPER_LAYOUT_REFUSAL, BridgeOptions
 
@@ -50,8 +50,9 @@ def test_paper_layout_without_its_policy_says_so_and_refuses_the_arm_in_words():
             assert viewer.robot.plan is None
             page.get_by_text("the paper layout's picker is not an arm", exact=False).first.wait_for(timeout=10_000)
             page.get_by_role("button", name="Trial", exact=True).click()
-            assert wait_until(lambda: "Trial refused: " + PAPER_LAYOUT_REFUSAL in viewer.robot.notice,
-                              timeout_s=10), viewer.robot.notice
+            assert wait_until(lambda: "Trial refused: " + PAPER_LAYOUT_REFUSAL in viewer.robot.notice, timeout_s=10), (
+                viewer.robot.notice
+            )
             assert not viewer.trial.running
             # the rest works: a ring-angle slider still moves the simulated ring
             angle = viewer.state.ring.angle_rad
@@ -69,8 +70,12 @@ def test_paper_layout_suggests_in_its_rectangles_and_an_arm_policy_is_refused(tm
     (tmp_path / "paper").mkdir()
     refused = PolicyAdvisor(untrained_policy(tmp_path / "arm" / "arm.zip"), layout="paper")
     assert not refused.available and "'arm' task layout" in refused.error
-    viewer = WorkbenchViewer(port=free_port(), robot=BridgeOptions(speed_scale=1.0), layout="paper",
-                             policy_path=paper_policy(tmp_path / "paper")).start()
+    viewer = WorkbenchViewer(
+        port=free_port(),
+        robot=BridgeOptions(speed_scale=1.0),
+        layout="paper",
+        policy_path=paper_policy(tmp_path / "paper"),
+    ).start()
     try:
         with headless_page() as page:
             page.goto(viewer.url)
@@ -81,13 +86,15 @@ def test_paper_layout_suggests_in_its_rectangles_and_an_arm_policy_is_refused(tm
             assert wait_until(lambda: viewer.policy_panel.suggestion is not None, timeout_s=20), viewer.state.notice
             s = viewer.policy_panel.suggestion
             ring = s.ring
-            paper = decode_action(s.action[None], np.array(ring.centre_m), ring.angle_rad, len(s.rope_m),
-                                  layout_config("paper"))
+            paper = decode_action(
+                s.action[None], np.array(ring.centre_m), ring.angle_rad, len(s.rope_m), layout_config("paper")
+            )
             np.testing.assert_allclose(s.start_pose, paper["start_pose"][0], atol=1e-9)
             assert "paper layout" in viewer.policy_panel.status.content
             page.get_by_role("button", name="Run on robot").click()
-            assert wait_until(lambda: "Run on robot refused: " + PAPER_LAYOUT_REFUSAL in viewer.robot.notice,
-                              timeout_s=10), viewer.robot.notice
+            assert wait_until(
+                lambda: "Run on robot refused: " + PAPER_LAYOUT_REFUSAL in viewer.robot.notice, timeout_s=10
+            ), viewer.robot.notice
             assert not viewer.robot.motion_active
     finally:
         viewer.stop()

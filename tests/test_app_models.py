@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 import pytest
-
 from browser import free_port, wait_until
+
 from models.flex_data import label_flexibility
 from sim.env import DLOInsertionEnv, TaskConfig
 from sim.materials import PRESETS
@@ -67,8 +67,9 @@ def test_a_rope_the_sliders_allow_but_the_estimator_does_not_know_is_named_in_wo
     assert "EI 1e-07" in panel.detail.content and "10 g/m" in panel.detail.content
     controller.set_preset("medium_nylon")
     monitor.request(controller.state.material)
-    assert wait_until(lambda: monitor.failure is None and monitor.latest.material == controller.state.material,
-                      timeout_s=30)
+    assert wait_until(
+        lambda: monitor.failure is None and monitor.latest.material == controller.state.material, timeout_s=30
+    )
 
 
 def test_stiffness_slider_updates_the_flexibility_readout_and_plot(viewer):
@@ -90,8 +91,15 @@ def test_stiffness_slider_updates_the_flexibility_readout_and_plot(viewer):
 def test_table_rope_is_the_rope_the_env_observes():
     env = DLOInsertionEnv(1, task=TaskConfig(flexibility="none"))
     rope = table_rope()
-    obs = env.set_scenes({"ring_centre_m": [[0.2, 0.0, 0.2]], "ring_angle_rad": [1.0], "ring_radius_m": [0.015],
-                          "materials": [PRESETS["medium_nylon"]], "head_x_m": [rope[0, 0]]})
+    obs = env.set_scenes(
+        {
+            "ring_centre_m": [[0.2, 0.0, 0.2]],
+            "ring_angle_rad": [1.0],
+            "ring_radius_m": [0.015],
+            "materials": [PRESETS["medium_nylon"]],
+            "head_x_m": [rope[0, 0]],
+        }
+    )
     assert np.allclose(obs[0, :80].reshape(40, 2), rope[:, [0, 2]], atol=1e-7)
 
 
@@ -131,7 +139,10 @@ def test_preflight_runs_the_suggestion_on_perturbed_scenes_and_clamps_the_scene_
     assert r.scenes == 6 and 0.0 <= r.success_rate <= 1.0 and "predicted success" in panel.preflight_info.content
     scenes = viewer.policy.perturbed_scenes(panel.suggestion, viewer.policy.preflight_config)
     assert len(scenes["materials"]) == 64 and scenes["ring_centre_m"][0] == pytest.approx(c.state.ring.centre_m)
-    assert np.std(scenes["ring_centre_m"][1:, 0]) > 0.005 and np.std([m.bend_stiffness_nm2 for m in scenes["materials"]]) > 0
+    assert (
+        np.std(scenes["ring_centre_m"][1:, 0]) > 0.005
+        and np.std([m.bend_stiffness_nm2 for m in scenes["materials"]]) > 0
+    )
     panel.scenes.value = 64
 
 

@@ -14,9 +14,9 @@ import math
 
 import numpy as np
 import pytest
-
 from browser import colour_count, free_port, headless_page, screenshot_pixels, slider, wait_for_scene, wait_until
 from test_app_models import untrained_policy
+
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
 from workbench.app.scene import IMAGE_ROPE_COLOR, RING_COLOR, ROPE_COLOR
@@ -116,8 +116,9 @@ def test_two_pages_see_the_same_scene_and_a_control_moved_in_one_shows_in_the_ot
         expected = before + 4 * step
         assert wait_until(lambda: round(math.degrees(viewer.state.ring.angle_rad)) == expected)
         first_thumb = slider(page, 0, 135)
-        assert wait_until(lambda: first_thumb.get_attribute("aria-valuenow") == str(expected), timeout_s=10), \
+        assert wait_until(lambda: first_thumb.get_attribute("aria-valuenow") == str(expected), timeout_s=10), (
             first_thumb.get_attribute("aria-valuenow")
+        )
         assert np.allclose(viewer.scene._ring.vertices, viewer.state.ring.mesh().vertices, atol=1e-6)
     finally:
         second.close()

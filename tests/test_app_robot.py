@@ -19,13 +19,13 @@ import time
 
 import numpy as np
 import pytest
-
-from sim.primitive import GRASP_PITCH_RAD
 from browser import free_port, wait_until
-from workbench.app import WorkbenchViewer, cli
 from test_app_models import untrained_policy
-from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive, task_pose
+
 import workbench.app.robot as robot_module
+from sim.primitive import GRASP_PITCH_RAD
+from workbench.app import WorkbenchViewer, cli
+from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, BridgeOptions, RobotLink, suggestion_primitive, task_pose
 from workbench.bridge.frames import held_point
 from workbench.bridge_messages import clamp_pose
 
@@ -54,8 +54,9 @@ def press(button) -> None:
 
 
 def wait_idle(link: RobotLink, timeout_s: float = 30.0) -> None:
-    assert wait_until(lambda: not link.motion_active and link.state is not None and link.state.mode != "moving",
-                      timeout_s=timeout_s), link.motion_line()
+    assert wait_until(
+        lambda: not link.motion_active and link.state is not None and link.state.mode != "moving", timeout_s=timeout_s
+    ), link.motion_line()
 
 
 def test_cli_flags_default_to_the_simulated_robot_and_a_started_bridge():
@@ -71,7 +72,6 @@ def test_cli_flags_default_to_the_simulated_robot_and_a_started_bridge():
 
 
 def test_status_shows_the_connected_sim_bridge_and_the_arm_at_its_joints(viewer):
-    link = viewer.robot
     viewer.robot_panel.refresh()
     status = viewer.robot_panel.status.content
     assert "**connected**" in status and "backend sim" in status and "robot panda" in status, status
@@ -86,9 +86,15 @@ def test_the_bridges_idle_arm_is_the_arm_drawn_holding_the_rope(viewer):
     """Issue 17 item 7: the simulated bridge is placed (``set_joints``) where the page draws the arm
     holding the rope, so a plan starts from the drawn arm and the first Run does not jump."""
     link = viewer.robot
-    assert wait_until(lambda: viewer.holding and link.placements >= 1 and link.state is not None
-                      and np.allclose(link.state.q, viewer.arm.configuration[:7], atol=1e-6), timeout_s=10), \
-        (link.state.q if link.state else None, viewer.arm.configuration, link.notice)
+    assert wait_until(
+        lambda: (
+            viewer.holding
+            and link.placements >= 1
+            and link.state is not None
+            and np.allclose(link.state.q, viewer.arm.configuration[:7], atol=1e-6)
+        ),
+        timeout_s=10,
+    ), (link.state.q if link.state else None, viewer.arm.configuration, link.notice)
     s = viewer.controller.snapshot()
     assert np.allclose(task_pose(link.state.tcp_sim)[:3], s.gripper_pose[:3], atol=1e-3)
     plan = link.make_plan(robot_module.demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose))
@@ -106,8 +112,9 @@ def test_plan_returns_a_trajectory_and_draws_its_tcp_path(viewer):
     end = viewer.state.gripper_pose
     assert np.allclose(plan.tcp_sim[-1, :3], end[:3] - [0, 0, 0.10], atol=2e-3)  # lowered by 10 cm
     assert math.isclose(plan.tcp_sim[-1, 3], -math.pi / 2, abs_tol=1e-3)  # the hand turned by -90 degrees
-    assert wait_until(lambda: viewer.arm.plan_points is not None
-                      and len(viewer.arm.plan_points) == len(plan.tcp_sim) - 1)
+    assert wait_until(
+        lambda: viewer.arm.plan_points is not None and len(viewer.arm.plan_points) == len(plan.tcp_sim) - 1
+    )
     assert np.allclose(viewer.arm.plan_points[-1, 1], plan.tcp_sim[-1, :3], atol=1e-5)
     assert plan.plan_id in panel.plan_info.content
 
@@ -150,8 +157,10 @@ def test_armed_run_moves_the_arm_and_the_gripper_follows_its_tcp_to_the_end_pose
     assert "finished" in link.result
     assert np.allclose(link.state.q, plan.q_end, atol=1e-3)
     end = task_pose(plan.tcp_sim[-1])  # the bridge's TCP pose as the clamp's (pitch + GRASP_PITCH_RAD)
-    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, end, atol=2e-3), timeout_s=2), \
-        (viewer.state.gripper_pose, end)
+    assert wait_until(lambda: np.allclose(viewer.state.gripper_pose, end, atol=2e-3), timeout_s=2), (
+        viewer.state.gripper_pose,
+        end,
+    )
     held = viewer.state.positions_m[viewer.state.grasp_index]
     assert np.allclose(held, plan.tcp_sim[-1, :3], atol=2e-3)  # the rope's clamp came along
     assert wait_until(lambda: not viewer.state.following, timeout_s=1)
@@ -205,8 +214,9 @@ def suggested(viewer):
     assert s is not None, viewer.state.notice
     grasp = int(np.argmin(np.abs(s.rope_m[:, 0] - REACHABLE_GRASP_X_M)))
     to_task = np.array([0.0, 0.0, 0.0, GRASP_PITCH_RAD])
-    policy.suggestion = dataclasses.replace(s, grasp_index=grasp, start_pose=np.array(REACHABLE_START) + to_task,
-                                            end_pose=np.array(REACHABLE_END) + to_task)
+    policy.suggestion = dataclasses.replace(
+        s, grasp_index=grasp, start_pose=np.array(REACHABLE_START) + to_task, end_pose=np.array(REACHABLE_END) + to_task
+    )
     yield policy.suggestion
     policy.suggestion = None
 
@@ -285,9 +295,13 @@ def _children(pid: int) -> list[int]:
 
 def test_ctrl_c_stops_the_workbench_and_its_bridge_process():
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "workbench.app", "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workbench.app", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     lines = []
     try:
         for line in proc.stdout:
@@ -305,8 +319,9 @@ def test_ctrl_c_stops_the_workbench_and_its_bridge_process():
     assert proc.returncode == 0, out
     assert "robot bridge (sim) on tcp://127.0.0.1:" in out and "stopped" in out
     assert "Traceback" not in out, out
-    assert wait_until(lambda: not os.path.exists(f"/proc/{children[0]}"), timeout_s=5), \
+    assert wait_until(lambda: not os.path.exists(f"/proc/{children[0]}"), timeout_s=5), (
         f"the bridge process {children[0]} outlived the workbench"
+    )
 
 
 def test_decimated_arm_meshes_keep_their_shape_and_colour_with_fewer_triangles():

@@ -58,4 +58,3 @@ def test_anything_else_ends_the_state_thread_instead_of_being_swallowed(monkeypa
     thread.join(2.0)
     assert not thread.is_alive() and errors == [RuntimeError]
     assert link.state is None and link.unreadable_states == 0
-

@@ -14,9 +14,9 @@ import pathlib
 
 import numpy as np
 import pytest
-
 from browser import free_port, screenshot_pixels, slider, wait_for_scene, wait_until, workbench_page
 from test_app_models import untrained_policy
+
 from workbench.app import WorkbenchViewer
 from workbench.app.camera import DEFAULT_FRAMES_DIR
 from workbench.app.robot import BridgeOptions, bridge_pose
@@ -33,9 +33,13 @@ FLEX_PLOT_SCREENSHOT_PATH = "/tmp/runs_flex_plot.png"
 @pytest.fixture(scope="module")
 def viewer(tmp_path_factory):
     policy = untrained_policy(tmp_path_factory.mktemp("policy") / "untrained_sac.zip")
-    v = WorkbenchViewer(port=free_port(), robot=BridgeOptions(speed_scale=1.0), policy_path=policy,
-                        runs_dir=tmp_path_factory.mktemp("runs"),
-                        upload_dir=tmp_path_factory.mktemp("uploads")).start()
+    v = WorkbenchViewer(
+        port=free_port(),
+        robot=BridgeOptions(speed_scale=1.0),
+        policy_path=policy,
+        runs_dir=tmp_path_factory.mktemp("runs"),
+        upload_dir=tmp_path_factory.mktemp("uploads"),
+    ).start()
     yield v
     v.stop()
 
@@ -210,6 +214,12 @@ def test_the_camera_shows_the_frame_with_its_overlay_the_paper_theta_and_takes_u
     with page.expect_file_chooser(timeout=15_000) as chooser:
         page.get_by_role("button", name="Upload image").click()
     chooser.value.set_files(str(DEFAULT_FRAMES_DIR / "frame_002.jpg"))
-    assert wait_until(lambda: viewer.camera.latest is not None and viewer.camera.latest.ok
-                      and viewer.camera.latest.image.parent == pathlib.Path(viewer._upload_dir), timeout_s=30)
+    assert wait_until(
+        lambda: (
+            viewer.camera.latest is not None
+            and viewer.camera.latest.ok
+            and viewer.camera.latest.image.parent == pathlib.Path(viewer._upload_dir)
+        ),
+        timeout_s=30,
+    )
     assert wait_until(lambda: panel.picture.visible and "θ = -40.3°" in panel.ring.content, timeout_s=10)

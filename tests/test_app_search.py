@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from browser import free_port, screenshot_pixels, slider, wait_until, workbench_page
+
 from models.twin_search import SearchConfig
 from workbench.app import WorkbenchViewer
 from workbench.app.policy_panel import POLICY_METHOD, SEARCH_METHOD
@@ -24,8 +24,9 @@ SEARCH_SCREENSHOT_PATH = "/tmp/search_suggest.png"
 
 @pytest.fixture(scope="module")
 def viewer(tmp_path_factory):
-    v = WorkbenchViewer(port=free_port(), robot=BridgeOptions(speed_scale=1.0),
-                        runs_dir=tmp_path_factory.mktemp("runs")).start()
+    v = WorkbenchViewer(
+        port=free_port(), robot=BridgeOptions(speed_scale=1.0), runs_dir=tmp_path_factory.mktemp("runs")
+    ).start()
     v.controller.set_preset("thin_nylon")  # a floppy rope at a high angle: where the search matters
     v.controller.set_ring_angle_deg(90.0)
     # four times the default exploration (about 20 s here instead of 6): long enough to move a
@@ -45,8 +46,10 @@ def page(viewer):
 def choose(page, viewer, method: str) -> None:
     """Pick ``method`` in the "Suggest with" dropdown, as a person does."""
     inputs = page.locator('input[aria-haspopup="listbox"]')
-    box = next((inputs.nth(k) for k in range(inputs.count())
-                if inputs.nth(k).input_value() in (POLICY_METHOD, SEARCH_METHOD)), None)
+    box = next(
+        (inputs.nth(k) for k in range(inputs.count()) if inputs.nth(k).input_value() in (POLICY_METHOD, SEARCH_METHOD)),
+        None,
+    )
     assert box is not None, "no 'Suggest with' dropdown on the page"
     box.click()
     page.get_by_role("option", name=method, exact=True).click()

@@ -27,8 +27,7 @@ def viewer():
 
 def simulated_ring(controller: RopeController) -> dict:
     h = controller.sim.parameters()  # the arrays the kernel reads, uploaded on every change
-    return {"axis": h["ring_axis"][0].copy(), "centre": h["ring_centre"][0].copy(),
-            "inner": float(h["ring_inner"][0])}
+    return {"axis": h["ring_axis"][0].copy(), "centre": h["ring_centre"][0].copy(), "inner": float(h["ring_inner"][0])}
 
 
 def simulated_bend_compliance(controller: RopeController) -> float:
@@ -49,8 +48,9 @@ def test_default_scene_holds_particle_10_beside_the_ring():
 def test_ring_sliders_move_the_simulated_ring(viewer):
     p, c = viewer.panels, viewer.controller
     p.ring_angle.value = 60.0
-    assert np.allclose(simulated_ring(c)["axis"], (math.sin(math.radians(60)), 0, -math.cos(math.radians(60))),
-                       atol=1e-6)
+    assert np.allclose(
+        simulated_ring(c)["axis"], (math.sin(math.radians(60)), 0, -math.cos(math.radians(60))), atol=1e-6
+    )
     p.ring_radius.value = 2.0
     assert math.isclose(simulated_ring(c)["inner"], 0.02, rel_tol=1e-6)
     p.ring_x.value = 25.0
@@ -86,13 +86,17 @@ def test_gripper_moves_towards_its_new_height_without_jumping(viewer):
     assert math.isclose(c.state.gripper_target[3], math.pi + math.radians(30))
 
 
-@pytest.mark.parametrize("handle, bad", [("ring_angle", float("nan")), ("stiffness", float("inf")),
-                                         ("ring_radius", "abc")])
+@pytest.mark.parametrize(
+    "handle, bad", [("ring_angle", float("nan")), ("stiffness", float("inf")), ("ring_radius", "abc")]
+)
 def test_non_numbers_are_refused_with_a_notice_and_change_nothing(viewer, handle, bad):
     c = viewer.controller
     ring, material, count = c.state.ring, c.state.material, c.state.notice_count
-    setter = {"ring_angle": c.set_ring_angle_deg, "stiffness": c.set_bend_stiffness_log10,
-              "ring_radius": c.set_ring_inner_radius_cm}[handle]
+    setter = {
+        "ring_angle": c.set_ring_angle_deg,
+        "stiffness": c.set_bend_stiffness_log10,
+        "ring_radius": c.set_ring_inner_radius_cm,
+    }[handle]
     setter(bad)
     assert c.state.ring == ring and c.state.material == material
     assert c.state.notice_count == count + 1 and "nothing changed" in c.state.notice

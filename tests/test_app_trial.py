@@ -12,8 +12,8 @@ import re
 import time
 
 import pytest
-
 from browser import free_port, screenshot_pixels, wait_until, workbench_page
+
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
 
@@ -63,8 +63,14 @@ def test_the_idle_arm_drawn_is_the_bridges_and_a_run_from_the_page_starts_there(
 
     idle(viewer)
     link = viewer.robot
-    assert wait_until(lambda: viewer.holding and link.placements >= 1
-                      and np.allclose(link.state.q, viewer.arm.configuration[:7], atol=1e-6), timeout_s=15)
+    assert wait_until(
+        lambda: (
+            viewer.holding
+            and link.placements >= 1
+            and np.allclose(link.state.q, viewer.arm.configuration[:7], atol=1e-6)
+        ),
+        timeout_s=15,
+    )
     drawn = viewer.arm.configuration[:7].copy()
     page.get_by_role("button", name="Plan", exact=True).click()
     assert wait_until(lambda: link.plan is not None, timeout_s=15), link.notice
@@ -103,8 +109,9 @@ def test_a_trial_shows_the_frame_perception_the_arm_executing_and_the_outcome(pa
     # then the arm executing, the page's rope following its TCP, the scene locked
     assert wait_until(lambda: link.state.mode == "moving" and trial.view.stage == "execution", timeout_s=60)
     assert wait_until(lambda: viewer.state.following, timeout_s=5)
-    assert wait_until(lambda: 50 < viewer.trial_panel.progress.value < 90, timeout_s=30), \
-        viewer.trial_panel.progress.value  # the bar follows the bridge's motion
+    assert wait_until(lambda: 50 < viewer.trial_panel.progress.value < 90, timeout_s=30), (
+        viewer.trial_panel.progress.value
+    )  # the bar follows the bridge's motion
     screenshot_pixels(page, path=TRIAL_SCREENSHOT_PATH)
     # then the outcome, listed with its reason
     assert wait_until(lambda: len(trial.trials) == done + 1, timeout_s=90)
@@ -123,8 +130,9 @@ def test_stop_mid_trial_stops_the_arm_and_the_trial_is_an_execution_failure(page
     link, trial = viewer.robot, viewer.trial
     arm(page, viewer)
     press_trial(page)
-    assert wait_until(lambda: trial.running and trial.view.stage == "execution" and link.state.mode == "moving",
-                      timeout_s=60), (trial.view and trial.view.outcome(), link.notice)
+    assert wait_until(
+        lambda: trial.running and trial.view.stage == "execution" and link.state.mode == "moving", timeout_s=60
+    ), (trial.view and trial.view.outcome(), link.notice)
     page.get_by_role("button", name="STOP robot").click()
     assert wait_until(lambda: not trial.running, timeout_s=20)
     last = trial.trials[0]

@@ -11,8 +11,8 @@ import re
 
 import numpy as np
 import pytest
-
 from browser import free_port, headless_page, slider, wait_for_scene, wait_until
+
 from workbench.app import WorkbenchViewer
 from workbench.app.robot import BridgeOptions
 
@@ -52,8 +52,9 @@ def plan_from(page, viewer) -> str:
     ready(viewer)
     before = link.plan_version
     page.get_by_role("button", name="Plan").click()
-    assert wait_until(lambda: link.plan_version > before and link.plan is not None and not link.armed,
-                      timeout_s=10), link.notice
+    assert wait_until(lambda: link.plan_version > before and link.plan is not None and not link.armed, timeout_s=10), (
+        link.notice
+    )
     return link.plan.plan_id
 
 
@@ -122,15 +123,13 @@ def test_the_scene_holds_during_a_motion_and_the_result_is_the_insertions_verdic
     thumb = slider(first, 0, 135)
     thumb.focus()
     thumb.press("ArrowRight" if math.degrees(ring.angle_rad) < 130 else "ArrowLeft")
-    assert wait_until(lambda: "a robot motion is running" in viewer.state.notice, timeout_s=5), \
-        viewer.state.notice
+    assert wait_until(lambda: "a robot motion is running" in viewer.state.notice, timeout_s=5), viewer.state.notice
     assert viewer.state.ring == ring  # refused: the scene is the one that was planned
     assert wait_until(lambda: not link.motion_active, timeout_s=30)
     assert link.state.motion["state"] == "succeeded"  # the arm finished its motion...
     assert wait_until(lambda: link.verdict != "", timeout_s=5)
     assert link.verdict.startswith("not inserted")  # ...which did not insert the rope
-    assert wait_until(lambda: first.get_by_text("verdict: not inserted", exact=False).count() >= 1,
-                      timeout_s=5)
+    assert wait_until(lambda: first.get_by_text("verdict: not inserted", exact=False).count() >= 1, timeout_s=5)
     assert "finished" in link.result and "succeeded" not in link.result
 
 
@@ -144,8 +143,10 @@ def test_stop_stays_in_view_at_every_scroll_position_and_escape_presses_it(pages
         first.wait_for_timeout(200)
         box = stop.bounding_box()
         assert box is not None and 0 <= box["y"] and box["y"] + box["height"] <= first.viewport_size["height"]
-        on_top = first.evaluate("([x, y]) => document.elementFromPoint(x, y)?.closest('button')?.textContent",
-                                [box["x"] + box["width"] / 2, box["y"] + box["height"] / 2])
+        on_top = first.evaluate(
+            "([x, y]) => document.elementFromPoint(x, y)?.closest('button')?.textContent",
+            [box["x"] + box["width"] / 2, box["y"] + box["height"] / 2],
+        )
         assert on_top is not None and on_top.strip() == "STOP robot", (folder, on_top)
     count = link.notice_count
     thumb = slider(first, 0, 135)
@@ -172,8 +173,7 @@ def test_arrow_keys_on_a_focused_slider_move_the_slider_and_not_the_camera(pages
     assert wait_until(lambda: round(math.degrees(viewer.state.ring.angle_rad)) == angle + 5 * step)
     first.wait_for_timeout(1000)  # camera updates reach the server within 50 ms
     for c in clients:
-        assert np.allclose(c.camera.position, before[c.client_id], atol=1e-6), \
-            (before[c.client_id], c.camera.position)
+        assert np.allclose(c.camera.position, before[c.client_id], atol=1e-6), (before[c.client_id], c.camera.position)
 
 
 def test_a_suggestion_for_an_earlier_scene_is_marked_stale_and_its_markers_go(pages, viewer):

@@ -12,8 +12,8 @@ import types
 
 import numpy as np
 import pytest
-
 from browser import free_port, wait_until
+
 from sim.materials import PRESETS
 from sim.ring import Ring
 from workbench.app.policy import PreflightConfig, PreflightResult, Suggestion, SweepPoint
@@ -104,9 +104,19 @@ class Advisor:
         if cancelled is not None and cancelled():
             raise SearchCancelled()
         decision = types.SimpleNamespace(
-            action=np.zeros(7), candidate_success=[0.5, 0.8], predicted_interval=(0.6, 0.9), predicted_success=0.8,
-            source="search", twins=16, candidates=[1, 2], rollouts=32, seconds=1.0, stages=["explore"],
-            plan_checks=0, plan_refusals=0)
+            action=np.zeros(7),
+            candidate_success=[0.5, 0.8],
+            predicted_interval=(0.6, 0.9),
+            predicted_success=0.8,
+            source="search",
+            twins=16,
+            candidates=[1, 2],
+            rollouts=32,
+            seconds=1.0,
+            stages=["explore"],
+            plan_checks=0,
+            plan_refusals=0,
+        )
         return (suggestion(ring, material, f) if self.plannable else None), decision
 
     def preflight(self, s, config=None):
@@ -122,6 +132,7 @@ class Advisor:
 
 
 # ---- the helper ---------------------------------------------------------------------------------
+
 
 def test_a_job_runs_once_at_a_time_off_the_callers_thread_and_ends_after_its_last_word():
     from workbench.app.worker import Job
@@ -168,6 +179,7 @@ def policy_panel(server, advisor=None, monitor=None):
 
 
 # ---- Sweep -------------------------------------------------------------------------------------
+
 
 def sweep_panel(server, advisor):
     policy, controller = policy_panel(server, advisor)
@@ -223,6 +235,7 @@ def test_a_sweep_without_f_is_refused_with_a_notice(server):
 
 # ---- Policy: Suggest and the twin search --------------------------------------------------------
 
+
 def test_suggest_without_f_or_refused_by_the_policy_says_so(server):
     panel, controller = policy_panel(server, monitor=Monitor(None))
     assert panel.suggest() is None
@@ -243,8 +256,9 @@ def test_suggest_takes_the_scene_and_the_chosen_f_source(server):
     assert s.flexibility_per_m == 20.0 and panel._suggested_with is source
     panel.use_flexibility(FlexibilitySource("camera image frame_001.jpg", None, "no rope found"))
     assert panel.suggest() is None
-    assert controller.notices[-1].startswith("refused: the policy is to use f from the camera image frame_001.jpg, "
-                                             "which has none (no rope found)")
+    assert controller.notices[-1].startswith(
+        "refused: the policy is to use f from the camera image frame_001.jpg, which has none (no rope found)"
+    )
 
 
 def test_a_twin_search_runs_off_the_callers_thread_refuses_a_second_start_and_adopts_its_choice(server):
@@ -328,6 +342,7 @@ def test_a_twin_search_is_refused_without_f_or_for_a_policy_without_f(server):
 
 # ---- Policy: Preflight -------------------------------------------------------------------------
 
+
 def test_a_preflight_runs_off_the_callers_thread_once_at_a_time(server):
     panel, _ = policy_panel(server)
     advisor = panel._advisor
@@ -355,6 +370,7 @@ def test_a_failed_preflight_says_why_and_reenables_the_buttons(server):
 
 
 # ---- Trial ---------------------------------------------------------------------------------------
+
 
 class Link:
     """The robot link's face a trial uses."""

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 franky = pytest.importorskip("franky")
-franky_sim = pytest.importorskip("franky_sim")
+pytest.importorskip("franky_sim")
 
 from workbench.bridge.backends.franka import FrankaBackend, braking_distance  # noqa: E402
 from workbench.bridge.bench import REFERENCE_PRIMITIVE  # noqa: E402
@@ -150,8 +150,7 @@ def _lose_the_heartbeat(bridge, client, monkeypatch, sign: float) -> dict:
             client.heartbeat()
         time.sleep(0.001)
     before = len(samples)
-    sim_at_last_request = np.interp(last_request, [s[0] for s in samples],
-                                    [s[1] for s in samples])
+    sim_at_last_request = np.interp(last_request, [s[0] for s in samples], [s[1] for s in samples])
     while samples[-1][1] < sim_at_last_request + 1.0 and time.monotonic() < last_request + 10:
         sample()
         time.sleep(0.001)
@@ -169,19 +168,25 @@ def _lose_the_heartbeat(bridge, client, monkeypatch, sign: float) -> dict:
     sim_at_stop = float(np.interp(halts[0], wall, sim))
     sim_rate = (sim[-1] - sim[before]) / (wall[-1] - wall[before])
     moved = np.array([0, 6])
-    run = {"speed": speed, "commanded": float(np.max(np.abs(samples[before - 1][4]))),
-           "stopped": stopped, "sim_rate": sim_rate,
-           # how far the command went back after passing where it stopped
-           "reversal": float(np.max(sign * (q_d[after][:, moved] - q_d[-1, moved])))}
+    run = {
+        "speed": speed,
+        "commanded": float(np.max(np.abs(samples[before - 1][4]))),
+        "stopped": stopped,
+        "sim_rate": sim_rate,
+        # how far the command went back after passing where it stopped
+        "reversal": float(np.max(sign * (q_d[after][:, moved] - q_d[-1, moved]))),
+    }
     for name, values in (("command", q_d), ("arm", q)):
         run[name] = stopped + _rest_time(sim[after], values[after]) - sim_at_stop
         run[name + "_wall"] = _rest_time(wall[after], values[after]) - last_request
-    print(f"franky-sim heartbeat loss ({DEFAULT_HEARTBEAT_TIMEOUT_S:.2f} s timeout, arm at "
-          f"{speed:.2f} rad/s): stop sent {stopped * 1000:.0f} ms after the last request; "
-          f"then at rest: command {run['command'] * 1000:.0f} ms (going back "
-          f"{max(run['reversal'], 0.0) * 1000 + 0.0:.1f} mrad), arm {run['arm'] * 1000:.0f} ms "
-          f"(wall clock: {run['command_wall'] * 1000:.0f}, {run['arm_wall'] * 1000:.0f} ms; "
-          f"franky-sim ran at {sim_rate:.2f} of wall time)")
+    print(
+        f"franky-sim heartbeat loss ({DEFAULT_HEARTBEAT_TIMEOUT_S:.2f} s timeout, arm at "
+        f"{speed:.2f} rad/s): stop sent {stopped * 1000:.0f} ms after the last request; "
+        f"then at rest: command {run['command'] * 1000:.0f} ms (going back "
+        f"{max(run['reversal'], 0.0) * 1000 + 0.0:.1f} mrad), arm {run['arm'] * 1000:.0f} ms "
+        f"(wall clock: {run['command_wall'] * 1000:.0f}, {run['arm_wall'] * 1000:.0f} ms; "
+        f"franky-sim ran at {sim_rate:.2f} of wall time)"
+    )
     return run
 
 
@@ -202,8 +207,7 @@ def test_braking_distance_is_the_shortest_jerk_limited_stop():
     assert braking_distance(np.array([0.7]), np.array([5.0]), a_max[:1], j_max[:1]) > trapezoid
 
 
-def test_heartbeat_loss_brings_the_commanded_motion_to_rest_within_200_ms(
-        bridge, client, monkeypatch):
+def test_heartbeat_loss_brings_the_commanded_motion_to_rest_within_200_ms(bridge, client, monkeypatch):
     """The bar on what the backend commands: franky's q_d (what a real Franka's joint
     controller tracks) at rest within 200 ms of the last request, with the default 0.1 s
     heartbeat timeout. franky's JointStopMotion returns to where the stop began: 0.1 s + about
@@ -246,8 +250,7 @@ def test_estop_halts_the_arm_and_latches(bridge, client):
 
 
 def test_cli_runs_the_franka_backend_against_an_embedded_franky_sim():
-    process = spawn_bridge(["--backend", "franka", "--franky-sim", "--port", "0",
-                            "--state-port", "0"])
+    process = spawn_bridge(["--backend", "franka", "--franky-sim", "--port", "0", "--state-port", "0"])
     try:
         with BridgeClient(process.endpoint, timeout_s=5.0) as client:
             hello = client.hello()
@@ -279,7 +282,7 @@ def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, cl
     # first send has a waypoint there, and so has the re-send from wherever the arm stopped
     # before it (on a loaded machine franky-sim's arm may not have settled on a waypoint).
     first_bad, stride = len(dq) // 200 * 100, round(WAYPOINT_PERIOD_S / segment.dt)
-    dq[first_bad:first_bad + stride] = 50.0
+    dq[first_bad : first_bad + stride] = 50.0
     backend = bridge.backend
     retries_before = backend.planner_retries
     with client.keepalive():

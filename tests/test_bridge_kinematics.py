@@ -132,8 +132,7 @@ def test_srdf_pairs_are_disabled_but_others_checked(panda):
 def test_self_collision_is_detected(panda):
     folded = np.array([0.0, 0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
     assert panda.within_limits(folded)
-    links = {name for c in CollisionChecker(panda, as_transform(None)).contacts(folded)
-             for name in (c.first, c.second)}
+    links = {name for c in CollisionChecker(panda, as_transform(None)).contacts(folded) for name in (c.first, c.second)}
     assert "panda_link7" in links or "panda_hand" in links
 
 
@@ -148,6 +147,7 @@ def test_table_and_ring_collisions_are_detected(panda):
     ring = Ring(tcp_sim.translation, math.pi / 2, 0.015, 0.04, 0.04)
     contacts = CollisionChecker(panda, base, ring).contacts(READY_Q)
     assert any("ring" in (c.first, c.second) for c in contacts)
-    assert CollisionChecker(panda, base, Ring(np.array([0.3, 0.3, 0.1]), math.pi / 2, 0.015, 0.04, 0.04)).contacts(
-        READY_Q
-    ) == []
+    assert (
+        CollisionChecker(panda, base, Ring(np.array([0.3, 0.3, 0.1]), math.pi / 2, 0.015, 0.04, 0.04)).contacts(READY_Q)
+        == []
+    )

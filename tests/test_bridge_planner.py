@@ -79,8 +79,7 @@ def test_full_speed_joint_plans_respect_the_unscaled_limits(kin, planner):
     rng = np.random.default_rng(3)
     done = 0
     for _ in range(45):  # the path, not only the target, must stay in the box: some are refused
-        target = np.clip(READY_Q + rng.uniform(-0.7, 0.7, 7), kin.limits.q_min + 0.02,
-                         kin.limits.q_max - 0.02)
+        target = np.clip(READY_Q + rng.uniform(-0.7, 0.7, 7), kin.limits.q_min + 0.02, kin.limits.q_max - 0.02)
         try:
             plan = planner.plan_joints(target, READY_Q, speed_scale=1.0)
         except ProtocolError as exc:
@@ -108,9 +107,7 @@ def test_plan_preview_is_plain_data(kin, planner):
     plan = planner.plan_primitive(random_primitive(np.random.default_rng(1)), READY_Q)
     out = preview(plan, kin, 0.02, 0.5)
     assert out["plan_id"] == plan.id
-    assert len(out["trajectory"]["t"]) == len(out["trajectory"]["q"]) == len(
-        out["trajectory"]["tcp_sim"]
-    )
+    assert len(out["trajectory"]["t"]) == len(out["trajectory"]["q"]) == len(out["trajectory"]["tcp_sim"])
     assert np.all(np.diff(out["trajectory"]["t"]) >= 0)
     assert out["duration_s"] == pytest.approx(plan.duration_s + 2 * 0.5)
 
@@ -129,9 +126,11 @@ def test_the_rope_held_below_the_tcp_goes_where_the_primitive_says(kin, planner)
         tcp = sim_pose_of_tcp(plan.baseMsim.inverse() * kin.fk(q))
         np.testing.assert_allclose(held_point(tcp, plan.held_below_tcp_m), rope.as_tuple(), atol=1e-4)
         rotation = rope.hand_rotation_rad
-        np.testing.assert_allclose(np.subtract(tcp[:3], rope.position_m),
-                                   plan.held_below_tcp_m * np.array([np.sin(rotation), 0.0, np.cos(rotation)]),
-                                   atol=1e-4)
+        np.testing.assert_allclose(
+            np.subtract(tcp[:3], rope.position_m),
+            plan.held_below_tcp_m * np.array([np.sin(rotation), 0.0, np.cos(rotation)]),
+            atol=1e-4,
+        )
     in_the_air = primitive((0.0, 0.0, 0.05), 0.1, (-0.1, 0.0, 0.15, 0.4), (0.0, 0.0, 0.15, -0.3))
     assert planner.plan_primitive(in_the_air, READY_Q).held_below_tcp_m == 0.0  # the TCP at the rope
 
@@ -175,7 +174,6 @@ def test_colliding_plans_are_refused(planner):
     assert err.code == ErrorCode.COLLISION and "ring" in err.message
 
 
-
 def test_self_colliding_joint_targets_are_refused(kin):
     roomy = Planner(kin, PlannerConfig(workspace_min_m=(-2, -2, -2), workspace_max_m=(2, 2, 2)))
     folded = np.array([0.0, 0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
@@ -190,8 +188,7 @@ def test_the_cells_T_base_sim_moves_the_whole_primitive_and_a_request_cannot(kin
     cell = Planner(kin, PlannerConfig(T_base_sim=tuple(map(tuple, T))))
     plan = cell.plan_primitive(prim, READY_Q)
     oM = kin.fk(plan.q_end)  # the held rope, below the TCP on its approach axis (z), is at the end
-    np.testing.assert_allclose(oM.translation + plan.held_below_tcp_m * oM.rotation[:, 2], [0.5, 0.1, 0.15],
-                               atol=1e-4)
+    np.testing.assert_allclose(oM.translation + plan.held_below_tcp_m * oM.rotation[:, 2], [0.5, 0.1, 0.15], atol=1e-4)
     assert plan.baseMsim.isApprox(as_transform(T))
     repeated = dataclasses.replace(prim, T_base_sim=tuple(map(tuple, T)))
     assert cell.plan_primitive(repeated, READY_Q).baseMsim.isApprox(as_transform(T))

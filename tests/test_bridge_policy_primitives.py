@@ -58,8 +58,9 @@ def test_a_planned_primitive_ends_at_the_suggested_pose(planner, cases):
             plan = planner.plan_primitive(primitive, READY_Q, ring=ring_from_message(ring))
         except ProtocolError:
             continue
-        reached = held_point(sim_pose_of_tcp(plan.baseMsim.inverse() * planner.kin.fk(plan.q_end)),
-                             plan.held_below_tcp_m)  # the rope held below the TCP
+        reached = held_point(
+            sim_pose_of_tcp(plan.baseMsim.inverse() * planner.kin.fk(plan.q_end)), plan.held_below_tcp_m
+        )  # the rope held below the TCP
         np.testing.assert_allclose(reached[:3], primitive.end.position_m, atol=1e-4)
         assert abs(np.angle(np.exp(1j * (reached[3] - primitive.end.hand_rotation_rad)))) < 1e-4
         return
@@ -110,8 +111,11 @@ def test_refusals_carry_structured_details_that_policy_reach_counts():
     refusals = []
     for msg, ring in cases:
         try:
-            planner.plan_primitive(Primitive.from_message({**msg, "T_base_sim": default_T_base_sim().tolist()}),
-                                   READY_Q, ring=ring_from_message(ring))
+            planner.plan_primitive(
+                Primitive.from_message({**msg, "T_base_sim": default_T_base_sim().tolist()}),
+                READY_Q,
+                ring=ring_from_message(ring),
+            )
         except ProtocolError as err:
             refusals.append(err)
     assert refusals, "40 uniform actions all planned: nothing to check"

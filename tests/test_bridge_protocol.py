@@ -32,8 +32,13 @@ VALID_PRIMITIVE = {
     "start": {"position_m": [-0.05, 0.0, 0.15], "hand_rotation_rad": 0.1},
     "end": {"position_m": [0.05, 0.0, 0.15], "hand_rotation_rad": 0.1},
 }
-VALID_RING = {"centre_m": [0.2, 0.0, 0.15], "angle_rad": 1.2, "inner_radius_m": 0.015, "outer_radius_m": 0.04,
-              "depth_m": 0.04}
+VALID_RING = {
+    "centre_m": [0.2, 0.0, 0.15],
+    "angle_rad": 1.2,
+    "inner_radius_m": 0.015,
+    "outer_radius_m": 0.04,
+    "depth_m": 0.04,
+}
 
 
 def code_of(raw) -> str:
@@ -47,8 +52,11 @@ def code_of(raw) -> str:
 
 
 def test_valid_requests_parse():
-    r = parse_request(json.dumps({"cmd": "plan", "v": PROTOCOL_VERSION, "id": "7",
-                                  "primitive": VALID_PRIMITIVE, "ring": VALID_RING}).encode())
+    r = parse_request(
+        json.dumps(
+            {"cmd": "plan", "v": PROTOCOL_VERSION, "id": "7", "primitive": VALID_PRIMITIVE, "ring": VALID_RING}
+        ).encode()
+    )
     assert r.cmd == "plan" and r.id == "7"
     assert r.args["primitive"].start == GripperPose((-0.05, 0.0, 0.15), 0.1)
     assert r.args["ring"] == RingMessage((0.2, 0.0, 0.15), 1.2, 0.015, 0.04, 0.04)
@@ -67,15 +75,23 @@ def test_typed_messages_round_trip_through_their_json():
         RingMessage.from_message({k: v for k, v in VALID_RING.items() if k != "outer_radius_m"})
 
 
-@pytest.mark.parametrize("field, old, fix", [
-    ("ring", {"center": [0.2, 0.0, 0.15], "axis_angle_rad": 0.3, "inner_radius_m": 0.015},
-     "angle_rad = pi/2 - axis_angle_rad"),
-    ("ring", {**{k: v for k, v in VALID_RING.items() if k != "centre_m"}, "center": [0.2, 0.0, 0.15]},
-     "centre_m"),
-    ("primitive", {**VALID_PRIMITIVE, "start": [-0.05, 0.0, 0.15, 0.1]}, "hand_rotation_rad"),
-    ("primitive", {**{k: v for k, v in VALID_PRIMITIVE.items() if k != "grasp_m"}, "grasp": [0.0, 0.0, 0.005]},
-     "grasp_m"),
-])
+@pytest.mark.parametrize(
+    "field, old, fix",
+    [
+        (
+            "ring",
+            {"center": [0.2, 0.0, 0.15], "axis_angle_rad": 0.3, "inner_radius_m": 0.015},
+            "angle_rad = pi/2 - axis_angle_rad",
+        ),
+        ("ring", {**{k: v for k, v in VALID_RING.items() if k != "centre_m"}, "center": [0.2, 0.0, 0.15]}, "centre_m"),
+        ("primitive", {**VALID_PRIMITIVE, "start": [-0.05, 0.0, 0.15, 0.1]}, "hand_rotation_rad"),
+        (
+            "primitive",
+            {**{k: v for k, v in VALID_PRIMITIVE.items() if k != "grasp_m"}, "grasp": [0.0, 0.0, 0.005]},
+            "grasp_m",
+        ),
+    ],
+)
 def test_a_protocol_1_message_is_refused_with_the_fix(field, old, fix):
     body = {"cmd": "plan", "primitive": VALID_PRIMITIVE, field: old}
     with pytest.raises(ProtocolError) as info:
@@ -110,10 +126,8 @@ def test_a_protocol_1_client_is_told_what_changed():
         ('{"cmd": "plan_joints", "q": [0, 0, 0, NaN, 0, 0, 0]}', "not_finite"),
         ('{"cmd": "plan_joints", "q": [0, 0, 0, 1e999, 0, 0, 0]}', "not_finite"),
         ('{"cmd": "plan_joints", "q": [0, 0, 0, -Infinity, 0, 0, 0]}', "not_finite"),
-        ({"cmd": "plan", "primitive": {**VALID_PRIMITIVE, "lift_height_m": -1}},
-         "invalid_request"),
-        ({"cmd": "plan", "primitive": {**VALID_PRIMITIVE, "T_base_sim": [[1, 0, 0]]}},
-         "invalid_request"),
+        ({"cmd": "plan", "primitive": {**VALID_PRIMITIVE, "lift_height_m": -1}}, "invalid_request"),
+        ({"cmd": "plan", "primitive": {**VALID_PRIMITIVE, "T_base_sim": [[1, 0, 0]]}}, "invalid_request"),
         ({"cmd": "plan", "primitive": VALID_PRIMITIVE, "speed_scale": 0.0}, "invalid_request"),
         ({"cmd": "gripper", "action": "explode"}, "invalid_request"),
         ({"cmd": "status", "token": "x" * 1000}, "invalid_request"),
@@ -140,9 +154,24 @@ def test_protocol_md_documents_every_command_and_error_code():
     codes = set(re.findall(r"^\| `(\w+)` \|", text, re.M))
     assert {c.value for c in ErrorCode} <= codes
     assert f"(version {PROTOCOL_VERSION})" in text
-    for field in ("grasp_m", "lift_height_m", "start", "end", "position_m", "hand_rotation_rad", "T_base_sim",
-                  "centre_m", "angle_rad", "inner_radius_m", "outer_radius_m", "depth_m", "speed_scale",
-                  "sample_dt", "plan_id", "width_m"):
+    for field in (
+        "grasp_m",
+        "lift_height_m",
+        "start",
+        "end",
+        "position_m",
+        "hand_rotation_rad",
+        "T_base_sim",
+        "centre_m",
+        "angle_rad",
+        "inner_radius_m",
+        "outer_radius_m",
+        "depth_m",
+        "speed_scale",
+        "sample_dt",
+        "plan_id",
+        "width_m",
+    ):
         assert f"`{field}`" in text or f".{field}`" in text, field
 
 
@@ -164,14 +193,11 @@ def random_invalid_message(rng: random.Random) -> bytes:
         return b'{"cmd": "stop", "pad": "' + b"x" * (MAX_REQUEST_BYTES + 10) + b'"}'
     if kind == 4:  # a motion command with an unknown field
         cmd = rng.choice(["stop", "recover", "home", "gripper", "execute"])
-        return json.dumps({"cmd": cmd, "action": "open", "plan_id": "p1",
-                           f"x{rng.randrange(99)}": 1}).encode()
+        return json.dumps({"cmd": cmd, "action": "open", "plan_id": "p1", f"x{rng.randrange(99)}": 1}).encode()
     if kind == 5:  # a primitive with one number replaced by garbage
         prim = json.loads(json.dumps(VALID_PRIMITIVE))
         vector = vector_of(prim, rng.choice(["grasp_m", "start", "end"]))
-        vector[rng.randrange(len(vector))] = rng.choice(
-            ["NaN", "Infinity", "1e999", '"a"', "null", "true", "[]", "{}"]
-        )
+        vector[rng.randrange(len(vector))] = rng.choice(["NaN", "Infinity", "1e999", '"a"', "null", "true", "[]", "{}"])
         text = json.dumps({"cmd": "plan", "primitive": prim})
         return re.sub(r'"(NaN|Infinity|1e999|\\"a\\"|null|true|\[\]|\{\})"', r"\1", text).encode()
     if kind == 6:  # wrong vector lengths
@@ -213,8 +239,14 @@ def test_fuzz_1000_bad_messages_change_nothing_then_a_primitive_runs():
             reply = json.loads(sock.recv())
             assert reply["ok"] is False and reply["error"]["code"] == "malformed"
         sock.close()
-        assert {"malformed", "too_large", "unknown_command", "invalid_request",
-                "not_finite", "version_mismatch"} <= codes
+        assert {
+            "malformed",
+            "too_large",
+            "unknown_command",
+            "invalid_request",
+            "not_finite",
+            "version_mismatch",
+        } <= codes
 
         state = client.status()
         assert state.mode == "idle" and state.motion["id"] == 0 and state.last_error is None

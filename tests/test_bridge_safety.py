@@ -3,7 +3,6 @@ exhaust the bridge. Each test reproduces a request that defeated the bridge befo
 
 import dataclasses
 import json
-import os
 import resource
 import subprocess
 import sys
@@ -15,17 +14,16 @@ import pinocchio as pin
 import pytest
 import zmq
 
+from workbench.bridge.backends.sim import SimBackend
 from workbench.bridge.bench import (
     HEAVIEST_PRIMITIVE,
     HEAVIEST_SPEED_SCALE,
     REFERENCE_PRIMITIVE,
     STOP_MOTION_Q,
-    heaviest_sample_dt,
     stop_latencies,
 )
 from workbench.bridge.client import BridgeClient, BridgeError, StateSubscriber
 from workbench.bridge.frames import default_T_base_sim, tcp_in_sim
-from workbench.bridge.backends.sim import SimBackend
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.local import LocalBridge, spawn_bridge
 from workbench.bridge.planner import Planner, PlannerConfig
@@ -68,8 +66,9 @@ def test_a_plan_longer_than_the_duration_bound_is_refused_before_it_is_sampled(c
     """The issue's request: a 7,259 s plan took 16 s and 0.85 GB to compute."""
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.monotonic()
-    err = error_of(client.request, "plan_joints", q=[0.8, -0.5, 0, -2.2, 0, 1.7, 0.785],
-                   speed_scale=1e-4, sample_dt=0.1)
+    err = error_of(
+        client.request, "plan_joints", q=[0.8, -0.5, 0, -2.2, 0, 1.7, 0.785], speed_scale=1e-4, sample_dt=0.1
+    )
     assert err.code == "plan_too_long" and f"{MAX_PLAN_DURATION_S:.0f} s" in err.message
     assert time.monotonic() - t0 < 1.0
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before < 50_000  # KiB
@@ -85,8 +84,7 @@ def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
     config = ServerConfig(port=0, state_port=0, max_pending_plans=1)
     with LocalBridge(server_config=config) as bridge:
         clients = [bridge.client(timeout_s=10.0) for _ in range(3)]
-        heavy = {"primitive": HEAVIEST_PRIMITIVE.to_message(), "speed_scale": HEAVIEST_SPEED_SCALE,
-                 "sample_dt": 0.1}
+        heavy = {"primitive": HEAVIEST_PRIMITIVE.to_message(), "speed_scale": HEAVIEST_SPEED_SCALE, "sample_dt": 0.1}
         replies = [None] * 3
 
         def send(i):
@@ -125,11 +123,9 @@ def test_a_joint_motion_whose_path_leaves_the_box_is_refused_at_its_first_offend
     swings the TCP to x = -0.761, y = 0.875 m."""
     inside = np.array([-2.599, -1.153, -2.574, -0.582, 1.559, 3.552, -0.36])
     kin = Kinematics(robot_spec("panda"))
-    with LocalBridge(backend=SimBackend(kin.limits, q_initial=inside)) as bridge, \
-            bridge.client() as client:
+    with LocalBridge(backend=SimBackend(kin.limits, q_initial=inside)) as bridge, bridge.client() as client:
         target = [2.251, 1.001, -1.574, -2.711, -1.955, 2.262, -1.109]
-        lo, hi = (np.array(v) for v in (client.hello()["workspace_min_m"],
-                                        client.hello()["workspace_max_m"]))
+        lo, hi = (np.array(v) for v in (client.hello()["workspace_min_m"], client.hello()["workspace_max_m"]))
         for q in (inside, target):
             assert np.all((kin.fk(q).translation >= lo) & (kin.fk(q).translation <= hi))
         err = error_of(client.plan_joints, target)
@@ -144,8 +140,9 @@ def test_a_joint_motion_whose_path_leaves_the_box_is_refused_at_its_first_offend
 def test_a_request_cannot_move_the_table(client):
     lowered = default_T_base_sim()
     lowered[2, 3] -= 0.5
-    below_table = dataclasses.replace(REFERENCE_PRIMITIVE, end=GripperPose((0.05, 0.0, -0.48), 0.2),
-                                      T_base_sim=tuple(map(tuple, lowered)))
+    below_table = dataclasses.replace(
+        REFERENCE_PRIMITIVE, end=GripperPose((0.05, 0.0, -0.48), 0.2), T_base_sim=tuple(map(tuple, lowered))
+    )
     err = error_of(client.plan, below_table)
     assert err.code == "invalid_request" and "cell" in err.message
     repeated = dataclasses.replace(REFERENCE_PRIMITIVE, T_base_sim=tuple(map(tuple, default_T_base_sim())))
@@ -201,11 +198,15 @@ def test_a_slow_plan_during_a_motion_does_not_lose_the_heartbeat(bridge, client)
 @pytest.mark.slow
 def test_a_bridge_whose_parent_is_killed_stops_and_exits():
     parent = subprocess.Popen(
-        [sys.executable, "-c",
-         "import time; from workbench.bridge.local import spawn_bridge\n"
-         "b = spawn_bridge(['--port', '0', '--state-port', '0'])\n"
-         "print(b.process.pid, b.endpoint, flush=True); time.sleep(600)"],
-        stdout=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-c",
+            "import time; from workbench.bridge.local import spawn_bridge\n"
+            "b = spawn_bridge(['--port', '0', '--state-port', '0'])\n"
+            "print(b.process.pid, b.endpoint, flush=True); time.sleep(600)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     pid, endpoint = parent.stdout.readline().split()
     pid = int(pid)
@@ -264,13 +265,16 @@ def _rss_peak_kib(pid: int) -> int:
         return next(int(line.split()[1]) for line in f if line.startswith("VmHWM"))
 
 
-@pytest.mark.parametrize("raw", [
-    b'{"cmd": "plan_joints", "q": [1' + b"0" * 400 + b', 0, 0, 0, 0, 0, 0]}',
-    b'{"cmd": "status", "token": "\\ud800"}',
-    b'{"cmd": "status", "id": "\\udfff"}',
-    b'{"cmd": "stop", "cmd": "hello"}',
-    b'{"cmd": "plan", "primitive": {"grasp_m": [0, 0, 0], "grasp_m": [1, 1, 1]}}',
-])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b'{"cmd": "plan_joints", "q": [1' + b"0" * 400 + b", 0, 0, 0, 0, 0, 0]}",
+        b'{"cmd": "status", "token": "\\ud800"}',
+        b'{"cmd": "status", "id": "\\udfff"}',
+        b'{"cmd": "stop", "cmd": "hello"}',
+        b'{"cmd": "plan", "primitive": {"grasp_m": [0, 0, 0], "grasp_m": [1, 1, 1]}}',
+    ],
+)
 def test_huge_integers_lone_surrogates_and_duplicate_keys_are_malformed(raw):
     config = ServerConfig(port=0, state_port=0, token="s3cret")
     with LocalBridge(server_config=config) as bridge, bridge.client() as client:
@@ -281,9 +285,11 @@ def test_huge_integers_lone_surrogates_and_duplicate_keys_are_malformed(raw):
 def test_the_state_stream_needs_the_token_when_the_bridge_has_one():
     config = ServerConfig(port=0, state_port=0, token="s3cret")
     with LocalBridge(server_config=config) as bridge:
-        with StateSubscriber(bridge.state_endpoint) as anyone, \
-                StateSubscriber(bridge.state_endpoint, token="wrong") as guesser, \
-                StateSubscriber(bridge.state_endpoint, token="s3cret") as holder:
+        with (
+            StateSubscriber(bridge.state_endpoint) as anyone,
+            StateSubscriber(bridge.state_endpoint, token="wrong") as guesser,
+            StateSubscriber(bridge.state_endpoint, token="s3cret") as holder,
+        ):
             assert holder.recv(timeout_s=3.0) is not None
             assert anyone.recv(timeout_s=0.5) is None
             assert guesser.recv(timeout_s=0.5) is None
@@ -303,8 +309,13 @@ def _fuzz_message(rng: np.random.Generator, plan_ids: list[str]) -> bytes:
     if kind == 3:
         return b'{"cmd": "heartbeat", "cmd": "home"}'
     if kind == 4:
-        return json.dumps({"cmd": rng.choice(["execute", "gripper", "home"]),
-                           "plan_id": rng.choice(plan_ids or ["p1"]), "action": "open"}).encode()
+        return json.dumps(
+            {
+                "cmd": rng.choice(["execute", "gripper", "home"]),
+                "plan_id": rng.choice(plan_ids or ["p1"]),
+                "action": "open",
+            }
+        ).encode()
     if kind == 5:  # a valid primitive plan, sometimes with a wrong cell or an awful speed
         msg = {"cmd": "plan", "primitive": REFERENCE_PRIMITIVE.to_message()}
         if rng.random() < 0.3:
@@ -315,9 +326,17 @@ def _fuzz_message(rng: np.random.Generator, plan_ids: list[str]) -> bytes:
             msg["primitive"]["T_base_sim"] = T.tolist()
         return json.dumps(msg).encode() if rng.random() < 0.1 else b'{"cmd": "hello"}'
     if kind == 6:
-        return json.dumps({"cmd": "plan_joints", "q": (READY_Q + rng.normal(0, 0.3, 7)).tolist(),
-                           "speed_scale": float(rng.choice([1.0, 1e-4]))}).encode() \
-            if rng.random() < 0.1 else b'{"cmd": "status"}'
+        return (
+            json.dumps(
+                {
+                    "cmd": "plan_joints",
+                    "q": (READY_Q + rng.normal(0, 0.3, 7)).tolist(),
+                    "speed_scale": float(rng.choice([1.0, 1e-4])),
+                }
+            ).encode()
+            if rng.random() < 0.1
+            else b'{"cmd": "status"}'
+        )
     if kind == 7:
         return json.dumps({"cmd": "status", "v": int(rng.integers(0, 3))}).encode()
     if kind == 8:

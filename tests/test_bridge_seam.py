@@ -40,10 +40,16 @@ def planner():
 
 def scene(ring: Ring, action) -> SimpleNamespace:
     """The decoded primitive in the shape of the workbench's suggestion."""
-    d = decode_action(np.array([action]), np.array([ring.centre_m]), np.array([ring.angle_rad]), len(ROPE_M),
-                      PrimitiveConfig())
-    return SimpleNamespace(rope_m=ROPE_M, grasp_index=int(d["grasp_index"][0]), start_pose=d["start_pose"][0],
-                           end_pose=d["end_pose"][0], ring=ring)
+    d = decode_action(
+        np.array([action]), np.array([ring.centre_m]), np.array([ring.angle_rad]), len(ROPE_M), PrimitiveConfig()
+    )
+    return SimpleNamespace(
+        rope_m=ROPE_M,
+        grasp_index=int(d["grasp_index"][0]),
+        start_pose=d["start_pose"][0],
+        end_pose=d["end_pose"][0],
+        ring=ring,
+    )
 
 
 def workbench_messages(s):
@@ -87,21 +93,31 @@ def assert_pinned(p, pinned) -> None:
 
 
 PLAN = {
-    "approach": (4.3810,
+    "approach": (
+        4.3810,
         (0.2170220, -0.4693867, -0.1302534, -2.3805012, -0.0624296, 1.9139194, 0.0816655),
-        (0.3394169, -0.1075294, -0.2311474, -2.2606880, -0.0294952, 2.1557970, -0.6595497)),
-    "descend": (2.4430,
+        (0.3394169, -0.1075294, -0.2311474, -2.2606880, -0.0294952, 2.1557970, -0.6595497),
+    ),
+    "descend": (
+        2.4430,
         (0.3341195, 0.1689007, -0.2255648, -2.3889728, 0.0677307, 2.5526130, -0.7300845),
-        (0.2592753, 0.5242081, -0.1224967, -2.3357203, 0.2146397, 2.8503519, -0.8381630)),
-    "lift": (2.4390,
+        (0.2592753, 0.5242081, -0.1224967, -2.3357203, 0.2146397, 2.8503519, -0.8381630),
+    ),
+    "lift": (
+        2.4390,
         (0.3413058, 0.1686458, -0.2326290, -2.3889009, 0.0696453, 2.5519651, -0.7314509),
-        (0.3496576, -0.1077923, -0.2411784, -2.2606799, -0.0308255, 2.1557656, -0.6585476)),
-    "transfer": (2.7060,
+        (0.3496576, -0.1077923, -0.2411784, -2.2606799, -0.0308255, 2.1557656, -0.6585476),
+    ),
+    "transfer": (
+        2.7060,
         (0.3998236, -0.1142130, -0.2763121, -2.2517106, 0.4167429, 2.1493839, -0.8898212),
-        (0.4456735, -0.0877814, -0.3038507, -2.2462145, 0.8612555, 2.0912405, -1.1200040)),
-    "insert": (0.5180,
+        (0.4456735, -0.0877814, -0.3038507, -2.2462145, 0.8612555, 2.0912405, -1.1200040),
+    ),
+    "insert": (
+        0.5180,
         (0.4715578, -0.0794212, -0.2644931, -2.2368739, 0.7995571, 2.1492289, -1.0367759),
-        (0.4952712, -0.0650203, -0.2287666, -2.2218287, 0.7322382, 2.1948704, -0.9496667)),
+        (0.4952712, -0.0650203, -0.2287666, -2.2218287, 0.7322382, 2.1948704, -0.9496667),
+    ),
 }
 """(duration [s], joints halfway [rad], joints at the end [rad]) per segment: the trial's plan, recorded
 at efcc8e7, where the trial planned twice (the second time with the start and end TCP poses raised by
@@ -130,7 +146,6 @@ def test_a_ring_in_the_way_is_refused_where_it_was(planner):
     d = err.value.details
     assert (d["segment"], d["pairs"]) == REFUSAL[:2]
     assert d["t_s"] == pytest.approx(REFUSAL[2], abs=TOL_S)
-
 
 
 # --- the conversions themselves (workbench.bridge_messages) ----------------------------------------

@@ -105,8 +105,7 @@ def test_estop_halts_at_once_and_latches_until_recover(bridge, client):
     while np.max(np.abs(bridge.backend.arm_state().dq)) > 0.0:
         time.sleep(0.0005)
     stopped_after = time.monotonic() - t0
-    print(f"e-stop: arm at rest {stopped_after * 1000:.0f} ms after the stop request "
-          f"(joint speed {speed:.2f} rad/s)")
+    print(f"e-stop: arm at rest {stopped_after * 1000:.0f} ms after the stop request (joint speed {speed:.2f} rad/s)")
     assert stopped_after < 0.2
     state = client.wait_motion(motion, timeout_s=2.0)
     assert state.motion["state"] == "stopped" and state.mode == "estopped"
@@ -133,8 +132,10 @@ def test_heartbeat_loss_stops_the_arm_within_200_ms(bridge, client):
         assert time.monotonic() - last_request < 1.0
         time.sleep(0.0005)
     latency = time.monotonic() - last_request
-    print(f"heartbeat loss: arm at rest {latency * 1000:.0f} ms after the last request "
-          f"(peak joint speed {moving_at_silence:.2f} rad/s)")
+    print(
+        f"heartbeat loss: arm at rest {latency * 1000:.0f} ms after the last request "
+        f"(peak joint speed {moving_at_silence:.2f} rad/s)"
+    )
     assert latency < 0.2
     state = client.wait_motion(motion, timeout_s=1.0)
     assert state.motion["state"] == "stopped"
@@ -204,7 +205,10 @@ def test_cli_refuses_to_bind_beyond_loopback_without_token():
     env = {k: v for k, v in os.environ.items() if k != "DLO_BRIDGE_TOKEN"}
     done = subprocess.run(
         [sys.executable, "-m", "workbench.bridge", "--bind", "0.0.0.0"],
-        capture_output=True, text=True, env=env, timeout=60,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
     )
     assert done.returncode == 2 and "token" in done.stderr
 

@@ -17,8 +17,21 @@ def _dlo(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_sim_hang_prints_the_static_shape_as_json():
-    out = _dlo("sim", "hang", "--bend-stiffness", "1e-4", "--linear-density", "0.01",
-               "--particles", "30", "--grasp-index", "5", "--clamp-angle", "0.3", "--json")
+    out = _dlo(
+        "sim",
+        "hang",
+        "--bend-stiffness",
+        "1e-4",
+        "--linear-density",
+        "0.01",
+        "--particles",
+        "30",
+        "--grasp-index",
+        "5",
+        "--clamp-angle",
+        "0.3",
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     points = np.array(json.loads(out.stdout)["points"])
     assert points.shape == (25, 2)
@@ -36,15 +49,22 @@ def test_sim_hang_refuses_bad_parameters_with_the_range():
     assert out.stdout == ""
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--particles", "400"], "particles = 400 is outside the valid range [3, 80]"),
-    (["--substeps", "1000000000"], "substeps = 1000000000 is outside the valid range [1, 32]"),
-    (["--linear-density", "1", "--stretch-compliance", "1"], "stretch_compliance_m_per_n = 1 m/N would stretch"),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--particles", "400"], "particles = 400 is outside the valid range [3, 80]"),
+        (["--substeps", "1000000000"], "substeps = 1000000000 is outside the valid range [1, 32]"),
+        (["--linear-density", "1", "--stretch-compliance", "1"], "stretch_compliance_m_per_n = 1 m/N would stretch"),
+    ],
+)
 def test_sim_hang_refuses_what_cannot_settle_in_one_line_at_once(args, words):
     """400 particles and a rubber band of 1 m/N gave RuntimeError tracebacks, 1e9 substeps ran forever."""
-    out = subprocess.run(DLO + ["sim", "hang", "--bend-stiffness", "1e-9", "--linear-density", "0.01", *args],
-                         capture_output=True, text=True, timeout=30)
+    out = subprocess.run(
+        DLO + ["sim", "hang", "--bend-stiffness", "1e-9", "--linear-density", "0.01", *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert out.returncode == 2 and words in out.stderr, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and out.stdout == ""
 
@@ -98,8 +118,19 @@ def test_every_command_has_a_runner_and_a_help():
                 yield from leaves(child, path + [name], func)
 
     found = {name: (parser, func) for name, parser, func in leaves(build_parser(), [])}
-    assert {"workbench", "sim hang", "flex train", "policy reach", "reproduce", "perceive", "perceive render",
-            "bench sim", "bench workbench", "bridge", "trial"} <= set(found)
+    assert {
+        "workbench",
+        "sim hang",
+        "flex train",
+        "policy reach",
+        "reproduce",
+        "perceive",
+        "perceive render",
+        "bench sim",
+        "bench workbench",
+        "bridge",
+        "trial",
+    } <= set(found)
     for name, (parser, func) in found.items():
         assert callable(func), name
         assert parser.format_help().startswith(f"usage: dlo {name}"), name

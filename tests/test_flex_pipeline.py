@@ -9,8 +9,7 @@ import torch
 
 from models import flex_data
 from models.flex_data import augment, collect, load_dataset, save_dataset
-from models.flex_estimators import (AnalyticEstimator, NetworkEstimator, load_checkpoint, load_estimator,
-                                    validate_points)
+from models.flex_estimators import AnalyticEstimator, load_checkpoint, load_estimator, validate_points
 from models.flex_train import TrainConfig, train
 from workbench.cli import flex as flex_cli
 
@@ -121,12 +120,17 @@ def test_point_validation_says_what_is_wrong():
 
 
 def test_estimate_command_reports_bad_files(tmp_path, capsys):
-    cases = {"short.json": {"points": [[0.1, -0.1]] * 5}, "nan.json": {"points": [[0.1, float("nan")]] * 20},
-             "nokey.json": {"pts": []}, "ragged.json": {"points": [[0.1], [0.2, 0.3]]}}
+    cases = {
+        "short.json": {"points": [[0.1, -0.1]] * 5},
+        "nan.json": {"points": [[0.1, float("nan")]] * 20},
+        "nokey.json": {"pts": []},
+        "ragged.json": {"points": [[0.1], [0.2, 0.3]]},
+    }
     for name, obj in cases.items():
         (tmp_path / name).write_text(json.dumps(obj))
-        rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
-                                         ["--points", str(tmp_path / name), "--model", "analytic", "--json"]))
+        rc = flex_cli.run_estimate(
+            _args(flex_cli.add_arguments_estimate, ["--points", str(tmp_path / name), "--model", "analytic", "--json"])
+        )
         assert rc == 2
         assert name in capsys.readouterr().err
     rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate, ["--points", str(tmp_path / "x.json")]))
@@ -136,21 +140,31 @@ def test_estimate_command_reports_bad_files(tmp_path, capsys):
 def test_estimate_refuses_points_outside_a_physical_range_and_too_deep_json(tmp_path, capsys):
     """Coordinates beyond +-1 m (1e30 gave -Infinity, 1e308 NaN, both with exit 0) and a 100,000-deep
     array (a RecursionError) are one error line and exit 2; what is printed is strict JSON."""
-    for name, text in {"far.json": json.dumps({"points": [[1e30, -1e30]] * 20}),
-                       "farther.json": json.dumps({"points": [[1e308, -1e308]] * 20}),
-                       "mm.json": json.dumps({"points": [[120.0, -40.0]] * 20}),
-                       "deep.json": '{"points": ' + "[" * 100_000 + "]" * 100_000 + "}"}.items():
+    for name, text in {
+        "far.json": json.dumps({"points": [[1e30, -1e30]] * 20}),
+        "farther.json": json.dumps({"points": [[1e308, -1e308]] * 20}),
+        "mm.json": json.dumps({"points": [[120.0, -40.0]] * 20}),
+        "deep.json": '{"points": ' + "[" * 100_000 + "]" * 100_000 + "}",
+    }.items():
         (tmp_path / name).write_text(text)
         for model in ("gnn", "analytic"):
-            rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
-                                             ["--points", str(tmp_path / name), "--model", model, "--json"]))
+            rc = flex_cli.run_estimate(
+                _args(flex_cli.add_arguments_estimate, ["--points", str(tmp_path / name), "--model", model, "--json"])
+            )
             out = capsys.readouterr()
             assert rc == 2 and out.out == "", (name, model, out.out)
             assert name in out.err and len(out.err.strip().splitlines()) == 1
             assert "1 m" in out.err or "too deeply" in out.err
     (tmp_path / "ok.json").write_text(json.dumps({"points": [[0.01 * k, -0.001 * k * k] for k in range(31)]}))
-    assert flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
-                                       ["--points", str(tmp_path / "ok.json"), "--model", "analytic", "--json"])) == 0
+    assert (
+        flex_cli.run_estimate(
+            _args(
+                flex_cli.add_arguments_estimate,
+                ["--points", str(tmp_path / "ok.json"), "--model", "analytic", "--json"],
+            )
+        )
+        == 0
+    )
     json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
 
 
@@ -197,26 +211,33 @@ def test_the_learned_estimators_read_p21_to_p40_of_the_31_points():
 
     side = flex_data.grasp_side_points([PRESETS["thin_nylon"], PRESETS["wire_rope"]])
     assert side.shape == (2, 31, 2) and np.allclose(side[:, 0], 0.0)
-    np.testing.assert_array_equal(side[:, flex_data.OBSERVED_OFFSET:],
-                                  flex_data.observed_points([PRESETS["thin_nylon"], PRESETS["wire_rope"]]))
+    np.testing.assert_array_equal(
+        side[:, flex_data.OBSERVED_OFFSET :], flex_data.observed_points([PRESETS["thin_nylon"], PRESETS["wire_rope"]])
+    )
     for kind in ("gnn", "mlp"):
         est = load_estimator(kind)
-        np.testing.assert_array_equal(est.predict(side), est.predict(side[:, flex_data.OBSERVED_OFFSET:]))
+        np.testing.assert_array_equal(est.predict(side), est.predict(side[:, flex_data.OBSERVED_OFFSET :]))
 
 
 def test_estimate_analytic_given_20_points_says_it_needs_the_31_with_the_grasp_first(tmp_path, capsys):
     from sim.materials import PRESETS
 
     side = flex_data.grasp_side_points([PRESETS["thin_nylon"]])[0]
-    (tmp_path / "p20.json").write_text(json.dumps({"points": side[flex_data.OBSERVED_OFFSET:].tolist()}))
-    rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
-                                     ["--points", str(tmp_path / "p20.json"), "--model", "analytic", "--json"]))
+    (tmp_path / "p20.json").write_text(json.dumps({"points": side[flex_data.OBSERVED_OFFSET :].tolist()}))
+    rc = flex_cli.run_estimate(
+        _args(
+            flex_cli.add_arguments_estimate, ["--points", str(tmp_path / "p20.json"), "--model", "analytic", "--json"]
+        )
+    )
     out = capsys.readouterr()
     assert rc == 2 and out.out == "" and len(out.err.strip().splitlines()) == 1
     assert "p20.json" in out.err and "needs the 31 points p_10..p_40 with the grasp first" in out.err
     (tmp_path / "p31.json").write_text(json.dumps({"points": side.tolist()}))
-    rc = flex_cli.run_estimate(_args(flex_cli.add_arguments_estimate,
-                                     ["--points", str(tmp_path / "p31.json"), "--model", "analytic", "--json"]))
+    rc = flex_cli.run_estimate(
+        _args(
+            flex_cli.add_arguments_estimate, ["--points", str(tmp_path / "p31.json"), "--model", "analytic", "--json"]
+        )
+    )
     obj = json.loads(capsys.readouterr().out)
     label = float(flex_data.label_flexibility([PRESETS["thin_nylon"]])[0])
     assert rc == 0 and obj["points"] == "p_10..p_40" and obj["flexibility"] == pytest.approx(label, rel=0.05)
@@ -229,7 +250,7 @@ def test_analytic_maps_noise_beyond_the_bank_to_its_end_ropes_and_undefined_eq2_
     pts = np.repeat(bank.grasp_side_m[20:21], 3, axis=0).copy()
     pts[0, 1], pts[0, 3] = [0.012, 0.004], [0.014, -0.02]  # a kink sharper than the floppiest rope's
     pts[1, 1], pts[1, 3] = [0.012, -0.004], [0.036, 0.0]  # bending up after p_11: f < 0, stiffer than any
-    pts[2, 1] = [0.0, -0.012]    # p_11 straight below the grasp: a vertical chord, eq. (2) undefined
+    pts[2, 1] = [0.0, -0.012]  # p_11 straight below the grasp: a vertical chord, eq. (2) undefined
     pts[2, 3] = [0.0, -0.036]
     f = est.predict(pts)
     g = est.grasp_flexibility(pts)
@@ -271,18 +292,41 @@ def test_closest_reference_sends_minus_infinity_to_the_stiffest_rope():
 @pytest.mark.slow
 def test_collect_train_eval_end_to_end(tmp_path, capsys):
     data = tmp_path / "d.npz"
-    assert flex_cli.run_collect(_args(flex_cli.add_arguments_collect,
-                                      ["--samples", "16", "--out", str(data), "--json"])) == 0
+    assert (
+        flex_cli.run_collect(_args(flex_cli.add_arguments_collect, ["--samples", "16", "--out", str(data), "--json"]))
+        == 0
+    )
     assert json.loads(capsys.readouterr().out)["samples"] == 16
-    assert flex_cli.run_train(_args(flex_cli.add_arguments_train,
-                                    ["--model", "all", "--dataset", str(data), "--epochs", "3",
-                                     "--out-dir", str(tmp_path), "--json"])) == 0
+    assert (
+        flex_cli.run_train(
+            _args(
+                flex_cli.add_arguments_train,
+                ["--model", "all", "--dataset", str(data), "--epochs", "3", "--out-dir", str(tmp_path), "--json"],
+            )
+        )
+        == 0
+    )
     trained = json.loads(capsys.readouterr().out)["models"]
     assert set(trained) == {"gnn", "mlp", "gnn-noaug"} and (tmp_path / "flex_gnn_curve.png").exists()
-    assert flex_cli.run_eval(_args(flex_cli.add_arguments_eval,
-                                   ["--eval-set", str(tmp_path / "e.npz"), "--bank-size", "20",
-                                    "--checkpoint-dir", str(tmp_path), "--out-dir", str(tmp_path),
-                                    "--json"])) == 0
+    assert (
+        flex_cli.run_eval(
+            _args(
+                flex_cli.add_arguments_eval,
+                [
+                    "--eval-set",
+                    str(tmp_path / "e.npz"),
+                    "--bank-size",
+                    "20",
+                    "--checkpoint-dir",
+                    str(tmp_path),
+                    "--out-dir",
+                    str(tmp_path),
+                    "--json",
+                ],
+            )
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert [r["model"] for r in out["rows"]] == ["analytic", "mlp", "gnn", "gnn-noaug"]
     assert all(np.isfinite(r["d_pp_mm_mean"]) for r in out["rows"]) and out["frames"] == 31

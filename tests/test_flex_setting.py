@@ -8,13 +8,28 @@ import json
 import numpy as np
 import pytest
 
-from sim.env import (NUM_PARTICLES, Flexibility, TaskConfig, observation, observation_dim,
-                     observation_has_flexibility, observation_space)
+from sim.env import (
+    NUM_PARTICLES,
+    Flexibility,
+    TaskConfig,
+    observation,
+    observation_dim,
+    observation_has_flexibility,
+    observation_space,
+)
 
 
-@pytest.mark.parametrize("word, member", [
-    ("given", Flexibility.GIVEN), ("true", Flexibility.GIVEN), ("none", Flexibility.NONE),
-    ("false", Flexibility.NONE), ("random", Flexibility.RANDOM), (Flexibility.RANDOM, Flexibility.RANDOM)])
+@pytest.mark.parametrize(
+    "word, member",
+    [
+        ("given", Flexibility.GIVEN),
+        ("true", Flexibility.GIVEN),
+        ("none", Flexibility.NONE),
+        ("false", Flexibility.NONE),
+        ("random", Flexibility.RANDOM),
+        (Flexibility.RANDOM, Flexibility.RANDOM),
+    ],
+)
 def test_every_spelling_in_use_names_one_setting(word, member):
     assert Flexibility.parse(word) is member
     assert TaskConfig(flexibility=word).flexibility is member
@@ -38,8 +53,12 @@ def test_each_setting_says_what_it_observes_trains_with_and_how_it_is_written():
 def test_the_shipped_policies_are_named_by_the_settings():
     from models.insertion_policy import DEFAULT_POLICY_PATH, SETTINGS, SHIPPED_POLICY_DIR, shipped_policy_path
 
-    assert SETTINGS == (("rand", Flexibility.GIVEN), ("rand", Flexibility.NONE), ("fix", Flexibility.GIVEN),
-                        ("fix", Flexibility.NONE))
+    assert SETTINGS == (
+        ("rand", Flexibility.GIVEN),
+        ("rand", Flexibility.NONE),
+        ("fix", Flexibility.GIVEN),
+        ("fix", Flexibility.NONE),
+    )
     names = {shipped_policy_path(t, f, s).name for t, f in SETTINGS for s in (0, 1, 2)}
     assert names == {p.name for p in SHIPPED_POLICY_DIR.glob("arm_*.pt")}
     assert shipped_policy_path("fix", Flexibility.NONE, 2).name == "arm_theta-fix_flex-false_seed-2.pt"
@@ -52,17 +71,27 @@ def test_the_shipped_policies_are_named_by_the_settings():
 def test_table_ii_columns_show_their_policies_one_setting():
     from models.policy_eval import METHOD_FLEXIBILITY, METHODS, SEARCH_METHOD, trained_with
 
-    assert METHOD_FLEXIBILITY == {"Ours w/ f": Flexibility.GIVEN, "Ours w/o f": Flexibility.NONE,
-                                  "Random f": Flexibility.RANDOM}
+    assert METHOD_FLEXIBILITY == {
+        "Ours w/ f": Flexibility.GIVEN,
+        "Ours w/o f": Flexibility.NONE,
+        "Random f": Flexibility.RANDOM,
+    }
     assert [trained_with(m) for m in METHODS + (SEARCH_METHOD,)] == [
-        Flexibility.GIVEN, Flexibility.NONE, None, None, Flexibility.GIVEN, Flexibility.GIVEN]
+        Flexibility.GIVEN,
+        Flexibility.NONE,
+        None,
+        None,
+        Flexibility.GIVEN,
+        Flexibility.GIVEN,
+    ]
 
 
 @pytest.mark.parametrize("with_f", [False, True])
 def test_the_observation_size_is_written_once(with_f):
     E = 3
-    obs = observation(np.zeros((E, NUM_PARTICLES, 3)), np.zeros((E, 3)), np.zeros(E), np.full(E, 0.01),
-                      np.ones(E) if with_f else None)
+    obs = observation(
+        np.zeros((E, NUM_PARTICLES, 3)), np.zeros((E, 3)), np.zeros(E), np.full(E, 0.01), np.ones(E) if with_f else None
+    )
     assert obs.shape == (E, observation_dim(with_f)) and observation_space(with_f).shape == (observation_dim(with_f),)
     assert observation_has_flexibility(observation_dim(with_f)) is with_f
     with pytest.raises(ValueError, match=f"this task has {observation_dim(False)} \\(\\+1 with f\\)"):
@@ -82,7 +111,11 @@ def test_policy_train_flags_take_their_defaults_and_types_from_train_config():
     for flag, field, _ in TRAIN_FLAGS:
         assert getattr(args, flag[2:].replace("-", "_")) == getattr(defaults, field), flag
     assert (defaults.episodes, defaults.num_envs, defaults.eval_every_episodes, defaults.eval_episodes) == (
-        8192, 64, 2048, 256)  # `dlo policy train`'s defaults, unchanged
+        8192,
+        64,
+        2048,
+        256,
+    )  # `dlo policy train`'s defaults, unchanged
     assert p.parse_args(["--envs", "8", "--updates-per-episode", "0.5"]).updates_per_episode == 0.5
 
 

@@ -32,9 +32,12 @@ def imported_modules(path: pathlib.Path) -> set[str]:
 def test_no_layer_imports_a_layer_above_it(layer):
     files = sorted((ROOT / layer).rglob("*.py"))
     assert files, f"no sources under {layer}"
-    broken = [f"{path.relative_to(ROOT)} imports {name}"
-              for path in files for name in sorted(imported_modules(path))
-              if any(name == banned or name.startswith(banned + ".") for banned in RULES[layer])]
+    broken = [
+        f"{path.relative_to(ROOT)} imports {name}"
+        for path in files
+        for name in sorted(imported_modules(path))
+        if any(name == banned or name.startswith(banned + ".") for banned in RULES[layer])
+    ]
     assert not broken, "\n".join(broken)
 
 
@@ -59,5 +62,7 @@ def test_no_function_outside_tests_is_longer_than_120_lines_or_takes_more_than_2
                     params = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + bool(a.vararg) + bool(a.kwarg)
                     lines = node.end_lineno - node.lineno + 1
                     if lines > MAX_FUNCTION_LINES or params > MAX_FUNCTION_PARAMETERS:
-                        too_big.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {lines} lines, {params} parameters")
+                        too_big.append(
+                            f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {lines} lines, {params} parameters"
+                        )
     assert not too_big, "\n".join(too_big)

@@ -15,8 +15,7 @@ STATIC = pathlib.Path(__file__).resolve().parents[1] / "static" / "perception"
 
 def _camera() -> Camera:
     K = np.array([[900.0, 0, 630], [0, 905.0, 365], [0, 0, 1]])
-    return Camera(K, np.array([-0.05, 0.02, 3e-4, -2e-4, 0.0]), 1280, 720,
-                  look_at((0.3, -0.7, 0.85), (0.25, 0.0, 0.8)))
+    return Camera(K, np.array([-0.05, 0.02, 3e-4, -2e-4, 0.0]), 1280, 720, look_at((0.3, -0.7, 0.85), (0.25, 0.0, 0.8)))
 
 
 def test_calibration_round_trips_through_yaml_and_json(tmp_path):
@@ -37,8 +36,9 @@ def test_shipped_calibration_loads_with_its_gripper_plane():
     assert cam.to_camera(np.array([plane.origin_m]))[0, 2] > 0.5  # the grasp is well in front
 
 
-@pytest.mark.parametrize("field", ["camera_matrix", "distortion_coefficients", "image_width", "image_height",
-                                   "T_world_camera"])
+@pytest.mark.parametrize(
+    "field", ["camera_matrix", "distortion_coefficients", "image_width", "image_height", "T_world_camera"]
+)
 def test_missing_field_is_named_in_the_error(tmp_path, field):
     text = save_camera(tmp_path / "full.yml", _camera()).read_text()
     lines, skip = [], False
@@ -61,8 +61,13 @@ def test_inverse_extrinsics_are_accepted_under_their_own_name(tmp_path):
 
     cam = _camera()
     fs = cv2.FileStorage(str(tmp_path / "inv.yml"), cv2.FILE_STORAGE_WRITE)
-    for name, value in (("image_width", 1280), ("image_height", 720), ("camera_matrix", cam.K),
-                        ("distortion_coefficients", cam.dist.reshape(1, -1)), ("T_camera_world", cam.T_camera_world)):
+    for name, value in (
+        ("image_width", 1280),
+        ("image_height", 720),
+        ("camera_matrix", cam.K),
+        ("distortion_coefficients", cam.dist.reshape(1, -1)),
+        ("T_camera_world", cam.T_camera_world),
+    ):
         fs.write(name, value)
     fs.release()
     np.testing.assert_allclose(load_camera(tmp_path / "inv.yml").T_world_camera, cam.T_world_camera, atol=1e-9)

@@ -17,8 +17,9 @@ DLO = [sys.executable, "-m", "workbench.cli"]
 
 
 def test_perceive_prints_a_sane_result_for_every_shipped_frame():
-    out = subprocess.run(DLO + ["perceive", "--image", str(STATIC), "--json"], capture_output=True, text=True,
-                         timeout=300)
+    out = subprocess.run(
+        DLO + ["perceive", "--image", str(STATIC), "--json"], capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stderr
     obj = json.loads(out.stdout)
     assert obj["failed"] == 0 and len(obj["frames"]) == 6
@@ -31,7 +32,9 @@ def test_perceive_prints_a_sane_result_for_every_shipped_frame():
         assert abs(frame["flexibility_per_m"] - label) < 0.15 * abs(label) + 0.15
         ring = frame["ring_pose"]
         assert np.linalg.norm(np.array(ring["centre_m"]) - truth["ring"]["centre_m"]) < 0.002
-        assert frame["timings_ms"]["total"] < 1000  # generous: the bar (200 ms) is measured, not asserted, on a shared CPU
+        assert (
+            frame["timings_ms"]["total"] < 1000
+        )  # generous: the bar (200 ms) is measured, not asserted, on a shared CPU
 
 
 def test_perceive_one_frame_in_text_and_its_errors(capsys, tmp_path):
@@ -40,7 +43,9 @@ def test_perceive_one_frame_in_text_and_its_errors(capsys, tmp_path):
     text = capsys.readouterr().out
     assert "flexibility f =" in text and "ring: centre" in text
     broken = tmp_path / "camera.yml"
-    broken.write_text("\n".join(l for l in camera.read_text().splitlines() if not l.startswith("image_height")))
+    broken.write_text(
+        "\n".join(line for line in camera.read_text().splitlines() if not line.startswith("image_height"))
+    )
     assert main(["perceive", "--image", str(image), "--camera", str(broken)]) == 2
     assert "image_height" in capsys.readouterr().err
     assert main(["perceive"]) == 2
@@ -65,11 +70,20 @@ def test_perceive_names_a_missing_image_or_background_in_one_line(tmp_path, caps
     assert main(["perceive", "--image", str(tmp_path / "missing.png")]) == 2  # not "camera.yml does not exist"
     assert f"image {tmp_path / 'missing.png'} does not exist" in capsys.readouterr().err
     camera = str(STATIC / "camera.yml")
-    for extra in (["--image", str(tmp_path / "missing.png")],
-                  ["--image", str(STATIC / "frame_000.jpg"), "--method", "background",
-                   "--background", str(tmp_path / "nobg.jpg")]):
-        out = subprocess.run(DLO + ["perceive", "--camera", camera, *extra], capture_output=True, text=True,
-                             timeout=300)
+    for extra in (
+        ["--image", str(tmp_path / "missing.png")],
+        [
+            "--image",
+            str(STATIC / "frame_000.jpg"),
+            "--method",
+            "background",
+            "--background",
+            str(tmp_path / "nobg.jpg"),
+        ],
+    ):
+        out = subprocess.run(
+            DLO + ["perceive", "--camera", camera, *extra], capture_output=True, text=True, timeout=300
+        )
         assert out.returncode == 2 and "does not exist" in out.stderr
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
 
@@ -82,8 +96,12 @@ def _huge_png(path, width: int, height: int) -> None:
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
-                     + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_an_oversized_image_is_refused_from_its_header_before_decoding(tmp_path, capsys, monkeypatch):
@@ -99,8 +117,11 @@ def test_an_oversized_image_is_refused_from_its_header_before_decoding(tmp_path,
     _huge_png(small, 640, 480)
     camera = STATIC / "camera.yml"
     background = ["--method", "background", "--background", str(huge)]
-    for image, flags, words in ((huge, [], "20000 x 20000 px"), (small, [], "640 x 480 px"),
-                                (STATIC / "frame_000.jpg", background, "20000 x 20000 px")):
+    for image, flags, words in (
+        (huge, [], "20000 x 20000 px"),
+        (small, [], "640 x 480 px"),
+        (STATIC / "frame_000.jpg", background, "20000 x 20000 px"),
+    ):
         assert main(["perceive", "--image", str(image), "--camera", str(camera), *flags]) == 2
         err = capsys.readouterr().err
         assert words in err and "calibration" in err and len(err.strip().splitlines()) == 1, err

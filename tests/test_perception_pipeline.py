@@ -10,8 +10,13 @@ import numpy as np
 import pytest
 
 from workbench.perception.camera import Camera, look_at
-from workbench.perception.errors import (GripperPlaneBehindCamera, NoRopeFound, RopeLeavesFrame, RopeTooShort,
-                                         SeveralRopes)
+from workbench.perception.errors import (
+    GripperPlaneBehindCamera,
+    NoRopeFound,
+    RopeLeavesFrame,
+    RopeTooShort,
+    SeveralRopes,
+)
 from workbench.perception.evaluate import evaluate
 from workbench.perception.pipeline import PerceptionConfig, load_frames, perceive
 from workbench.perception.render import HELD_OUT_SEED, TUNING_SEEDS, Renderer, render_dataset, scene_from_truth
@@ -33,7 +38,7 @@ def renderer(frames):
 
 
 def _rms_mm(result, truth) -> float:
-    p = np.asarray(truth["particles_world_m"])[truth["grasp_index"]:]
+    p = np.asarray(truth["particles_world_m"])[truth["grasp_index"] :]
     return 1e3 * float(np.sqrt(np.mean(np.sum((result.particles_m - p) ** 2, axis=1))))
 
 
@@ -90,12 +95,16 @@ def test_a_second_rope_is_an_error(frames, renderer):
     scene = scene_from_truth(frames[2].truth)
     apart = np.asarray(frames[1].truth["particles_world_m"]) + (0.05, 0.0, -0.33)
     with pytest.raises(SeveralRopes, match="other rope-like region"):
-        perceive(renderer.render(dataclasses.replace(scene, extra_ropes_m=[apart]), np.random.default_rng(0)),
-                 frames[2].camera)
+        perceive(
+            renderer.render(dataclasses.replace(scene, extra_ropes_m=[apart]), np.random.default_rng(0)),
+            frames[2].camera,
+        )
     crossing = np.asarray(frames[1].truth["particles_world_m"]) + (0.0, 0.0, -0.2)
     with pytest.raises(SeveralRopes, match="forks"):
-        perceive(renderer.render(dataclasses.replace(scene, extra_ropes_m=[crossing]), np.random.default_rng(0)),
-                 frames[2].camera)
+        perceive(
+            renderer.render(dataclasses.replace(scene, extra_ropes_m=[crossing]), np.random.default_rng(0)),
+            frames[2].camera,
+        )
 
 
 def test_a_rope_leaving_the_frame_is_an_error(frames):

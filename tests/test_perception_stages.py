@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from workbench.perception.aruco_ring import RingMarkerLayout, estimate_ring_pose
+from workbench.perception.camera import Camera, look_at
 from workbench.perception.centreline import centre_line, regions
 from workbench.perception.errors import GripperPlaneBehindCamera, RopeTooShort
 from workbench.perception.pipeline import load_frames
 from workbench.perception.segment import SegmentConfig, segment_rope
 from workbench.perception.unproject import GripperPlane, resample_polyline, unproject_to_plane
-from workbench.perception.camera import Camera, look_at
 
 STATIC = pathlib.Path(__file__).resolve().parents[1] / "static" / "perception"
 
@@ -27,7 +27,7 @@ def frames():
 
 def _rope_pixels(frame) -> np.ndarray:
     """Projected true centre line of the rope's long side, densely sampled [px]."""
-    p = np.asarray(frame.truth["particles_world_m"])[frame.truth["grasp_index"] + 2:]
+    p = np.asarray(frame.truth["particles_world_m"])[frame.truth["grasp_index"] + 2 :]
     dense = np.concatenate([np.linspace(a, b, 6, endpoint=False) for a, b in zip(p[:-1], p[1:])])
     return frame.camera.project(dense)
 
@@ -57,9 +57,14 @@ def test_a_blurred_difference_finds_a_rope_barely_lighter_than_the_wall():
     on = np.zeros((120, 160), np.uint8)
     cv2.line(on, (10, 60), (150, 40), 255, 1)
     near = cv2.dilate(cv2.line(np.zeros((120, 160), np.uint8), (10, 60), (150, 40), 255, 3), np.ones((9, 9), np.uint8))
-    plain = segment_rope(frame, SegmentConfig(method="background", difference_threshold=20, open_px=0, close_px=0), empty)
-    blurred = segment_rope(frame, SegmentConfig(method="background", difference_threshold=10, difference_blur_px=1.0,
-                                                open_px=0, close_px=0), empty)
+    plain = segment_rope(
+        frame, SegmentConfig(method="background", difference_threshold=20, open_px=0, close_px=0), empty
+    )
+    blurred = segment_rope(
+        frame,
+        SegmentConfig(method="background", difference_threshold=10, difference_blur_px=1.0, open_px=0, close_px=0),
+        empty,
+    )
     assert (plain[on > 0] > 0).mean() < 0.7  # 0.61 with this noise
     assert (blurred[on > 0] > 0).mean() > 0.9
     stray_plain, stray_blurred = ((m[near == 0] > 0).sum() for m in (plain, blurred))
@@ -169,7 +174,8 @@ def test_marker_layout_matches_its_drawing():
         np.testing.assert_allclose(np.abs(c.mean(axis=0)[1:]), layout.marker_offset_m)
     image = layout.board_image(2000.0)
     found = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(layout.dictionary)).detectMarkers(
-        cv2.copyMakeBorder(image, 40, 40, 40, 40, cv2.BORDER_CONSTANT, value=255))[1]
+        cv2.copyMakeBorder(image, 40, 40, 40, 40, cv2.BORDER_CONSTANT, value=255)
+    )[1]
     assert sorted(found.ravel().tolist()) == [0, 1, 2, 3]
 
 

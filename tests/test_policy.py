@@ -41,8 +41,17 @@ def test_vec_env_ends_every_episode_and_resamples_scenes():
 
 @pytest.mark.slow
 def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
-    result = train(TrainConfig(theta="fix", flex="true", episodes=128, num_envs=16, eval_every_episodes=64,
-                               eval_episodes=16, out_dir=str(tmp_path)))
+    result = train(
+        TrainConfig(
+            theta="fix",
+            flex="true",
+            episodes=128,
+            num_envs=16,
+            eval_every_episodes=64,
+            eval_episodes=16,
+            out_dir=str(tmp_path),
+        )
+    )
     out = pathlib.Path(result["out_dir"])
     assert (out / "final.zip").is_file() and (out / "training_curve.png").is_file()
     history = json.loads((out / "history.json").read_text())["history"]
@@ -58,11 +67,26 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     assert dlo(["policy", "export", str(out / "final.zip"), "--best", "--out", str(tmp_path / "best.pt")]) == 0
     from models.insertion_policy import load_policy
 
-    assert load_policy(tmp_path / "best.pt").meta == {"layout": "arm", "theta": "fix", "flex": "true", "seed": 0, "episodes": 128,
-                                                      "episodes_selected": best["episodes_trained"]}
+    assert load_policy(tmp_path / "best.pt").meta == {
+        "layout": "arm",
+        "theta": "fix",
+        "flex": "true",
+        "seed": 0,
+        "episodes": 128,
+        "episodes_selected": best["episodes_trained"],
+    }
     # a later run in the same folder without evaluations ships its own final model, not the old best
-    again = train(TrainConfig(theta="fix", flex="true", episodes=32, num_envs=16, eval_every_episodes=64,
-                              eval_episodes=16, out_dir=str(tmp_path)))
+    again = train(
+        TrainConfig(
+            theta="fix",
+            flex="true",
+            episodes=32,
+            num_envs=16,
+            eval_every_episodes=64,
+            eval_episodes=16,
+            out_dir=str(tmp_path),
+        )
+    )
     assert "best_episodes" not in again and not (out / "best.zip").exists()
     # the learning rate decays linearly to zero: the last updates settle the policy
     model = result["model"]
@@ -74,8 +98,9 @@ def test_best_checkpoint_is_the_peak_of_the_validation_curve_and_the_later_one_o
     from models.policy_train import best_checkpoint
 
     rates = {64: 0.2, 128: 0.7, 192: 0.4, 256: 0.7, 320: 0.5}
-    (tmp_path / "history.json").write_text(json.dumps(
-        {"history": [{"episodes_trained": k, "success_rate": v} for k, v in rates.items()]}))
+    (tmp_path / "history.json").write_text(
+        json.dumps({"history": [{"episodes_trained": k, "success_rate": v} for k, v in rates.items()]})
+    )
     for k in rates:
         (tmp_path / f"checkpoint_{k}.zip").write_bytes(b"")
     path, entry = best_checkpoint(tmp_path)
@@ -99,8 +124,23 @@ def test_policy_eval_names_a_missing_or_corrupt_checkpoint(tmp_path):
     corrupt = tmp_path / "broken.zip"
     corrupt.write_bytes(b"not a zip file")
     for path, words in ((tmp_path / "missing.zip", "does not exist"), (corrupt, "cannot load")):
-        out = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "eval", "--model", str(path),
-                              "--episodes", "1", "--json"], capture_output=True, text=True, timeout=300)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "workbench.cli",
+                "policy",
+                "eval",
+                "--model",
+                str(path),
+                "--episodes",
+                "1",
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out.returncode == 2 and str(path) in out.stderr and words in out.stderr
         assert out.stdout == ""
 
@@ -148,15 +188,20 @@ def test_policy_export_writes_into_static_only_with_ship(tmp_path, monkeypatch, 
 
     shipped_dir = tmp_path / "static"
     real = ip.shipped_policy_path
-    monkeypatch.setattr(ip, "shipped_policy_path", lambda t, f, s, folder=shipped_dir, layout="arm": real(t, f, s, folder, layout))
+    monkeypatch.setattr(
+        ip, "shipped_policy_path", lambda t, f, s, folder=shipped_dir, layout="arm": real(t, f, s, folder, layout)
+    )
     monkeypatch.setattr(pt, "train", lambda *a, **k: pytest.fail("trained before refusing"))
     run = tmp_path / "run"
     run.mkdir()
     SAC("MlpPolicy", InsertionVecEnv(2, theta="rand", flex="true", seed=1), seed=0).save(run / "final.zip")
     (run / "history.json").write_text(json.dumps({"config": {"theta": "rand", "flex": "true", "seed": 4}}))
     shipped = real("rand", "true", 4, shipped_dir)
-    for argv in (["policy", "export", str(run / "final.zip")], ["policy", "train", "--export"],
-                 ["policy", "export", str(run / "final.zip"), "--ship", "--out", str(tmp_path / "p.pt")]):
+    for argv in (
+        ["policy", "export", str(run / "final.zip")],
+        ["policy", "train", "--export"],
+        ["policy", "export", str(run / "final.zip"), "--ship", "--out", str(tmp_path / "p.pt")],
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert "--ship" in err and ("--out" in err or "--export" in err) and len(err.strip().splitlines()) == 1
@@ -171,9 +216,19 @@ def test_policy_export_writes_into_static_only_with_ship(tmp_path, monkeypatch, 
 def test_table_ii_markdown_has_the_papers_columns_and_std_over_seeds():
     from models.policy_eval import METHODS, table_markdown
 
-    rows = [{"method": m, "theta": t, "success_rate": 0.5, "success_rate_std": 0.1, "avg_distance_cm": 1.0,
-             "avg_distance_cm_std": 0.2, "seeds": 3 if m.startswith("Ours") or m == "Random f" else 1}
-            for m in METHODS for t in ("rand", "fix")]
+    rows = [
+        {
+            "method": m,
+            "theta": t,
+            "success_rate": 0.5,
+            "success_rate_std": 0.1,
+            "avg_distance_cm": 1.0,
+            "avg_distance_cm_std": 0.2,
+            "seeds": 3 if m.startswith("Ours") or m == "Random f" else 1,
+        }
+        for m in METHODS
+        for t in ("rand", "fix")
+    ]
     md = table_markdown(rows).splitlines()
     assert md[0] == "| theta | metric | Ours w/ f | Ours w/o f | VB w/ f | VB w/o f | Random f |"
     assert md[2].startswith("| rand θ | success rate (%) | 50 ± 10 | 50 ± 10 | 50 | 50 | 50 ± 10 |")
@@ -184,8 +239,25 @@ def test_policy_eval_json_schema_on_a_visual_baseline():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-m", "workbench.cli", "policy", "eval", "--baseline", "vb-wo-f",
-                          "--theta", "fix", "--episodes", "4", "--json"], capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.cli",
+            "policy",
+            "eval",
+            "--baseline",
+            "vb-wo-f",
+            "--theta",
+            "fix",
+            "--episodes",
+            "4",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     row = json.loads(out.stdout)["rows"][0]
     assert {"method", "theta", "success_rate", "avg_distance_cm", "success_rate_std", "seeds"} <= set(row)
@@ -206,8 +278,14 @@ def test_success_by_flexibility_bins_the_scenes_by_their_true_f():
     assert sum(r["success_rate"] * r["episodes"] for r in rows) / 24 == pytest.approx(overall)
 
 
-@pytest.mark.parametrize("extra", [["--by-flex", "-2", "--model", "x.pt"], ["--by-flex", "3"],
-                                   ["--by-flex", "3", "--model", "a.pt", "--model", "b.pt"]])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--by-flex", "-2", "--model", "x.pt"],
+        ["--by-flex", "3"],
+        ["--by-flex", "3", "--model", "a.pt", "--model", "b.pt"],
+    ],
+)
 def test_policy_eval_by_flex_needs_one_model_and_positive_bins(extra, capsys):
     from workbench.cli import main
 

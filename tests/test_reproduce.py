@@ -13,15 +13,31 @@ import pytest
 @pytest.mark.parametrize("layout", ["arm", "paper"])
 def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path, layout):
     out = tmp_path / "repro"
-    done = subprocess.run([sys.executable, "-m", "workbench.cli", "reproduce", "--quick", "--layout", layout,
-                           "--out", str(out), "--json"], capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.cli",
+            "reproduce",
+            "--quick",
+            "--layout",
+            layout,
+            "--out",
+            str(out),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout)
     assert summary["quick"] and summary["wall_s"] > 0 and summary["layout"] == layout
     assert {r["layout"] for r in summary["table_ii"]} == {layout}
     methods = {(r["method"], r["theta"]) for r in summary["table_ii"]}
-    assert methods == {(m, t) for m in ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f")
-                       for t in ("rand", "fix")}
+    assert methods == {
+        (m, t) for m in ("Ours w/ f", "Ours w/o f", "VB w/ f", "VB w/o f", "Random f") for t in ("rand", "fix")
+    }
     assert {r["model"] for r in summary["table_i"]} == {"analytic", "mlp", "gnn", "gnn-noaug"}
     report = (out / "REPORT.md").read_text()
     assert "## Table I" in report and "| rand θ | success rate (%) |" in report and "fix θ" in report

@@ -7,8 +7,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from elastica_reference import elastica_points
+
 from sim.benchmark import ROPE_START_M, make_standard_batch
 from sim.materials import PRESETS, RopeMaterial
 from sim.ring import Ring
@@ -21,14 +21,19 @@ LOADS = (0.1, 10.0, 1e3, 1e4)
 """Dimensionless loads rho g L^3 / EI from nearly straight to a boundary layer at the clamp."""
 
 
-def _hang_errors(segment_length_m: float, free_segments: int, grasp_index: int, clamp_angle_rad=0.0,
-                 substeps: int = 2):
+def _hang_errors(segment_length_m: float, free_segments: int, grasp_index: int, clamp_angle_rad=0.0, substeps: int = 2):
     """Max point error / L of the settled rope against the elastica, one entry per load."""
     length = segment_length_m * free_segments
-    specs = [HangSpec(RopeMaterial(RHO_KG_PER_M * G_M_PER_S2 * length**3 / q, RHO_KG_PER_M),
-                      num_particles=grasp_index + free_segments + 1, grasp_index=grasp_index,
-                      clamp_angle_rad=clamp_angle_rad, segment_length_m=segment_length_m)
-             for q in LOADS]
+    specs = [
+        HangSpec(
+            RopeMaterial(RHO_KG_PER_M * G_M_PER_S2 * length**3 / q, RHO_KG_PER_M),
+            num_particles=grasp_index + free_segments + 1,
+            grasp_index=grasp_index,
+            clamp_angle_rad=clamp_angle_rad,
+            segment_length_m=segment_length_m,
+        )
+        for q in LOADS
+    ]
     positions = settle_hanging(specs, timing=Timing(substeps=substeps))
     errors, shapes = [], []
     for q, spec, p in zip(LOADS, specs, positions):
@@ -141,14 +146,17 @@ def test_batched_environments_match_single_runs():
     assert np.ptp(together[:, -1, 2]) > 0.05, "materials must hang differently"
 
 
-@pytest.mark.parametrize("build, match", [
-    (lambda: RopeMaterial(-1e-4, 0.01).validated(), "bend_stiffness_nm2 = -0.0001 N m\\^2 is outside"),
-    (lambda: RopeMaterial(1e-4, float("nan")).validated(), "linear_density_kg_per_m"),
-    (lambda: Ring(inner_radius_m=0.05).validated(), "ring inner_radius_m"),
-    (lambda: Ring(inner_radius_m=0.02, outer_radius_m=0.021).validated(), "ring outer_radius_m"),
-    (lambda: Ring(inner_radius_m=0.005).validated(rope_radius_m=0.004), "ring inner_radius_m"),
-    (lambda: BatchedRopeSim(1, 2), "num_particles"),
-])
+@pytest.mark.parametrize(
+    "build, match",
+    [
+        (lambda: RopeMaterial(-1e-4, 0.01).validated(), "bend_stiffness_nm2 = -0.0001 N m\\^2 is outside"),
+        (lambda: RopeMaterial(1e-4, float("nan")).validated(), "linear_density_kg_per_m"),
+        (lambda: Ring(inner_radius_m=0.05).validated(), "ring inner_radius_m"),
+        (lambda: Ring(inner_radius_m=0.02, outer_radius_m=0.021).validated(), "ring outer_radius_m"),
+        (lambda: Ring(inner_radius_m=0.005).validated(rope_radius_m=0.004), "ring inner_radius_m"),
+        (lambda: BatchedRopeSim(1, 2), "num_particles"),
+    ],
+)
 def test_invalid_parameters_name_themselves_and_their_range(build, match):
     with pytest.raises(ValueError, match=match):
         build()

@@ -20,8 +20,18 @@ REST_LENGTH_M = 0.012
 
 
 @wp.kernel
-def _solve_once(x: wp.array2d(dtype=wp.vec3), scratch: K.StepScratch, n: int, g: int, clamped: int,
-                stretch_alpha: float, bend_alpha: float, w_interior: float, rest_length: float, dt2: float):
+def _solve_once(
+    x: wp.array2d(dtype=wp.vec3),
+    scratch: K.StepScratch,
+    n: int,
+    g: int,
+    clamped: int,
+    stretch_alpha: float,
+    bend_alpha: float,
+    w_interior: float,
+    rest_length: float,
+    dt2: float,
+):
     sub = K.Substep()  # what build_jacobian and solve_constraints read of it
     sub.e = wp.tid()
     sub.n = n
@@ -54,9 +64,23 @@ def _run(g: int, clamped: int):
     for name, value in (("normal_1", n1), ("normal_2", n2), ("mu", mu)):
         getattr(scratch, name).assign(np.asarray(value, np.float32)[None])
     stretch_alpha, bend_alpha = 1e-6 / DT2, 0.012 / 1e-4 / DT2
-    wp.launch(_solve_once, dim=1, device="cpu",
-              inputs=[wp.array(np.asarray(x, np.float32)[None], dtype=wp.vec3), scratch, N, g, clamped, stretch_alpha,
-                      bend_alpha, W_INTERIOR, REST_LENGTH_M, DT2])
+    wp.launch(
+        _solve_once,
+        dim=1,
+        device="cpu",
+        inputs=[
+            wp.array(np.asarray(x, np.float32)[None], dtype=wp.vec3),
+            scratch,
+            N,
+            g,
+            clamped,
+            stretch_alpha,
+            bend_alpha,
+            W_INTERIOR,
+            REST_LENGTH_M,
+            DT2,
+        ],
+    )
     out = {name: getattr(scratch, name).numpy()[0].astype(np.float64) for name in K.StepScratch.vars}
     # the same system, dense: rows (block, row), columns (particle, xyz)
     jac = out["jac"].reshape(nb, 3, 3, 3)  # [block, slot, row, xyz]
@@ -66,11 +90,11 @@ def _run(g: int, clamped: int):
         for slot in range(3):
             p = base + slot
             if 0 <= p < N:
-                J[3 * i:3 * i + 3, 3 * p:3 * p + 3] += jac[i, slot]
+                J[3 * i : 3 * i + 3, 3 * p : 3 * p + 3] += jac[i, slot]
     W = np.zeros((3 * N, 3 * N))
     for p in range(N):
         w = 0.0 if (clamped and p == g) else (2.0 if p in (0, N - 1) else 1.0) * W_INTERIOR
-        W[3 * p:3 * p + 3, 3 * p:3 * p + 3] = w * (np.eye(3) - np.outer(n1[p], n1[p]) - np.outer(n2[p], n2[p]))
+        W[3 * p : 3 * p + 3, 3 * p : 3 * p + 3] = w * (np.eye(3) - np.outer(n1[p], n1[p]) - np.outer(n2[p], n2[p]))
     A = J @ W @ J.T + np.diag(out["compliance"].ravel())
     A[np.diag_indices_from(A)] = np.maximum(np.diag(A), 1e-6 * W_INTERIOR)
     b = out["minus_c"].ravel() - out["compliance"].ravel() * mu.ravel().astype(np.float32) * DT2

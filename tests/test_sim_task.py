@@ -64,8 +64,9 @@ def test_actions_map_into_the_ring_frame_rectangles():
     pitch = head_down_pitch(angle)  # the head (behind the clamp) then points along a, within reach
     assert np.allclose(-np.stack([np.cos(pitch), np.zeros(200), -np.sin(pitch)], axis=1), a)
     assert np.all(np.abs(pitch - GRASP_PITCH_RAD) <= np.pi / 2 + 1e-9)
-    corners = decode_action(np.array([[1, 1, 1, 1, 1, 1, 1], [-1, -1, -1, -1, -1, -1, -1.0]]),
-                            centre[:2], np.full(2, np.pi / 2), 40, cfg)
+    corners = decode_action(
+        np.array([[1, 1, 1, 1, 1, 1, 1], [-1, -1, -1, -1, -1, -1, -1.0]]), centre[:2], np.full(2, np.pi / 2), 40, cfg
+    )
     assert corners["grasp_index"].tolist() == [38, 1]
     assert np.allclose(corners["end_pose"][:, 0] - 0.2, [cfg.pT_s_range_m[1], cfg.pT_s_range_m[0]])
     assert cfg.pT_s_range_m[1] <= -0.02 - 0.015  # the fingers stay out of the 4 cm deep ring
@@ -85,8 +86,9 @@ def test_ring_angle_is_the_papers_theta():
 
 def test_pd_trajectory_respects_the_speed_limit_and_arrives():
     cfg = PrimitiveConfig()
-    wps = np.array([[[0, 0, 0, 0], [0, 0, 0.3, 0], [0.3, 0, 0.4, -1.5], [0.35, 0, 0.2, -1.6], [0.35, 0, 0.2, -1.6]]],
-                   dtype=float)
+    wps = np.array(
+        [[[0, 0, 0, 0], [0, 0, 0.3, 0], [0.3, 0, 0.4, -1.5], [0.35, 0, 0.2, -1.6], [0.35, 0, 0.2, -1.6]]], dtype=float
+    )
     poses = pd_trajectory(wps, 1 / 60, cfg)
     speed = np.linalg.norm(np.diff(poses[0, :, :3], axis=0), axis=1) * 60
     assert speed.max() <= cfg.max_speed_m_per_s + 1e-9
@@ -144,9 +146,14 @@ def test_set_scenes_poses_explicit_scenes_and_names_what_is_wrong():
     from sim.materials import PRESETS
 
     env = DLOInsertionEnv(2, task=TaskConfig(flexibility="random"))
-    scenes = {"ring_centre_m": [[0.2, 0.0, 0.2], [0.25, 0.0, 0.2]], "ring_angle_rad": [1.0, 1.5],
-              "ring_radius_m": [0.01, 0.02], "materials": [PRESETS["silk"], PRESETS["wire_rope"]],
-              "head_x_m": [-0.4, -0.35], "flexibility": [30.0, 3.0]}
+    scenes = {
+        "ring_centre_m": [[0.2, 0.0, 0.2], [0.25, 0.0, 0.2]],
+        "ring_angle_rad": [1.0, 1.5],
+        "ring_radius_m": [0.01, 0.02],
+        "materials": [PRESETS["silk"], PRESETS["wire_rope"]],
+        "head_x_m": [-0.4, -0.35],
+        "flexibility": [30.0, 3.0],
+    }
     obs = env.set_scenes(scenes)
     assert obs.shape == (2, 85)
     assert np.allclose(obs[:, -1], np.array([30.0, 3.0]) / F_REF_PER_M)  # f scaled to order one
@@ -191,8 +198,9 @@ def test_the_paper_layouts_picker_never_enters_the_hole_or_the_wall():
         return (rho < ring.outer_radius_m) & (u > -0.5 * ring.depth_m + 1e-9)
 
     _, poses, _ = primitive_trajectory(actions, rope, centre, theta, 1 / 60, paper)
-    _, raw, _ = primitive_trajectory(actions, rope, centre, theta, 1 / 60,
-                                     dataclasses.replace(paper, stop_at_entry_face=False))
+    _, raw, _ = primitive_trajectory(
+        actions, rope, centre, theta, 1 / 60, dataclasses.replace(paper, stop_at_entry_face=False)
+    )
     assert not inside(poses).any() and not inside(raw).any()  # the rectangles alone keep the PD out
     from sim.primitive import stop_at_entry_face
 
@@ -232,8 +240,15 @@ def test_visual_baseline_without_f_inserts_a_stiff_rope_in_the_paper_layout_not_
     outcome = {}
     for layout in ("arm", "paper"):
         env = DLOInsertionEnv(3, TaskConfig(theta="fix"), primitive=layout_config(layout))
-        env.set_scenes({"ring_centre_m": [(0.2, 0.0, 0.3)] * 3, "ring_angle_rad": [np.pi / 2, 0.6, 1.2],
-                        "ring_radius_m": [0.01] * 3, "materials": [wire] * 3, "head_x_m": [0.0] * 3})
+        env.set_scenes(
+            {
+                "ring_centre_m": [(0.2, 0.0, 0.3)] * 3,
+                "ring_angle_rad": [np.pi / 2, 0.6, 1.2],
+                "ring_radius_m": [0.01] * 3,
+                "materials": [wire] * 3,
+                "head_x_m": [0.0] * 3,
+            }
+        )
         _, infos = env.step_batch(visual_baseline_actions(env, with_flexibility=False))
         outcome[layout] = [i["success"] for i in infos]
     assert outcome == {"paper": [True, True, True], "arm": [False, False, False]}

@@ -25,8 +25,11 @@ def cell():
 
     bridge = spawn_bridge(BridgeCell().args())
     try:
-        yield {"model": load_policy(DEFAULT_POLICY_PATH), "env": DLOInsertionEnv(1, TaskConfig(flexibility="none")),
-               "bridge": (bridge.endpoint, bridge.state_endpoint)}
+        yield {
+            "model": load_policy(DEFAULT_POLICY_PATH),
+            "env": DLOInsertionEnv(1, TaskConfig(flexibility="none")),
+            "bridge": (bridge.endpoint, bridge.state_endpoint),
+        }
     finally:
         bridge.stop()
 
@@ -149,8 +152,12 @@ def test_a_motion_stopped_by_the_e_stop_is_an_execution_failure(cell):
 def test_dlo_trial_refuses_bad_arguments_in_one_line(capsys):
     from workbench.cli import main
 
-    for argv, words in ((["--dlos", "hemp"], "unknown"), (["--angles", "200"], "outside"),
-                        (["--backend", "franka"], "--robot-ip"), (["--trials", "0"], "at least 1")):
+    for argv, words in (
+        (["--dlos", "hemp"], "unknown"),
+        (["--angles", "200"], "outside"),
+        (["--backend", "franka"], "--robot-ip"),
+        (["--trials", "0"], "at least 1"),
+    ):
         assert main(["trial", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and len(err.splitlines()) == 1, err
@@ -167,8 +174,13 @@ def test_a_trial_executes_through_the_franka_backend_against_franky_sim():
     bridge = spawn_bridge(BridgeCell("franka", franky_sim=True).args())
     try:
         scene = sample_scene("thin_nylon", 90.0, 11)
-        result = trial_run.run_trial(scene, load_policy(DEFAULT_POLICY_PATH), (bridge.endpoint, bridge.state_endpoint),
-                                     DLOInsertionEnv(1, TaskConfig(flexibility="none")), _held(scene))
+        result = trial_run.run_trial(
+            scene,
+            load_policy(DEFAULT_POLICY_PATH),
+            (bridge.endpoint, bridge.state_endpoint),
+            DLOInsertionEnv(1, TaskConfig(flexibility="none")),
+            _held(scene),
+        )
     finally:
         bridge.stop()
     assert result.failed_stage in (None, "insertion"), result.reason

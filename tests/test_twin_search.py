@@ -7,13 +7,22 @@ import numpy as np
 import pytest
 
 from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, true_flexibility
-from models.twin_search import (Knowledge, SearchCancelled, SearchConfig, TwinSearch, Uncertainty, make_twins,
-                                observe)
+from models.twin_search import Knowledge, SearchCancelled, SearchConfig, TwinSearch, Uncertainty, make_twins, observe
 from sim.env import DLOInsertionEnv, TaskConfig, table_rope
 from sim.materials import RopeMaterial
 
-SMALL = SearchConfig(screen_twins=2, explore_candidates=6, explore_twins=2, policy_samples=2, family_members=1,
-                     refine_candidates=4, refine_twins=2, elite=3, verify_candidates=2, verify_twins=2)
+SMALL = SearchConfig(
+    screen_twins=2,
+    explore_candidates=6,
+    explore_twins=2,
+    policy_samples=2,
+    family_members=1,
+    refine_candidates=4,
+    refine_twins=2,
+    elite=3,
+    verify_candidates=2,
+    verify_twins=2,
+)
 """2 + 12 + 8 + 4 = 26 rollouts for a scene that goes past the screen."""
 
 
@@ -29,8 +38,13 @@ def knowledge(theta=0.3, ei=1e-5, rho=1e-2, head_x=0.0, centre=(0.20, 0.0, 0.30)
 
 
 def scene_of(know: Knowledge, material: RopeMaterial) -> dict:
-    return {"ring_centre_m": know.ring_centre_m[None], "ring_angle_rad": [know.ring_angle_rad],
-            "ring_radius_m": [know.ring_radius_m], "materials": [material], "head_x_m": [0.0]}
+    return {
+        "ring_centre_m": know.ring_centre_m[None],
+        "ring_angle_rad": [know.ring_angle_rad],
+        "ring_radius_m": [know.ring_radius_m],
+        "materials": [material],
+        "head_x_m": [0.0],
+    }
 
 
 def test_twins_spread_the_ring_by_its_measurement_error_and_floppy_ropes_floppier():
@@ -85,8 +99,12 @@ def test_the_search_respects_its_time_budget_and_can_be_cancelled(policy):
     assert elapsed < 0.8 + (screen or 0.0) + 0.5, (elapsed, d.stages)
     calls = []
     with pytest.raises(SearchCancelled):
-        search.decide(know, seed=1, progress=lambda done, total, stage: calls.append((done, total, stage)),
-                      cancelled=lambda: len(calls) >= 1)
+        search.decide(
+            know,
+            seed=1,
+            progress=lambda done, total, stage: calls.append((done, total, stage)),
+            cancelled=lambda: len(calls) >= 1,
+        )
     assert calls and calls[0][2] == "screen"
 
 
@@ -117,8 +135,9 @@ def test_where_the_policy_misses_a_robust_region_nearby_is_found(policy):
     search = TwinSearch(Shifted(policy, offset), SearchConfig(local_sigma=0.25))
     d = search.decide(know, seed=0)
     truth = DLOInsertionEnv(2, TaskConfig(flexibility="none"))
-    truth.set_scenes({k: np.concatenate([v, v]) if k != "materials" else v * 2
-                      for k, v in scene_of(know, material).items()})
+    truth.set_scenes(
+        {k: np.concatenate([v, v]) if k != "materials" else v * 2 for k, v in scene_of(know, material).items()}
+    )
     _, infos = truth.step_batch(np.stack([d.policy_action, d.action]))
     assert not infos[0]["success"], "the shifted policy should miss"
     assert d.source == "search" and infos[1]["success"], d
@@ -154,6 +173,7 @@ def test_the_search_never_returns_a_primitive_the_bridge_refuses(policy, arm_pla
 def test_a_refused_best_candidate_gives_way_to_the_next_plannable(policy):
     know = knowledge(theta=2.0, ei=2e-7, rho=1e-3)
     free = TwinSearch(policy, SMALL).decide(know, seed=3)
+
     def key(a):
         return tuple(np.round(np.asarray(a, np.float32), 5))
 

@@ -23,7 +23,7 @@ trial (``workbench.trial.run``) and the planner checks of policy primitives
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -54,20 +54,29 @@ def primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m: float)
     it to the clamp pose ``start_pose`` and insert it to ``end_pose``. The clamp holds the particle
     itself, so its poses are where the held rope goes, which is what the message says: the bridge
     raises the TCP by how far below it the hand holds the rope (PROTOCOL.md ``plan``)."""
-    return PrimitiveMessage(grasp_m=tuple(float(v) for v in grasp_point_m), lift_height_m=float(lift_height_m),
-                            start=gripper_pose(start_pose), end=gripper_pose(end_pose))
+    return PrimitiveMessage(
+        grasp_m=tuple(float(v) for v in grasp_point_m),
+        lift_height_m=float(lift_height_m),
+        start=gripper_pose(start_pose),
+        end=gripper_pose(end_pose),
+    )
 
 
 def suggestion_message(suggestion, config: PrimitiveConfig) -> PrimitiveMessage:
     """``primitive_message`` of a policy suggestion (``workbench.app.policy.Suggestion``, or anything
     with its ``rope_m``, ``grasp_index``, ``start_pose`` and ``end_pose``) decoded with ``config``:
     its lift is that config's."""
-    return primitive_message(suggestion.rope_m[suggestion.grasp_index], suggestion.start_pose,
-                             suggestion.end_pose, config.lift_height_m)
+    return primitive_message(
+        suggestion.rope_m[suggestion.grasp_index], suggestion.start_pose, suggestion.end_pose, config.lift_height_m
+    )
 
 
 def ring_message(ring: Ring) -> RingMessage:
     """The bridge's ring obstacle for a ``sim.ring.Ring``: the same fields, the same theta."""
-    return RingMessage(centre_m=tuple(float(v) for v in ring.centre_m), angle_rad=float(ring.angle_rad),
-                       inner_radius_m=float(ring.inner_radius_m), outer_radius_m=float(ring.outer_radius_m),
-                       depth_m=float(ring.depth_m))
+    return RingMessage(
+        centre_m=tuple(float(v) for v in ring.centre_m),
+        angle_rad=float(ring.angle_rad),
+        inner_radius_m=float(ring.inner_radius_m),
+        outer_radius_m=float(ring.outer_radius_m),
+        depth_m=float(ring.depth_m),
+    )

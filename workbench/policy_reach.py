@@ -47,13 +47,23 @@ def arm_plannable(layout: str = "arm"):
 
     def plannable(know, action) -> bool:
         d = decode_action(np.asarray(action)[None], know.ring_centre_m, know.ring_angle_rad, NUM_PARTICLES, config)
-        suggestion = SimpleNamespace(rope_m=know.rope_m, grasp_index=int(d["grasp_index"][0]),
-                                     start_pose=d["start_pose"][0], end_pose=d["end_pose"][0])
-        ring = Ring(centre_m=tuple(know.ring_centre_m), angle_rad=float(know.ring_angle_rad),
-                    inner_radius_m=float(know.ring_radius_m))
+        suggestion = SimpleNamespace(
+            rope_m=know.rope_m,
+            grasp_index=int(d["grasp_index"][0]),
+            start_pose=d["start_pose"][0],
+            end_pose=d["end_pose"][0],
+        )
+        ring = Ring(
+            centre_m=tuple(know.ring_centre_m),
+            angle_rad=float(know.ring_angle_rad),
+            inner_radius_m=float(know.ring_radius_m),
+        )
         try:
-            planner.plan_primitive(Primitive.from_message({**suggestion_primitive(suggestion), "T_base_sim": T}),
-                                   READY_Q, ring=ring_from_message(ring_obstacle(ring)))
+            planner.plan_primitive(
+                Primitive.from_message({**suggestion_primitive(suggestion), "T_base_sim": T}),
+                READY_Q,
+                ring=ring_from_message(ring_obstacle(ring)),
+            )
         except ProtocolError:
             return False
         return True
@@ -85,8 +95,11 @@ def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int
     policy = None if uniform else load_policy(policy_path)
     with_f = policy is not None and observes_flexibility(policy)
     flexibility = Flexibility.GIVEN if with_f else Flexibility.NONE
-    env = DLOInsertionEnv(scenes, task=TaskConfig(theta=theta, flexibility=flexibility),
-                          flexibility_fn=true_flexibility if with_f else None)
+    env = DLOInsertionEnv(
+        scenes,
+        task=TaskConfig(theta=theta, flexibility=flexibility),
+        flexibility_fn=true_flexibility if with_f else None,
+    )
     obs = env.reset_batch(seed=seed)
     if policy is None:
         actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (scenes, ACTION_DIM))
@@ -97,10 +110,17 @@ def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int
     decoded = decode_action(actions, s["ring_centre_m"], s["ring_angle_rad"], rope.shape[1])
     out = []
     for e in range(scenes):
-        suggestion = SimpleNamespace(rope_m=rope[e], grasp_index=int(decoded["grasp_index"][e]),
-                                     start_pose=decoded["start_pose"][e], end_pose=decoded["end_pose"][e])
-        ring = Ring(centre_m=tuple(s["ring_centre_m"][e]), angle_rad=float(s["ring_angle_rad"][e]),
-                    inner_radius_m=float(s["ring_radius_m"][e]))
+        suggestion = SimpleNamespace(
+            rope_m=rope[e],
+            grasp_index=int(decoded["grasp_index"][e]),
+            start_pose=decoded["start_pose"][e],
+            end_pose=decoded["end_pose"][e],
+        )
+        ring = Ring(
+            centre_m=tuple(s["ring_centre_m"][e]),
+            angle_rad=float(s["ring_angle_rad"][e]),
+            inner_radius_m=float(s["ring_radius_m"][e]),
+        )
         out.append((suggestion_primitive(suggestion), ring_obstacle(ring)))
     return out
 

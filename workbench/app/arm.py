@@ -28,8 +28,9 @@ def panda_urdf() -> pathlib.Path:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError:
-        raise FileNotFoundError("the Python package 'example-robot-data' is not installed; "
-                                "pip install example-robot-data") from None
+        raise FileNotFoundError(
+            "the Python package 'example-robot-data' is not installed; pip install example-robot-data"
+        ) from None
     for f in dist.files or ():
         if str(f).replace("\\", "/").endswith(PANDA_URDF_SUFFIX):
             return pathlib.Path(dist.locate_file(f)).resolve()
@@ -68,9 +69,12 @@ def load_arm_urdf(urdf: pathlib.Path, cell_m: float = MESH_CELL_M):
 
     import yourdfpy
 
-    model = yourdfpy.URDF.load(urdf, build_scene_graph=True, load_meshes=True,
-                               filename_handler=functools.partial(yourdfpy.filename_handler_magic,
-                                                                  dir=urdf.parent))
+    model = yourdfpy.URDF.load(
+        urdf,
+        build_scene_graph=True,
+        load_meshes=True,
+        filename_handler=functools.partial(yourdfpy.filename_handler_magic, dir=urdf.parent),
+    )
     if cell_m > 0:
         for name, mesh in list(model.scene.geometry.items()):
             if len(mesh.faces) > DECIMATE_ABOVE_FACES:
@@ -90,14 +94,16 @@ def rotation_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
 class ArmScene:
     """``/arm`` (the URDF at the base pose) and ``/robot/plan`` (the planned TCP path)."""
 
-    def __init__(self, server, T_base_sim: np.ndarray, urdf: pathlib.Path | None = None,
-                 ready_q: np.ndarray | None = None):
+    def __init__(
+        self, server, T_base_sim: np.ndarray, urdf: pathlib.Path | None = None, ready_q: np.ndarray | None = None
+    ):
         from viser.extras import ViserUrdf  # yourdfpy + pycollada: only when an arm is drawn
 
         T_sim_base = np.linalg.inv(np.asarray(T_base_sim, dtype=float))
         scene = server.scene
-        self.base = scene.add_frame("/arm", show_axes=False, position=tuple(T_sim_base[:3, 3]),
-                                    wxyz=rotation_wxyz(T_sim_base[:3, :3]))
+        self.base = scene.add_frame(
+            "/arm", show_axes=False, position=tuple(T_sim_base[:3, 3]), wxyz=rotation_wxyz(T_sim_base[:3, :3])
+        )
         model = load_arm_urdf(urdf if urdf is not None else panda_urdf())
         self.urdf = ViserUrdf(server, model, root_node_name="/arm")
         self.joint_names = self.urdf.get_actuated_joint_names()
@@ -132,8 +138,7 @@ class ArmScene:
         if tcp_sim is not None and len(tcp_sim) >= 2:
             p = np.asarray(tcp_sim, dtype=np.float32)[:, :3]
             segments = np.stack([p[:-1], p[1:]], axis=1)
-            self._plan = server.scene.add_line_segments("/robot/plan", segments, PLAN_COLOR,
-                                                        thickness=PLAN_THICKNESS_M)
+            self._plan = server.scene.add_line_segments("/robot/plan", segments, PLAN_COLOR, thickness=PLAN_THICKNESS_M)
 
     @property
     def plan_points(self) -> np.ndarray | None:

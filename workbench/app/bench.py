@@ -40,8 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=5, help="slider changes to time (default 5)")
     parser.add_argument("--preflights", type=int, default=3, help="Preflight runs to time (default 3)")
     parser.add_argument("--seconds", type=float, default=5.0, help="window for the scene rate (default 5 s)")
-    parser.add_argument("--policy", default=None, metavar="PATH",
-                        help="policy file (default: the shipped one; an untrained SAC stand-in if it is missing)")
+    parser.add_argument(
+        "--policy",
+        default=None,
+        metavar="PATH",
+        help="policy file (default: the shipped one; an untrained SAC stand-in if it is missing)",
+    )
     parser.add_argument("--no-bridge", action="store_true", help="measure the viewer without the robot bridge")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -113,8 +117,12 @@ def measure(args) -> dict:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
-        viewer = WorkbenchViewer(port=port, robot=None if args.no_bridge else BridgeOptions(),
-                                 policy_path=policy_path, runs_dir=pathlib.Path(tmp) / "runs")
+        viewer = WorkbenchViewer(
+            port=port,
+            robot=None if args.no_bridge else BridgeOptions(),
+            policy_path=policy_path,
+            runs_dir=pathlib.Path(tmp) / "runs",
+        )
         frames = _Frames()
         viewer.on_frame(frames)
         viewer.start()
@@ -131,8 +139,9 @@ def measure(args) -> dict:
                 viewer.panels.stiffness.value = value
                 material = viewer.state.material
                 deadline = t0 + 3.0
-                while time.perf_counter() < deadline and not (found and viewer.flex_panel.shown is not None
-                                                              and viewer.flex_panel.shown.material == material):
+                while time.perf_counter() < deadline and not (
+                    found and viewer.flex_panel.shown is not None and viewer.flex_panel.shown.material == material
+                ):
                     time.sleep(0.002)
                 if found:
                     slider.append(1e3 * (found[0] - t0))
@@ -156,8 +165,11 @@ def measure(args) -> dict:
     def summary(values, unit_scale=1.0):
         if not values:
             return None
-        return {"median": round(statistics.median(values), 1 if unit_scale == 1.0 else 3),
-                "max": round(max(values), 1 if unit_scale == 1.0 else 3), "n": len(values)}
+        return {
+            "median": round(statistics.median(values), 1 if unit_scale == 1.0 else 3),
+            "max": round(max(values), 1 if unit_scale == 1.0 else 3),
+            "n": len(values),
+        }
 
     out = {
         "benchmark": "workbench",
@@ -166,14 +178,23 @@ def measure(args) -> dict:
         "policy": policy_note,
         "slider_to_rope_ms": summary(slider),
         "flex_readout_ms": summary(flex),
-        "preflight_s": {"first": round(preflights[0], 3), "median": round(statistics.median(preflights), 3),
-                        "scenes": result.scenes if result else None,
-                        "success_rate": result.success_rate if result else None} if preflights else None,
-        "scene_rate_hz": idle["rate_hz"], "real_time_factor": idle["real_time_factor"],
+        "preflight_s": {
+            "first": round(preflights[0], 3),
+            "median": round(statistics.median(preflights), 3),
+            "scenes": result.scenes if result else None,
+            "success_rate": result.success_rate if result else None,
+        }
+        if preflights
+        else None,
+        "scene_rate_hz": idle["rate_hz"],
+        "real_time_factor": idle["real_time_factor"],
         "during_preview": during_preview,
         "targets": TARGETS,
-        "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(v, 2) for v in load_before],
-                    "loadavg_after": [round(v, 2) for v in load_after]},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "loadavg_before": [round(v, 2) for v in load_before],
+            "loadavg_after": [round(v, 2) for v in load_after],
+        },
     }
     out["meets_targets"] = {
         "slider_to_rope_ms": bool(slider) and max(slider) < TARGETS["slider_to_rope_ms"],
@@ -190,9 +211,11 @@ def _rate(frames: _Frames, viewer, seconds: float, rate_hz: float) -> dict:
     time.sleep(seconds)
     n1, f1, t1 = frames.count, viewer.state.frame, time.perf_counter()
     intervals = np.diff(frames.times[n0:n1])
-    return {"rate_hz": round((n1 - n0) / (t1 - t0), 1),
-            "real_time_factor": round((f1 - f0) / rate_hz / (t1 - t0), 3),
-            "frame_interval_p95_ms": round(1e3 * float(np.percentile(intervals, 95)), 1) if len(intervals) else None}
+    return {
+        "rate_hz": round((n1 - n0) / (t1 - t0), 1),
+        "real_time_factor": round((f1 - f0) / rate_hz / (t1 - t0), 3),
+        "frame_interval_p95_ms": round(1e3 * float(np.percentile(intervals, 95)), 1) if len(intervals) else None,
+    }
 
 
 def run(args) -> int:

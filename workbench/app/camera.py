@@ -32,7 +32,7 @@ import dataclasses
 import pathlib
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -74,8 +74,11 @@ def open_source(path, camera_path=None) -> FrameSource:
 
     path = pathlib.Path(path).expanduser()
     if path.is_dir():
-        images = tuple(sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES
-                              and not p.stem.endswith("_background")))
+        images = tuple(
+            sorted(
+                p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.stem.endswith("_background")
+            )
+        )
         if not images:
             raise FileNotFoundError(f"folder {path} has no images ({', '.join(IMAGE_SUFFIXES)})")
         folder = path
@@ -242,10 +245,19 @@ class CameraMonitor:
         ring = None
         if result.ring_pose is not None:
             axis = T[:3, :3] @ np.asarray(result.ring_pose.T_world_ring, float)[:3, 2]
-            ring = Ring(centre_m=tuple(float(v) for v in transform_points(T, result.ring_pose.centre_m)),
-                        angle_rad=angle_of_direction(axis))
-        return Reading(path, result, None, transform_points(T, result.particles_m),
-                       transform_points(T, source.config.grasp.origin_m), ring, wall_ms)
+            ring = Ring(
+                centre_m=tuple(float(v) for v in transform_points(T, result.ring_pose.centre_m)),
+                angle_rad=angle_of_direction(axis),
+            )
+        return Reading(
+            path,
+            result,
+            None,
+            transform_points(T, result.particles_m),
+            transform_points(T, source.config.grasp.origin_m),
+            ring,
+            wall_ms,
+        )
 
     def _publish(self, reading: Reading) -> Reading:
         self.latest = reading

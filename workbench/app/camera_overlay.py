@@ -65,8 +65,7 @@ def overlay(image_bgr: np.ndarray, perception=None, camera=None, error: str | No
                 cv2.arrowedLine(img, a, b, ARROW_BGR, thick, cv2.LINE_AA, tipLength=0.25)
     scale = min(1.0, MAX_WIDTH_PX / img.shape[1])
     if scale < 1.0:
-        img = cv2.resize(img, (round(img.shape[1] * scale), round(img.shape[0] * scale)),
-                         interpolation=cv2.INTER_AREA)
+        img = cv2.resize(img, (round(img.shape[1] * scale), round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA)
     if error:
         cv2.rectangle(img, (0, 0), (img.shape[1], 26), (30, 30, 30), -1)
         cv2.putText(img, error[:70], (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (80, 80, 255), 1, cv2.LINE_AA)

@@ -41,8 +41,7 @@ def _shown_path(path: pathlib.Path) -> str:
 
 
 class CameraPanel:
-    def __init__(self, server, monitor: CameraMonitor, drawing: ImageRope, policy: PolicyPanel,
-                 upload_dir=None):
+    def __init__(self, server, monitor: CameraMonitor, drawing: ImageRope, policy: PolicyPanel, upload_dir=None):
         """``upload_dir``: where uploaded images are written (default: a fresh temporary folder)."""
         self._upload_dir = pathlib.Path(upload_dir) if upload_dir is not None else None
         self._monitor = monitor
@@ -51,29 +50,43 @@ class CameraPanel:
         self._listing = False  # set while the frame list is rewritten, so that is not a frame choice
         gui = server.gui
         with gui.add_folder("Camera"):
-            self.path = gui.add_text("image or folder", _shown_path(DEFAULT_FRAMES_DIR),
-                                     hint="an image file, or a folder of frames (its *_background images are skipped)")
-            self.calibration = gui.add_text("calibration", "",
-                                            hint="OpenCV FileStorage YAML/JSON with the gripper plane; "
-                                                 "empty: camera.yml beside the image(s)")
+            self.path = gui.add_text(
+                "image or folder",
+                _shown_path(DEFAULT_FRAMES_DIR),
+                hint="an image file, or a folder of frames (its *_background images are skipped)",
+            )
+            self.calibration = gui.add_text(
+                "calibration",
+                "",
+                hint="OpenCV FileStorage YAML/JSON with the gripper plane; empty: camera.yml beside the image(s)",
+            )
             self.load_button = gui.add_button("Load", hint="read the frames and perceive the first one")
             self.load_button.on_click(lambda _: self.load())
-            self.upload = gui.add_upload_button("Upload image", mime_type="image/*",
-                                                hint="an image file from this computer, perceived with the "
-                                                     "calibration above (empty: the shipped camera.yml)")
+            self.upload = gui.add_upload_button(
+                "Upload image",
+                mime_type="image/*",
+                hint="an image file from this computer, perceived with the "
+                "calibration above (empty: the shipped camera.yml)",
+            )
             self.upload.on_upload(lambda _: self.upload_image(self.upload.value.name, self.upload.value.content))
-            self.frame = gui.add_dropdown("frame", (NO_FRAMES,), disabled=True,
-                                          hint="the frame of the folder to perceive")
+            self.frame = gui.add_dropdown(
+                "frame", (NO_FRAMES,), disabled=True, hint="the frame of the folder to perceive"
+            )
             self.frame.on_update(lambda _: self._choose_frame())
             self.result = gui.add_markdown("no image loaded: press Load")
-            self.picture = gui.add_image(np.zeros((2, 2, 3), dtype=np.uint8), label="frame (cyan: perceived rope, "
-                                         "blue: ring markers, red: insertion direction)", format="jpeg",
-                                         visible=False)
+            self.picture = gui.add_image(
+                np.zeros((2, 2, 3), dtype=np.uint8),
+                label="frame (cyan: perceived rope, blue: ring markers, red: insertion direction)",
+                format="jpeg",
+                visible=False,
+            )
             self.ring = gui.add_markdown("")
             self.use_for_policy = gui.add_checkbox(
-                "use image f for policy", False,
+                "use image f for policy",
+                False,
                 hint="Suggest and Preflight use this frame's flexibility instead of the GNN's estimate "
-                     "of the simulated rope")
+                "of the simulated rope",
+            )
             self.use_for_policy.on_update(lambda _: self._hand_to_policy())
         monitor.on_source(self._show_source)
         monitor.on_reading(self._show)
@@ -164,14 +177,18 @@ class CameraPanel:
             self.result.content = (
                 f"**image f = {p.flexibility_per_m:.2f} 1/m** ({name}) · {len(p.particles_m)} particles "
                 f"(cyan, beside the simulated rope), rope radius {1000 * p.rope_radius_m:.1f} mm · "
-                f"perceived in {p.timings_ms['total']:.0f} ms")
+                f"perceived in {p.timings_ms['total']:.0f} ms"
+            )
             ring = p.ring_pose
-            self.ring.content = ("ring: no ArUco marker of the layout seen" if ring is None else
-                                 f"ring: centre ({100 * ring.centre_m[0]:.1f}, {100 * ring.centre_m[1]:.1f}, "
-                                 f"{100 * ring.centre_m[2]:.1f}) cm in the camera's world, "
-                                 f"**θ = {math.degrees(self.theta_rad(reading)):.1f}°** (the paper's ring angle, "
-                                 f"as the Ring slider), markers {ring.marker_ids}, "
-                                 f"reprojection {ring.reprojection_px:.2f} px")
+            self.ring.content = (
+                "ring: no ArUco marker of the layout seen"
+                if ring is None
+                else f"ring: centre ({100 * ring.centre_m[0]:.1f}, {100 * ring.centre_m[1]:.1f}, "
+                f"{100 * ring.centre_m[2]:.1f}) cm in the camera's world, "
+                f"**θ = {math.degrees(self.theta_rad(reading)):.1f}°** (the paper's ring angle, "
+                f"as the Ring slider), markers {ring.marker_ids}, "
+                f"reprojection {ring.reprojection_px:.2f} px"
+            )
             self._show_picture(reading)
         self._hand_to_policy()
 
@@ -196,8 +213,12 @@ class CameraPanel:
             self.picture.visible = False
             return
         source = self._monitor.source
-        self.picture.image = overlay(image, reading.perception, source.camera if source is not None else None,
-                                     None if reading.ok else reading.error)
+        self.picture.image = overlay(
+            image,
+            reading.perception,
+            source.camera if source is not None else None,
+            None if reading.ok else reading.error,
+        )
         self.picture.visible = True
 
     def _hand_to_policy(self) -> None:

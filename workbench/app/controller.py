@@ -12,7 +12,7 @@ import dataclasses
 import math
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -66,9 +66,15 @@ class RopeController:
         self.sim.set_grasp(config.grasp_index, True)
         pose = np.asarray(config.gripper_pose, dtype=float)
         self.state = ViewerState(
-            ring=config.ring, ring_version=0, material=material, preset=config.preset,
-            gripper_target=pose.copy(), gripper_pose=pose.copy(),
-            positions_m=np.zeros((config.num_particles, 3)), grasp_index=config.grasp_index)
+            ring=config.ring,
+            ring_version=0,
+            material=material,
+            preset=config.preset,
+            gripper_target=pose.copy(),
+            gripper_pose=pose.copy(),
+            positions_m=np.zeros((config.num_particles, 3)),
+            grasp_index=config.grasp_index,
+        )
         self.step_seconds = 0.0
         """Wall time of the last frame's physics [s]."""
         self._preview: _Preview | None = None
@@ -130,8 +136,14 @@ class RopeController:
             if self._run_max_stretch is None:
                 return None
             s = self.state
-            metrics = insertion_metrics(s.positions_m, np.array(s.ring.centre_m), s.ring.angle_rad,
-                                        s.ring.inner_radius_m, s.ring.depth_m, self._run_max_stretch)
+            metrics = insertion_metrics(
+                s.positions_m,
+                np.array(s.ring.centre_m),
+                s.ring.angle_rad,
+                s.ring.inner_radius_m,
+                s.ring.depth_m,
+                self._run_max_stretch,
+            )
             self._run_max_stretch = None
             return metrics
 
@@ -236,16 +248,16 @@ class RopeController:
         with self._lock:
             v = self._accept(params.BEND_STIFFNESS_LOG10, value)
             if v is not None:
-                self._try_material(dataclasses.replace(self.state.material, bend_stiffness_nm2=10.0 ** v),
-                                   CUSTOM_PRESET)
+                self._try_material(dataclasses.replace(self.state.material, bend_stiffness_nm2=10.0**v), CUSTOM_PRESET)
             return math.log10(self.state.material.bend_stiffness_nm2)
 
     def set_linear_density_g_per_m(self, value) -> float:
         with self._lock:
             v = self._accept(params.LINEAR_DENSITY_G_PER_M, value)
             if v is not None:
-                self._try_material(dataclasses.replace(self.state.material,
-                                                       linear_density_kg_per_m=v / 1000.0), CUSTOM_PRESET)
+                self._try_material(
+                    dataclasses.replace(self.state.material, linear_density_kg_per_m=v / 1000.0), CUSTOM_PRESET
+                )
             return self.state.material.linear_density_kg_per_m * 1000.0
 
     def set_material(self, material: RopeMaterial, preset: str = CUSTOM_PRESET) -> bool:
@@ -336,8 +348,10 @@ class RopeController:
                         self._end_preview(self._preview_outcome(preview))
             except SimulationDiverged:
                 s.resets += 1
-                self._notify(f"the simulation diverged with {s.preset} (EI {s.material.bend_stiffness_nm2:.2g} "
-                             "N m^2); the rope was reset to hang from the gripper")
+                self._notify(
+                    f"the simulation diverged with {s.preset} (EI {s.material.bend_stiffness_nm2:.2g} "
+                    "N m^2); the rope was reset to hang from the gripper"
+                )
                 if preview is not None:
                     self._end_preview("preview diverged")
                 else:
@@ -349,11 +363,20 @@ class RopeController:
     def snapshot(self) -> Snapshot:
         with self._lock:
             s = self.state
-            return Snapshot(s.positions_m.copy(), s.gripper_pose.copy(), s.ring, s.ring_version,
-                            s.material.radius_m, s.grasp_index, s.frame)
+            return Snapshot(
+                s.positions_m.copy(),
+                s.gripper_pose.copy(),
+                s.ring,
+                s.ring_version,
+                s.material.radius_m,
+                s.grasp_index,
+                s.frame,
+            )
 
     # ---- preview -----------------------------------------------------------------------------
-    def play_preview(self, trajectory_m, grasp_index: int, rope_m, on_done: Callable[[str], None] | None = None) -> bool:
+    def play_preview(
+        self, trajectory_m, grasp_index: int, rope_m, on_done: Callable[[str], None] | None = None
+    ) -> bool:
         """Play a primitive in the live simulation: the rope is put on the table (``rope_m``, (n, 3)),
         particle ``grasp_index`` clamped, and the gripper follows ``trajectory_m`` ((F + 1, 4) poses
         at frame boundaries) one frame per frame, so in real time; then it lingers
@@ -368,14 +391,26 @@ class RopeController:
                 return False
             if self._locked():
                 return False
-            if (poses.ndim != 2 or poses.shape[1] != 4 or len(poses) < 2 or rope.shape != (n, 3)
-                    or not 0 <= int(grasp_index) < n or not (np.all(np.isfinite(poses)) and np.all(np.isfinite(rope)))):
-                self._notify(f"refused: a preview needs (F + 1, 4) poses, an ({n}, 3) rope and a particle in "
-                             f"[0, {n - 1}]; got {poses.shape}, {rope.shape}, {grasp_index}")
+            if (
+                poses.ndim != 2
+                or poses.shape[1] != 4
+                or len(poses) < 2
+                or rope.shape != (n, 3)
+                or not 0 <= int(grasp_index) < n
+                or not (np.all(np.isfinite(poses)) and np.all(np.isfinite(rope)))
+            ):
+                self._notify(
+                    f"refused: a preview needs (F + 1, 4) poses, an ({n}, 3) rope and a particle in "
+                    f"[0, {n - 1}]; got {poses.shape}, {rope.shape}, {grasp_index}"
+                )
                 return False
             linger = int(round(self.config.preview_linger_s / self.sim.timing.frame_dt_s))
-            self._preview = _Preview(np.concatenate([poses, np.repeat(poses[-1:], linger, axis=0)]),
-                                     len(poses) - 1, self.state.gripper_pose.copy(), on_done)
+            self._preview = _Preview(
+                np.concatenate([poses, np.repeat(poses[-1:], linger, axis=0)]),
+                len(poses) - 1,
+                self.state.gripper_pose.copy(),
+                on_done,
+            )
             self.sim.set_grasp(int(grasp_index), True)
             self.sim.set_positions(rope)
             s = self.state
@@ -385,12 +420,19 @@ class RopeController:
             s.previewing = True
             return True
 
-    def _preview_outcome(self, preview: "_Preview") -> str:
+    def _preview_outcome(self, preview: _Preview) -> str:
         s = self.state
-        m = insertion_metrics(preview.end_positions_m, np.array(s.ring.centre_m), s.ring.angle_rad,
-                              s.ring.inner_radius_m, s.ring.depth_m, preview.max_stretch)
-        return (f"preview: {'inserted' if m['success'] else 'not inserted'}, "
-                f"average distance {m['avg_distance_cm']:.1f} cm")
+        m = insertion_metrics(
+            preview.end_positions_m,
+            np.array(s.ring.centre_m),
+            s.ring.angle_rad,
+            s.ring.inner_radius_m,
+            s.ring.depth_m,
+            preview.max_stretch,
+        )
+        return (
+            f"preview: {'inserted' if m['success'] else 'not inserted'}, average distance {m['avg_distance_cm']:.1f} cm"
+        )
 
     def _end_preview(self, outcome: str) -> None:
         """Back to the normal view: the configured particle held at the pose before the preview."""

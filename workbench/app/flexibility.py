@@ -20,7 +20,7 @@ import collections
 import dataclasses
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from sim.materials import PRESET_STIFFNESS_RATIO_RANGE, RopeMaterial
 from sim.statics import NotSettled
@@ -130,7 +130,8 @@ class FlexibilityMonitor:
             raise OutsideEstimator(
                 f"this rope is outside what the estimator knows: EI/ρ = {ratio:.2g} m³/s², the "
                 f"presets span {lo:.2g} (silk) .. {hi:.2g} (wire rope); "
-                + ("make it stiffer or lighter" if ratio < lo else "make it floppier or heavier"))
+                + ("make it stiffer or lighter" if ratio < lo else "make it floppier or heavier")
+            )
 
         gnn = float(self._estimator.predict(observed_points([material]))[0])
         return gnn, float(label_flexibility([material])[0])
@@ -157,8 +158,12 @@ class FlexibilityMonitor:
                 continue
             except NotSettled:
                 self.failure, self.failed_material = (
-                    "this rope did not come to rest under the estimation grasp within the estimator's "
-                    "settle (60 s simulated); make it stiffer or lighter"), material
+                    (
+                        "this rope did not come to rest under the estimation grasp within the estimator's "
+                        "settle (60 s simulated); make it stiffer or lighter"
+                    ),
+                    material,
+                )
                 continue
             except Exception as exc:  # a material the settle rejects: say so, keep running
                 self.failure, self.failed_material = f"the estimate failed: {exc}", material

@@ -33,11 +33,16 @@ class FlexibilityPanel:
             empty = np.zeros(0)
             self.plot = gui.add_uplot(
                 (empty, empty, empty),
-                (uplot.Series(label="t [s]"),
-                 uplot.Series(label="GNN f [1/m]", stroke=GNN_STROKE, width=2),
-                 uplot.Series(label="eq. (2) f [1/m]", stroke=ANALYTIC_STROKE, width=1, dash=(4, 4))),
-                scales={"x": uplot.Scale(time=False)}, axes=axes("t [s]", "f [1/m]"), height=PLOT_HEIGHT_PX,
-                title="flexibility estimate over time")
+                (
+                    uplot.Series(label="t [s]"),
+                    uplot.Series(label="GNN f [1/m]", stroke=GNN_STROKE, width=2),
+                    uplot.Series(label="eq. (2) f [1/m]", stroke=ANALYTIC_STROKE, width=1, dash=(4, 4)),
+                ),
+                scales={"x": uplot.Scale(time=False)},
+                axes=axes("t [s]", "f [1/m]"),
+                height=PLOT_HEIGHT_PX,
+                title="flexibility estimate over time",
+            )
         if not monitor.available:
             self.readout.content = f"**Flexibility unavailable** (panel disabled): {monitor.error}"
             self.plot.visible = False
@@ -50,11 +55,14 @@ class FlexibilityPanel:
 
     def _show(self, estimate: Estimate) -> None:
         m = estimate.material
-        self.readout.content = (f"**GNN estimate f = {estimate.gnn_per_m:.2f} 1/m** · "
-                                f"eq. (2) f = {estimate.analytic_per_m:.2f} 1/m")
-        self.detail.content = (f"EI {m.bend_stiffness_nm2:.2g} N m², ρ {1000 * m.linear_density_kg_per_m:.3g} g/m; "
-                               f"hanging from the estimation grasp (particle 10, clamp horizontal); "
-                               f"computed in {1000 * estimate.latency_s:.0f} ms")
+        self.readout.content = (
+            f"**GNN estimate f = {estimate.gnn_per_m:.2f} 1/m** · eq. (2) f = {estimate.analytic_per_m:.2f} 1/m"
+        )
+        self.detail.content = (
+            f"EI {m.bend_stiffness_nm2:.2g} N m², ρ {1000 * m.linear_density_kg_per_m:.3g} g/m; "
+            f"hanging from the estimation grasp (particle 10, clamp horizontal); "
+            f"computed in {1000 * estimate.latency_s:.0f} ms"
+        )
         self.shown, self.shown_s = estimate, time.perf_counter()
 
     def refresh(self) -> None:
@@ -66,8 +74,9 @@ class FlexibilityPanel:
             self.readout.content = f"**no estimate** for this material: {monitor.failure}"
             m = monitor.failed_material
             if m is not None:  # not the last estimated material's numbers
-                self.detail.content = (f"EI {m.bend_stiffness_nm2:.2g} N m², ρ {1000 * m.linear_density_kg_per_m:.3g} "
-                                       "g/m; no estimate")
+                self.detail.content = (
+                    f"EI {m.bend_stiffness_nm2:.2g} N m², ρ {1000 * m.linear_density_kg_per_m:.3g} g/m; no estimate"
+                )
         monitor.sample()
         history = np.array(monitor.history, dtype=float).reshape(-1, 3)
         if len(history) >= 2:

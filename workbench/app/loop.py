@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 import traceback
-from typing import Callable
+from collections.abc import Callable
 
 MAX_LAG_FRAMES = 5
 """Behind by more than this many frames, drop them rather than replay them all at once."""

@@ -16,5 +16,6 @@ SCRIPT_PATH = pathlib.Path(__file__).with_name("page_script.js")
 def add_page_script(gui) -> None:
     """Add the script to ``gui`` (a viser GuiApi); every browser that connects runs it once."""
     code = base64.b64encode(SCRIPT_PATH.read_bytes()).decode("ascii")
-    gui.add_html(f'<img src="data:," alt="" style="display:none" '
-                 f'onerror="new Function(atob(\'{code}\'))()">', order=-1000.0)
+    gui.add_html(
+        f'<img src="data:," alt="" style="display:none" onerror="new Function(atob(\'{code}\'))()">', order=-1000.0
+    )

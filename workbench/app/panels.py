@@ -19,8 +19,10 @@ from workbench.app.state import CUSTOM_PRESET
 NOTICE_SECONDS = 8.0
 """How long a notice's pop-up stays; the Status folder keeps the last one."""
 
-HELP_LINE = ("**DLO insertion workbench** · Policy: Suggest, Preview, Preflight · Robot: Plan, Arm, "
-             "Run · Escape = STOP · legend and terms under About")
+HELP_LINE = (
+    "**DLO insertion workbench** · Policy: Suggest, Preview, Preflight · Robot: Plan, Arm, "
+    "Run · Escape = STOP · legend and terms under About"
+)
 
 ABOUT = """**DLO insertion workbench**: a rope simulated live (Warp XPBD) beside a ring; estimate its
 flexibility, let the SAC policy suggest a grasp and an insertion, preview it, and run it on the arm
@@ -76,8 +78,9 @@ class ControlPanels:
             self.reset.on_click(lambda _: self._apply(c.reset_scene))
             self.save = gui.add_button("Save scene", hint="download ring, rope, gripper and policy as JSON")
             self.save.on_click(lambda event: self._save(event.client))
-            self.load = gui.add_upload_button("Load scene", mime_type="application/json",
-                                              hint="a JSON saved by Save scene")
+            self.load = gui.add_upload_button(
+                "Load scene", mime_type="application/json", hint="a JSON saved by Save scene"
+            )
             self.load.on_upload(lambda _: self.load_scene(self.load.value.content))
         self.sync()
         controller.on_notice(self.show_notice)
@@ -104,8 +107,14 @@ class ControlPanels:
         return bool(ok)
 
     def _slider(self, gui, rng: params.Range, setter):
-        handle = gui.add_slider(f"{rng.label.split()[-1]} [{rng.unit}]", rng.low, rng.high, rng.step,
-                                rng.low, hint=f"{rng.label} in {rng.unit}, {rng.low:g} to {rng.high:g}")
+        handle = gui.add_slider(
+            f"{rng.label.split()[-1]} [{rng.unit}]",
+            rng.low,
+            rng.high,
+            rng.step,
+            rng.low,
+            hint=f"{rng.label} in {rng.unit}, {rng.low:g} to {rng.high:g}",
+        )
         handle.on_update(lambda _: self._apply(lambda: setter(handle.value)))
         return handle
 
@@ -147,5 +156,6 @@ class ControlPanels:
             client.add_notification("Workbench", text, auto_close_seconds=NOTICE_SECONDS, color="yellow")
 
     def show_stats(self, rate_hz: float, physics_ms: float, resets: int) -> None:
-        self.stats.content = (f"simulation {rate_hz:.0f} frames/s (real time is 60), "
-                              f"physics {physics_ms:.2f} ms/frame, resets {resets}")
+        self.stats.content = (
+            f"simulation {rate_hz:.0f} frames/s (real time is 60), physics {physics_ms:.2f} ms/frame, resets {resets}"
+        )

@@ -30,8 +30,10 @@ class Range:
             return None, f"{self.label} {value!r} is not finite; nothing changed"
         if v < self.low or v > self.high:
             clamped = min(max(v, self.low), self.high)
-            return clamped, (f"{self.label} {v:g} {self.unit} is outside [{self.low:g}, {self.high:g}] "
-                             f"{self.unit}; clamped to {clamped:g} {self.unit}")
+            return clamped, (
+                f"{self.label} {v:g} {self.unit} is outside [{self.low:g}, {self.high:g}] "
+                f"{self.unit}; clamped to {clamped:g} {self.unit}"
+            )
         return v, None
 
 

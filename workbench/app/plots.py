@@ -18,8 +18,13 @@ LABEL_SIZE_PX = 16
 
 def axes(x_label: str, y_label: str) -> tuple[dict, dict]:
     """uPlot axes (``viser.uplot.Axis`` dicts) for x along the bottom and y on the left."""
-    x = {"label": x_label, "font": AXIS_FONT, "labelFont": LABEL_FONT, "labelSize": LABEL_SIZE_PX,
-         "size": 36}
-    y = {"label": y_label, "font": AXIS_FONT, "labelFont": LABEL_FONT, "labelSize": LABEL_SIZE_PX,
-         "size": Y_TICK_CHARS * CHAR_PX + 8, "gap": 4}
+    x = {"label": x_label, "font": AXIS_FONT, "labelFont": LABEL_FONT, "labelSize": LABEL_SIZE_PX, "size": 36}
+    y = {
+        "label": y_label,
+        "font": AXIS_FONT,
+        "labelFont": LABEL_FONT,
+        "labelSize": LABEL_SIZE_PX,
+        "size": Y_TICK_CHARS * CHAR_PX + 8,
+        "gap": 4,
+    }
     return x, y

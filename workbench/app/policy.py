@@ -125,8 +125,9 @@ class SweepPoint:
 class PolicyAdvisor:
     """The loaded policy (or the reason there is none), ``suggest`` and ``preflight``."""
 
-    def __init__(self, path=None, preflight: PreflightConfig = PreflightConfig(), timing: Timing = Timing(),
-                 layout: str = "arm"):
+    def __init__(
+        self, path=None, preflight: PreflightConfig = PreflightConfig(), timing: Timing = Timing(), layout: str = "arm"
+    ):
         self.layout = layout
         self.primitive = layout_config(layout)
         self.path = path
@@ -141,7 +142,8 @@ class PolicyAdvisor:
             if path is None and layout != "arm" and not pathlib.Path(self.path).is_file():
                 raise FileNotFoundError(
                     f"no {layout}-layout policy is shipped yet ({pathlib.Path(self.path).name}): train them with "
-                    f"`dlo reproduce --layout {layout}`, or pass --policy with a {layout}-layout policy")
+                    f"`dlo reproduce --layout {layout}`, or pass --policy with a {layout}-layout policy"
+                )
             self.model = load_policy(self.path, expect_layout=layout)
             self.observes_flexibility = observes_flexibility(self.model)
         except Exception as exc:  # missing file, corrupt zip, wrong observation or layout, missing SB3
@@ -165,8 +167,9 @@ class PolicyAdvisor:
             if flexibility_per_m is None or not math.isfinite(flexibility_per_m):
                 raise ValueError("this policy observes the flexibility f, but no estimate is available")
             f = np.array([flexibility_per_m])
-        return observation(rope_m[None], np.array(ring.centre_m)[None], np.array([ring.angle_rad]),
-                           np.array([ring.inner_radius_m]), f)
+        return observation(
+            rope_m[None], np.array(ring.centre_m)[None], np.array([ring.angle_rad]), np.array([ring.inner_radius_m]), f
+        )
 
     def suggest(self, ring: Ring, material: RopeMaterial, flexibility_per_m: float | None) -> Suggestion:
         """The deterministic action for the scene, decoded into the primitive."""
@@ -181,15 +184,38 @@ class PolicyAdvisor:
         """An action (7,) for the scene decoded in this layout into the primitive (a Suggestion)."""
         rope = table_rope()
         action = np.asarray(action, dtype=float).reshape(1, -1)
-        grasp, poses, decoded = primitive_trajectory(action, rope[None], np.array(ring.centre_m)[None],
-                                                     np.array([ring.angle_rad]), self.timing.frame_dt_s,
-                                                     self.primitive, ring_depth_m=ring.depth_m,
-                                                     ring_outer_radius_m=ring.outer_radius_m)
-        return Suggestion(action[0], int(grasp[0]), decoded["start_pose"][0], decoded["end_pose"][0], poses[0],
-                          rope, ring, material, flexibility_per_m if self.observes_flexibility else None)
+        grasp, poses, decoded = primitive_trajectory(
+            action,
+            rope[None],
+            np.array(ring.centre_m)[None],
+            np.array([ring.angle_rad]),
+            self.timing.frame_dt_s,
+            self.primitive,
+            ring_depth_m=ring.depth_m,
+            ring_outer_radius_m=ring.outer_radius_m,
+        )
+        return Suggestion(
+            action[0],
+            int(grasp[0]),
+            decoded["start_pose"][0],
+            decoded["end_pose"][0],
+            poses[0],
+            rope,
+            ring,
+            material,
+            flexibility_per_m if self.observes_flexibility else None,
+        )
 
-    def search(self, ring: Ring, material: RopeMaterial, flexibility_per_m: float, progress=None, cancelled=None,
-               time_budget_s: float | None = None, seed: int = 0):
+    def search(
+        self,
+        ring: Ring,
+        material: RopeMaterial,
+        flexibility_per_m: float,
+        progress=None,
+        cancelled=None,
+        time_budget_s: float | None = None,
+        seed: int = 0,
+    ):
         """(Suggestion or None, Decision): the twin search's primitive for the scene (None when no
         candidate was plannable). ``progress(done, total, stage)`` and ``cancelled()`` are called
         between rollout batches; a cancel raises ``models.twin_search.SearchCancelled``."""
@@ -199,8 +225,7 @@ class PolicyAdvisor:
             raise ValueError("the twin search needs an estimate of f (it starts from a policy trained with f)")
         searcher = self._searcher()
         know = _knowledge(ring, flexibility_per_m)
-        decision = searcher.decide(know, seed=seed, time_budget_s=time_budget_s, progress=progress,
-                                   cancelled=cancelled)
+        decision = searcher.decide(know, seed=seed, time_budget_s=time_budget_s, progress=progress, cancelled=cancelled)
         if decision.action is None:
             return None, decision
         return self.decoded(decision.action, ring, material, flexibility_per_m), decision
@@ -210,8 +235,9 @@ class PolicyAdvisor:
         them (``TwinSearch.preflight``: success rate, Wilson interval, mean distance [cm])."""
         if suggestion.flexibility_per_m is None:
             raise ValueError("the twin search's twins need the f the policy observed")
-        return self._searcher().preflight(_knowledge(suggestion.ring, suggestion.flexibility_per_m),
-                                          suggestion.action, twins=twins, seed=seed)
+        return self._searcher().preflight(
+            _knowledge(suggestion.ring, suggestion.flexibility_per_m), suggestion.action, twins=twins, seed=seed
+        )
 
     def _searcher(self):
         """The twin searcher of this policy and layout (built once: its planner and envs are reused)."""
@@ -220,8 +246,12 @@ class PolicyAdvisor:
                 from models.twin_search import SearchConfig, TwinSearch
                 from workbench.policy_reach import arm_plannable
 
-                self._twin_search = TwinSearch(self.model, self.search_config or SearchConfig(), layout=self.layout,
-                                               plannable=arm_plannable(self.layout))
+                self._twin_search = TwinSearch(
+                    self.model,
+                    self.search_config or SearchConfig(),
+                    layout=self.layout,
+                    plannable=arm_plannable(self.layout),
+                )
             return self._twin_search
 
     def perturbed_scenes(self, suggestion: Suggestion, config: PreflightConfig) -> dict:
@@ -235,10 +265,14 @@ class PolicyAdvisor:
         angle[1:] = np.clip(angle[1:] + rng.normal(0.0, config.ring_angle_noise_rad, E - 1), *ANGLE_RANGE_RAD)
         log_ei[1:] += rng.normal(0.0, config.stiffness_log10_noise, E - 1)
         log_ei = np.clip(log_ei, *np.log10(BEND_STIFFNESS_RANGE_NM2))
-        materials = [dataclasses.replace(suggestion.material, bend_stiffness_nm2=float(10.0 ** v)) for v in log_ei]
-        return {"ring_centre_m": centre, "ring_angle_rad": angle,
-                "ring_radius_m": np.full(E, suggestion.ring.inner_radius_m), "materials": materials,
-                "head_x_m": np.full(E, suggestion.rope_m[0, 0])}
+        materials = [dataclasses.replace(suggestion.material, bend_stiffness_nm2=float(10.0**v)) for v in log_ei]
+        return {
+            "ring_centre_m": centre,
+            "ring_angle_rad": angle,
+            "ring_radius_m": np.full(E, suggestion.ring.inner_radius_m),
+            "materials": materials,
+            "head_x_m": np.full(E, suggestion.rope_m[0, 0]),
+        }
 
     def preflight(self, suggestion: Suggestion, config: PreflightConfig | None = None) -> PreflightResult:
         """The suggestion's action on perturbed scenes, batched; blocks for the rollout (~1-2 s)."""
@@ -251,23 +285,44 @@ class PolicyAdvisor:
             if env is None:
                 # no flexibility input: every scene gets the same action, so the env need not observe f
                 env = self._envs[config.scenes] = DLOInsertionEnv(
-                    config.scenes, task=TaskConfig(flexibility=Flexibility.NONE), primitive=self.primitive,
-                    timing=self.timing)
+                    config.scenes,
+                    task=TaskConfig(flexibility=Flexibility.NONE),
+                    primitive=self.primitive,
+                    timing=self.timing,
+                )
             scenes = self.perturbed_scenes(suggestion, config)
             env.set_scenes(scenes)
             _, infos = env.step_batch(np.tile(suggestion.action, (config.scenes, 1)))
             wall = time.perf_counter() - t0
         success = np.array([bool(i["success"]) for i in infos])
         distance = np.array([float(i["avg_distance_cm"]) for i in infos])
-        per_scene = {"success": success.tolist(), "distance_cm": distance.round(3).tolist(),
-                     "ring_angle_rad": np.round(scenes["ring_angle_rad"], 5).tolist(),
-                     "ring_centre_m": np.round(scenes["ring_centre_m"], 5).tolist(),
-                     "bend_stiffness_nm2": [m.bend_stiffness_nm2 for m in scenes["materials"]]}
-        return PreflightResult(float(success.mean()), float(distance.mean()), config.scenes,
-                               int(sum(bool(i["diverged"]) for i in infos)), wall, bool(success[0]), per_scene)
+        per_scene = {
+            "success": success.tolist(),
+            "distance_cm": distance.round(3).tolist(),
+            "ring_angle_rad": np.round(scenes["ring_angle_rad"], 5).tolist(),
+            "ring_centre_m": np.round(scenes["ring_centre_m"], 5).tolist(),
+            "bend_stiffness_nm2": [m.bend_stiffness_nm2 for m in scenes["materials"]],
+        }
+        return PreflightResult(
+            float(success.mean()),
+            float(distance.mean()),
+            config.scenes,
+            int(sum(bool(i["diverged"]) for i in infos)),
+            wall,
+            bool(success[0]),
+            per_scene,
+        )
 
-    def sweep(self, ring: Ring, material: RopeMaterial, flexibility_per_m: float | None, angles_rad,
-              scenes: int, on_point=None, should_stop=lambda: False) -> list[SweepPoint]:
+    def sweep(
+        self,
+        ring: Ring,
+        material: RopeMaterial,
+        flexibility_per_m: float | None,
+        angles_rad,
+        scenes: int,
+        on_point=None,
+        should_stop=lambda: False,
+    ) -> list[SweepPoint]:
         """Success against ring angle for this rope and policy: at each angle the policy's own
         suggestion (``suggest``), preflighted on ``scenes`` perturbed scenes (``preflight``).
         ``on_point(i, point)`` after each angle; ``should_stop()`` ends it early."""
@@ -289,5 +344,10 @@ def _knowledge(ring: Ring, flexibility_per_m: float):
     """What the twin search knows of the page's scene: the rope the policy sees, the ring, f."""
     from models.twin_search import Knowledge
 
-    return Knowledge(table_rope(), np.array(ring.centre_m, dtype=float), float(ring.angle_rad),
-                     float(ring.inner_radius_m), float(flexibility_per_m))
+    return Knowledge(
+        table_rope(),
+        np.array(ring.centre_m, dtype=float),
+        float(ring.angle_rad),
+        float(ring.inner_radius_m),
+        float(flexibility_per_m),
+    )

@@ -25,8 +25,8 @@ from sim.materials import RopeMaterial
 from sim.ring import Ring
 from workbench.app import params
 from workbench.app.controller import RopeController, hand_pitch_deg
-from workbench.app.plots import axes
 from workbench.app.flexibility import FlexibilityMonitor
+from workbench.app.plots import axes
 from workbench.app.policy import PolicyAdvisor, PreflightResult, Suggestion
 from workbench.app.scene import SuggestionMarkers
 from workbench.app.worker import Job, failure_text
@@ -65,8 +65,15 @@ class SceneInputs:
 
 
 class PolicyPanel:
-    def __init__(self, server, advisor: PolicyAdvisor, controller: RopeController,
-                 monitor: FlexibilityMonitor, markers: SuggestionMarkers, on_suggest=None):
+    def __init__(
+        self,
+        server,
+        advisor: PolicyAdvisor,
+        controller: RopeController,
+        monitor: FlexibilityMonitor,
+        markers: SuggestionMarkers,
+        on_suggest=None,
+    ):
         self._advisor = advisor
         self._controller = controller
         self._monitor = monitor
@@ -94,33 +101,48 @@ class PolicyPanel:
         with gui.add_folder("Policy"):
             self.status = gui.add_markdown("")
             self.method = gui.add_dropdown(
-                "Suggest with", (POLICY_METHOD, SEARCH_METHOD), initial_value=POLICY_METHOD,
+                "Suggest with",
+                (POLICY_METHOD, SEARCH_METHOD),
+                initial_value=POLICY_METHOD,
                 hint="the policy's action alone, or searched in simulated twins of the scene (perturbed ring pose "
-                     "and material) around and beyond it, keeping only primitives the arm can plan")
+                "and material) around and beyond it, keeping only primitives the arm can plan",
+            )
             self.suggest_button = gui.add_button("Suggest", hint="the policy's grasp and primitive for this scene")
             self.suggest_button.on_click(lambda _: self.suggest_clicked())
             self.search_progress = gui.add_progress_bar(0.0, visible=False)
-            self.cancel_button = gui.add_button("Cancel search", visible=False, hint="stop the twin search; the "
-                                                "suggestion stays as it was")
+            self.cancel_button = gui.add_button(
+                "Cancel search", visible=False, hint="stop the twin search; the suggestion stays as it was"
+            )
             self.cancel_button.on_click(lambda _: self._cancel.set())
             self.search_info = gui.add_markdown("")
             empty = np.zeros(0)
             self.search_plot = gui.add_uplot(
                 (empty, empty),
-                (uplot.Series(label="success [%]"),
-                 uplot.Series(label="candidates", stroke="#2a6fdb", fill="rgba(42, 111, 219, 0.35)", width=1)),
+                (
+                    uplot.Series(label="success [%]"),
+                    uplot.Series(label="candidates", stroke="#2a6fdb", fill="rgba(42, 111, 219, 0.35)", width=1),
+                ),
                 scales={"x": uplot.Scale(time=False, range=(0.0, 100.0)), "y": uplot.Scale(range=(0.0, 1.0))},
-                axes=axes("success over its twins [%]", "candidates"), height=160,
-                title="searched candidates", visible=False)
+                axes=axes("success over its twins [%]", "candidates"),
+                height=160,
+                title="searched candidates",
+                visible=False,
+            )
             self.suggestion_info = gui.add_markdown("no suggestion")
             self.preview_button = gui.add_button("Preview", hint="play the suggested primitive in the simulation")
             self.preview_button.on_click(lambda _: self.preview())
             self.preview_info = gui.add_markdown("")
-            self.scenes = gui.add_number("preflight scenes", advisor.preflight_config.scenes, min=params.PREFLIGHT_SCENES.low,
-                                         max=params.PREFLIGHT_SCENES.high, step=1,
-                                         hint="perturbed scenes (ring pose noise, stiffness uncertainty)")
-            self.preflight_button = gui.add_button("Preflight", color="green",
-                                                   hint="run the suggestion on perturbed scenes, batched")
+            self.scenes = gui.add_number(
+                "preflight scenes",
+                advisor.preflight_config.scenes,
+                min=params.PREFLIGHT_SCENES.low,
+                max=params.PREFLIGHT_SCENES.high,
+                step=1,
+                hint="perturbed scenes (ring pose noise, stiffness uncertainty)",
+            )
+            self.preflight_button = gui.add_button(
+                "Preflight", color="green", hint="run the suggestion on perturbed scenes, batched"
+            )
             self.preflight_button.on_click(lambda _: self.preflight_async())
             self.preflight_info = gui.add_markdown("")
         self._show_status()
@@ -132,8 +154,11 @@ class PolicyPanel:
             self.status.content = f"**{advisor.error}** (panel disabled)"
             return
         source = self.flexibility_source
-        f = (f"observes the flexibility f ({GNN_SOURCE if source is None else source.label})"
-             if advisor.observes_flexibility else "without f")
+        f = (
+            f"observes the flexibility f ({GNN_SOURCE if source is None else source.label})"
+            if advisor.observes_flexibility
+            else "without f"
+        )
         self.status.content = f"policy `{pathlib.Path(advisor.path).name}` · {f} · {advisor.layout} layout"
 
     def use_flexibility(self, source: FlexibilitySource | None) -> None:
@@ -197,7 +222,8 @@ class PolicyPanel:
             f"grasp particle **{suggestion.grasp_index}** (of {len(suggestion.rope_m)}){f_text}  \n"
             f"start x {100 * s[0]:.1f} z {100 * s[2]:.1f} cm, hand {hand_pitch_deg(s[3]):.0f}°  \n"
             f"end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, hand {hand_pitch_deg(e[3]):.0f}° "
-            "(rotation from the grasp from above)")
+            "(rotation from the grasp from above)"
+        )
         self.preflight_info.content = ""
         self._enable()
         if self._on_suggest is not None:
@@ -227,8 +253,9 @@ class PolicyPanel:
         self.search_progress.value = 0.0
         self.search_progress.visible = self.cancel_button.visible = True
         self.search_info.content = "twin search starting (building the twins and the arm's planner)..."
-        return self._search_job.start(lambda: self._search_and_adopt(inputs), failed=self._search_failed,
-                                      ended=self._search_ended)
+        return self._search_job.start(
+            lambda: self._search_and_adopt(inputs), failed=self._search_failed, ended=self._search_ended
+        )
 
     def wait_search(self, timeout_s: float = 120.0) -> bool:
         return self._search_job.wait(timeout_s)
@@ -239,13 +266,20 @@ class PolicyPanel:
 
     def _search_and_adopt(self, inputs: SceneInputs) -> None:
         """The twin search's thread: search, then show its candidates and adopt its choice."""
-        suggestion, decision = self._advisor.search(inputs.ring, inputs.material, inputs.f_per_m,
-                                                    progress=self._search_progressed,
-                                                    cancelled=self._cancel.is_set, time_budget_s=SEARCH_BUDGET_S)
+        suggestion, decision = self._advisor.search(
+            inputs.ring,
+            inputs.material,
+            inputs.f_per_m,
+            progress=self._search_progressed,
+            cancelled=self._cancel.is_set,
+            time_budget_s=SEARCH_BUDGET_S,
+        )
         self._show_candidates(decision)
         if suggestion is None:
-            self.search_info.content = (f"twin search: **no candidate the arm can plan** ({decision.plan_checks} asked of "
-                                        f"the planner, {decision.plan_refusals} refused): nothing suggested")
+            self.search_info.content = (
+                f"twin search: **no candidate the arm can plan** ({decision.plan_checks} asked of "
+                f"the planner, {decision.plan_refusals} refused): nothing suggested"
+            )
             return
         self._adopt(suggestion, inputs.source, inputs.f_per_m)
         self.decision = decision
@@ -256,7 +290,12 @@ class PolicyPanel:
             f"(95 % interval {100 * lo:.0f}-{100 * hi:.0f} %, {decision.twins} twins) · "
             f"{len(decision.candidates)} candidates, {decision.rollouts} rollouts in {decision.seconds:.1f} s "
             f"({', '.join(decision.stages)})"
-            + (f" · planner asked {decision.plan_checks}, refused {decision.plan_refusals}" if decision.plan_checks else ""))
+            + (
+                f" · planner asked {decision.plan_checks}, refused {decision.plan_refusals}"
+                if decision.plan_checks
+                else ""
+            )
+        )
 
     def _search_failed(self, err: Exception) -> None:
         from models.twin_search import SearchCancelled
@@ -280,8 +319,10 @@ class PolicyPanel:
             x += [lo + 0.5, lo + 0.5, hi - 0.5, hi - 0.5]
             y += [0.0, float(c), float(c), 0.0]
         self.search_plot.data = (np.array(x), np.array(y))
-        self.search_plot.scales = {"x": self.search_plot.scales["x"],
-                                   "y": {"time": False, "range": (0.0, float(max(counts.max(), 1)) * 1.1)}}
+        self.search_plot.scales = {
+            "x": self.search_plot.scales["x"],
+            "y": {"time": False, "range": (0.0, float(max(counts.max(), 1)) * 1.1)},
+        }
         self.search_plot.visible = True
 
     def scene_inputs(self, refused: str) -> SceneInputs | None:
@@ -302,21 +343,28 @@ class PolicyPanel:
             return None, ""
         if source is not None:
             if source.f_per_m is None:
-                return None, (f"the policy is to use f from the {source.label}, which has none "
-                              f"({source.reason}); untick \"use image f for policy\" in Camera or load a frame")
+                return None, (
+                    f"the policy is to use f from the {source.label}, which has none "
+                    f'({source.reason}); untick "use image f for policy" in Camera or load a frame'
+                )
             return source.f_per_m, ""
         self._monitor.request(material)
         estimate = self._monitor.estimate_for(material)
         if estimate is None:
-            return None, ("the policy observes the flexibility f, but there is no GNN estimate "
-                          f"({self._monitor.error or self._monitor.failure or 'still computing'})")
+            return None, (
+                "the policy observes the flexibility f, but there is no GNN estimate "
+                f"({self._monitor.error or self._monitor.failure or 'still computing'})"
+            )
         return estimate.gnn_per_m, ""
 
     def _belongs(self, s: Suggestion) -> bool:
         """Whether ``s`` was made for the scene on display (ring, material and f source)."""
         state = self._controller.state
-        return (s.ring == state.ring and s.material == state.material
-                and not (self._advisor.observes_flexibility and self._suggested_with != self.flexibility_source))
+        return (
+            s.ring == state.ring
+            and s.material == state.material
+            and not (self._advisor.observes_flexibility and self._suggested_with != self.flexibility_source)
+        )
 
     def _current(self) -> Suggestion | None:
         """The suggestion if it still belongs to the scene on display (and the f source); otherwise a
@@ -324,8 +372,10 @@ class PolicyPanel:
         s = self.suggestion
         if s is None or not self._belongs(s):
             if self.method.value == SEARCH_METHOD:
-                self._notify("the twin search's suggestion is missing or was made for an earlier scene: press Suggest"
-                             + (" and wait for the search" if not self.searching else " once the search ended"))
+                self._notify(
+                    "the twin search's suggestion is missing or was made for an earlier scene: press Suggest"
+                    + (" and wait for the search" if not self.searching else " once the search ended")
+                )
                 return None
             s = self.suggest()
         return s
@@ -340,8 +390,9 @@ class PolicyPanel:
         self.stale = stale
         if stale:
             self._markers.show(None)
-            self.suggestion_info.content = ("**stale**: made for an earlier scene (the ring, the rope or "
-                                            "f changed since); press Suggest")
+            self.suggestion_info.content = (
+                "**stale**: made for an earlier scene (the ring, the rope or f changed since); press Suggest"
+            )
             self.preview_info.content = ""
             self.preview_outcome = None
             self.preflight_info.content = ""
@@ -401,7 +452,8 @@ class PolicyPanel:
                 f"**predicted success {100 * r.success_rate:.0f} %** ({round(r.success_rate * r.scenes)}/{r.scenes})"
                 f", mean distance {r.mean_distance_cm:.1f} cm, nominal scene "
                 f"{'inserted' if r.nominal_success else 'not inserted'}"
-                f"{f', {r.diverged} diverged' if r.diverged else ''} · {r.wall_s:.2f} s")
+                f"{f', {r.diverged} diverged' if r.diverged else ''} · {r.wall_s:.2f} s"
+            )
             self.twin_preflight_result = None
             if self.decision is not None:  # a searched primitive: also over the search's own twins
                 try:
@@ -414,7 +466,8 @@ class PolicyPanel:
                 self.preflight_info.content += (
                     f"  \non the twin search's twins: **{100 * t['success_rate']:.0f} %** (95 % interval "
                     f"{100 * lo:.0f}-{100 * hi:.0f} %, {t['twins']} fresh twins), mean distance "
-                    f"{t['avg_distance_cm']:.1f} cm")
+                    f"{t['avg_distance_cm']:.1f} cm"
+                )
             return r
         finally:
             self._enable()

@@ -30,7 +30,7 @@ import dataclasses
 import math
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -96,8 +96,12 @@ def demo_primitive(held_position_m, gripper_pose_now) -> PrimitiveMessage:
     the hand turned."""
     start = gripper_pose(gripper_pose_now)
     x, y, z = start.position_m
-    return PrimitiveMessage(grasp_m=tuple(float(v) for v in held_position_m), lift_height_m=LIFT_HEIGHT_M,
-                            start=start, end=GripperPose((x, y, z - END_DROP_M), END_HAND_ROTATION_RAD))
+    return PrimitiveMessage(
+        grasp_m=tuple(float(v) for v in held_position_m),
+        lift_height_m=LIFT_HEIGHT_M,
+        start=start,
+        end=GripperPose((x, y, z - END_DROP_M), END_HAND_ROTATION_RAD),
+    )
 
 
 def bridge_pose(task_pose) -> list[float]:
@@ -142,8 +146,12 @@ def _same(a, b) -> bool:
 class RobotLink:
     """One bridge process and the page's view of it; ``start()`` spawns it, ``close()`` stops it."""
 
-    def __init__(self, options: BridgeOptions = BridgeOptions(), T_base_sim: np.ndarray | None = None,
-                 spawn: Callable[[list[str]], BridgeProcess] = spawn_bridge):
+    def __init__(
+        self,
+        options: BridgeOptions = BridgeOptions(),
+        T_base_sim: np.ndarray | None = None,
+        spawn: Callable[[list[str]], BridgeProcess] = spawn_bridge,
+    ):
         self.options = options
         self.T_base_sim = default_T_base_sim() if T_base_sim is None else np.asarray(T_base_sim, float)
         self._spawn = spawn
@@ -222,8 +230,7 @@ class RobotLink:
         the child process, because ``close()`` waits for that thread and it stops what it started.
         """
         result: list[bool] = []
-        thread = threading.Thread(target=lambda: result.append(self._start()), name="bridge-start",
-                                  daemon=True)
+        thread = threading.Thread(target=lambda: result.append(self._start()), name="bridge-start", daemon=True)
         with self._lock:
             self._start_threads = [t for t in self._start_threads if t.is_alive()] + [thread]
         thread.start()
@@ -266,8 +273,9 @@ class RobotLink:
             self.plan_version += 1
             self._disarm()
             self.starting = False
-        threading.Thread(target=self._subscribe, args=(generation, process.state_endpoint),
-                         name="bridge-state", daemon=True).start()
+        threading.Thread(
+            target=self._subscribe, args=(generation, process.state_endpoint), name="bridge-state", daemon=True
+        ).start()
         return True
 
     def start_async(self) -> None:
@@ -276,8 +284,9 @@ class RobotLink:
             return
         with self._lock:
             self.starting = True
-        thread = threading.Thread(target=lambda: (self._stop_process(), self._start()), name="bridge-restart",
-                                  daemon=True)
+        thread = threading.Thread(
+            target=lambda: (self._stop_process(), self._start()), name="bridge-restart", daemon=True
+        )
         with self._lock:
             self._start_threads = [t for t in self._start_threads if t.is_alive()] + [thread]
         thread.start()
@@ -316,8 +325,10 @@ class RobotLink:
                 except (ValueError, KeyError, TypeError) as err:  # not JSON, or not a state message
                     self.unreadable_states += 1
                     if self.unreadable_states == 1:
-                        self._notify(f"the bridge sent a state message the page cannot read "
-                                     f"({type(err).__name__}: {err}); such messages are skipped")
+                        self._notify(
+                            f"the bridge sent a state message the page cannot read "
+                            f"({type(err).__name__}: {err}); such messages are skipped"
+                        )
                     continue
                 if state is not None and generation == self._generation:
                     self._take_state(state)
@@ -361,23 +372,30 @@ class RobotLink:
         if self.process is None and self.start_error is None:
             return "**disconnected**: no bridge (started with --no-bridge); press Restart bridge"
         if not self.connected:
-            why = self.start_error.splitlines()[-1] if self.start_error else (
-                "the bridge process exited" if not self.alive else "no state from the bridge")
+            why = (
+                self.start_error.splitlines()[-1]
+                if self.start_error
+                else ("the bridge process exited" if not self.alive else "no state from the bridge")
+            )
             return f"**disconnected**: {why}; press Restart bridge"
         h, s = self.hello, self.state
         err = s.last_error
         err_text = "none" if err is None else f"{err['code']}: {err['message']}"
         control = "" if self.control_by is None else f" · control: browser #{self.control_by}"
-        return (f"**connected** · backend {h['backend']} · robot {h['robot_model']} · mode {s.mode} · "
-                f"last error: {err_text}{control}")
+        return (
+            f"**connected** · backend {h['backend']} · robot {h['robot_model']} · mode {s.mode} · "
+            f"last error: {err_text}{control}"
+        )
 
     def motion_line(self) -> tuple[str, float]:
         s = self.state
         if s is None or s.motion["id"] == 0:
             return "no motion", 0.0
         m = s.motion
-        return (f"motion {m['id']} {m['state']}: step {m['step_index'] + 1}/{m['n_steps']} {m['step']}, "
-                f"{100 * m['progress']:.0f} %"), float(m["progress"])
+        return (
+            f"motion {m['id']} {m['state']}: step {m['step_index'] + 1}/{m['n_steps']} {m['step']}, "
+            f"{100 * m['progress']:.0f} %"
+        ), float(m["progress"])
 
     def joints_line(self) -> str:
         s = self.state
@@ -431,8 +449,14 @@ class RobotLink:
         if placer is not None and placer is not threading.current_thread():
             placer.join(timeout_s)
 
-    def make_plan(self, primitive: PrimitiveMessage, ring: RingMessage | None = None, source: str = DEMO_SOURCE,
-                  scene_key: dict | None = None, client_id: int | None = None) -> PlanPreview | None:
+    def make_plan(
+        self,
+        primitive: PrimitiveMessage,
+        ring: RingMessage | None = None,
+        source: str = DEMO_SOURCE,
+        scene_key: dict | None = None,
+        client_id: int | None = None,
+    ) -> PlanPreview | None:
         """Ask the bridge to plan ``primitive`` around ``ring`` (``source`` says where it came from,
         for the page) for the scene ``scene_key`` describes; None, with a notice, if refused."""
         self._acting(client_id)
@@ -471,8 +495,10 @@ class RobotLink:
         """Another browser than the armed one acts: the standing tick is no longer meant."""
         with self._lock:
             if self.armed and client_id != self.armed_by:
-                self._notify(f"Arm cleared: browser #{client_id} acted while browser #{self.armed_by} "
-                             "was armed; arming is per browser")
+                self._notify(
+                    f"Arm cleared: browser #{client_id} acted while browser #{self.armed_by} "
+                    "was armed; arming is per browser"
+                )
                 self._disarm()
             if client_id is not None:
                 self.control_by = client_id
@@ -494,8 +520,10 @@ class RobotLink:
             self._notify(f"{action} refused: tick Arm first to confirm that the arm may move")
             return False
         if self.armed_by != client_id:
-            self._notify(f"{action} refused: Arm was ticked in browser #{self.armed_by}, not this one "
-                         f"(#{client_id}); arming is per browser: tick Arm here")
+            self._notify(
+                f"{action} refused: Arm was ticked in browser #{self.armed_by}, not this one "
+                f"(#{client_id}); arming is per browser: tick Arm here"
+            )
             self._disarm()
             return False
         if time.monotonic() - self._armed_at > ARM_EXPIRY_S:
@@ -538,8 +566,7 @@ class RobotLink:
             plan_id = self.plan.plan_id
             endpoint = self._cmd.endpoint
         self.result = f"running {plan_id}"
-        threading.Thread(target=self._run_motion, args=(endpoint, plan_id), name="bridge-motion",
-                         daemon=True).start()
+        threading.Thread(target=self._run_motion, args=(endpoint, plan_id), name="bridge-motion", daemon=True).start()
         return True
 
     def begin_trial(self, client_id: int | None = None) -> bool:
@@ -614,8 +641,11 @@ class RobotLink:
         except BridgeError as err:
             self._notify(f"STOP could not reach the bridge: {err}")
             return False
-        self._notify("STOP sent: the bridge is e-stopped" + (" (the arm was moving)" if reply["was_moving"] else "")
-                     + "; press Recover before the next motion")
+        self._notify(
+            "STOP sent: the bridge is e-stopped"
+            + (" (the arm was moving)" if reply["was_moving"] else "")
+            + "; press Recover before the next motion"
+        )
         return True
 
     def recover(self) -> bool:

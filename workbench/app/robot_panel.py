@@ -16,7 +16,7 @@ and STOP pass the clicking browser's id to the link.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 from sim.primitive import layout_config
 from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, layout_refusal
@@ -25,8 +25,9 @@ from workbench.bridge_messages import ring_message, suggestion_message
 
 
 class RobotPanel:
-    def __init__(self, server, link: RobotLink, controller, on_plan=None, suggestion: Callable | None = None,
-                 layout: str = "arm"):
+    def __init__(
+        self, server, link: RobotLink, controller, on_plan=None, suggestion: Callable | None = None, layout: str = "arm"
+    ):
         """``suggestion()`` gives the Policy panel's suggestion for the current scene, or None,
         decoded in ``layout`` (whose primitive, and so whose lift, Plan sends). In the paper layout
         Plan and Run refuse: its picker is not an arm."""
@@ -39,8 +40,13 @@ class RobotPanel:
         self._suggestion = suggestion
         gui = server.gui
         # First in the panel and outside every folder, so collapsing folders never hides it.
-        self.stop = gui.add_button("STOP robot", color="red", icon=None, order=-100.0,
-                                   hint="e-stop (key: Escape, whatever has focus): halts any motion at once; Recover clears it")
+        self.stop = gui.add_button(
+            "STOP robot",
+            color="red",
+            icon=None,
+            order=-100.0,
+            hint="e-stop (key: Escape, whatever has focus): halts any motion at once; Recover clears it",
+        )
         self.stop.on_click(lambda _: link.estop())  # from any browser, armed or not
         self._arms: dict[int, object] = {}
         """Each connected browser's own Arm checkbox, by viser client id."""
@@ -48,13 +54,16 @@ class RobotPanel:
             self.status = gui.add_markdown("starting...")
             self.restart = gui.add_button("Restart bridge", hint="stop the bridge process and start a new one")
             self.restart.on_click(lambda _: link.start_async())
-            self.plan_button = gui.add_button("Plan", hint="plan the policy's suggestion (or, without one, a demo "
-                                                           "primitive) on the bridge and draw it")
+            self.plan_button = gui.add_button(
+                "Plan",
+                hint="plan the policy's suggestion (or, without one, a demo primitive) on the bridge and draw it",
+            )
             self.plan_button.on_click(lambda event: self.plan(event.client_id))
             self.plan_info = gui.add_markdown("no plan")
             self._arm_order = self.plan_info.order + 0.5
-            self.run = gui.add_button("Run on robot", color="orange",
-                                      hint="execute the plan; needs Arm ticked in this browser")
+            self.run = gui.add_button(
+                "Run on robot", color="orange", hint="execute the plan; needs Arm ticked in this browser"
+            )
             self.run.on_click(lambda event: self._run(event.client_id))
             self.recover = gui.add_button("Recover", hint="clear the e-stop or a fault")
             self.recover.on_click(lambda _: link.recover())
@@ -72,9 +81,12 @@ class RobotPanel:
         """This browser's Arm checkbox, in the shared Robot folder between the plan and Run."""
         with self.folder:
             arm = client.gui.add_checkbox(
-                f"Arm (this browser, #{client.client_id})", False, order=self._arm_order,
+                f"Arm (this browser, #{client.client_id})",
+                False,
+                order=self._arm_order,
                 hint="tick to confirm that the arm may move on this browser's Run; cleared after "
-                     "each run, a new plan, another browser acting, or 30 s")
+                "each run, a new plan, another browser acting, or 30 s",
+            )
         arm.on_update(lambda _: self._link.set_armed(arm.value, client.client_id))
         self._arms[client.client_id] = arm
 
@@ -110,8 +122,13 @@ class RobotPanel:
         if self.refused("Plan"):
             return None
         primitive, source = self.primitive()
-        plan = self._link.make_plan(primitive, ring=ring_message(self._controller.state.ring), source=source,
-                                    scene_key=self.scene_key(), client_id=client_id)
+        plan = self._link.make_plan(
+            primitive,
+            ring=ring_message(self._controller.state.ring),
+            source=source,
+            scene_key=self.scene_key(),
+            client_id=client_id,
+        )
         if self._on_plan is not None:
             self._on_plan()
         self.refresh()
@@ -134,10 +151,17 @@ class RobotPanel:
         link = self._link
         self._set(self.status, "content", link.status_line())
         plan = link.plan
-        self._set(self.plan_info, "content", f"**{self.refusal}**" if self.refusal else "no plan" if plan is None else
-                  f"**{link.plan_source}**{_source_detail(link)}  \n"
-                  f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
-                  f"(planned in {1000 * plan.planning_time_s:.0f} ms)")
+        self._set(
+            self.plan_info,
+            "content",
+            f"**{self.refusal}**"
+            if self.refusal
+            else "no plan"
+            if plan is None
+            else f"**{link.plan_source}**{_source_detail(link)}  \n"
+            f"plan {plan.plan_id}: {len(plan.steps)} steps, {plan.duration_s:.1f} s "
+            f"(planned in {1000 * plan.planning_time_s:.0f} ms)",
+        )
         if link.disarms != self._disarms:  # only the link's own disarming is written back: the tick
             self._disarms = link.disarms  # is the user's, and a refresh racing it must not undo it
             for client_id, arm in list(self._arms.items()):
@@ -158,6 +182,8 @@ def _source_detail(link: RobotLink) -> str:
     if prim is None:
         return ""
     g, e = prim["grasp_m"], prim["end"]["position_m"]
-    where = (f": grasp at x {100 * g[0]:.1f} cm, end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, "
-             f"hand {math.degrees(prim['end']['hand_rotation_rad']):.0f}°")
+    where = (
+        f": grasp at x {100 * g[0]:.1f} cm, end x {100 * e[0]:.1f} z {100 * e[2]:.1f} cm, "
+        f"hand {math.degrees(prim['end']['hand_rotation_rad']):.0f}°"
+    )
     return where + ("" if link.plan_source == POLICY_SOURCE else " (no suggestion: press Suggest in Policy)")

@@ -60,8 +60,7 @@ class Run:
 
     def ring_at(self, i: int) -> Ring:
         c = self.ring[i]
-        return Ring(centre_m=(float(c[0]), float(c[1]), float(c[2])), angle_rad=float(c[3]),
-                    inner_radius_m=float(c[4]))
+        return Ring(centre_m=(float(c[0]), float(c[1]), float(c[2])), angle_rad=float(c[3]), inner_radius_m=float(c[4]))
 
     def summary(self) -> str:
         """One line for the list: when, what, and how it ended."""
@@ -78,8 +77,12 @@ class RunRecorder:
 
     def __init__(self, kind: str, meta: dict, serializer=None):
         self.kind = kind
-        self.meta = dict(meta, kind=kind, format=FORMAT,
-                         started_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+        self.meta = dict(
+            meta,
+            kind=kind,
+            format=FORMAT,
+            started_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        )
         self._serializer = serializer
         self._rows: list[tuple] = []
         self._t0: float | None = None
@@ -95,8 +98,16 @@ class RunRecorder:
             self._serializer.insert_sleep(max(0.0, t - self._last_t))
         self._last_t = t
         q = np.zeros(0) if arm_q is None else np.asarray(arm_q, dtype=float)[:7]
-        self._rows.append((t - self._t0, snapshot.positions_m.copy(), snapshot.gripper_pose.copy(),
-                           snapshot.grasp_index, ring_row(snapshot.ring), q))
+        self._rows.append(
+            (
+                t - self._t0,
+                snapshot.positions_m.copy(),
+                snapshot.gripper_pose.copy(),
+                snapshot.grasp_index,
+                ring_row(snapshot.ring),
+                q,
+            )
+        )
 
     @property
     def frames(self) -> int:
@@ -110,11 +121,15 @@ class RunRecorder:
         rows = self._rows
         q = [r[5] for r in rows]
         arm_q = np.stack(q) if q and all(len(v) == 7 for v in q) else np.zeros((0, 7))
-        run = Run(self.meta, np.array([r[0] for r in rows], dtype=float),
-                  np.stack([r[1] for r in rows]) if rows else np.zeros((0, 0, 3)),
-                  np.stack([r[2] for r in rows]) if rows else np.zeros((0, 4)),
-                  np.array([r[3] for r in rows], dtype=np.int64),
-                  np.array([r[4] for r in rows], dtype=float).reshape(-1, 5), arm_q)
+        run = Run(
+            self.meta,
+            np.array([r[0] for r in rows], dtype=float),
+            np.stack([r[1] for r in rows]) if rows else np.zeros((0, 0, 3)),
+            np.stack([r[2] for r in rows]) if rows else np.zeros((0, 4)),
+            np.array([r[3] for r in rows], dtype=np.int64),
+            np.array([r[4] for r in rows], dtype=float).reshape(-1, 5),
+            arm_q,
+        )
         return run, recording
 
     def cancel(self) -> None:
@@ -145,8 +160,16 @@ def save_run(run: Run, recording: bytes | None, runs_dir: pathlib.Path, stem: st
     """Write the run's files (module docstring); returns their paths."""
     runs_dir.mkdir(parents=True, exist_ok=True)
     npz = runs_dir / f"{stem}.npz"
-    np.savez_compressed(npz, meta=np.array(json.dumps(run.meta)), t_s=run.t_s, rope_m=run.rope_m,
-                        gripper=run.gripper, grasp_index=run.grasp_index, ring=run.ring, arm_q=run.arm_q)
+    np.savez_compressed(
+        npz,
+        meta=np.array(json.dumps(run.meta)),
+        t_s=run.t_s,
+        rope_m=run.rope_m,
+        gripper=run.gripper,
+        grasp_index=run.grasp_index,
+        ring=run.ring,
+        arm_q=run.arm_q,
+    )
     paths = [npz]
     if recording is not None:
         viser_file = runs_dir / f"{stem}.viser"
@@ -185,12 +208,14 @@ def read_run(path: pathlib.Path) -> Run:
         raise RunFileError(f"{path.name} is not a {FORMAT!r} file")
     t, rope, grip = arrays["t_s"], arrays["rope_m"], arrays["gripper"]
     F = len(t)
-    checks = [(t.ndim == 1 and F >= 1, "t_s must be (F,) with F >= 1"),
-              (rope.ndim == 3 and rope.shape[0] == F and rope.shape[2] == 3, "rope_m must be (F, n, 3)"),
-              (grip.shape == (F, 4), "gripper must be (F, 4)"),
-              (arrays["grasp_index"].shape == (F,), "grasp_index must be (F,)"),
-              (arrays["ring"].shape == (F, 5), "ring must be (F, 5)"),
-              (arrays["arm_q"].shape in ((0, 7), (F, 7)), "arm_q must be (0, 7) or (F, 7)")]
+    checks = [
+        (t.ndim == 1 and F >= 1, "t_s must be (F,) with F >= 1"),
+        (rope.ndim == 3 and rope.shape[0] == F and rope.shape[2] == 3, "rope_m must be (F, n, 3)"),
+        (grip.shape == (F, 4), "gripper must be (F, 4)"),
+        (arrays["grasp_index"].shape == (F,), "grasp_index must be (F,)"),
+        (arrays["ring"].shape == (F, 5), "ring must be (F, 5)"),
+        (arrays["arm_q"].shape in ((0, 7), (F, 7)), "arm_q must be (0, 7) or (F, 7)"),
+    ]
     for ok, what in checks:
         if not ok:
             raise RunFileError(f"{path.name}: {what}")
@@ -205,8 +230,16 @@ def read_run(path: pathlib.Path) -> Run:
             Ring(centre_m=tuple(row[:3]), angle_rad=row[3], inner_radius_m=row[4]).validated()
     except ValueError as err:
         raise RunFileError(f"{path.name}: a ring in it is refused ({err})") from None
-    return Run(meta, t.astype(float), rope.astype(float), grip.astype(float), arrays["grasp_index"].astype(int),
-               arrays["ring"].astype(float), arrays["arm_q"].astype(float), name=path.stem)
+    return Run(
+        meta,
+        t.astype(float),
+        rope.astype(float),
+        grip.astype(float),
+        arrays["grasp_index"].astype(int),
+        arrays["ring"].astype(float),
+        arrays["arm_q"].astype(float),
+        name=path.stem,
+    )
 
 
 class Replay:

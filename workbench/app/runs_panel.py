@@ -6,7 +6,7 @@ changes."""
 from __future__ import annotations
 
 import pathlib
-from typing import Callable
+from collections.abc import Callable
 
 from workbench.app.runs import RunFileError, list_runs, read_run
 
@@ -67,13 +67,17 @@ class RunsPanel:
             return
         m = run.meta
         pre = m.get("preflight")
-        pre_text = ("no Preflight" if not pre else
-                    f"Preflight {100 * pre['success_rate']:.0f} % of {pre['scenes']} scenes")
-        files = ", ".join(f"`{run.name}{s}`" for s in (".npz", ".viser", ".html")
-                          if (self.runs_dir / f"{run.name}{s}").exists())
-        self.info.content = (f"**{m.get('kind')}**: {m.get('verdict') or 'no verdict'}  \n"
-                             f"{m.get('primitive', {}).get('source', '')} · {pre_text} · {run.frames} frames, "
-                             f"{run.t_s[-1]:.1f} s  \nfiles: {files} (the .html plays offline)")
+        pre_text = (
+            "no Preflight" if not pre else f"Preflight {100 * pre['success_rate']:.0f} % of {pre['scenes']} scenes"
+        )
+        files = ", ".join(
+            f"`{run.name}{s}`" for s in (".npz", ".viser", ".html") if (self.runs_dir / f"{run.name}{s}").exists()
+        )
+        self.info.content = (
+            f"**{m.get('kind')}**: {m.get('verdict') or 'no verdict'}  \n"
+            f"{m.get('primitive', {}).get('source', '')} · {pre_text} · {run.frames} frames, "
+            f"{run.t_s[-1]:.1f} s  \nfiles: {files} (the .html plays offline)"
+        )
 
     def replay(self) -> bool:
         run = self._read()

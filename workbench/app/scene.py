@@ -78,29 +78,56 @@ class RopeScene:
             size = (hi[0] - lo[0], hi[1] - lo[1], TABLE_SIZE_M[2])
             centre_x, centre_y = (hi + lo) / 2
         # No shadows on the table: under SwiftShader they render as streaks of shadow acne.
-        scene.add_box("/table", color=TABLE_COLOR, dimensions=size, receive_shadow=False,
-                      position=(centre_x, centre_y, -size[2] / 2))
-        scene.add_grid("/table/grid", width=size[0], height=size[1], cell_size=0.05,
-                       section_size=0.25, shadow_opacity=0.0, position=(0.0, 0.0, TABLE_SIZE_M[2] / 2 + 1e-3))
+        scene.add_box(
+            "/table",
+            color=TABLE_COLOR,
+            dimensions=size,
+            receive_shadow=False,
+            position=(centre_x, centre_y, -size[2] / 2),
+        )
+        scene.add_grid(
+            "/table/grid",
+            width=size[0],
+            height=size[1],
+            cell_size=0.05,
+            section_size=0.25,
+            shadow_opacity=0.0,
+            position=(0.0, 0.0, TABLE_SIZE_M[2] / 2 + 1e-3),
+        )
         ring_mesh = snapshot.ring.mesh()
-        self._ring = scene.add_mesh_simple("/ring", vertices=ring_mesh.vertices.astype(np.float32),
-                                           faces=ring_mesh.faces.astype(np.uint32), color=RING_COLOR)
+        self._ring = scene.add_mesh_simple(
+            "/ring",
+            vertices=ring_mesh.vertices.astype(np.float32),
+            faces=ring_mesh.faces.astype(np.uint32),
+            color=RING_COLOR,
+        )
         self._ring_version = snapshot.ring_version
         p = snapshot.positions_m.astype(np.float32)
-        self._tube = scene.add_spline_catmull_rom("/rope/tube", points=p, color=ROPE_COLOR,
-                                                  thickness=self._diameter(snapshot), segments=4 * len(p))
-        self._particles = scene.add_point_cloud("/rope/particles", points=p, colors=self._colors(snapshot),
-                                                point_size=PARTICLE_SIZE_RATIO * self._diameter(snapshot),
-                                                point_shape="circle")
-        self._gripper = scene.add_frame("/gripper", show_axes=False,
-                                        position=tuple(snapshot.gripper_pose[:3]),
-                                        wxyz=pitch_quaternion(snapshot.gripper_pose[3]))
+        self._tube = scene.add_spline_catmull_rom(
+            "/rope/tube", points=p, color=ROPE_COLOR, thickness=self._diameter(snapshot), segments=4 * len(p)
+        )
+        self._particles = scene.add_point_cloud(
+            "/rope/particles",
+            points=p,
+            colors=self._colors(snapshot),
+            point_size=PARTICLE_SIZE_RATIO * self._diameter(snapshot),
+            point_shape="circle",
+        )
+        self._gripper = scene.add_frame(
+            "/gripper",
+            show_axes=False,
+            position=tuple(snapshot.gripper_pose[:3]),
+            wxyz=pitch_quaternion(snapshot.gripper_pose[3]),
+        )
         # A parallel-jaw clamp: a palm above the rope and two fingers either side of it (y).
-        scene.add_box("/gripper/palm", color=GRIPPER_COLOR, dimensions=(0.03, 0.05, 0.012),
-                      position=(0.0, 0.0, 0.028))
+        scene.add_box("/gripper/palm", color=GRIPPER_COLOR, dimensions=(0.03, 0.05, 0.012), position=(0.0, 0.0, 0.028))
         for side in (-1, 1):
-            scene.add_box(f"/gripper/finger_{'left' if side > 0 else 'right'}", color=GRIPPER_COLOR,
-                          dimensions=(0.02, 0.006, 0.03), position=(0.0, side * 0.012, 0.008))
+            scene.add_box(
+                f"/gripper/finger_{'left' if side > 0 else 'right'}",
+                color=GRIPPER_COLOR,
+                dimensions=(0.02, 0.006, 0.03),
+                position=(0.0, side * 0.012, 0.008),
+            )
         self._radius = snapshot.rope_radius_m
         self._colour_key = (snapshot.grasp_index, None)
         self.suggested_index: int | None = None
@@ -169,22 +196,43 @@ class SuggestionMarkers:
             return
         scene = self._scene
         self.grasp_index = suggestion.grasp_index
-        self.marker = scene.add_icosphere("/policy/grasp", radius=SUGGESTION_MARKER_RADIUS_M,
-                                          color=SUGGESTED_PARTICLE_COLOR, opacity=0.6)
+        self.marker = scene.add_icosphere(
+            "/policy/grasp", radius=SUGGESTION_MARKER_RADIUS_M, color=SUGGESTED_PARTICLE_COLOR, opacity=0.6
+        )
         self._handles.append(self.marker)
-        for name, pose, colour in (("start", suggestion.start_pose, SUGGESTION_COLOR),
-                                   ("end", suggestion.end_pose, SUGGESTION_END_COLOR)):
-            frame = scene.add_frame(f"/policy/{name}", axes_length=0.04, axes_radius=0.002,
-                                    position=tuple(pose[:3]), wxyz=pitch_quaternion(pose[3]))
-            scene.add_box(f"/policy/{name}/palm", color=colour, dimensions=(0.03, 0.05, 0.012),
-                          position=(0.0, 0.0, 0.028), opacity=0.5)  # removed with its frame
+        for name, pose, colour in (
+            ("start", suggestion.start_pose, SUGGESTION_COLOR),
+            ("end", suggestion.end_pose, SUGGESTION_END_COLOR),
+        ):
+            frame = scene.add_frame(
+                f"/policy/{name}",
+                axes_length=0.04,
+                axes_radius=0.002,
+                position=tuple(pose[:3]),
+                wxyz=pitch_quaternion(pose[3]),
+            )
+            scene.add_box(
+                f"/policy/{name}/palm",
+                color=colour,
+                dimensions=(0.03, 0.05, 0.012),
+                position=(0.0, 0.0, 0.028),
+                opacity=0.5,
+            )  # removed with its frame
             self._handles.append(frame)
         path = np.asarray(suggestion.trajectory, dtype=np.float32)[:, :3]
-        self._handles.append(scene.add_line_segments("/policy/path", np.stack([path[:-1], path[1:]], axis=1),
-                                                     SUGGESTION_COLOR, thickness=0.002))
-        self._handles.append(scene.add_spline_catmull_rom(
-            "/policy/observed_rope", points=np.asarray(suggestion.rope_m, dtype=np.float32),
-            color=OBSERVED_ROPE_COLOR, thickness=0.006))
+        self._handles.append(
+            scene.add_line_segments(
+                "/policy/path", np.stack([path[:-1], path[1:]], axis=1), SUGGESTION_COLOR, thickness=0.002
+            )
+        )
+        self._handles.append(
+            scene.add_spline_catmull_rom(
+                "/policy/observed_rope",
+                points=np.asarray(suggestion.rope_m, dtype=np.float32),
+                color=OBSERVED_ROPE_COLOR,
+                thickness=0.006,
+            )
+        )
 
     def update(self, snapshot: Snapshot) -> None:
         """Keep the grasp marker on its particle of the live rope."""
@@ -201,16 +249,33 @@ class ImageRope:
     def __init__(self, scene):
         dummy = np.zeros((2, 3), dtype=np.float32)
         dummy[1, 0] = 0.01
-        self.tube = scene.add_spline_catmull_rom("/camera/rope", points=dummy, color=IMAGE_ROPE_COLOR,
-                                                 thickness=IMAGE_ROPE_DIAMETER_M, segments=4 * 31, visible=False)
-        self.particles = scene.add_point_cloud("/camera/particles", points=dummy, colors=IMAGE_PARTICLE_COLOR,
-                                               point_size=IMAGE_ROPE_DIAMETER_M, point_shape="circle",
-                                               precision="float32", visible=False)  # sub-mm, as perceived
+        self.tube = scene.add_spline_catmull_rom(
+            "/camera/rope",
+            points=dummy,
+            color=IMAGE_ROPE_COLOR,
+            thickness=IMAGE_ROPE_DIAMETER_M,
+            segments=4 * 31,
+            visible=False,
+        )
+        self.particles = scene.add_point_cloud(
+            "/camera/particles",
+            points=dummy,
+            colors=IMAGE_PARTICLE_COLOR,
+            point_size=IMAGE_ROPE_DIAMETER_M,
+            point_shape="circle",
+            precision="float32",
+            visible=False,
+        )  # sub-mm, as perceived
         self.grasp = scene.add_icosphere("/camera/grasp", radius=0.006, color=IMAGE_PARTICLE_COLOR, visible=False)
         mesh = Ring().mesh(sections=32)
-        self.ring = scene.add_mesh_simple("/camera/ring", vertices=mesh.vertices.astype(np.float32),
-                                          faces=mesh.faces.astype(np.uint32), color=IMAGE_ROPE_COLOR,
-                                          opacity=IMAGE_RING_OPACITY, visible=False)
+        self.ring = scene.add_mesh_simple(
+            "/camera/ring",
+            vertices=mesh.vertices.astype(np.float32),
+            faces=mesh.faces.astype(np.uint32),
+            color=IMAGE_ROPE_COLOR,
+            opacity=IMAGE_RING_OPACITY,
+            visible=False,
+        )
 
     def show(self, reading) -> None:
         """Draw ``reading`` (a ``workbench.app.camera.Reading``); a failed one hides everything."""

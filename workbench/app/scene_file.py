@@ -37,15 +37,26 @@ class Scene:
 def scene_json(scene: Scene) -> bytes:
     r, m = scene.ring, scene.material
     x, y, z, pitch = scene.gripper_pose
-    return json.dumps({
-        "format": FORMAT,
-        "ring": {"angle_deg": round(math.degrees(r.angle_rad), 6), "inner_radius_cm": round(100 * r.inner_radius_m, 6),
-                 "x_cm": round(100 * r.centre_m[0], 6), "z_cm": round(100 * r.centre_m[2], 6)},
-        "rope": {"preset": scene.preset, "material": dataclasses.asdict(m)},
-        "gripper": {"x_cm": round(100 * x, 6), "height_cm": round(100 * z, 6),
-                    "pitch_deg": round(math.degrees(math.remainder(pitch - GRASP_PITCH_RAD, 2 * math.pi)), 6)},
-        "policy": scene.policy,
-    }, indent=2, allow_nan=False).encode()
+    return json.dumps(
+        {
+            "format": FORMAT,
+            "ring": {
+                "angle_deg": round(math.degrees(r.angle_rad), 6),
+                "inner_radius_cm": round(100 * r.inner_radius_m, 6),
+                "x_cm": round(100 * r.centre_m[0], 6),
+                "z_cm": round(100 * r.centre_m[2], 6),
+            },
+            "rope": {"preset": scene.preset, "material": dataclasses.asdict(m)},
+            "gripper": {
+                "x_cm": round(100 * x, 6),
+                "height_cm": round(100 * z, 6),
+                "pitch_deg": round(math.degrees(math.remainder(pitch - GRASP_PITCH_RAD, 2 * math.pi)), 6),
+            },
+            "policy": scene.policy,
+        },
+        indent=2,
+        allow_nan=False,
+    ).encode()
 
 
 def parse_scene(data: bytes, template: Ring) -> Scene:
@@ -63,16 +74,21 @@ def parse_scene(data: bytes, template: Ring) -> Scene:
     angle = _value(ring, "angle_deg", params.RING_ANGLE_DEG)
     radius = _value(ring, "inner_radius_cm", params.RING_INNER_RADIUS_CM)
     x, z = _value(ring, "x_cm", params.RING_X_CM), _value(ring, "z_cm", params.RING_Z_CM)
-    ring_obj = dataclasses.replace(template, centre_m=(x / 100, template.centre_m[1], z / 100),
-                                   angle_rad=math.radians(angle), inner_radius_m=radius / 100)
+    ring_obj = dataclasses.replace(
+        template,
+        centre_m=(x / 100, template.centre_m[1], z / 100),
+        angle_rad=math.radians(angle),
+        inner_radius_m=radius / 100,
+    )
     preset = rope.get("preset")
     if preset in PRESETS:
         material = PRESETS[preset]
     elif preset == CUSTOM_PRESET:
         fields = _section(rope, "material")
         known = {f.name for f in dataclasses.fields(RopeMaterial)}
-        if set(fields) != known or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                           for v in fields.values()):
+        if set(fields) != known or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in fields.values()
+        ):
             raise ValueError(f"scene file: rope.material needs exactly the numbers {sorted(known)}")
         material = RopeMaterial(**{k: float(v) for k, v in fields.items()}).validated()
     else:

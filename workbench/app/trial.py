@@ -28,7 +28,7 @@ import dataclasses
 import math
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -111,16 +111,21 @@ class PageTrial:
                 link._notify(f"Trial refused: {self._advisor.error}")
                 return False
             if dlo not in PRESETS:
-                link._notify(f"Trial refused: the rope is {dlo!r}; a trial needs one of the rope presets "
-                             f"({', '.join(PRESETS)}): choose one in Rope")
+                link._notify(
+                    f"Trial refused: the rope is {dlo!r}; a trial needs one of the rope presets "
+                    f"({', '.join(PRESETS)}): choose one in Rope"
+                )
                 return False
             if not link.begin_trial(client_id):
                 return False
             self.count += 1
             view = self.view = PageTrialView(self.count, dlo, round(math.degrees(ring.angle_rad), 1))
             t0, stops = time.perf_counter(), link.stops
-            self._job.start(lambda: self._stages(view, dlo, ring, stops), failed=lambda err: self._failed(view, err),
-                            ended=lambda: self._ended(view, t0))  # not running (checked above, under the lock)
+            self._job.start(
+                lambda: self._stages(view, dlo, ring, stops),
+                failed=lambda err: self._failed(view, err),
+                ended=lambda: self._ended(view, t0),
+            )  # not running (checked above, under the lock)
         self._changed()
         return True
 
@@ -163,8 +168,14 @@ class PageTrial:
         from sim.env import DLOInsertionEnv, TaskConfig
         from workbench.perception.render import settle_ropes
         from workbench.trial.cell import observed_table_rope, sample_scene
-        from workbench.trial.run import (TrialRefused, clamp_trajectory, decide, perceive_scene, plan_and_execute,
-                                         rope_outcome)
+        from workbench.trial.run import (
+            TrialRefused,
+            clamp_trajectory,
+            decide,
+            perceive_scene,
+            plan_and_execute,
+            rope_outcome,
+        )
 
         self._stage(view, "perception", stops)
         scene = dataclasses.replace(sample_scene(dlo, view.angle_deg, view.number), ring=ring)
@@ -179,9 +190,13 @@ class PageTrial:
         perceived, frame = perceive_scene(scene, self._held[dlo], keep_frame=keep)
         view.frame_rgb = _small_rgb(cv2, frame)
         seen = perceived["ring"]
-        view.perceived = {"flexibility_per_m": perceived["flexibility_per_m"], "ring_centre_m": list(seen.centre_m),
-                          "ring_angle_deg": math.degrees(seen.angle_rad),
-                          "true_ring_centre_m": list(scene.ring.centre_m), "true_ring_angle_deg": view.angle_deg}
+        view.perceived = {
+            "flexibility_per_m": perceived["flexibility_per_m"],
+            "ring_centre_m": list(seen.centre_m),
+            "ring_angle_deg": math.degrees(seen.angle_rad),
+            "true_ring_centre_m": list(scene.ring.centre_m),
+            "true_ring_angle_deg": view.angle_deg,
+        }
         self._stage(view, "policy", stops)
         if self._env is None:
             self._env = DLOInsertionEnv(1, TaskConfig(flexibility="none"))
@@ -206,10 +221,13 @@ class PageTrial:
             except (BridgeError, TimeoutError) as exc:
                 raise TrialRefused("execution", f"could not bring the arm to its ready pose: {exc}") from exc
             if final.motion["state"] != "succeeded":
-                raise TrialRefused("execution", f"homing {final.motion['state']}: {final.motion.get('error') or 'STOP'}")
+                raise TrialRefused(
+                    "execution", f"homing {final.motion['state']}: {final.motion.get('error') or 'STOP'}"
+                )
             self._stage(view, "execution", stops)
-            recording, _ = plan_and_execute(endpoint, state_endpoint, table[grasp], start, end, config.lift_height_m,
-                                            ring_obstacle(seen))
+            recording, _ = plan_and_execute(
+                endpoint, state_endpoint, table[grasp], start, end, config.lift_height_m, ring_obstacle(seen)
+            )
         self._stage(view, "rope", stops)
         clamp, _ = clamp_trajectory(recording, env._start[0][grasp], env.timing.frame_dt_s)
         metrics = rope_outcome(env, scene, grasp, clamp)

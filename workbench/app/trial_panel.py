@@ -26,15 +26,18 @@ class TrialPanel:
         gui = server.gui
         with robot_panel.folder, gui.add_folder("Trial"):
             self.button = gui.add_button(
-                "Trial", color="orange",
+                "Trial",
+                color="orange",
                 hint="one trial of `dlo trial` on this rope preset and ring: the camera frame perceived, the "
-                     "policy's primitive planned and executed by the arm (needs Arm ticked in this browser), "
-                     "the rope judged")
+                "policy's primitive planned and executed by the arm (needs Arm ticked in this browser), "
+                "the rope judged",
+            )
             self.button.on_click(lambda event: self.start(event.client_id))
             self.progress = gui.add_progress_bar(0.0)
             self.stage = gui.add_markdown("no trial yet")
-            self.picture = gui.add_image(NO_FRAME, label="estimation frame (green: perceived rope, red: ring axis)",
-                                         format="jpeg", visible=False)
+            self.picture = gui.add_image(
+                NO_FRAME, label="estimation frame (green: perceived rope, red: ring axis)", format="jpeg", visible=False
+            )
             self.perceived = gui.add_markdown("")
             self.outcome = gui.add_markdown("")
             self.history = gui.add_markdown("")
@@ -60,16 +63,25 @@ class TrialPanel:
         if view is None:
             return
         self._set(self.progress, "value", round(100.0 * trial.execution_progress(), 1))
-        self._set(self.stage, "content", f"**trial {view.number}**: {view.dlo.replace('_', ' ')}, "
-                                         f"θ {view.angle_deg:.0f}° · {view.outcome() if view.finished else 'stage: ' + view.stage + '...'}")
+        self._set(
+            self.stage,
+            "content",
+            f"**trial {view.number}**: {view.dlo.replace('_', ' ')}, "
+            f"θ {view.angle_deg:.0f}° · {view.outcome() if view.finished else 'stage: ' + view.stage + '...'}",
+        )
         frame = view.frame_rgb
         if frame is not None and frame is not self._shown_frame:
             self._shown_frame = frame
             self.picture.image = frame
             self._set(self.picture, "visible", True)
         self._set(self.perceived, "content", perceived_text(view))
-        self._set(self.outcome, "content", f"**{'inserted' if view.success else 'failed'}**: {view.outcome()} "
-                                           f"({view.seconds:.1f} s)" if view.finished else "")
+        self._set(
+            self.outcome,
+            "content",
+            f"**{'inserted' if view.success else 'failed'}**: {view.outcome()} ({view.seconds:.1f} s)"
+            if view.finished
+            else "",
+        )
         self._set(self.history, "content", history_table(list(trial.trials)))
 
 
@@ -80,9 +92,11 @@ def perceived_text(view: PageTrialView) -> str:
         return ""
     c, tc = p["ring_centre_m"], p["true_ring_centre_m"]
     truth_f = "" if view.true_f_per_m is None else f" (truth: label {view.true_f_per_m:.1f} 1/m)"
-    return (f"perceived f **{p['flexibility_per_m']:.1f} 1/m**{truth_f}  \n"
-            f"ring perceived x {_one(100 * c[0])} z {_one(100 * c[2])} cm, θ {_one(p['ring_angle_deg'])}° "
-            f"(truth: x {_one(100 * tc[0])} z {_one(100 * tc[2])} cm, θ {_one(p['true_ring_angle_deg'])}°)")
+    return (
+        f"perceived f **{p['flexibility_per_m']:.1f} 1/m**{truth_f}  \n"
+        f"ring perceived x {_one(100 * c[0])} z {_one(100 * c[2])} cm, θ {_one(p['ring_angle_deg'])}° "
+        f"(truth: x {_one(100 * tc[0])} z {_one(100 * tc[2])} cm, θ {_one(p['true_ring_angle_deg'])}°)"
+    )
 
 
 def _one(value: float) -> str:
@@ -96,7 +110,10 @@ def history_table(trials: list[PageTrialView]) -> str:
         return ""
     rows = ["| # | rope | θ | outcome |", "|---|---|---|---|"]
     for t in trials:
-        what = (f"inserted ({t.avg_distance_cm:.1f} cm)" if t.success
-                else f"**{t.failed_stage}**: {t.reason}".replace("|", "/"))
+        what = (
+            f"inserted ({t.avg_distance_cm:.1f} cm)"
+            if t.success
+            else f"**{t.failed_stage}**: {t.reason}".replace("|", "/")
+        )
         rows.append(f"| {t.number} | {t.dlo.replace('_', ' ')} | {t.angle_deg:.0f}° | {what} |")
     return "\n".join(rows)

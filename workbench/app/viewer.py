@@ -5,7 +5,7 @@ from __future__ import annotations
 import gc
 import pathlib
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import viser
@@ -67,9 +67,20 @@ class WorkbenchViewer:
     holding the rope at the clamp (``arm.ArmHolder``), the floating clamp hidden.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig = ViewerConfig(),
-                 verbose: bool = False, robot: BridgeOptions | None = None, start_bridge: bool = True,
-                 policy_path=None, flex_model_path=None, runs_dir=None, upload_dir=None, layout: str = "arm"):
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        config: ViewerConfig = ViewerConfig(),
+        verbose: bool = False,
+        robot: BridgeOptions | None = None,
+        start_bridge: bool = True,
+        policy_path=None,
+        flex_model_path=None,
+        runs_dir=None,
+        upload_dir=None,
+        layout: str = "arm",
+    ):
         layout_config(layout)  # an unknown layout is refused before anything starts
         self.layout = layout
         self.controller = RopeController(config)
@@ -94,19 +105,24 @@ class WorkbenchViewer:
         self.robot_panel = None
         self._start_bridge = start_bridge
         if robot is not None:
-            from workbench.app.arm import ArmScene
+            from workbench.app.arm import ArmHolder, ArmScene
             from workbench.app.robot_panel import RobotPanel
-
-            from workbench.app.arm import ArmHolder
 
             self.robot = RobotLink(robot)
             self.arm = ArmScene(self.server, self.robot.T_base_sim, ready_q=READY_Q)
             self.holder = ArmHolder(self.robot.T_base_sim)
-            self.robot_panel = RobotPanel(self.server, self.robot, self.controller,
-                                          suggestion=lambda: self.policy_panel.planned_suggestion(),
-                                          layout=self.layout)
-        self.panels = ControlPanels(self.server, self.controller, policy_name=lambda: (
-            pathlib.Path(self.policy.path).name if self.policy.available else None))
+            self.robot_panel = RobotPanel(
+                self.server,
+                self.robot,
+                self.controller,
+                suggestion=lambda: self.policy_panel.planned_suggestion(),
+                layout=self.layout,
+            )
+        self.panels = ControlPanels(
+            self.server,
+            self.controller,
+            policy_name=lambda: pathlib.Path(self.policy.path).name if self.policy.available else None,
+        )
         self.flexibility = FlexibilityMonitor(self._flex_model_path)
         self.flex_panel = FlexibilityPanel(self.server, self.flexibility)
         self.markers = SuggestionMarkers(self.server.scene)
@@ -114,8 +130,9 @@ class WorkbenchViewer:
         self.policy_panel = PolicyPanel(self.server, self.policy, self.controller, self.flexibility, self.markers)
         anchor = np.asarray(self.controller.config.gripper_pose[:3]) + IMAGE_ANCHOR_OFFSET_M
         self.camera = CameraMonitor(anchor)
-        self.camera_panel = CameraPanel(self.server, self.camera, ImageRope(self.server.scene), self.policy_panel,
-                                        upload_dir=self._upload_dir)
+        self.camera_panel = CameraPanel(
+            self.server, self.camera, ImageRope(self.server.scene), self.policy_panel, upload_dir=self._upload_dir
+        )
         self.sweep_panel = SweepPanel(self.server, self.policy, self.controller, self.policy_panel)
         self.trial = None
         self.trial_panel = None
@@ -137,8 +154,11 @@ class WorkbenchViewer:
         self._verdict_due: float | None = None
         if self.robot is not None:
             self.robot.on_notice(self.panels.show_notice)
-            self.robot.on_motion_start(lambda: self.controller.lock_scene(
-                "a robot motion is running: the scene stays as it was planned until it ends (or STOP)"))
+            self.robot.on_motion_start(
+                lambda: self.controller.lock_scene(
+                    "a robot motion is running: the scene stays as it was planned until it ends (or STOP)"
+                )
+            )
             self.robot.on_motion_end(self._motion_ended)
         self.loop = RealTimeLoop(self._frame, FRAME_RATE_HZ)
         self._last_stats = 0.0
@@ -199,8 +219,9 @@ class WorkbenchViewer:
             self.trial_panel.refresh()
         if now - self._last_stats >= STATS_PERIOD_S:
             self._last_stats = now
-            self.panels.show_stats(self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds,
-                                   self.controller.state.resets)
+            self.panels.show_stats(
+                self.loop.measured_rate_hz, 1e3 * self.controller.step_seconds, self.controller.state.resets
+            )
             self.flex_panel.refresh()
             self.policy_panel.refresh()
 
@@ -212,8 +233,9 @@ class WorkbenchViewer:
         previewing = self.controller.state.previewing
         moving = self.robot is not None and self.robot.motion_active
         if rec is None and (previewing or moving):
-            self._recorder = RunRecorder("robot" if moving else "preview", self._run_meta(moving),
-                                         self.server.get_scene_serializer())
+            self._recorder = RunRecorder(
+                "robot" if moving else "preview", self._run_meta(moving), self.server.get_scene_serializer()
+            )
         elif rec is not None and rec.kind == "preview" and not previewing:
             self._finish_run(verdict=self.policy_panel.preview_outcome or "preview ended")
         elif rec is not None and rec.frames >= MAX_FRAMES:
@@ -222,27 +244,47 @@ class WorkbenchViewer:
     def _run_meta(self, robot_run: bool) -> dict:
         import json
 
-        meta = {"scene": json.loads(scene_json(self.panels.current_scene())),
-                "rope_radius_m": self.controller.state.material.radius_m}
+        meta = {
+            "scene": json.loads(scene_json(self.panels.current_scene())),
+            "rope_radius_m": self.controller.state.material.radius_m,
+        }
         s = self.policy_panel.suggestion
-        suggestion = None if s is None else {
-            "source": "policy suggestion", "action": s.action.round(5).tolist(), "grasp_index": s.grasp_index,
-            "start_pose": s.start_pose.round(5).tolist(), "end_pose": s.end_pose.round(5).tolist(),
-            "flexibility_per_m": s.flexibility_per_m}
+        suggestion = (
+            None
+            if s is None
+            else {
+                "source": "policy suggestion",
+                "action": s.action.round(5).tolist(),
+                "grasp_index": s.grasp_index,
+                "start_pose": s.start_pose.round(5).tolist(),
+                "end_pose": s.end_pose.round(5).tolist(),
+                "flexibility_per_m": s.flexibility_per_m,
+            }
+        )
         if robot_run and self.robot.trial_active:
             meta["primitive"] = {"source": "trial (workbench.trial: perception, policy, plan, execution, rope)"}
         elif robot_run:
             link = self.robot
-            meta["primitive"] = {"source": link.plan_source, "plan_id": link.plan.plan_id if link.plan else None,
-                                 "message": link.plan_primitive, **({"suggestion": suggestion} if suggestion else {})}
+            meta["primitive"] = {
+                "source": link.plan_source,
+                "plan_id": link.plan.plan_id if link.plan else None,
+                "message": link.plan_primitive,
+                **({"suggestion": suggestion} if suggestion else {}),
+            }
         else:
             meta["primitive"] = suggestion or {"source": "none"}
         r = self.policy_panel.preflight_result
-        if r is not None and (not robot_run or (not self.robot.trial_active
-                                                and self.robot.plan_source == "policy suggestion")):
-            meta["preflight"] = {"success_rate": r.success_rate, "mean_distance_cm": r.mean_distance_cm,
-                                 "scenes": r.scenes, "diverged": r.diverged, "nominal_success": r.nominal_success,
-                                 "per_scene": r.per_scene}
+        if r is not None and (
+            not robot_run or (not self.robot.trial_active and self.robot.plan_source == "policy suggestion")
+        ):
+            meta["preflight"] = {
+                "success_rate": r.success_rate,
+                "mean_distance_cm": r.mean_distance_cm,
+                "scenes": r.scenes,
+                "diverged": r.diverged,
+                "nominal_success": r.nominal_success,
+                "per_scene": r.per_scene,
+            }
         return meta
 
     def _finish_run(self, **meta) -> None:
@@ -279,8 +321,10 @@ class WorkbenchViewer:
             self.controller.notify("replay refused: a robot motion is running")
             return False
         if run.rope_m.shape[1] != self.controller.config.num_particles:
-            self.controller.notify(f"replay refused: {run.name} has {run.rope_m.shape[1]} particles, this page "
-                                   f"{self.controller.config.num_particles}")
+            self.controller.notify(
+                f"replay refused: {run.name} has {run.rope_m.shape[1]} particles, this page "
+                f"{self.controller.config.num_particles}"
+            )
             return False
         self._replay = Replay(run, time.perf_counter())
         self.controller.notify(f"replaying {run.name}: {run.meta.get('verdict')}")
@@ -300,9 +344,15 @@ class WorkbenchViewer:
         # negative versions: the scene redraws the ring whenever the recorded one changes, and the
         # live ring (versions >= 0) again afterwards
         version = -1 - int(np.count_nonzero(np.any(np.diff(run.ring[: i + 1], axis=0) != 0, axis=1)))
-        snapshot = Snapshot(run.rope_m[i], run.gripper[i], ring, version,
-                            float(run.meta.get("rope_radius_m", self.controller.state.material.radius_m)),
-                            int(run.grasp_index[i]), i)
+        snapshot = Snapshot(
+            run.rope_m[i],
+            run.gripper[i],
+            ring,
+            version,
+            float(run.meta.get("rope_radius_m", self.controller.state.material.radius_m)),
+            int(run.grasp_index[i]),
+            i,
+        )
         with self.server.atomic():
             self.scene.update(snapshot)
             self.scene.set_clamp_visible(len(run.arm_q) == 0 or run.meta.get("kind") == "preview")
@@ -334,13 +384,20 @@ class WorkbenchViewer:
                 self._finish_run(verdict="not judged", motion=self.robot.result)
             return
         inserted = "inserted" if metrics["success"] else "not inserted"
-        self.robot.verdict = (f"{inserted}, average distance {metrics['avg_distance_cm']:.1f} cm "
-                              "(Table II's test on the simulated rope)")
+        self.robot.verdict = (
+            f"{inserted}, average distance {metrics['avg_distance_cm']:.1f} cm (Table II's test on the simulated rope)"
+        )
         self.controller.notify(f"robot run: {self.robot.verdict}")
         if self._recorder is not None and self._recorder.kind == "robot":
-            self._finish_run(verdict=self.robot.verdict, motion=self.robot.result,
-                             metrics={k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
-                                      for k, v in metrics.items() if isinstance(v, (bool, int, float, np.generic))})
+            self._finish_run(
+                verdict=self.robot.verdict,
+                motion=self.robot.result,
+                metrics={
+                    k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                    for k, v in metrics.items()
+                    if isinstance(v, (bool, int, float, np.generic))
+                },
+            )
 
     def _draw_robot(self, snapshot: Snapshot) -> None:
         """The arm at the bridge's joints while it moves (or a Preview plays the clamp's primitive);
@@ -350,8 +407,9 @@ class WorkbenchViewer:
         (franka backend) is always drawn at its reported joints."""
         state = self.robot.state
         c = self.controller.state
-        moving = (self.robot.motion_active or c.following or c.previewing
-                  or (state is not None and state.mode == "moving"))
+        moving = (
+            self.robot.motion_active or c.following or c.previewing or (state is not None and state.mode == "moving")
+        )
         q = None
         if not moving and self.robot.backend in ("sim", None) and self.layout == "arm":
             # a real arm is drawn where it is; the paper layout's rope hangs from its picker
@@ -370,7 +428,7 @@ class WorkbenchViewer:
         plan = self.robot.plan
         self.arm.show_plan(self.server, None if plan is None else plan.tcp_sim, self.robot.plan_version)
 
-    def start(self) -> "WorkbenchViewer":
+    def start(self) -> WorkbenchViewer:
         """Start the bridge (if asked; it takes a second or two) and the real-time loop."""
         if self.robot is not None and self._start_bridge:
             self.robot.start()
@@ -392,7 +450,7 @@ class WorkbenchViewer:
             self.robot.close()
         self.server.stop()
 
-    def __enter__(self) -> "WorkbenchViewer":
+    def __enter__(self) -> WorkbenchViewer:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -408,5 +466,7 @@ def _holds(tcp_sim, clamp_pose) -> bool:
     from workbench.app.robot import task_pose
 
     tcp = task_pose(tcp_sim)
-    return (float(np.max(np.abs(tcp[:3] - np.asarray(clamp_pose[:3])))) < HOLD_TOLERANCE_M
-            and abs(float(tcp[3] - clamp_pose[3])) < HOLD_TOLERANCE_RAD)
+    return (
+        float(np.max(np.abs(tcp[:3] - np.asarray(clamp_pose[:3])))) < HOLD_TOLERANCE_M
+        and abs(float(tcp[3] - clamp_pose[3])) < HOLD_TOLERANCE_RAD
+    )

@@ -23,7 +23,7 @@ Imports the standard library only: a folder writes its own controls.
 from __future__ import annotations
 
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 
 def failure_text(err: BaseException) -> str:
@@ -45,8 +45,9 @@ class Job:
     def running(self) -> bool:
         return self._running
 
-    def start(self, work: Callable[[], None], failed: Callable[[Exception], None],
-              ended: Callable[[], None] | None = None) -> bool:
+    def start(
+        self, work: Callable[[], None], failed: Callable[[Exception], None], ended: Callable[[], None] | None = None
+    ) -> bool:
         """Run ``work`` on the job's thread; False (nothing started) if the job is running."""
         with self._lock:
             if self._running:

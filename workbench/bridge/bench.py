@@ -26,15 +26,22 @@ from .local import LocalBridge
 from .protocol import MAX_PREVIEW_SAMPLES, GripperPose, PrimitiveMessage, RingMessage
 
 REFERENCE_PRIMITIVE = PrimitiveMessage(
-    grasp_m=(0.0, 0.0, 0.005), lift_height_m=0.15,
-    start=GripperPose((-0.1, 0.0, 0.15), 0.2), end=GripperPose((0.05, 0.0, 0.12), 0.2))
-REFERENCE_RING = RingMessage(centre_m=(0.2, 0.0, 0.12), angle_rad=math.pi / 2, inner_radius_m=0.015,
-                             outer_radius_m=0.04, depth_m=0.04)
+    grasp_m=(0.0, 0.0, 0.005),
+    lift_height_m=0.15,
+    start=GripperPose((-0.1, 0.0, 0.15), 0.2),
+    end=GripperPose((0.05, 0.0, 0.12), 0.2),
+)
+REFERENCE_RING = RingMessage(
+    centre_m=(0.2, 0.0, 0.12), angle_rad=math.pi / 2, inner_radius_m=0.015, outer_radius_m=0.04, depth_m=0.04
+)
 """Inserting along +x (theta = pi/2), the paper's ring."""
 
 HEAVIEST_PRIMITIVE = PrimitiveMessage(
-    grasp_m=(0.3, 0.0, 0.005), lift_height_m=0.5,
-    start=GripperPose((-0.45, 0.0, 0.5), 0.0), end=GripperPose((0.3, 0.0, 0.1), 0.0))
+    grasp_m=(0.3, 0.0, 0.005),
+    lift_height_m=0.5,
+    start=GripperPose((-0.45, 0.0, 0.5), 0.0),
+    end=GripperPose((0.3, 0.0, 0.1), 0.0),
+)
 """The most expensive request the bounds allow, near enough: a primitive across the whole
 workspace with the highest lift, planned from the ready pose at ``HEAVIEST_SPEED_SCALE`` (just
 under the 60 s duration bound: the most samples to time and check) with its preview at just
@@ -55,8 +62,7 @@ def stop_latencies(bridge: LocalBridge, n: int = 10) -> list[dict]:
     client sends ``stop``. Per trial: ms from sending it to its reply and to the arm at rest
     (every joint velocity zero), and whether the plan was still computing at the reply."""
     control, planner_client, watcher = (bridge.client(timeout_s=10.0) for _ in range(3))
-    duration = planner_client.plan(
-        HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
+    duration = planner_client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
     sample_dt = heaviest_sample_dt(duration)
     trials = []
     for _ in range(n):
@@ -67,8 +73,7 @@ def stop_latencies(bridge: LocalBridge, n: int = 10) -> list[dict]:
         with watcher.keepalive():
             control.execute(motion.plan_id)
             time.sleep(0.3)  # at speed
-            heavy = threading.Thread(target=_plan_quietly, args=(
-                planner_client, sample_dt), daemon=True)
+            heavy = threading.Thread(target=_plan_quietly, args=(planner_client, sample_dt), daemon=True)
             heavy.start()
             time.sleep(0.1)
             planning_at_send = bridge.server._in_flight > 0
@@ -80,11 +85,13 @@ def stop_latencies(bridge: LocalBridge, n: int = 10) -> list[dict]:
                 time.sleep(0.0005)
             t_rest = time.perf_counter()
             heavy.join()
-        trials.append({
-            "stop_reply_ms": (t_reply - t0) * 1000.0,
-            "stop_latency_ms": (t_rest - t0) * 1000.0,
-            "overlapped_planning": planning_at_send and planning_at_reply,
-        })
+        trials.append(
+            {
+                "stop_reply_ms": (t_reply - t0) * 1000.0,
+                "stop_latency_ms": (t_rest - t0) * 1000.0,
+                "overlapped_planning": planning_at_send and planning_at_reply,
+            }
+        )
     for c in (control, planner_client, watcher):
         c.close()
     return trials
@@ -107,8 +114,10 @@ def bars(result: dict) -> dict:
     figures = {"plan_median_ms": result["plan_median_ms"], "status_rtt_median_ms": result["status_rtt_median_ms"]}
     if "stop_latency_ms" in result:
         figures["stop_latency_max_ms"] = result["stop_latency_ms"]["max"]
-    return {name: {"bar_ms": BARS_MS[name], "figure_ms": value, "met": bool(value < BARS_MS[name])}
-            for name, value in figures.items()}
+    return {
+        name: {"bar_ms": BARS_MS[name], "figure_ms": value, "met": bool(value < BARS_MS[name])}
+        for name, value in figures.items()
+    }
 
 
 def run_bench(n_plans: int = 30, n_status: int = 500, n_stops: int = 10) -> dict:
@@ -160,8 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plans", type=int, default=30)
     parser.add_argument("--status", type=int, default=500)
-    parser.add_argument("--stops", type=int, default=10,
-                        help="e-stop trials during the heaviest allowed plan (0: none)")
+    parser.add_argument(
+        "--stops", type=int, default=10, help="e-stop trials during the heaviest allowed plan (0: none)"
+    )
     args = parser.parse_args(argv)
     result = run_bench(args.plans, args.status, args.stops)
     if args.json:
@@ -171,8 +181,10 @@ def main(argv: list[str] | None = None) -> int:
             if k != "bars":
                 print(f"{k:>24}: {v:.3f}" if isinstance(v, float) else f"{k:>24}: {v}")
         for name, bar in result["bars"].items():
-            print(f"{'bar ' + name:>24}: {bar['figure_ms']:.1f} < {bar['bar_ms']:.0f} ms "
-                  f"{'met' if bar['met'] else 'NOT MET'}")
+            print(
+                f"{'bar ' + name:>24}: {bar['figure_ms']:.1f} < {bar['bar_ms']:.0f} ms "
+                f"{'met' if bar['met'] else 'NOT MET'}"
+            )
     return 0
 
 

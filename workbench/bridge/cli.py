@@ -30,41 +30,63 @@ from .protocol import (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("sim", "franka"), default="sim",
-                        help="sim: kinematic arm in real time (default); franka: a real arm "
-                        "through franky")
-    parser.add_argument("--robot-ip", default=None,
-                        help="the arm's FCI address (franka backend)")
-    parser.add_argument("--robot-model", choices=("panda", "fr3"), default=None,
-                        help="kinematic model (default: panda; fr3 with --franky-sim)")
-    parser.add_argument("--franky-sim", action="store_true",
-                        help="franka backend against an embedded franky-sim FR3 on loopback")
-    parser.add_argument("--bind", default="127.0.0.1",
-                        help="address to bind; beyond loopback a token is required")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
-                        help="command (REQ/REP) port; 0 picks a free one")
-    parser.add_argument("--state-port", type=int, default=DEFAULT_STATE_PORT,
-                        help="state (PUB) port; 0 picks a free one")
-    parser.add_argument("--token", default=None,
-                        help=f"shared secret every request must carry (default: ${TOKEN_ENV})")
-    parser.add_argument("--heartbeat-timeout", type=float,
-                        default=DEFAULT_HEARTBEAT_TIMEOUT_S,
-                        help="stop a motion after this long without a request [s]")
-    parser.add_argument("--state-rate", type=float, default=DEFAULT_STATE_RATE_HZ,
-                        help="state publish rate [Hz]")
-    parser.add_argument("--speed-scale", type=float, default=None,
-                        help="default fraction of Franka's joint limits plans use (0, 1]")
-    parser.add_argument("--workspace", type=float, nargs=6, default=None,
-                        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-                        help="box every TCP target must lie in, robot base frame [m]")
-    parser.add_argument("--no-realtime", action="store_true",
-                        help="franka backend: do not require a realtime kernel")
-    parser.add_argument("--initial-q", type=float, nargs=7, default=None, metavar="Q",
-                        help="sim backend only: start the arm at these 7 joint angles [rad] instead of "
-                             "the ready pose (checked like set_joints: limits, collisions)")
-    parser.add_argument("--parent-pid", type=int, default=None,
-                        help="stop the arm and exit when this process is gone (the workbench "
-                        "passes its own PID, so that a killed workbench leaves no bridge)")
+    parser.add_argument(
+        "--backend",
+        choices=("sim", "franka"),
+        default="sim",
+        help="sim: kinematic arm in real time (default); franka: a real arm through franky",
+    )
+    parser.add_argument("--robot-ip", default=None, help="the arm's FCI address (franka backend)")
+    parser.add_argument(
+        "--robot-model",
+        choices=("panda", "fr3"),
+        default=None,
+        help="kinematic model (default: panda; fr3 with --franky-sim)",
+    )
+    parser.add_argument(
+        "--franky-sim", action="store_true", help="franka backend against an embedded franky-sim FR3 on loopback"
+    )
+    parser.add_argument("--bind", default="127.0.0.1", help="address to bind; beyond loopback a token is required")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="command (REQ/REP) port; 0 picks a free one")
+    parser.add_argument(
+        "--state-port", type=int, default=DEFAULT_STATE_PORT, help="state (PUB) port; 0 picks a free one"
+    )
+    parser.add_argument("--token", default=None, help=f"shared secret every request must carry (default: ${TOKEN_ENV})")
+    parser.add_argument(
+        "--heartbeat-timeout",
+        type=float,
+        default=DEFAULT_HEARTBEAT_TIMEOUT_S,
+        help="stop a motion after this long without a request [s]",
+    )
+    parser.add_argument("--state-rate", type=float, default=DEFAULT_STATE_RATE_HZ, help="state publish rate [Hz]")
+    parser.add_argument(
+        "--speed-scale", type=float, default=None, help="default fraction of Franka's joint limits plans use (0, 1]"
+    )
+    parser.add_argument(
+        "--workspace",
+        type=float,
+        nargs=6,
+        default=None,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        help="box every TCP target must lie in, robot base frame [m]",
+    )
+    parser.add_argument("--no-realtime", action="store_true", help="franka backend: do not require a realtime kernel")
+    parser.add_argument(
+        "--initial-q",
+        type=float,
+        nargs=7,
+        default=None,
+        metavar="Q",
+        help="sim backend only: start the arm at these 7 joint angles [rad] instead of "
+        "the ready pose (checked like set_joints: limits, collisions)",
+    )
+    parser.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        help="stop the arm and exit when this process is gone (the workbench "
+        "passes its own PID, so that a killed workbench leaves no bridge)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,12 +98,10 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
     if not is_loopback(args.bind) and not token:
-        print(f"dlo bridge: binding to {args.bind} needs a token (--token or ${TOKEN_ENV})",
-              file=sys.stderr)
+        print(f"dlo bridge: binding to {args.bind} needs a token (--token or ${TOKEN_ENV})", file=sys.stderr)
         return 2
     if args.backend == "franka" and not (args.robot_ip or args.franky_sim):
-        print("dlo bridge: the franka backend needs --robot-ip (or --franky-sim)",
-              file=sys.stderr)
+        print("dlo bridge: the franka backend needs --robot-ip (or --franky-sim)", file=sys.stderr)
         return 2
     if args.speed_scale is not None and not 0.0 < args.speed_scale <= 1.0:
         print(f"dlo bridge: --speed-scale {args.speed_scale} is outside (0, 1]", file=sys.stderr)
@@ -137,8 +157,9 @@ def run(args: argparse.Namespace) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: server.shutdown())
         if args.parent_pid is not None:
-            threading.Thread(target=_watch_parent, args=(args.parent_pid, server),
-                             name="bridge-parent", daemon=True).start()
+            threading.Thread(
+                target=_watch_parent, args=(args.parent_pid, server), name="bridge-parent", daemon=True
+            ).start()
         print(
             f"dlo bridge: ready on {server.endpoint} (state {server.state_endpoint}), "
             f"backend {backend.name}, robot {model}",
@@ -157,8 +178,7 @@ def _watch_parent(pid: int, server) -> None:
     alone would fire when the parent's spawning *thread* ends, not the parent."""
     while True:
         if os.getppid() != pid or not _alive(pid):
-            logging.getLogger(__name__).warning(
-                "parent process %d is gone: stopping the arm and exiting", pid)
+            logging.getLogger(__name__).warning("parent process %d is gone: stopping the arm and exiting", pid)
             server.backend.stop()
             server.shutdown()
             return

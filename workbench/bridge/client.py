@@ -18,8 +18,9 @@ import contextlib
 import json
 import threading
 import time
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import zmq
@@ -73,7 +74,7 @@ class PlanPreview:
     the approach axis is the held rope (``workbench.bridge_messages.clamp_pose``)."""
 
     @classmethod
-    def from_reply(cls, r: dict[str, Any]) -> "PlanPreview":
+    def from_reply(cls, r: dict[str, Any]) -> PlanPreview:
         tr = r["trajectory"]
         return cls(
             plan_id=r["plan_id"],
@@ -104,7 +105,7 @@ class BridgeState:
     raw: dict[str, Any]
 
     @classmethod
-    def from_message(cls, m: dict[str, Any]) -> "BridgeState":
+    def from_message(cls, m: dict[str, Any]) -> BridgeState:
         return cls(
             seq=m["seq"],
             mode=m["mode"],
@@ -153,7 +154,7 @@ class BridgeClient:
         with self._lock:
             self._drop_socket()
 
-    def __enter__(self) -> "BridgeClient":
+    def __enter__(self) -> BridgeClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -209,17 +210,11 @@ class BridgeClient:
             primitive = primitive.to_message()
         if isinstance(ring, RingMessage):
             ring = ring.to_message()
-        reply = self.request(
-            "plan", primitive=primitive, ring=ring, speed_scale=speed_scale, sample_dt=sample_dt
-        )
+        reply = self.request("plan", primitive=primitive, ring=ring, speed_scale=speed_scale, sample_dt=sample_dt)
         return PlanPreview.from_reply(reply)
 
-    def plan_joints(
-        self, q: Sequence[float], speed_scale: float | None = None
-    ) -> PlanPreview:
-        reply = self.request(
-            "plan_joints", q=[float(x) for x in q], speed_scale=speed_scale
-        )
+    def plan_joints(self, q: Sequence[float], speed_scale: float | None = None) -> PlanPreview:
+        reply = self.request("plan_joints", q=[float(x) for x in q], speed_scale=speed_scale)
         return PlanPreview.from_reply(reply)
 
     def execute(self, plan_id: str) -> int:
@@ -235,9 +230,9 @@ class BridgeClient:
         speed_mps: float | None = None,
         force_n: float | None = None,
     ) -> int:
-        return self.request(
-            "gripper", action=action, width_m=width_m, speed_mps=speed_mps, force_n=force_n
-        )["motion_id"]
+        return self.request("gripper", action=action, width_m=width_m, speed_mps=speed_mps, force_n=force_n)[
+            "motion_id"
+        ]
 
     def stop(self) -> dict[str, Any]:
         return self.request("stop")
@@ -247,9 +242,7 @@ class BridgeClient:
 
     # --- helpers ------------------------------------------------------------------------
 
-    def wait_motion(
-        self, motion_id: int, timeout_s: float = 60.0, poll_s: float = 0.02
-    ) -> BridgeState:
+    def wait_motion(self, motion_id: int, timeout_s: float = 60.0, poll_s: float = 0.02) -> BridgeState:
         """Poll status (which keeps the heartbeat alive) until the motion ends."""
         deadline = time.monotonic() + timeout_s
         while True:
@@ -258,9 +251,7 @@ class BridgeClient:
             if motion["id"] == motion_id and motion["state"] != "running":
                 return state
             if time.monotonic() > deadline:
-                raise TimeoutError(
-                    f"motion {motion_id} still {motion['state']} after {timeout_s} s"
-                )
+                raise TimeoutError(f"motion {motion_id} still {motion['state']} after {timeout_s} s")
             time.sleep(poll_s)
 
     @contextlib.contextmanager
@@ -304,7 +295,7 @@ class StateSubscriber:
     def close(self) -> None:
         self._sock.close(linger=0)
 
-    def __enter__(self) -> "StateSubscriber":
+    def __enter__(self) -> StateSubscriber:
         return self
 
     def __exit__(self, *exc) -> None:

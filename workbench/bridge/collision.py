@@ -58,8 +58,7 @@ def _depth_below_tcp(kin: Kinematics, geom: pin.GeometryModel, n_robot: int) -> 
         shape = g.geometry
         if isinstance(shape, coal.Box):
             h = np.asarray(shape.halfSide)
-            points = np.array([[a * h[0], b * h[1], c * h[2]]
-                               for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
+            points = np.array([[a * h[0], b * h[1], c * h[2]] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
         else:
             points = np.array([shape.vertex(i) for i in range(shape.num_vertices)])
         M = tcpMjoint * g.placement
@@ -130,27 +129,18 @@ class CollisionChecker:
         """How far the hand's geometry reaches beyond the TCP along its approach axis [m]."""
         self.geom = geom
         self.geom_data = geom.createData()
-        self._names = [
-            link_of[i] if i < n_robot else geom.geometryObjects[i].name
-            for i in range(geom.ngeoms)
-        ]
+        self._names = [link_of[i] if i < n_robot else geom.geometryObjects[i].name for i in range(geom.ngeoms)]
 
     @property
     def n_pairs(self) -> int:
         return len(self.geom.collisionPairs)
 
     def in_collision(self, q: np.ndarray) -> bool:
-        return bool(
-            pin.computeCollisions(
-                self.model, self.data, self.geom, self.geom_data, np.asarray(q, float), True
-            )
-        )
+        return bool(pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, np.asarray(q, float), True))
 
     def contacts(self, q: np.ndarray) -> list[Contact]:
         """Every colliding pair at configuration ``q`` (empty when free)."""
-        pin.computeCollisions(
-            self.model, self.data, self.geom, self.geom_data, np.asarray(q, float), False
-        )
+        pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, np.asarray(q, float), False)
         found = []
         for k, result in enumerate(self.geom_data.collisionResults):
             if result.isCollision():

@@ -112,8 +112,7 @@ class Ring:
     def __post_init__(self):
         if not 0.0 < self.inner_radius_m < self.outer_radius_m:
             raise ValueError(
-                f"ring inner radius {self.inner_radius_m} m must be in (0, outer radius "
-                f"{self.outer_radius_m} m)"
+                f"ring inner radius {self.inner_radius_m} m must be in (0, outer radius {self.outer_radius_m} m)"
             )
 
     @property

@@ -54,8 +54,7 @@ def serve() -> int:
         with SimulationServer(sim) as server:
             server.running = True
             calls: queue.SimpleQueue = queue.SimpleQueue()
-            loop = threading.Thread(target=_run, args=(server, calls), name="franky-sim",
-                                    daemon=True)
+            loop = threading.Thread(target=_run, args=(server, calls), name="franky-sim", daemon=True)
             loop.start()
             print(f"ready {robot.hostname}", file=out, flush=True)
             for line in sys.stdin:
@@ -74,7 +73,7 @@ def serve() -> int:
     return 0
 
 
-def _run(server, calls: "queue.SimpleQueue") -> None:
+def _run(server, calls: queue.SimpleQueue) -> None:
     """franky-sim's control loop on an absolute 1 ms schedule. SimulationServer.run_async
     sleeps out the rest of each tick, so every tick's overrun (its Python costs 0.6 to 1 ms a
     tick, and a sleep overshoots) slows simulated time: about 0.75 of wall time on a 2-core
@@ -109,7 +108,11 @@ class FrankySimProcess:
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [root, env.get("PYTHONPATH")]))
         self._process = subprocess.Popen(
             [sys.executable, "-m", "workbench.bridge.franky_sim_process"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1, env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+            env=env,
         )
         line = self._read_line(start_timeout_s)
         if not line.startswith("ready "):
@@ -158,7 +161,7 @@ class FrankySimProcess:
             except Exception:
                 pass
 
-    def __enter__(self) -> "FrankySimProcess":
+    def __enter__(self) -> FrankySimProcess:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -40,11 +40,9 @@ class JointLimits:
     j_max: np.ndarray
     """Jerk limit [rad/s^3]."""
 
-    def scaled(self, factor: float) -> "JointLimits":
+    def scaled(self, factor: float) -> JointLimits:
         """The same position limits with velocity, acceleration and jerk times ``factor``."""
-        return JointLimits(
-            self.q_min, self.q_max, self.v_max * factor, self.a_max * factor, self.j_max * factor
-        )
+        return JointLimits(self.q_min, self.q_max, self.v_max * factor, self.a_max * factor, self.j_max * factor)
 
     def to_dict(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in ("q_min", "q_max", "v_max", "a_max", "j_max")}
@@ -103,8 +101,7 @@ def _installed_file(distribution: str, suffix: str) -> pathlib.Path:
         dist = importlib.metadata.distribution(distribution)
     except importlib.metadata.PackageNotFoundError:
         raise FileNotFoundError(
-            f"the Python package {distribution!r} is not installed; "
-            f"install it with pip (pip install {distribution})"
+            f"the Python package {distribution!r} is not installed; install it with pip (pip install {distribution})"
         ) from None
     for f in dist.files or ():
         if str(f).replace("\\", "/").endswith(suffix):
@@ -169,9 +166,7 @@ class Kinematics:
         q_ref = pin.neutral(full_model)
         for jid in lock_ids:
             q_ref[full_model.joints[jid].idx_q] = self.FINGER_OPENING_M
-        self.model, self.collision_model = pin.buildReducedModel(
-            full_model, collision_model, lock_ids, q_ref
-        )
+        self.model, self.collision_model = pin.buildReducedModel(full_model, collision_model, lock_ids, q_ref)
         if self.model.nq != N_JOINTS:
             raise ValueError(f"{spec.name}: expected {N_JOINTS} arm joints, got {self.model.nq}")
         self._per_thread = threading.local()
@@ -249,9 +244,7 @@ class Kinematics:
 
     def within_limits(self, q: np.ndarray, margin: float = 0.0) -> bool:
         q = np.asarray(q)
-        return bool(
-            np.all(q >= self.limits.q_min + margin) and np.all(q <= self.limits.q_max - margin)
-        )
+        return bool(np.all(q >= self.limits.q_min + margin) and np.all(q <= self.limits.q_max - margin))
 
     def ik(
         self,
@@ -272,9 +265,7 @@ class Kinematics:
         (drawn from ``rng``); the planner uses no restarts so that successive waypoints stay on
         one IK branch.
         """
-        result = self._clik(
-            oMdes, q_seed, tol_position_m, tol_rotation_rad, max_iterations, damping, limit_margin
-        )
+        result = self._clik(oMdes, q_seed, tol_position_m, tol_rotation_rad, max_iterations, damping, limit_margin)
         if result.success or restarts <= 0:
             return result
         rng = rng if rng is not None else np.random.default_rng(0)
@@ -319,8 +310,7 @@ class Kinematics:
             err = pin.log6(dMf).vector
             e_lin, e_ang = err[:3], err[3:]
             if e_lin @ e_lin < tol_position_m**2 and e_ang @ e_ang < tol_rotation_rad**2:
-                return IKResult(q, True, float(np.linalg.norm(dMf.translation)),
-                                float(np.linalg.norm(err[3:])), it)
+                return IKResult(q, True, float(np.linalg.norm(dMf.translation)), float(np.linalg.norm(err[3:])), it)
             if it == max_iterations:
                 break
             J = pin.Jlog6(dMf) @ pin.getFrameJacobian(model, data, self.tcp_id, pin.LOCAL)

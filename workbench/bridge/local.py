@@ -38,9 +38,7 @@ class LocalBridge:
 
         self.kin = Kinematics(robot_spec(robot_model))
         self.planner = Planner(self.kin, planner_config)
-        self.backend = backend if backend is not None else SimBackend(
-            self.kin.limits, robot_model=robot_model
-        )
+        self.backend = backend if backend is not None else SimBackend(self.kin.limits, robot_model=robot_model)
         self.server = BridgeServer(self.backend, self.kin, self.planner, server_config)
         self.endpoint = self.server.endpoint.replace("0.0.0.0", "127.0.0.1")
         self.state_endpoint = self.server.state_endpoint.replace("0.0.0.0", "127.0.0.1")
@@ -52,7 +50,7 @@ class LocalBridge:
     def subscriber(self) -> StateSubscriber:
         return StateSubscriber(self.state_endpoint, token=self.server.config.token)
 
-    def __enter__(self) -> "LocalBridge":
+    def __enter__(self) -> LocalBridge:
         self._thread = self.server.start_background()
         return self
 
@@ -100,7 +98,9 @@ def spawn_bridge(args: list[str], python: str = sys.executable) -> BridgeProcess
             bridge = BridgeProcess(proc, m.group(1), m.group(2))
             bridge.output.extend(lines)
             threading.Thread(
-                target=bridge.output.extend, args=(proc.stdout,), name="bridge-output",
+                target=bridge.output.extend,
+                args=(proc.stdout,),
+                name="bridge-output",
                 daemon=True,
             ).start()
             return bridge

@@ -36,7 +36,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -121,7 +121,7 @@ class GripperAction:
         }
 
 
-Step = Union[TimedSegment, GripperAction]
+Step = TimedSegment | GripperAction
 
 
 @dataclass
@@ -159,8 +159,7 @@ def ring_from_message(msg: RingMessage | dict[str, Any] | None) -> Ring | None:
         return None
     ring = msg if isinstance(msg, RingMessage) else RingMessage.from_message(msg)
     try:
-        return Ring(np.array(ring.centre_m), ring.angle_rad, ring.inner_radius_m, ring.outer_radius_m,
-                    ring.depth_m)
+        return Ring(np.array(ring.centre_m), ring.angle_rad, ring.inner_radius_m, ring.outer_radius_m, ring.depth_m)
     except ValueError as exc:
         raise ProtocolError(ErrorCode.INVALID_REQUEST, f"ring: {exc}") from None
 
@@ -174,17 +173,16 @@ class Planner:
         self._ids = itertools.count(1)
         self._checkers: dict[bytes, CollisionChecker] = {}
         prefix = kin.spec.link_prefix
-        self._box_frames = [kin.model.getFrameId(prefix + n) for n in (
-            "link7", "link8", "hand", "leftfinger", "rightfinger")] + [kin.tcp_id]
+        self._box_frames = [
+            kin.model.getFrameId(prefix + n) for n in ("link7", "link8", "hand", "leftfinger", "rightfinger")
+        ] + [kin.tcp_id]
         self._box_frame_names = [kin.model.frames[f].name for f in self._box_frames]
         self._box_reach_m = kin.reach_bounds_m(self._box_frames)
         margin = np.full((len(self._box_frames), 1), config.hand_margin_m)
         margin[-1] = 0.0  # the TCP (last) in the box itself
         self._box_lo = np.array(config.workspace_min_m) - margin
         self._box_hi = np.array(config.workspace_max_m) + margin
-        self.grasp_tcp_min_z_m = (
-            self._checker(None).finger_depth_below_tcp_m + config.finger_table_clearance_m
-        )
+        self.grasp_tcp_min_z_m = self._checker(None).finger_depth_below_tcp_m + config.finger_table_clearance_m
         """Lowest TCP height above the table top for a grasp from above: the finger pads reach
         this much below the TCP [m]."""
 
@@ -325,9 +323,7 @@ class Planner:
             checker = self._checkers[key] = CollisionChecker(self.kin, self.baseMsim, ring)
         return checker
 
-    def _time(
-        self, name: str, qs: np.ndarray, limits, budget: "_Budget"
-    ) -> TimedSegment:
+    def _time(self, name: str, qs: np.ndarray, limits, budget: _Budget) -> TimedSegment:
         try:
             segment = time_segment(name, qs, limits, self.config.dt, budget.duration_left_s)
         except TooLong as exc:
@@ -341,16 +337,18 @@ class Planner:
         return segment
 
     def _cartesian_waypoints(
-        self, name: str, q_start: np.ndarray, oMstart: pin.SE3, oMend: pin.SE3,
-        budget: "_Budget",
+        self,
+        name: str,
+        q_start: np.ndarray,
+        oMstart: pin.SE3,
+        oMend: pin.SE3,
+        budget: _Budget,
     ) -> np.ndarray:
         cfg = self.config
         delta = pin.log6(oMstart.actInv(oMend))  # body twist carrying start onto end
         distance = float(np.linalg.norm(oMend.translation - oMstart.translation))
         angle = float(np.linalg.norm(delta.angular))
-        n = max(
-            1, math.ceil(distance / cfg.cartesian_step_m), math.ceil(angle / cfg.angular_step_rad)
-        )
+        n = max(1, math.ceil(distance / cfg.cartesian_step_m), math.ceil(angle / cfg.angular_step_rad))
         qs = [q_start]
         q = q_start
         dp = oMend.translation - oMstart.translation
@@ -382,9 +380,7 @@ class Planner:
             qs.append(q)
         return np.array(qs)
 
-    def _check_segment(
-        self, segment: TimedSegment, checker: CollisionChecker, budget: "_Budget"
-    ) -> None:
+    def _check_segment(self, segment: TimedSegment, checker: CollisionChecker, budget: _Budget) -> None:
         lim = self.kin.limits
         q = segment.q
         if np.any(q < lim.q_min) or np.any(q > lim.q_max):
@@ -426,8 +422,11 @@ class Planner:
             raise ProtocolError(
                 ErrorCode.COLLISION,
                 f"{segment.name}: collision between {', '.join(map(str, contacts))}{where}",
-                {"segment": segment.name, "pairs": [[c.first, c.second] for c in contacts],
-                 "t_s": round(float(i * segment.dt), 4)},
+                {
+                    "segment": segment.name,
+                    "pairs": [[c.first, c.second] for c in contacts],
+                    "t_s": round(float(i * segment.dt), 4),
+                },
             )
 
     def _check_path_in_workspace(self, segment: TimedSegment) -> None:
@@ -443,24 +442,27 @@ class Planner:
         coarse = np.unique(np.concatenate([np.arange(0, n, BOX_SCREEN_STRIDE), [n - 1]]))
         p = self.kin.frame_positions(q[coarse], self._box_frames)  # (C, F, 3)
         margin = np.minimum(p - lo, hi - p).min(axis=(1, 2))  # < 0: outside
-        travel = np.concatenate([np.zeros((1, q.shape[1])),
-                                 np.cumsum(np.abs(np.diff(q, axis=0)), axis=0)])
+        travel = np.concatenate([np.zeros((1, q.shape[1])), np.cumsum(np.abs(np.diff(q, axis=0)), axis=0)])
         moved = (travel[coarse[1:]] - travel[coarse[:-1]]) @ self._box_reach_m  # bound [m]
         doubtful = np.flatnonzero(margin[:-1] <= moved)
         if margin[-1] <= 0.0:
             doubtful = np.append(doubtful, len(coarse) - 1)
         if len(doubtful) == 0:
             return
-        idx = np.unique(np.concatenate([
-            np.arange(coarse[k], coarse[min(k + 1, len(coarse) - 1)] + 1) for k in doubtful]))
+        idx = np.unique(
+            np.concatenate([np.arange(coarse[k], coarse[min(k + 1, len(coarse) - 1)] + 1) for k in doubtful])
+        )
         p = self.kin.frame_positions(q[idx], self._box_frames)
         outside = np.any((p < lo) | (p > hi), axis=2)
         if not outside.any():
             return
         row, k = np.argwhere(outside)[0]
         i = idx[row]
-        box = "the workspace box" if k == len(self._box_frames) - 1 else (
-            f"the workspace box grown by {self.config.hand_margin_m} m")
+        box = (
+            "the workspace box"
+            if k == len(self._box_frames) - 1
+            else (f"the workspace box grown by {self.config.hand_margin_m} m")
+        )
         raise ProtocolError(
             ErrorCode.OUT_OF_WORKSPACE,
             f"{segment.name}: {self._box_frame_names[k]} leaves {box} at t = "
@@ -541,9 +543,7 @@ def preview(plan: Plan, kin: Kinematics, sample_dt: float, dwell_s: float) -> di
         idx = np.unique(np.concatenate([np.arange(0, len(step.q), stride), [len(step.q) - 1]]))
         t_all.append(t0 + idx * step.dt)
         q_all.append(step.q[idx])
-        steps.append(
-            {"type": "segment", "name": step.name, "t_start_s": t0, "duration_s": step.duration_s}
-        )
+        steps.append({"type": "segment", "name": step.name, "t_start_s": t0, "duration_s": step.duration_s})
         t0 += step.duration_s
         q_last = step.q[-1]
     t = np.concatenate(t_all) if t_all else np.zeros(1)

@@ -23,19 +23,20 @@ from __future__ import annotations
 import ipaddress
 import json
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Callable, Mapping
+from typing import Any
 
 PROTOCOL_VERSION = 2
 """Bumped on any incompatible change of a message; ``hello`` reports it (PROTOCOL.md "Changes")."""
 
 VERSION_CHANGES = {
     1: "protocol 2 takes the ring's angle as the paper's theta (ring.angle_rad = pi/2 - protocol 1's "
-       "axis_angle_rad; insertion direction (sin theta, 0, -cos theta)) and a gripper pose as "
-       '{"position_m": [x, y, z], "hand_rotation_rad": r} (r = protocol 1\'s pitch), and a primitive\'s '
-       "start and end are where the held rope goes (the bridge adds the hold, held_below_tcp_m); update "
-       "the client (PROTOCOL.md, Changes)",
+    "axis_angle_rad; insertion direction (sin theta, 0, -cos theta)) and a gripper pose as "
+    '{"position_m": [x, y, z], "hand_rotation_rad": r} (r = protocol 1\'s pitch), and a primitive\'s '
+    "start and end are where the held rope goes (the bridge adds the hold, held_below_tcp_m); update "
+    "the client (PROTOCOL.md, Changes)",
 }
 """What changed since each older version, and the fix: a client that speaks it is told."""
 
@@ -177,9 +178,7 @@ class Integer:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an integer")
         if not self.lo <= value <= self.hi:
-            raise ProtocolError(
-                ErrorCode.INVALID_REQUEST, f"{path}: {value} is outside [{self.lo}, {self.hi}]"
-            )
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: {value} is outside [{self.lo}, {self.hi}]")
         return value
 
 
@@ -193,13 +192,9 @@ class String:
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected a string")
         _require_utf8(value, path)
         if len(value) > self.max_chars:
-            raise ProtocolError(
-                ErrorCode.INVALID_REQUEST, f"{path}: longer than {self.max_chars} characters"
-            )
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: longer than {self.max_chars} characters")
         if self.choices and value not in self.choices:
-            raise ProtocolError(
-                ErrorCode.INVALID_REQUEST, f"{path}: {value!r} is not one of {list(self.choices)}"
-            )
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: {value!r} is not one of {list(self.choices)}")
         return value
 
 
@@ -214,9 +209,7 @@ class Vector:
         if not isinstance(value, (list, tuple)):
             raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected an array of {self.n}")
         if len(value) != self.n:
-            raise ProtocolError(
-                ErrorCode.INVALID_REQUEST, f"{path}: expected {self.n} numbers, got {len(value)}"
-            )
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected {self.n} numbers, got {len(value)}")
         return tuple(self.item.check(v, f"{path}[{i}]") for i, v in enumerate(value))
 
 
@@ -229,9 +222,7 @@ class Matrix:
 
     def check(self, value: Any, path: str) -> tuple[tuple[float, ...], ...]:
         if not isinstance(value, (list, tuple)) or len(value) != self.rows:
-            raise ProtocolError(
-                ErrorCode.INVALID_REQUEST, f"{path}: expected {self.rows} rows of {self.cols}"
-            )
+            raise ProtocolError(ErrorCode.INVALID_REQUEST, f"{path}: expected {self.rows} rows of {self.cols}")
         row = Vector(self.cols)
         return tuple(row.check(r, f"{path}[{i}]") for i, r in enumerate(value))
 
@@ -314,7 +305,7 @@ class GripperPose:
         return {"position_m": list(self.position_m), "hand_rotation_rad": self.hand_rotation_rad}
 
     @classmethod
-    def from_message(cls, msg: Any, path: str = "pose") -> "GripperPose":
+    def from_message(cls, msg: Any, path: str = "pose") -> GripperPose:
         return POSE.check(msg, path)
 
 
@@ -342,14 +333,18 @@ class PrimitiveMessage:
             object.__setattr__(self, "T_base_sim", tuple(_floats(row, 4) for row in self.T_base_sim))
 
     def to_message(self) -> dict[str, Any]:
-        msg: dict[str, Any] = {"grasp_m": list(self.grasp_m), "lift_height_m": self.lift_height_m,
-                               "start": self.start.to_message(), "end": self.end.to_message()}
+        msg: dict[str, Any] = {
+            "grasp_m": list(self.grasp_m),
+            "lift_height_m": self.lift_height_m,
+            "start": self.start.to_message(),
+            "end": self.end.to_message(),
+        }
         if self.T_base_sim is not None:
             msg["T_base_sim"] = [list(row) for row in self.T_base_sim]
         return msg
 
     @classmethod
-    def from_message(cls, msg: Any, path: str = "primitive") -> "PrimitiveMessage":
+    def from_message(cls, msg: Any, path: str = "primitive") -> PrimitiveMessage:
         return PRIMITIVE.check(msg, path)
 
 
@@ -379,12 +374,16 @@ class RingMessage:
         return (math.sin(self.angle_rad), 0.0, -math.cos(self.angle_rad))
 
     def to_message(self) -> dict[str, Any]:
-        return {"centre_m": list(self.centre_m), "angle_rad": self.angle_rad,
-                "inner_radius_m": self.inner_radius_m, "outer_radius_m": self.outer_radius_m,
-                "depth_m": self.depth_m}
+        return {
+            "centre_m": list(self.centre_m),
+            "angle_rad": self.angle_rad,
+            "inner_radius_m": self.inner_radius_m,
+            "outer_radius_m": self.outer_radius_m,
+            "depth_m": self.depth_m,
+        }
 
     @classmethod
-    def from_message(cls, msg: Any, path: str = "ring") -> "RingMessage":
+    def from_message(cls, msg: Any, path: str = "ring") -> RingMessage:
         return RING.check(msg, path)
 
 
@@ -392,7 +391,7 @@ POSE = Obj(
     required={"position_m": SIM_POSITION, "hand_rotation_rad": Number()},
     make=lambda f: GripperPose(**f),
     not_an_object='a gripper pose is {"position_m": [x, y, z], "hand_rotation_rad": r} since protocol 2; '
-                  "[x, y, z, pitch] was protocol 1's, whose pitch is hand_rotation_rad",
+    "[x, y, z, pitch] was protocol 1's, whose pitch is hand_rotation_rad",
 )
 """A gripper pose in the simulator's frame [m, rad] (``GripperPose``)."""
 
@@ -419,8 +418,8 @@ RING = Obj(
     make=lambda f: RingMessage(**f),
     retired={
         "axis_angle_rad": "protocol 1's ring angle a, axis (cos a, 0, -sin a); protocol 2 takes the "
-                          "paper's theta, insertion direction (sin theta, 0, -cos theta): send "
-                          "angle_rad = pi/2 - axis_angle_rad",
+        "paper's theta, insertion direction (sin theta, 0, -cos theta): send "
+        "angle_rad = pi/2 - axis_angle_rad",
         "center": "protocol 1's name of centre_m (the same point) [m]",
     },
 )
@@ -442,9 +441,7 @@ COMMANDS: dict[str, Obj] = {
         {"primitive": PRIMITIVE},
         {"ring": RING, "speed_scale": SPEED_SCALE, "sample_dt": Number(0.001, 0.1)},
     ),
-    "plan_joints": Obj(
-        {"q": Vector(7)}, {"speed_scale": SPEED_SCALE, "sample_dt": Number(0.001, 0.1)}
-    ),
+    "plan_joints": Obj({"q": Vector(7)}, {"speed_scale": SPEED_SCALE, "sample_dt": Number(0.001, 0.1)}),
     "execute": Obj({"plan_id": String(max_chars=64)}),
     "stop": Obj({}),
     "recover": Obj({}),
@@ -509,9 +506,7 @@ def _refuse_constant(name: str) -> float:
 def parse_request(raw: bytes) -> Request:
     """Decode and validate one request; raises ProtocolError with the reason."""
     if len(raw) > MAX_REQUEST_BYTES:
-        raise ProtocolError(
-            ErrorCode.TOO_LARGE, f"request is {len(raw)} bytes; the limit is {MAX_REQUEST_BYTES}"
-        )
+        raise ProtocolError(ErrorCode.TOO_LARGE, f"request is {len(raw)} bytes; the limit is {MAX_REQUEST_BYTES}")
     try:
         message = json.loads(
             raw.decode("utf-8"),
@@ -534,9 +529,7 @@ def parse_request(raw: bytes) -> Request:
             ErrorCode.UNKNOWN_COMMAND,
             f"unknown command {cmd[:40]!r}; known: {sorted(COMMANDS)}",
         )
-    envelope = Obj({}, ENVELOPE).check(
-        {k: v for k, v in message.items() if k in ENVELOPE}, "request"
-    )
+    envelope = Obj({}, ENVELOPE).check({k: v for k, v in message.items() if k in ENVELOPE}, "request")
     if "v" in envelope and envelope["v"] != PROTOCOL_VERSION:
         change = VERSION_CHANGES.get(envelope["v"])
         raise ProtocolError(

@@ -70,6 +70,7 @@ from .security import serve_curve
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class ServerConfig:
     bind: str = "127.0.0.1"
@@ -102,8 +103,7 @@ class BridgeServer:
     ):
         if not is_loopback(config.bind) and not config.token:
             raise ValueError(
-                f"binding to {config.bind} (beyond loopback) needs a token: pass --token or set "
-                f"{TOKEN_ENV}"
+                f"binding to {config.bind} (beyond loopback) needs a token: pass --token or set {TOKEN_ENV}"
             )
         self.backend = backend
         self.kin = kinematics
@@ -198,8 +198,12 @@ class BridgeServer:
             return  # not a REQ peer's envelope: nobody to answer
         peer, body = frames[0], frames[2:]
         if len(body) != 1:
-            self._send(peer, encode(reply_error(ProtocolError(
-                ErrorCode.MALFORMED, f"a request is one frame; this one had {len(body)}"))))
+            self._send(
+                peer,
+                encode(
+                    reply_error(ProtocolError(ErrorCode.MALFORMED, f"a request is one frame; this one had {len(body)}"))
+                ),
+            )
             return
         request, refusal = self._admit(body[0])
         if refusal is not None:
@@ -212,11 +216,19 @@ class BridgeServer:
             except queue.Full:
                 with self._lock:
                     self._in_flight -= 1
-                self._send(peer, encode(reply_error(ProtocolError(
-                    ErrorCode.PLANNER_BUSY,
-                    f"{self.config.max_pending_plans} planning requests are already waiting; "
-                    "retry when one is answered",
-                ), request.id)))
+                self._send(
+                    peer,
+                    encode(
+                        reply_error(
+                            ProtocolError(
+                                ErrorCode.PLANNER_BUSY,
+                                f"{self.config.max_pending_plans} planning requests are already waiting; "
+                                "retry when one is answered",
+                            ),
+                            request.id,
+                        )
+                    ),
+                )
         else:
             self._send(peer, encode(self._answer(request)))
 
@@ -270,9 +282,7 @@ class BridgeServer:
             return None, reply_error(exc, request_id)
         except Exception as exc:  # a bug must not kill the bridge; the client still hears
             log.exception("internal error parsing a request")
-            return None, reply_error(
-                ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request_id
-            )
+            return None, reply_error(ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request_id)
         self._last_request = time.monotonic()
         return request, None
 
@@ -284,31 +294,23 @@ class BridgeServer:
             return reply_error(exc, request.id)
         except Exception as exc:  # a bug must not kill the bridge; the client still hears
             log.exception("internal error handling a request")
-            return reply_error(
-                ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request.id
-            )
+            return reply_error(ProtocolError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), request.id)
 
     def _authorize(self, token: str | None) -> None:
         expected = self.config.token
         if expected is None:
             return
         if token is None or not hmac.compare_digest(token.encode(), expected.encode()):
-            raise ProtocolError(
-                ErrorCode.UNAUTHORIZED, "this bridge requires its token in every request"
-            )
+            raise ProtocolError(ErrorCode.UNAUTHORIZED, "this bridge requires its token in every request")
 
     def _require_can_move(self) -> None:
         if self._estopped:
             raise ProtocolError(ErrorCode.ESTOPPED, "the bridge is e-stopped; send recover first")
         if self.backend.fault is not None:
-            raise ProtocolError(
-                ErrorCode.FAULT, f"backend fault: {self.backend.fault}; send recover first"
-            )
+            raise ProtocolError(ErrorCode.FAULT, f"backend fault: {self.backend.fault}; send recover first")
         if self.backend.busy:
             status = self.backend.status()
-            raise ProtocolError(
-                ErrorCode.BUSY, f"motion {status.id} is running ({status.step_name}); wait or stop"
-            )
+            raise ProtocolError(ErrorCode.BUSY, f"motion {status.id} is running ({status.step_name}); wait or stop")
 
     def _start(self, plan: Plan) -> dict[str, Any]:
         with self._lock:  # e-stop, fault and busy are decided with the motion's start
@@ -365,17 +367,13 @@ class BridgeServer:
         primitive = args["primitive"]  # a PrimitiveMessage: parse_request built it
         ring = ring_from_message(args.get("ring"))
         t0 = time.perf_counter()
-        plan = self.planner.plan_primitive(
-            primitive, self.backend.arm_state().q, ring, args.get("speed_scale")
-        )
+        plan = self.planner.plan_primitive(primitive, self.backend.arm_state().q, ring, args.get("speed_scale"))
         plan.planning_time_s = time.perf_counter() - t0
         return self._store_and_preview(plan, args)
 
     def _cmd_plan_joints(self, args) -> dict[str, Any]:
         t0 = time.perf_counter()
-        plan = self.planner.plan_joints(
-            np.array(args["q"]), self.backend.arm_state().q, args.get("speed_scale")
-        )
+        plan = self.planner.plan_joints(np.array(args["q"]), self.backend.arm_state().q, args.get("speed_scale"))
         plan.planning_time_s = time.perf_counter() - t0
         return self._store_and_preview(plan, args)
 
@@ -390,17 +388,13 @@ class BridgeServer:
     def _cmd_execute(self, args) -> dict[str, Any]:
         plan = self._plans.get(args["plan_id"])
         if plan is None:
-            raise ProtocolError(
-                ErrorCode.NO_SUCH_PLAN, f"no plan {args['plan_id']!r}; plan it (again) first"
-            )
+            raise ProtocolError(ErrorCode.NO_SUCH_PLAN, f"no plan {args['plan_id']!r}; plan it (again) first")
         return self._start(plan)
 
     def _cmd_home(self, args) -> dict[str, Any]:
         with self._lock:
             self._require_can_move()
-        plan = self.planner.plan_joints(
-            self.kin.spec.ready_q, self.backend.arm_state().q, args.get("speed_scale")
-        )
+        plan = self.planner.plan_joints(self.kin.spec.ready_q, self.backend.arm_state().q, args.get("speed_scale"))
         self._store(plan)
         return self._start(plan)  # checks again: a stop may have come while this planned
 
@@ -543,8 +537,7 @@ class BridgeServer:
                 stopped_motion = motion
                 self._last_error = {
                     "code": ErrorCode.HEARTBEAT_LOST.value,
-                    "message": f"no request for {silence * 1000:.0f} ms during a motion; "
-                    "the arm was stopped",
+                    "message": f"no request for {silence * 1000:.0f} ms during a motion; the arm was stopped",
                 }
                 log.warning("heartbeat lost after %.0f ms; motion stopped", silence * 1000)
             time.sleep(0.002)

@@ -25,7 +25,8 @@ GROUPS = (app, sim, flex, policy, reproduce, perceive, bench, bridge, trial)
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="dlo", description="DLO insertion workbench: simulation, learning, robot bridge and UI.")
+        prog="dlo", description="DLO insertion workbench: simulation, learning, robot bridge and UI."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for module in GROUPS:
         module.register(sub)

@@ -7,12 +7,17 @@ import argparse
 import importlib
 import json
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 
-def command(sub, name: str, add_arguments: Callable[[argparse.ArgumentParser], None],
-            run: Callable[[argparse.Namespace], int], help_text: str,
-            description: str | None = None) -> argparse.ArgumentParser:
+def command(
+    sub,
+    name: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    help_text: str,
+    description: str | None = None,
+) -> argparse.ArgumentParser:
     """``dlo [GROUP] NAME``: a parser filled by ``add_arguments``, run by ``run(args) -> exit code``;
     its --help shows ``description`` (default: ``help_text``)."""
     p = sub.add_parser(name, help=help_text, description=help_text if description is None else description)
@@ -33,6 +38,7 @@ def delegated(sub, name: str, module: str, help_text: str) -> None:
     try:
         impl = importlib.import_module(module)
     except ImportError as exc:
+
         def missing(_args, exc=exc):
             print(f"dlo {name}: unavailable ({exc}); reinstall with: pip install -e .", file=sys.stderr)
             return 2

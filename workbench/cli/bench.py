@@ -5,16 +5,22 @@ from __future__ import annotations
 from workbench.cli._shared import command, delegated, group, print_json_or_table
 
 SIM_HELP = "rollouts per second of the standard 3 s insertion primitive"
-SIM_DESCRIPTION = ("Time the standard 3 s insertion rollout (40-particle rope, the seven presets spread over the "
-                   "environments) at several batch sizes.")
+SIM_DESCRIPTION = (
+    "Time the standard 3 s insertion rollout (40-particle rope, the seven presets spread over the "
+    "environments) at several batch sizes."
+)
 BRIDGE_HELP = "Franka bridge: planning latency and status round trip over loopback"
 BRIDGE_DESCRIPTION = "Start a sim-backend bridge on loopback and time plan requests and status round trips."
 SEARCH_HELP = "twin search: seconds per decision (observation to chosen primitive)"
-SEARCH_DESCRIPTION = ("Decide scenes one at a time with models.twin_search (the shipped rand-theta policy with f, "
-                      "noisy observations, the arm's planner on the chosen primitive) and report candidates, twins, "
-                      "rollouts and seconds per decision.")
-WORKBENCH_HELP = ("viewer: slider-to-rope and flexibility-readout latency, 64-scene Preflight time and the scene "
-                  "update rate, measured in a running workbench")
+SEARCH_DESCRIPTION = (
+    "Decide scenes one at a time with models.twin_search (the shipped rand-theta policy with f, "
+    "noisy observations, the arm's planner on the chosen primitive) and report candidates, twins, "
+    "rollouts and seconds per decision."
+)
+WORKBENCH_HELP = (
+    "viewer: slider-to-rope and flexibility-readout latency, 64-scene Preflight time and the scene "
+    "update rate, measured in a running workbench"
+)
 
 
 def register(sub) -> None:
@@ -28,13 +34,21 @@ def register(sub) -> None:
 # ---- dlo bench sim ----------------------------------------------------------------------------
 def add_arguments_sim(b) -> None:
     b.add_argument("--envs", default="1,64,1024", help="comma-separated batch sizes (default 1,64,1024)")
-    b.add_argument("--device", action="append", default=None,
-                   help="Warp device, repeatable (default: cpu, plus cuda:0 when present)")
+    b.add_argument(
+        "--device",
+        action="append",
+        default=None,
+        help="Warp device, repeatable (default: cpu, plus cuda:0 when present)",
+    )
     b.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
     b.add_argument("--repeats", type=int, default=3, help="timed rollouts per configuration (best is kept)")
-    b.add_argument("--workload", choices=("standard", "insertion"), default="standard",
-                   help="standard: the 3 s reference primitive; insertion: DLOInsertionEnv scenes with "
-                        "seeded random actions (the contact-rich learning task)")
+    b.add_argument(
+        "--workload",
+        choices=("standard", "insertion"),
+        default="standard",
+        help="standard: the 3 s reference primitive; insertion: DLOInsertionEnv scenes with "
+        "seeded random actions (the contact-rich learning task)",
+    )
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -50,16 +64,27 @@ def run_sim(args) -> int:
     envs = [int(v) for v in args.envs.split(",") if v.strip()]
     results = []
     for device in tqdm([(d, e) for d in devices for e in envs], desc="bench sim", disable=args.json):
-        results.append(bench_rollouts(device[1], device=device[0], threads=args.threads,
-                                      repeats=args.repeats, workload=args.workload).as_dict())
-    lines = [f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s} "
-             f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s}"]
-    lines += [f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
-              f"{r['max_stretch_ratio']:11.4f} {r['solves_per_substep']:10.2f} {r['splits_per_substep']:10.3f} "
-              f"{r['us_per_solve']:8.1f}" for r in results]
+        results.append(
+            bench_rollouts(
+                device[1], device=device[0], threads=args.threads, repeats=args.repeats, workload=args.workload
+            ).as_dict()
+        )
+    lines = [
+        f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s} "
+        f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s}"
+    ]
+    lines += [
+        f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
+        f"{r['max_stretch_ratio']:11.4f} {r['solves_per_substep']:10.2f} {r['splits_per_substep']:10.3f} "
+        f"{r['us_per_solve']:8.1f}"
+        for r in results
+    ]
     rollout = {"standard": "standard_insertion 3 s", "insertion": "DLOInsertionEnv random actions 4 s"}
-    print_json_or_table({"benchmark": "sim", "workload": args.workload, "rollout": rollout[args.workload],
-                         "results": results}, args.json, lines)
+    print_json_or_table(
+        {"benchmark": "sim", "workload": args.workload, "rollout": rollout[args.workload], "results": results},
+        args.json,
+        lines,
+    )
     return 0
 
 
@@ -96,12 +121,21 @@ def run_search(args) -> int:
     from workbench.policy_reach import arm_plannable
 
     wp.config.quiet = True
-    result = bench(args.scenes, args.seed, args.theta, args.model, device=args.device,
-                   plannable=None if args.no_plan_check else arm_plannable("arm"), time_budget_s=args.budget_s)
-    lines = [f"{result['decisions']} decisions on {result['device']}: median {result['seconds_median']:.2f} s, "
-             f"max {result['seconds_max']:.2f} s ({100 * result['searched_fraction']:.0f} % went past the screen, "
-             f"their median {result['seconds_median_searched'] or 0:.2f} s); rollouts median "
-             f"{result['rollouts_median']:.0f}, max {result['rollouts_max']} ({result['rollouts_per_s']:.0f}/s); "
-             f"load average {result['load_average_1_5_15'][0][0]:.2f}"]
+    result = bench(
+        args.scenes,
+        args.seed,
+        args.theta,
+        args.model,
+        device=args.device,
+        plannable=None if args.no_plan_check else arm_plannable("arm"),
+        time_budget_s=args.budget_s,
+    )
+    lines = [
+        f"{result['decisions']} decisions on {result['device']}: median {result['seconds_median']:.2f} s, "
+        f"max {result['seconds_max']:.2f} s ({100 * result['searched_fraction']:.0f} % went past the screen, "
+        f"their median {result['seconds_median_searched'] or 0:.2f} s); rollouts median "
+        f"{result['rollouts_median']:.0f}, max {result['rollouts_max']} ({result['rollouts_per_s']:.0f}/s); "
+        f"load average {result['load_average_1_5_15'][0][0]:.2f}"
+    ]
     print_json_or_table(result, args.json, lines)
     return 0

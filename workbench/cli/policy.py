@@ -16,23 +16,55 @@ from workbench.cli._shared import command, group
 
 def register(sub) -> None:
     policy_sub = group(sub, "policy", "SAC insertion policies: train and evaluate")
-    command(policy_sub, "train", add_arguments_train, run_train,
-            "train SAC on the insertion task (progress bar, TensorBoard, curve)")
-    command(policy_sub, "export", add_arguments_export, run_export,
-            "write the small actor-only file of a trained SAC (what ships and what eval loads)")
-    command(policy_sub, "eval", add_arguments_eval, run_eval,
-            "Table II: success rate and average distance of the policies and baselines")
-    command(policy_sub, "angles", add_arguments_angles, run_angles,
-            "the ring-angle figure: rand-theta methods on low, mid and high angles")
-    command(policy_sub, "ceiling", add_arguments_ceiling, run_ceiling,
-            "how many scenes of a flexibility band any hand-built primitive inserts, per ring angle")
-    command(policy_sub, "reach", add_arguments_reach, run_reach,
-            "how many of a policy's primitives the bridge's planner accepts on the arm, refusals by kind")
+    command(
+        policy_sub,
+        "train",
+        add_arguments_train,
+        run_train,
+        "train SAC on the insertion task (progress bar, TensorBoard, curve)",
+    )
+    command(
+        policy_sub,
+        "export",
+        add_arguments_export,
+        run_export,
+        "write the small actor-only file of a trained SAC (what ships and what eval loads)",
+    )
+    command(
+        policy_sub,
+        "eval",
+        add_arguments_eval,
+        run_eval,
+        "Table II: success rate and average distance of the policies and baselines",
+    )
+    command(
+        policy_sub,
+        "angles",
+        add_arguments_angles,
+        run_angles,
+        "the ring-angle figure: rand-theta methods on low, mid and high angles",
+    )
+    command(
+        policy_sub,
+        "ceiling",
+        add_arguments_ceiling,
+        run_ceiling,
+        "how many scenes of a flexibility band any hand-built primitive inserts, per ring angle",
+    )
+    command(
+        policy_sub,
+        "reach",
+        add_arguments_reach,
+        run_reach,
+        "how many of a policy's primitives the bridge's planner accepts on the arm, refusals by kind",
+    )
 
 
-LAYOUT_HELP = ("task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
-               "turn of the hand, stopping 2 cm before the ring) or paper (SoftGym's picker as the paper uses "
-               "it: up to the ring's entry face, no arm)")
+LAYOUT_HELP = (
+    "task layout: arm (default; every primitive one a Franka can make: grasped from above, a quarter "
+    "turn of the hand, stopping 2 cm before the ring) or paper (SoftGym's picker as the paper uses "
+    "it: up to the ring's entry face, no arm)"
+)
 
 
 def _layout_argument(p: argparse.ArgumentParser) -> None:
@@ -43,8 +75,11 @@ TRAIN_FLAGS = (
     ("--seed", "seed", None),
     ("--episodes", "episodes", "training episodes (one primitive each)"),
     ("--envs", "num_envs", "scenes simulated per batched step"),
-    ("--updates-per-episode", "updates_per_episode",
-     "SAC gradient steps per collected episode (1 = SB3's default ratio per transition)"),
+    (
+        "--updates-per-episode",
+        "updates_per_episode",
+        "SAC gradient steps per collected episode (1 = SB3's default ratio per transition)",
+    ),
     ("--eval-every", "eval_every_episodes", "episodes between evaluations"),
     ("--eval-episodes", "eval_episodes", None),
     ("--out", "out_dir", "output folder (model, TensorBoard logs, curve)"),
@@ -63,18 +98,31 @@ def add_arguments_train(p: argparse.ArgumentParser) -> None:
 
     defaults = TrainConfig()
     _layout_argument(p)
-    p.add_argument("--theta", choices=["fix", "rand"], default=defaults.theta,
-                   help="ring angle pi/2 or random in [0, 3pi/4]")
-    p.add_argument("--flex", choices=[f.flag_word for f in (Flexibility.GIVEN, Flexibility.NONE)],
-                   default=defaults.flex.flag_word, help="observe the flexibility f")
+    p.add_argument(
+        "--theta", choices=["fix", "rand"], default=defaults.theta, help="ring angle pi/2 or random in [0, 3pi/4]"
+    )
+    p.add_argument(
+        "--flex",
+        choices=[f.flag_word for f in (Flexibility.GIVEN, Flexibility.NONE)],
+        default=defaults.flex.flag_word,
+        help="observe the flexibility f",
+    )
     for flag, field, help_text in TRAIN_FLAGS:
         value = getattr(defaults, field)
         p.add_argument(flag, type=None if isinstance(value, str) else type(value), default=value, help=help_text)
-    p.add_argument("--export", metavar="PATH", nargs="?", const="",
-                   help="also write the small actor-only file the workbench and `dlo policy eval` load to PATH")
-    p.add_argument("--ship", action="store_true",
-                   help="export to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt instead, replacing the shipped "
-                        "policy the workbench and `dlo policy eval` load (as `dlo reproduce --ship`)")
+    p.add_argument(
+        "--export",
+        metavar="PATH",
+        nargs="?",
+        const="",
+        help="also write the small actor-only file the workbench and `dlo policy eval` load to PATH",
+    )
+    p.add_argument(
+        "--ship",
+        action="store_true",
+        help="export to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt instead, replacing the shipped "
+        "policy the workbench and `dlo policy eval` load (as `dlo reproduce --ship`)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -83,8 +131,9 @@ def _export_target(out: str | None, ship: bool, shipped: str, out_flag: str) -> 
     if out and ship:
         raise ValueError(f"give {out_flag} PATH or --ship, not both")
     if not out and not ship:
-        raise ValueError(f"give {out_flag} PATH.pt to write the exported policy there, or --ship to replace the "
-                         f"shipped {shipped}")
+        raise ValueError(
+            f"give {out_flag} PATH.pt to write the exported policy there, or --ship to replace the shipped {shipped}"
+        )
     return pathlib.Path(out) if out else pathlib.Path(shipped)
 
 
@@ -94,29 +143,48 @@ def run_train(args) -> int:
     from models.insertion_policy import export_policy, load_policy, shipped_policy_path
     from models.policy_train import TrainConfig, train
 
-    config = TrainConfig(layout=args.layout, theta=args.theta, flex=args.flex,
-                         **{field: getattr(args, _flag_dest(flag)) for flag, field, _ in TRAIN_FLAGS})
+    config = TrainConfig(
+        layout=args.layout,
+        theta=args.theta,
+        flex=args.flex,
+        **{field: getattr(args, _flag_dest(flag)) for flag, field, _ in TRAIN_FLAGS},
+    )
     export = None
     if args.export is not None or args.ship:  # checked before hours of training, not after
-        export = _export_target(args.export, args.ship,
-                                str(shipped_policy_path(config.theta, config.flex, config.seed, layout=config.layout)),
-                                "--export")
+        export = _export_target(
+            args.export,
+            args.ship,
+            str(shipped_policy_path(config.theta, config.flex, config.seed, layout=config.layout)),
+            "--export",
+        )
     with tqdm(total=args.episodes, desc="SAC episodes", disable=args.json) as bar:
         result = train(config, progress=lambda k: bar.update(k - bar.n))
     model = result.pop("model")
     if export is not None:  # the best validation checkpoint (models.policy_train.best_checkpoint)
         if "best_episodes" in result:  # the run evaluated: ship its best checkpoint, not the last
             model = load_policy(pathlib.Path(result["out_dir"]) / "best.zip")
-        result["exported"] = str(export_policy(model, export, {"layout": config.layout, "theta": config.theta,
-                                                              "flex": config.flex.record_word,
-                                                              "seed": config.seed, "episodes": config.episodes,
-                                                              "episodes_selected": result.get("best_episodes")}))
+        result["exported"] = str(
+            export_policy(
+                model,
+                export,
+                {
+                    "layout": config.layout,
+                    "theta": config.theta,
+                    "flex": config.flex.record_word,
+                    "seed": config.seed,
+                    "episodes": config.episodes,
+                    "episodes_selected": result.get("best_episodes"),
+                },
+            )
+        )
     if args.json:
         print(json.dumps(result))
     else:
         for h in result["history"]:
-            print(f"{h['episodes_trained']:7d} episodes: success {100 * h['success_rate']:5.1f} %, "
-                  f"avg. distance {h['avg_distance_cm']:6.2f} cm")
+            print(
+                f"{h['episodes_trained']:7d} episodes: success {100 * h['success_rate']:5.1f} %, "
+                f"avg. distance {h['avg_distance_cm']:6.2f} cm"
+            )
         print(f"model, logs and training_curve.png in {result['out_dir']}")
     return 0
 
@@ -124,11 +192,17 @@ def run_train(args) -> int:
 def add_arguments_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="a final.zip / checkpoint_*.zip written by `dlo policy train`")
     p.add_argument("--out", help="output .pt")
-    p.add_argument("--ship", action="store_true",
-                   help="write to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt for the run's setting and seed "
-                        "instead, replacing the shipped policy (as `dlo reproduce --ship`)")
-    p.add_argument("--best", action="store_true",
-                   help="export the run's best validation checkpoint instead (what `policy train --export` writes)")
+    p.add_argument(
+        "--ship",
+        action="store_true",
+        help="write to static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt for the run's setting and seed "
+        "instead, replacing the shipped policy (as `dlo reproduce --ship`)",
+    )
+    p.add_argument(
+        "--best",
+        action="store_true",
+        help="export the run's best validation checkpoint instead (what `policy train --export` writes)",
+    )
 
 
 def run_export(args) -> int:
@@ -144,11 +218,16 @@ def run_export(args) -> int:
         config = json.loads((path.parent / "history.json").read_text())["config"]
     except (OSError, KeyError, ValueError, RecursionError) as exc:
         if not args.out:
-            raise ValueError(f"{path.parent}/history.json names the run's setting; without it give --out ({exc})")
+            raise ValueError(
+                f"{path.parent}/history.json names the run's setting; without it give --out ({exc})"
+            ) from exc
         config = {}
     layout = config.get("layout", "arm")  # runs from before the paper layout are arm runs
-    shipped = ("static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt" if not config
-               else str(shipped_policy_path(config["theta"], config["flex"], config["seed"], layout=layout)))
+    shipped = (
+        "static/models/policies/LAYOUT_theta-*_flex-*_seed-*.pt"
+        if not config
+        else str(shipped_policy_path(config["theta"], config["flex"], config["seed"], layout=layout))
+    )
     out = _export_target(args.out, args.ship, shipped, "--out")
     meta = {"layout": layout, **{k: config[k] for k in ("theta", "flex", "seed", "episodes") if k in config}}
     print(export_policy(model, out, {**meta, **selected}))
@@ -157,8 +236,12 @@ def run_export(args) -> int:
 
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
     _layout_argument(p)
-    p.add_argument("--policies", default=None, metavar="DIR",
-                   help="folder of exported policies (default: the shipped static/models/policies)")
+    p.add_argument(
+        "--policies",
+        default=None,
+        metavar="DIR",
+        help="folder of exported policies (default: the shipped static/models/policies)",
+    )
     p.add_argument("--seeds", default="0,1,2", help="training seeds to average (comma-separated)")
     p.add_argument("--episodes", type=int, default=512, help="evaluation episodes per policy")
     p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation scenes")
@@ -169,31 +252,62 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     from sim.env import Flexibility
 
     _eval_arguments(p)
-    p.add_argument("--model", action="append", metavar="PATH",
-                   help="evaluate only these checkpoint(s) (.zip or .pt; repeat for seeds) with --theta/--flex")
+    p.add_argument(
+        "--model",
+        action="append",
+        metavar="PATH",
+        help="evaluate only these checkpoint(s) (.zip or .pt; repeat for seeds) with --theta/--flex",
+    )
     p.add_argument("--baseline", choices=["vb-wo-f", "vb-w-f"], help="evaluate only one visual baseline")
     p.add_argument("--theta", choices=["fix", "rand"], default=None, help="only this theta setting")
-    p.add_argument("--flex", choices=[f.flag_word for f in Flexibility], default=Flexibility.GIVEN.flag_word,
-                   help="with --model: flexibility shown to the policy (random = the Random f baseline)")
+    p.add_argument(
+        "--flex",
+        choices=[f.flag_word for f in Flexibility],
+        default=Flexibility.GIVEN.flag_word,
+        help="with --model: flexibility shown to the policy (random = the Random f baseline)",
+    )
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
-    p.add_argument("--by-flex", type=int, metavar="BINS", default=0,
-                   help="with one --model: success per quantile bin of the scenes' true f (where it fails)")
-    p.add_argument("--table", default=None,
-                   help="where the full Table II markdown goes (default runs/table_ii.md; runs/table_ii_paper.md "
-                        "with --layout paper)")
-    p.add_argument("--method", choices=["twin-search"], default=None,
-                   help="only the row 'Ours w/ f + twin search' (models.twin_search), for the --model(s) given or "
-                        "the shipped w/ f policies; with --by-flex BINS per fifth of f. About a second of rollouts "
-                        "per hard scene on an idle 2-core machine")
-    p.add_argument("--search", action="store_true",
-                   help="add the row 'Ours w/ f + twin search' to the full table (not by default: it costs about "
-                        "30-60 min of a 2-core machine per policy at 512 episodes)")
-    p.add_argument("--search-log", default="runs/twin_search", metavar="DIR",
-                   help="where the twin search writes one JSON line per scene as the batches come")
-    p.add_argument("--from-log", metavar="JSONL", default=None,
-                   help="with --method twin-search: summarise a twin-search log (of a run still going or done) "
-                        "instead of running: success so far, per bin of --by-flex (default 5) of the full "
-                        "--episodes scenes' f")
+    p.add_argument(
+        "--by-flex",
+        type=int,
+        metavar="BINS",
+        default=0,
+        help="with one --model: success per quantile bin of the scenes' true f (where it fails)",
+    )
+    p.add_argument(
+        "--table",
+        default=None,
+        help="where the full Table II markdown goes (default runs/table_ii.md; runs/table_ii_paper.md "
+        "with --layout paper)",
+    )
+    p.add_argument(
+        "--method",
+        choices=["twin-search"],
+        default=None,
+        help="only the row 'Ours w/ f + twin search' (models.twin_search), for the --model(s) given or "
+        "the shipped w/ f policies; with --by-flex BINS per fifth of f. About a second of rollouts "
+        "per hard scene on an idle 2-core machine",
+    )
+    p.add_argument(
+        "--search",
+        action="store_true",
+        help="add the row 'Ours w/ f + twin search' to the full table (not by default: it costs about "
+        "30-60 min of a 2-core machine per policy at 512 episodes)",
+    )
+    p.add_argument(
+        "--search-log",
+        default="runs/twin_search",
+        metavar="DIR",
+        help="where the twin search writes one JSON line per scene as the batches come",
+    )
+    p.add_argument(
+        "--from-log",
+        metavar="JSONL",
+        default=None,
+        help="with --method twin-search: summarise a twin-search log (of a run still going or done) "
+        "instead of running: success so far, per bin of --by-flex (default 5) of the full "
+        "--episodes scenes' f",
+    )
 
 
 def load_shipped(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
@@ -218,8 +332,10 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
     for r in rows:
         std = f" +- {100 * r['success_rate_std']:.1f}" if r["seeds"] > 1 else ""
         angle = f" [{r['angle_range']}]" if "angle_range" in r else ""
-        print(f"{r['method']:10s} {r['theta']:4s}{angle}: success {100 * r['success_rate']:5.1f}{std} %, "
-              f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)")
+        print(
+            f"{r['method']:10s} {r['theta']:4s}{angle}: success {100 * r['success_rate']:5.1f}{std} %, "
+            f"avg. distance {r['avg_distance_cm']:6.2f} cm ({r['seeds']} seed(s), {r['episodes']} episodes)"
+        )
 
 
 def _print_by_flex(models, thetas, flex, args, search: bool = False) -> int:
@@ -232,20 +348,38 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False) -> int:
             from workbench.policy_reach import arm_plannable
 
             log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl"
-            policy, on_step = twin_search_evaluator(models[0], args.seed, args.layout, arm_plannable(args.layout),
-                                                    log_path=log)
-        rows += [{"theta": t, "layout": args.layout, **({"method": "Ours w/ f + twin search"} if search else {}), **r}
-                 for r in success_by_flexibility(models[0], t, flex, args.episodes, args.seed, args.by_flex,
-                                                 args.ring_radius, layout=args.layout, policy=policy, on_step=on_step)]
+            policy, on_step = twin_search_evaluator(
+                models[0], args.seed, args.layout, arm_plannable(args.layout), log_path=log
+            )
+        rows += [
+            {"theta": t, "layout": args.layout, **({"method": "Ours w/ f + twin search"} if search else {}), **r}
+            for r in success_by_flexibility(
+                models[0],
+                t,
+                flex,
+                args.episodes,
+                args.seed,
+                args.by_flex,
+                args.ring_radius,
+                layout=args.layout,
+                policy=policy,
+                on_step=on_step,
+            )
+        ]
     # the bins partition the evaluation's scenes: their weighted mean is the row's success rate
-    overall = {t: sum(r["success_rate"] * r["episodes"] for r in rows if r["theta"] == t)
-               / sum(r["episodes"] for r in rows if r["theta"] == t) for t in thetas}
+    overall = {
+        t: sum(r["success_rate"] * r["episodes"] for r in rows if r["theta"] == t)
+        / sum(r["episodes"] for r in rows if r["theta"] == t)
+        for t in thetas
+    }
     if args.json:
         print(json.dumps({"by_flexibility": rows, "success_rate": overall}))
     else:
         for r in rows:
-            print(f"{r['theta']:4s} f {r['f_min_per_m']:7.2f} .. {r['f_max_per_m']:7.2f} 1/m: "
-                  f"success {100 * r['success_rate']:5.1f} % ({r['episodes']} episodes)")
+            print(
+                f"{r['theta']:4s} f {r['f_min_per_m']:7.2f} .. {r['f_max_per_m']:7.2f} 1/m: "
+                f"success {100 * r['success_rate']:5.1f} % ({r['episodes']} episodes)"
+            )
         for t, v in overall.items():
             print(f"{t:4s} all: success {100 * v:5.1f} %")
     return 0
@@ -263,48 +397,79 @@ def _run_search_row(args, thetas) -> int:
             models = [load_policy(p, expect_flexibility=True, expect_layout=args.layout) for p in args.model]
             policies = {(t, given): models for t in thetas}
         else:
-            policies = load_shipped(args.policies, [int(s) for s in args.seeds.split(",")],
-                                    [(t, given) for t in thetas], layout=args.layout)
+            policies = load_shipped(
+                args.policies, [int(s) for s in args.seeds.split(",")], [(t, given) for t in thetas], layout=args.layout
+            )
     except PolicyLoadError as exc:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
     if args.by_flex:
         if args.by_flex < 1 or not args.model or len(args.model) != 1:
-            print(f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
-                  "--model PATH", file=sys.stderr)
+            print(
+                f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
+                "--model PATH",
+                file=sys.stderr,
+            )
             return 2
         return _print_by_flex(policies[(thetas[0], given)], thetas, given, args, search=True)
     plannable = arm_plannable(args.layout)
-    rows = [evaluate_method(SEARCH_METHOD, policies, t, args.episodes, args.seed, args.ring_radius,
-                            layout=args.layout, plannable=plannable, log_dir=args.search_log)
-            for t in thetas if (t, given) in policies]
+    rows = [
+        evaluate_method(
+            SEARCH_METHOD,
+            policies,
+            t,
+            args.episodes,
+            args.seed,
+            args.ring_radius,
+            layout=args.layout,
+            plannable=plannable,
+            log_dir=args.search_log,
+        )
+        for t in thetas
+        if (t, given) in policies
+    ]
     _print_rows(rows, args.json)
     return 0
 
 
 def run_eval(args) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
-    from models.policy_eval import (METHOD_FLEXIBILITY, METHODS, SEARCH_METHOD, evaluate_method, table_markdown,
-                                    trained_with)
+    from models.policy_eval import (
+        METHOD_FLEXIBILITY,
+        METHODS,
+        SEARCH_METHOD,
+        evaluate_method,
+        table_markdown,
+        trained_with,
+    )
     from sim.env import Flexibility
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
     if args.method == "twin-search" and args.from_log:
         from models.twin_search import log_by_flexibility
 
-        print(json.dumps(log_by_flexibility(args.from_log, thetas[0], args.episodes, args.seed, args.by_flex or 5,
-                                            args.ring_radius)))
+        print(
+            json.dumps(
+                log_by_flexibility(
+                    args.from_log, thetas[0], args.episodes, args.seed, args.by_flex or 5, args.ring_radius
+                )
+            )
+        )
         return 0
     if args.method == "twin-search":
         return _run_search_row(args, thetas)
     if args.by_flex and (args.by_flex < 1 or not args.model or len(args.model) != 1):
-        print(f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one "
-              "--model PATH", file=sys.stderr)
+        print(
+            f"dlo policy eval: error: --by-flex BINS needs BINS >= 1 (got {args.by_flex}) and exactly one --model PATH",
+            file=sys.stderr,
+        )
         return 2
     if args.baseline:
         method = "VB w/ f" if args.baseline == "vb-w-f" else "VB w/o f"
-        rows = [evaluate_method(method, {}, t, args.episodes, args.seed, args.ring_radius, layout=args.layout)
-                for t in thetas]
+        rows = [
+            evaluate_method(method, {}, t, args.episodes, args.seed, args.ring_radius, layout=args.layout)
+            for t in thetas
+        ]
         _print_rows(rows, args.json)
         return 0
     if args.model:
@@ -317,8 +482,12 @@ def run_eval(args) -> int:
         method = next(m for m, f in METHOD_FLEXIBILITY.items() if f is shown)
         if args.by_flex:
             return _print_by_flex(models, thetas, shown, args)
-        rows = [evaluate_method(method, {(t, shown.trained): models}, t, args.episodes, args.seed, args.ring_radius,
-                                layout=args.layout) for t in thetas]
+        rows = [
+            evaluate_method(
+                method, {(t, shown.trained): models}, t, args.episodes, args.seed, args.ring_radius, layout=args.layout
+            )
+            for t in thetas
+        ]
         _print_rows(rows, args.json)
         return 0
     from tqdm import tqdm
@@ -330,12 +499,14 @@ def run_eval(args) -> int:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
     if not policies:
-        print(f"dlo policy eval: error: no exported {args.layout}-layout policies found; run `dlo reproduce "
-              f"--layout {args.layout}` or `dlo policy train --layout {args.layout} --export`", file=sys.stderr)
+        print(
+            f"dlo policy eval: error: no exported {args.layout}-layout policies found; run `dlo reproduce "
+            f"--layout {args.layout}` or `dlo policy train --layout {args.layout} --export`",
+            file=sys.stderr,
+        )
         return 2
     methods = METHODS + ((SEARCH_METHOD,) if args.search else ())
-    jobs = [(m, t) for t in thetas for m in methods
-            if trained_with(m) is None or (t, trained_with(m)) in policies]
+    jobs = [(m, t) for t in thetas for m in methods if trained_with(m) is None or (t, trained_with(m)) in policies]
     plannable = None
     if args.search:
         from workbench.policy_reach import arm_plannable
@@ -343,9 +514,22 @@ def run_eval(args) -> int:
         plannable = arm_plannable(args.layout)
     rows = []
     for method, theta in tqdm(jobs, desc="Table II", disable=args.json):
-        rows.append(evaluate_method(method, policies, theta, args.episodes, args.seed, args.ring_radius,
-                                    layout=args.layout, plannable=plannable, log_dir=args.search_log))
-    table = pathlib.Path(args.table or ("runs/table_ii.md" if args.layout == "arm" else f"runs/table_ii_{args.layout}.md"))
+        rows.append(
+            evaluate_method(
+                method,
+                policies,
+                theta,
+                args.episodes,
+                args.seed,
+                args.ring_radius,
+                layout=args.layout,
+                plannable=plannable,
+                log_dir=args.search_log,
+            )
+        )
+    table = pathlib.Path(
+        args.table or ("runs/table_ii.md" if args.layout == "arm" else f"runs/table_ii_{args.layout}.md")
+    )
     table.parent.mkdir(parents=True, exist_ok=True)
     table.write_text(table_markdown(rows))
     _print_rows(rows, args.json, {"table_markdown": str(table)})
@@ -365,11 +549,15 @@ def run_angles(args) -> int:
     from sim.env import Flexibility
 
     seeds = [int(s) for s in args.seeds.split(",")]
-    policies = load_shipped(args.policies, seeds, [("rand", Flexibility.GIVEN), ("rand", Flexibility.NONE)],
-                            layout=args.layout)
+    policies = load_shipped(
+        args.policies, seeds, [("rand", Flexibility.GIVEN), ("rand", Flexibility.NONE)], layout=args.layout
+    )
     if len(policies) < 2:
-        print("dlo policy angles: error: needs the exported rand-theta policies with and without f; run "
-              "`dlo reproduce` or `dlo policy train --theta rand --export`", file=sys.stderr)
+        print(
+            "dlo policy angles: error: needs the exported rand-theta policies with and without f; run "
+            "`dlo reproduce` or `dlo policy train --theta rand --export`",
+            file=sys.stderr,
+        )
         return 2
     rows = angle_rows(policies, args.episodes, args.seed, layout=args.layout)
     out = pathlib.Path(args.out)
@@ -384,11 +572,16 @@ def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
     p.add_argument("--theta", choices=["fix", "rand"], default="rand")
     p.add_argument("--scenes", type=int, default=512, help="scenes sampled before the band is cut out")
     p.add_argument("--seed", type=int, default=12345, help="seed of the scenes (Table II's by default)")
-    p.add_argument("--band", default="0.8,1.0",
-                   help="quantiles of the scenes' true f to keep (default: the floppiest fifth)")
+    p.add_argument(
+        "--band", default="0.8,1.0", help="quantiles of the scenes' true f to keep (default: the floppiest fifth)"
+    )
     p.add_argument("--model", metavar="PATH", help="also run this policy (trained with f) on the same scenes")
-    p.add_argument("--random-actions", type=int, default=64,
-                   help="uniformly random actions also tried on every scene (0: the hand-built family only)")
+    p.add_argument(
+        "--random-actions",
+        type=int,
+        default=64,
+        help="uniformly random actions also tried on every scene (0: the hand-built family only)",
+    )
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
     p.add_argument("--json", action="store_true")
 
@@ -414,26 +607,40 @@ def run_ceiling(args) -> int:
             print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
             return 2
     with tqdm(total=1, desc="primitives", disable=args.json) as bar:
+
         def progress(done, total):
             bar.total = total
             bar.update(done - bar.n)
 
-        result = ceiling(args.theta, args.scenes, args.seed, band, args.ring_radius, model, args.random_actions,
-                         progress=progress)
+        result = ceiling(
+            args.theta, args.scenes, args.seed, band, args.ring_radius, model, args.random_actions, progress=progress
+        )
     if args.json:
         print(json.dumps(result))
         return 0
     lo, hi = result["f_range_per_m"]
-    print(f"theta {result['theta']}, f {lo:.1f} .. {hi:.1f} 1/m (quantiles {args.band}); tried per scene: "
-          f"{result['family_size']} hand-built primitives and {result['random_actions']} random actions")
+    print(
+        f"theta {result['theta']}, f {lo:.1f} .. {hi:.1f} 1/m (quantiles {args.band}); tried per scene: "
+        f"{result['family_size']} hand-built primitives and {result['random_actions']} random actions"
+    )
     for r in result["rows"]:
-        extra = (f", policy {100 * r['policy_success_rate']:5.1f} %, any of these "
-                 f"{100 * r['policy_or_tried_success_rate']:5.1f} %") if "policy_success_rate" in r else ""
-        print(f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): "
-              f"hand-built {100 * r['any_family_success_rate']:5.1f} % ({r['distinct_family_members']:.0f} distinct), "
-              f"random {100 * r['any_random_success_rate']:5.1f} %{extra}")
-    print(f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every "
-          "other scene succeeded")
+        extra = (
+            (
+                f", policy {100 * r['policy_success_rate']:5.1f} %, any of these "
+                f"{100 * r['policy_or_tried_success_rate']:5.1f} %"
+            )
+            if "policy_success_rate" in r
+            else ""
+        )
+        print(
+            f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): "
+            f"hand-built {100 * r['any_family_success_rate']:5.1f} % ({r['distinct_family_members']:.0f} distinct), "
+            f"random {100 * r['any_random_success_rate']:5.1f} %{extra}"
+        )
+    print(
+        f"85.6 % overall needs {100 * result['band_rate_needed_for_85_6']:.0f} % in this band even if every "
+        "other scene succeeded"
+    )
     return 0
 
 

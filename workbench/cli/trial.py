@@ -13,8 +13,10 @@ import time
 
 from workbench.cli._shared import command
 
-HELP = ("the paper's real-robot experiment (Table III) end to end on the simulated cell: camera frame -> "
-        "perception -> policy -> bridge -> arm -> rope")
+HELP = (
+    "the paper's real-robot experiment (Table III) end to end on the simulated cell: camera frame -> "
+    "perception -> policy -> bridge -> arm -> rope"
+)
 
 
 def register(sub) -> None:
@@ -25,7 +27,7 @@ def _list(text: str, cast, what: str):
     try:
         values = [cast(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{what}: {text!r} is not a comma-separated list")
+        raise argparse.ArgumentTypeError(f"{what}: {text!r} is not a comma-separated list") from None
     if not values:
         raise argparse.ArgumentTypeError(f"{what}: give at least one")
     return values
@@ -34,29 +36,52 @@ def _list(text: str, cast, what: str):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from workbench.trial.cell import EVALUATION_SEED
 
-    p.add_argument("--dlos", default="paper",
-                   help="'paper' (Table III's seven: wire rope, rubber rope, thick, medium, thin and soaked thin "
-                        "nylon, silk) or a comma-separated list of sim.materials presets")
+    p.add_argument(
+        "--dlos",
+        default="paper",
+        help="'paper' (Table III's seven: wire rope, rubber rope, thick, medium, thin and soaked thin "
+        "nylon, silk) or a comma-separated list of sim.materials presets",
+    )
     p.add_argument("--angles", default="66,90,110", help="ring angles, the paper's theta [deg] (default Table III's)")
     p.add_argument("--trials", type=int, default=10, help="trials per DLO and angle")
-    p.add_argument("--seed", type=int, default=EVALUATION_SEED,
-                   help="seed of the scenes, frames and observation noise (default 1; seed 0's frames tuned the "
-                        "cell's segmentation)")
-    p.add_argument("--policy", default=None,
-                   help="exported policy (default: the shipped Ours w/ f, rand theta, the workbench's)")
-    p.add_argument("--search", action="store_true",
-                   help="choose each primitive by the twin search (models.twin_search) from what was perceived, "
-                        "not by the policy alone")
-    p.add_argument("--cells", type=int, default=6,
-                   help="simulated cells (bridges) running trials at once; a real arm is one cell")
-    p.add_argument("--backend", choices=["sim", "franka"], default="sim",
-                   help="sim: the simulated Panda (default); franka: a real arm through franky (--robot-ip)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=EVALUATION_SEED,
+        help="seed of the scenes, frames and observation noise (default 1; seed 0's frames tuned the "
+        "cell's segmentation)",
+    )
+    p.add_argument(
+        "--policy", default=None, help="exported policy (default: the shipped Ours w/ f, rand theta, the workbench's)"
+    )
+    p.add_argument(
+        "--search",
+        action="store_true",
+        help="choose each primitive by the twin search (models.twin_search) from what was perceived, "
+        "not by the policy alone",
+    )
+    p.add_argument(
+        "--cells", type=int, default=6, help="simulated cells (bridges) running trials at once; a real arm is one cell"
+    )
+    p.add_argument(
+        "--backend",
+        choices=["sim", "franka"],
+        default="sim",
+        help="sim: the simulated Panda (default); franka: a real arm through franky (--robot-ip)",
+    )
     p.add_argument("--robot-ip", default=None, help="the Franka's address (with --backend franka)")
-    p.add_argument("--franky-sim", action="store_true",
-                   help="with --backend franka: against franky-sim's simulated FR3 instead of a real arm")
-    p.add_argument("--outcome", choices=["sim", "operator"], default=None,
-                   help="who judges a trial: the simulated rope following the executed motion (default for "
-                        "the sim backend and franky-sim) or the operator at the keyboard (default for a real arm)")
+    p.add_argument(
+        "--franky-sim",
+        action="store_true",
+        help="with --backend franka: against franky-sim's simulated FR3 instead of a real arm",
+    )
+    p.add_argument(
+        "--outcome",
+        choices=["sim", "operator"],
+        default=None,
+        help="who judges a trial: the simulated rope following the executed motion (default for "
+        "the sim backend and franky-sim) or the operator at the keyboard (default for a real arm)",
+    )
     p.add_argument("--out", default="runs/trial", help="folder for table_iii.md, trials.json and contact_sheet.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -87,8 +112,10 @@ def run(args) -> int:
     if args.trials < 1 or args.cells < 1:
         return fail("--trials and --cells must be at least 1")
     if args.backend == "franka" and not (args.robot_ip or args.franky_sim):
-        return fail("--backend franka needs --robot-ip (the arm's address) or --franky-sim; the default sim "
-                    "backend needs neither")
+        return fail(
+            "--backend franka needs --robot-ip (the arm's address) or --franky-sim; the default sim "
+            "backend needs neither"
+        )
     real_arm = args.backend == "franka" and not args.franky_sim
     outcome = args.outcome or ("operator" if real_arm else "sim")
     try:
@@ -100,31 +127,54 @@ def run(args) -> int:
     total = len(dlos) * len(angles) * args.trials
     t0 = time.perf_counter()
     with tqdm(total=total, desc="trials", disable=args.json) as bar:
+
         def progress(done, _total, result):
-            bar.set_postfix_str(f"{result.scene.dlo} {result.scene.angle_deg:.0f}°: "
-                                f"{'inserted' if result.success else result.failed_stage}")
+            bar.set_postfix_str(
+                f"{result.scene.dlo} {result.scene.angle_deg:.0f}°: "
+                f"{'inserted' if result.success else result.failed_stage}"
+            )
             bar.update(1)
 
         from workbench.trial.run import operator_judge
 
-        grid = run_grid(model, args.policy or DEFAULT_POLICY_PATH, dlos, angles, args.trials, args.seed, args.cells,
-                        BridgeCell(args.backend, args.robot_ip, args.franky_sim), progress=progress,
-                        judge=operator_judge if outcome == "operator" else None, search=args.search)
+        grid = run_grid(
+            model,
+            args.policy or DEFAULT_POLICY_PATH,
+            dlos,
+            angles,
+            args.trials,
+            args.seed,
+            args.cells,
+            BridgeCell(args.backend, args.robot_ip, args.franky_sim),
+            progress=progress,
+            judge=operator_judge if outcome == "operator" else None,
+            search=args.search,
+        )
     wall = time.perf_counter() - t0
     theta = getattr(model, "meta", {}).get("theta", "rand")
     (out / "table_iii.md").write_text(table_markdown(grid["rows"], theta))
     (out / "trials.json").write_text(json.dumps({"rows": grid["rows"], "trials": grid["trials"]}, indent=1))
     contact_sheet(grid["results"], out / "contact_sheet.png")
-    result = {"rows": grid["rows"], "summary": summary(grid["rows"]), "wall_s": round(wall, 1), "cells": grid["cells"],
-              "policy": str(args.policy or DEFAULT_POLICY_PATH), "backend": args.backend, "outcome": outcome,
-              "chooser": "policy + twin search" if args.search else "policy", "table_markdown": str(out / "table_iii.md"),
-              "contact_sheet": str(out / "contact_sheet.png")}
+    result = {
+        "rows": grid["rows"],
+        "summary": summary(grid["rows"]),
+        "wall_s": round(wall, 1),
+        "cells": grid["cells"],
+        "policy": str(args.policy or DEFAULT_POLICY_PATH),
+        "backend": args.backend,
+        "outcome": outcome,
+        "chooser": "policy + twin search" if args.search else "policy",
+        "table_markdown": str(out / "table_iii.md"),
+        "contact_sheet": str(out / "contact_sheet.png"),
+    }
     if args.json:
         print(json.dumps(result))
     else:
         print((out / "table_iii.md").read_text())
         s = result["summary"]
-        print(f"{total} trials in {wall / 60:.1f} min on {grid['cells']} cell(s): success {s['success_pct']:.1f} % "
-              f"(ground truth {s['ground_truth_success_pct']:.1f} %, paper's real robot {s['paper_rand_success_pct']:.2f} %); "
-              f"most failures at: {s['most_failed_stage']}; written to {out}/")
+        print(
+            f"{total} trials in {wall / 60:.1f} min on {grid['cells']} cell(s): success {s['success_pct']:.1f} % "
+            f"(ground truth {s['ground_truth_success_pct']:.1f} %, paper's real robot {s['paper_rand_success_pct']:.2f} %); "
+            f"most failures at: {s['most_failed_stage']}; written to {out}/"
+        )
     return 0

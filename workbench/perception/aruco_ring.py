@@ -69,7 +69,7 @@ class RingMarkerLayout:
             img = cv2.aruco.generateImageMarker(dictionary, marker_id, m)
             c0 = int(round((cz + self.board_side_m / 2) * px_per_m - m / 2))
             r0 = int(round((self.board_side_m / 2 - cy) * px_per_m - m / 2))
-            board[r0:r0 + m, c0:c0 + m] = img
+            board[r0 : r0 + m, c0 : c0 + m] = img
         return board
 
 
@@ -93,9 +93,13 @@ class RingPose:
     """RMS reprojection error of the used corners [px]."""
 
     def as_dict(self) -> dict:
-        return {"centre_m": [round(float(v), 5) for v in self.centre_m], "angle_rad": round(self.angle_rad, 5),
-                "angle_deg": round(math.degrees(self.angle_rad), 3), "marker_ids": self.marker_ids,
-                "reprojection_px": round(self.reprojection_px, 3)}
+        return {
+            "centre_m": [round(float(v), 5) for v in self.centre_m],
+            "angle_rad": round(self.angle_rad, 5),
+            "angle_deg": round(math.degrees(self.angle_rad), 3),
+            "marker_ids": self.marker_ids,
+            "reprojection_px": round(self.reprojection_px, 3),
+        }
 
 
 def _detector(layout: RingMarkerLayout, refinement: int) -> cv2.aruco.ArucoDetector:
@@ -123,8 +127,9 @@ def _layout_corners(corners, ids, layout: RingMarkerLayout) -> dict[int, np.ndar
     return found
 
 
-def estimate_ring_pose(image_bgr: np.ndarray, camera: Camera, layout: RingMarkerLayout = RingMarkerLayout(),
-                       detector: tuple | None = None) -> RingPose | None:
+def estimate_ring_pose(
+    image_bgr: np.ndarray, camera: Camera, layout: RingMarkerLayout = RingMarkerLayout(), detector: tuple | None = None
+) -> RingPose | None:
     """The ring's pose from the layout's markers in the frame, or None if none of them is seen."""
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
     coarse, fine = detector or make_detector(layout)
@@ -135,7 +140,7 @@ def estimate_ring_pose(image_bgr: np.ndarray, camera: Camera, layout: RingMarker
     side = float(np.mean([np.linalg.norm(c[0] - c[2]) for c in found.values()])) / np.sqrt(2)
     lo = np.maximum(np.floor(pts.min(axis=0) - side - 10), 0).astype(int)
     hi = np.minimum(np.ceil(pts.max(axis=0) + side + 10), [gray.shape[1], gray.shape[0]]).astype(int)
-    refined = _layout_corners(*fine.detectMarkers(np.ascontiguousarray(gray[lo[1]:hi[1], lo[0]:hi[0]]))[:2], layout)
+    refined = _layout_corners(*fine.detectMarkers(np.ascontiguousarray(gray[lo[1] : hi[1], lo[0] : hi[0]]))[:2], layout)
     # refined markers replace their coarse detections; a marker only the coarse pass found keeps it
     found.update({k: c + lo - APRILTAG_CORNER_OFFSET_PX for k, c in refined.items()})
     used = sorted(found)

@@ -33,7 +33,6 @@ import pathlib
 import cv2
 import numpy as np
 
-
 UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
 """Iterate the undistortion to convergence (OpenCV's default is 5 fixed iterations)."""
 
@@ -66,11 +65,15 @@ class Camera:
         if dist.size not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"distortion_coefficients must have 4, 5, 8, 12 or 14 entries, got {dist.size}")
         if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
-            raise CalibrationError(f"extrinsics must be a 4x4 rigid transform with last row [0 0 0 1], got {T.tolist()}")
+            raise CalibrationError(
+                f"extrinsics must be a 4x4 rigid transform with last row [0 0 0 1], got {T.tolist()}"
+            )
         R = T[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
-            raise CalibrationError("the rotation part of the extrinsics is not a proper rotation (R R^T != I "
-                                   "or det R < 0); write a rigid transform")
+            raise CalibrationError(
+                "the rotation part of the extrinsics is not a proper rotation (R R^T != I "
+                "or det R < 0); write a rigid transform"
+            )
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise CalibrationError(f"image_width and image_height must be positive, got {self.width} x {self.height}")
         object.__setattr__(self, "K", K)
@@ -122,9 +125,11 @@ class Camera:
     def check_size(self, width: int, height: int, what: str = "image") -> None:
         """Raise CalibrationError unless ``width`` x ``height`` [px] is this camera's size."""
         if (width, height) != (self.width, self.height):
-            raise CalibrationError(f"{what} is {width} x {height} px but the calibration is for {self.width} x "
-                                   f"{self.height} px; use the calibration of the camera (and resolution) that took "
-                                   "the image")
+            raise CalibrationError(
+                f"{what} is {width} x {height} px but the calibration is for {self.width} x "
+                f"{self.height} px; use the calibration of the camera (and resolution) that took "
+                "the image"
+            )
 
 
 def _read_matrix(fs, name: str, path) -> np.ndarray | None:
@@ -133,15 +138,18 @@ def _read_matrix(fs, name: str, path) -> np.ndarray | None:
         return None
     m = node.mat()
     if m is None:
-        raise CalibrationError(f"calibration file {path}: field {name!r} is not an OpenCV matrix "
-                               "(write it with cv2.FileStorage.write or as !!opencv-matrix {rows, cols, dt, data})")
+        raise CalibrationError(
+            f"calibration file {path}: field {name!r} is not an OpenCV matrix "
+            "(write it with cv2.FileStorage.write or as !!opencv-matrix {rows, cols, dt, data})"
+        )
     return np.asarray(m, dtype=float)
 
 
 def _require(value, name: str, path, what: str):
     if value is None:
-        raise CalibrationError(f"calibration file {path} has no {name!r} field ({what}); "
-                               "see workbench/perception/camera.py for the format")
+        raise CalibrationError(
+            f"calibration file {path} has no {name!r} field ({what}); see workbench/perception/camera.py for the format"
+        )
     return value
 
 
@@ -149,13 +157,17 @@ def open_storage(path) -> cv2.FileStorage:
     """Open an OpenCV FileStorage for reading, with errors that name the file."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise CalibrationError(f"calibration file {path} does not exist; write one with save_camera() or "
-                               "`dlo perceive render` (OpenCV FileStorage YAML/JSON)")
+        raise CalibrationError(
+            f"calibration file {path} does not exist; write one with save_camera() or "
+            "`dlo perceive render` (OpenCV FileStorage YAML/JSON)"
+        )
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as exc:  # the parser's error surfaces as either
-        raise CalibrationError(f"calibration file {path} could not be parsed as OpenCV FileStorage YAML/JSON; "
-                               "write it with cv2.FileStorage or save_camera()") from exc
+        raise CalibrationError(
+            f"calibration file {path} could not be parsed as OpenCV FileStorage YAML/JSON; "
+            "write it with cv2.FileStorage or save_camera()"
+        ) from exc
     if not fs.isOpened():
         raise CalibrationError(f"calibration file {path} could not be opened as OpenCV FileStorage YAML/JSON")
     return fs
@@ -166,8 +178,12 @@ def load_camera(path) -> Camera:
     fs = open_storage(path)
     try:
         K = _require(_read_matrix(fs, "camera_matrix", path), "camera_matrix", path, "3x3 intrinsics")
-        dist = _require(_read_matrix(fs, "distortion_coefficients", path), "distortion_coefficients", path,
-                        "1x5 row k1 k2 p1 p2 k3; zeros if undistorted")
+        dist = _require(
+            _read_matrix(fs, "distortion_coefficients", path),
+            "distortion_coefficients",
+            path,
+            "1x5 row k1 k2 p1 p2 k3; zeros if undistorted",
+        )
         size = []
         for name in ("image_width", "image_height"):
             node = fs.getNode(name)
@@ -178,8 +194,10 @@ def load_camera(path) -> Camera:
     finally:
         fs.release()
     if T_wc is None and T_cw is None:
-        raise CalibrationError(f"calibration file {path} has no 'T_world_camera' field (4x4 camera pose in the "
-                               "world) nor its inverse 'T_camera_world'; add one of them")
+        raise CalibrationError(
+            f"calibration file {path} has no 'T_world_camera' field (4x4 camera pose in the "
+            "world) nor its inverse 'T_camera_world'; add one of them"
+        )
     if T_wc is not None and T_cw is not None:
         raise CalibrationError(f"calibration file {path} has both 'T_world_camera' and 'T_camera_world'; keep one")
     if T_wc is None:

@@ -60,7 +60,7 @@ def regions(mask: np.ndarray, min_area_px: int) -> list[Region]:
         u0, v0, bw, bh, area = (int(x) for x in stats[k])
         if area < min_area_px:
             continue
-        sub = labels[v0:v0 + bh, u0:u0 + bw] == k
+        sub = labels[v0 : v0 + bh, u0 : u0 + bw] == k
         vv, uu = np.nonzero(sub)
         pix = np.stack([uu + u0, vv + v0], axis=1)
         border = u0 <= 1 or v0 <= 1 or u0 + bw >= w - 1 or v0 + bh >= h - 1
@@ -112,12 +112,13 @@ def smooth_polyline(points, sigma: float) -> np.ndarray:
     w = min(len(p) - 1, int(np.ceil(3 * sigma)))
     if sigma <= 0 or w < 1:
         return p
-    padded = np.vstack([2 * p[0] - p[w:0:-1], p, 2 * p[-1] - p[-2:-w - 2:-1]])
-    return gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[w:w + len(p)]
+    padded = np.vstack([2 * p[0] - p[w:0:-1], p, 2 * p[-1] - p[-2 : -w - 2 : -1]])
+    return gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[w : w + len(p)]
 
 
-def centre_line(region: Region, start_uv, step_px: float = 2.0, seed_band_px: float = 1.5,
-                smooth_bins: float = 2.0) -> CentreLine:
+def centre_line(
+    region: Region, start_uv, step_px: float = 2.0, seed_band_px: float = 1.5, smooth_bins: float = 2.0
+) -> CentreLine:
     """Centre line of ``region`` ordered from the end nearest ``start_uv`` (the gripper) [px];
     ``smooth_bins`` is the smoothing sigma in bins."""
     u0, v0, bw, bh = region.bbox
@@ -151,7 +152,7 @@ def centre_line(region: Region, start_uv, step_px: float = 2.0, seed_band_px: fl
         tip = np.array([np.interp(end, cg, cu), np.interp(end, cg, cv)])
         line = np.vstack([line, tip])
     areas = count[filled]
-    interior = areas[2:-max(2, int(np.ceil(2 * radius / step_px)))]
+    interior = areas[2 : -max(2, int(np.ceil(2 * radius / step_px)))]
     cross_section = max(2 * radius - 1, 1.0) * step_px
     fork = float(np.mean(interior > FORK_AREA_FACTOR * cross_section)) if len(interior) else 0.0
     return CentreLine(smooth_polyline(line, smooth_bins), radius, length, fork)

@@ -39,19 +39,30 @@ def frame_metrics(frame, config: PerceptionConfig) -> dict:
     true_particles = np.asarray(truth["particles_world_m"])[grasp:]
     d = np.linalg.norm(result.particles_m - true_particles, axis=1)
     d_obs = np.linalg.norm(result.observed_points_m - np.asarray(truth["observed_points_m"]), axis=1)
-    clean = float(_estimator(config.estimator, config.estimator_path).predict(np.asarray(truth["observed_points_m"]))[0])
-    out.update(ok=True, particle_rms_mm=1e3 * float(np.sqrt(np.mean(d ** 2))), particle_max_mm=1e3 * float(d.max()),
-               observed_rms_mm=1e3 * float(np.sqrt(np.mean(d_obs ** 2))),
-               flexibility_label_per_m=truth["flexibility_label_per_m"], flexibility_image_per_m=result.flexibility_per_m,
-               flexibility_clean_per_m=clean, pipeline_ms=result.timings_ms["total"])
+    clean = float(
+        _estimator(config.estimator, config.estimator_path).predict(np.asarray(truth["observed_points_m"]))[0]
+    )
+    out.update(
+        ok=True,
+        particle_rms_mm=1e3 * float(np.sqrt(np.mean(d**2))),
+        particle_max_mm=1e3 * float(d.max()),
+        observed_rms_mm=1e3 * float(np.sqrt(np.mean(d_obs**2))),
+        flexibility_label_per_m=truth["flexibility_label_per_m"],
+        flexibility_image_per_m=result.flexibility_per_m,
+        flexibility_clean_per_m=clean,
+        pipeline_ms=result.timings_ms["total"],
+    )
     ring = result.ring_pose
     if ring is None:
         out.update(ring_found=False)
     else:
         angle = (ring.angle_rad - truth["ring"]["angle_rad"] + math.pi) % (2 * math.pi) - math.pi
-        out.update(ring_found=True, ring_markers=len(ring.marker_ids),
-                   ring_position_mm=1e3 * float(np.linalg.norm(ring.centre_m - np.asarray(truth["ring"]["centre_m"]))),
-                   ring_angle_deg=abs(math.degrees(angle)))
+        out.update(
+            ring_found=True,
+            ring_markers=len(ring.marker_ids),
+            ring_position_mm=1e3 * float(np.linalg.norm(ring.centre_m - np.asarray(truth["ring"]["centre_m"]))),
+            ring_angle_deg=abs(math.degrees(angle)),
+        )
     return out
 
 
@@ -69,24 +80,37 @@ def summarise(rows: list[dict]) -> dict:
     err_clean = np.array([abs(r["flexibility_clean_per_m"] - r["flexibility_label_per_m"]) for r in ok])
     diff = np.array([abs(r["flexibility_image_per_m"] - r["flexibility_clean_per_m"]) for r in ok])
     rel = lambda e: float(np.median(e / np.maximum(np.abs(label), 1e-9))) if len(ok) else math.nan  # noqa: E731
-    flex = {"mae_image_per_m": round(float(err_img.mean()), 4) if len(ok) else None,
-            "mae_clean_per_m": round(float(err_clean.mean()), 4) if len(ok) else None,
-            "mean_abs_image_minus_clean_per_m": round(float(diff.mean()), 4) if len(ok) else None,
-            "median_rel_error_image": round(rel(err_img), 4), "median_rel_error_clean": round(rel(err_clean), 4),
-            "margin_per_m": FLEX_MARGIN_PER_M}
+    flex = {
+        "mae_image_per_m": round(float(err_img.mean()), 4) if len(ok) else None,
+        "mae_clean_per_m": round(float(err_clean.mean()), 4) if len(ok) else None,
+        "mean_abs_image_minus_clean_per_m": round(float(diff.mean()), 4) if len(ok) else None,
+        "median_rel_error_image": round(rel(err_img), 4),
+        "median_rel_error_clean": round(rel(err_clean), 4),
+        "margin_per_m": FLEX_MARGIN_PER_M,
+    }
     bars = {
         "all_frames_perceived": len(ok) == len(rows),
         "particle_rms_le_3mm": bool(ok) and stats("particle_rms_mm", ok)["max"] <= PARTICLE_RMS_BAR_MM,
         "ring_found_in_all": len(rings) == len(ok),
         "ring_position_le_2mm": bool(rings) and stats("ring_position_mm", rings)["max"] <= RING_POSITION_BAR_MM,
         "ring_angle_le_1deg": bool(rings) and stats("ring_angle_deg", rings)["max"] <= RING_ANGLE_BAR_DEG,
-        "flexibility_within_clean_plus_margin": bool(ok) and flex["mae_image_per_m"] <= flex["mae_clean_per_m"] + flex["margin_per_m"],
+        "flexibility_within_clean_plus_margin": bool(ok)
+        and flex["mae_image_per_m"] <= flex["mae_clean_per_m"] + flex["margin_per_m"],
     }
-    return {"frames": len(rows), "perceived": len(ok), "failures": [r for r in rows if not r["ok"]],
-            "particle_rms_mm": stats("particle_rms_mm", ok), "particle_max_mm": stats("particle_max_mm", ok),
-            "observed_rms_mm": stats("observed_rms_mm", ok),
-            "ring_position_mm": stats("ring_position_mm", rings), "ring_angle_deg": stats("ring_angle_deg", rings),
-            "flexibility": flex, "pipeline_ms": stats("pipeline_ms", ok), "bars": bars, "passed": all(bars.values())}
+    return {
+        "frames": len(rows),
+        "perceived": len(ok),
+        "failures": [r for r in rows if not r["ok"]],
+        "particle_rms_mm": stats("particle_rms_mm", ok),
+        "particle_max_mm": stats("particle_max_mm", ok),
+        "observed_rms_mm": stats("observed_rms_mm", ok),
+        "ring_position_mm": stats("ring_position_mm", rings),
+        "ring_angle_deg": stats("ring_angle_deg", rings),
+        "flexibility": flex,
+        "pipeline_ms": stats("pipeline_ms", ok),
+        "bars": bars,
+        "passed": all(bars.values()),
+    }
 
 
 def evaluate(frames, config: PerceptionConfig = PerceptionConfig()) -> dict:

@@ -41,8 +41,13 @@ from workbench.perception.camera import Camera, load_camera
 from workbench.perception.centreline import centre_line, regions
 from workbench.perception.errors import NoRopeFound, RopeLeavesFrame, SeveralRopes
 from workbench.perception.segment import SegmentConfig, segment_rope
-from workbench.perception.unproject import (PARTICLE_SPACING_M, GripperPlane, check_plane_in_front,
-                                            resample_polyline, unproject_to_plane)
+from workbench.perception.unproject import (
+    PARTICLE_SPACING_M,
+    GripperPlane,
+    check_plane_in_front,
+    resample_polyline,
+    unproject_to_plane,
+)
 
 PARTICLES_FROM_GRASP = INPUT_PARTICLES - INPUT_GRASP
 """Particles from the grasp to the tip, both included (paper p_10..p_40): 31."""
@@ -106,13 +111,15 @@ class Perception:
     """Wall time of each stage [ms]."""
 
     def as_dict(self) -> dict:
-        return {"particles_m": self.particles_m.round(5).tolist(),
-                "particles_plane_m": self.particles_plane_m.round(5).tolist(),
-                "observed_points_m": self.observed_points_m.round(5).tolist(),
-                "flexibility_per_m": round(self.flexibility_per_m, 4),
-                "ring_pose": self.ring_pose.as_dict() if self.ring_pose is not None else None,
-                "rope_radius_m": round(self.rope_radius_m, 5),
-                "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()}}
+        return {
+            "particles_m": self.particles_m.round(5).tolist(),
+            "particles_plane_m": self.particles_plane_m.round(5).tolist(),
+            "observed_points_m": self.observed_points_m.round(5).tolist(),
+            "flexibility_per_m": round(self.flexibility_per_m, 4),
+            "ring_pose": self.ring_pose.as_dict() if self.ring_pose is not None else None,
+            "rope_radius_m": round(self.rope_radius_m, 5),
+            "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
+        }
 
 
 @functools.lru_cache(maxsize=4)
@@ -159,9 +166,11 @@ def select_rope(mask: np.ndarray, camera: Camera, config: PerceptionConfig):
     attach_px = config.attach_radius_m * _px_per_m(camera, plane.origin_m)
     found = regions(mask, config.min_area_px)
     if not found:
-        raise NoRopeFound("no rope-coloured region in the frame; check the lighting and the segmentation "
-                          f"({config.segment.method}: hue {config.segment.hue_range}, saturation "
-                          f"{config.segment.saturation_range}, value {config.segment.value_range})")
+        raise NoRopeFound(
+            "no rope-coloured region in the frame; check the lighting and the segmentation "
+            f"({config.segment.method}: hue {config.segment.hue_range}, saturation "
+            f"{config.segment.saturation_range}, value {config.segment.value_range})"
+        )
     ropes, tails, others = [], [], []
     for region in found:
         gap = np.linalg.norm(region.pixels_uv - grasp_uv, axis=1)
@@ -173,23 +182,31 @@ def select_rope(mask: np.ndarray, camera: Camera, config: PerceptionConfig):
         (ropes if np.median(x) > 0 else tails).append(region)
     if not ropes:
         where = f"; the largest rope-coloured region is at pixel {found[0].centroid_uv.round().astype(int).tolist()}"
-        raise NoRopeFound(f"no rope leaves the gripper (grasp at pixel {grasp_uv.round().astype(int).tolist()}) on its "
-                          f"long side{where}; check that the gripper plane in the calibration file matches the grasp pose, "
-                          "or, for a thin rope whose mask breaks into pieces, lower SegmentConfig.open_px or the "
-                          "saturation/chroma thresholds")
+        raise NoRopeFound(
+            f"no rope leaves the gripper (grasp at pixel {grasp_uv.round().astype(int).tolist()}) on its "
+            f"long side{where}; check that the gripper plane in the calibration file matches the grasp pose, "
+            "or, for a thin rope whose mask breaks into pieces, lower SegmentConfig.open_px or the "
+            "saturation/chroma thresholds"
+        )
     if len(ropes) > 1:
-        raise SeveralRopes(f"{len(ropes)} rope-coloured regions leave the gripper, at pixels "
-                           f"{[r.centroid_uv.round().astype(int).tolist() for r in ropes]}; hold one rope only")
+        raise SeveralRopes(
+            f"{len(ropes)} rope-coloured regions leave the gripper, at pixels "
+            f"{[r.centroid_uv.round().astype(int).tolist() for r in ropes]}; hold one rope only"
+        )
     rope = ropes[0]
     rivals = [r for r in others if r.area_px >= config.rival_area_fraction * rope.area_px]
     if rivals:
-        raise SeveralRopes(f"besides the held rope ({rope.area_px} px) there are {len(rivals)} other rope-like regions "
-                           f"({[r.area_px for r in rivals]} px at {[r.centroid_uv.round().astype(int).tolist() for r in rivals]}); "
-                           "remove them from view or narrow the colour range (SegmentConfig.hue_range)")
+        raise SeveralRopes(
+            f"besides the held rope ({rope.area_px} px) there are {len(rivals)} other rope-like regions "
+            f"({[r.area_px for r in rivals]} px at {[r.centroid_uv.round().astype(int).tolist() for r in rivals]}); "
+            "remove them from view or narrow the colour range (SegmentConfig.hue_range)"
+        )
     if rope.touches_border:
-        raise RopeLeavesFrame(f"the held rope touches the image border (region box {list(rope.bbox)} px in a "
-                              f"{camera.width} x {camera.height} frame), so its far end is not seen; move the camera "
-                              "back or grasp the rope closer to its end")
+        raise RopeLeavesFrame(
+            f"the held rope touches the image border (region box {list(rope.bbox)} px in a "
+            f"{camera.width} x {camera.height} frame), so its far end is not seen; move the camera "
+            "back or grasp the rope closer to its end"
+        )
     return rope, grasp_uv
 
 
@@ -197,8 +214,12 @@ THIN_ROPE_OPEN_PX = 1
 """Opening kernel [px] of the second look when the configured one finds no rope."""
 
 
-def perceive(image_bgr: np.ndarray, camera: Camera, config: PerceptionConfig = PerceptionConfig(),
-             background_bgr: np.ndarray | None = None) -> Perception:
+def perceive(
+    image_bgr: np.ndarray,
+    camera: Camera,
+    config: PerceptionConfig = PerceptionConfig(),
+    background_bgr: np.ndarray | None = None,
+) -> Perception:
     """Particles, flexibility and ring pose from one BGR uint8 frame (see the module docstring)."""
     times = {}
     t0 = time.perf_counter()
@@ -220,23 +241,32 @@ def perceive(image_bgr: np.ndarray, camera: Camera, config: PerceptionConfig = P
     t1 = time.perf_counter()
     line = centre_line(rope, grasp_uv, config.step_px)
     if line.fork_fraction > config.max_fork_fraction:
-        raise SeveralRopes(f"the rope region forks along {100 * line.fork_fraction:.0f}% of its length: two ropes touch "
-                           "or cross; separate them")
+        raise SeveralRopes(
+            f"the rope region forks along {100 * line.fork_fraction:.0f}% of its length: two ropes touch "
+            "or cross; separate them"
+        )
     t2 = time.perf_counter()
     on_plane = plane.to_plane(unproject_to_plane(camera, line.points_uv, plane))
     polyline = np.vstack([[0.0, 0.0], on_plane])
     particles_plane = resample_polyline(polyline, PARTICLE_SPACING_M, PARTICLES_FROM_GRASP, config.end_tolerance_m)
-    observed = particles_plane[INPUT_FIRST - INPUT_GRASP:]
+    observed = particles_plane[INPUT_FIRST - INPUT_GRASP :]
     t3 = time.perf_counter()
     f = _predict(config.estimator, config.estimator_path, particles_plane)  # the learned ones read p_21..p_40 of it
     t4 = time.perf_counter()
     ring = estimate_ring_pose(image, camera, config.layout, _detector(config.layout))
     t5 = time.perf_counter()
-    times.update(segment=1e3 * (t1 - t0), centre_line=1e3 * (t2 - t1), unproject=1e3 * (t3 - t2),
-                 flexibility=1e3 * (t4 - t3), ring=1e3 * (t5 - t4), total=1e3 * (t5 - t0))
+    times.update(
+        segment=1e3 * (t1 - t0),
+        centre_line=1e3 * (t2 - t1),
+        unproject=1e3 * (t3 - t2),
+        flexibility=1e3 * (t4 - t3),
+        ring=1e3 * (t5 - t4),
+        total=1e3 * (t5 - t0),
+    )
     radius_m = line.radius_px / _px_per_m(camera, plane.origin_m)
-    return Perception(plane.to_world(particles_plane), particles_plane, observed, f, ring, line.points_uv, mask,
-                      radius_m, times)
+    return Perception(
+        plane.to_world(particles_plane), particles_plane, observed, f, ring, line.points_uv, mask, radius_m, times
+    )
 
 
 @dataclasses.dataclass
@@ -263,8 +293,13 @@ def image_size(path) -> tuple[int, int]:
     try:
         with open(path, "rb") as fp:
             head = fp.read(8)
-        opener = (PngImagePlugin.PngImageFile if head.startswith(b"\x89PNG") else
-                  JpegImagePlugin.JpegImageFile if head.startswith(b"\xff\xd8\xff") else Image.open)
+        opener = (
+            PngImagePlugin.PngImageFile
+            if head.startswith(b"\x89PNG")
+            else JpegImagePlugin.JpegImageFile
+            if head.startswith(b"\xff\xd8\xff")
+            else Image.open
+        )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with opener(path) as im:
@@ -273,8 +308,10 @@ def image_size(path) -> tuple[int, int]:
                 exif.load(im.info.get("exif") or b"")
                 orientation = exif.get(0x0112, 1)
     except Image.DecompressionBombError as exc:
-        raise ValueError(f"image {path} is too large ({exc}); at most {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels "
-                         "are decoded: downscale it (and its calibration)") from None
+        raise ValueError(
+            f"image {path} is too large ({exc}); at most {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels "
+            "are decoded: downscale it (and its calibration)"
+        ) from None
     except (OSError, SyntaxError, ValueError) as exc:  # PIL's UnidentifiedImageError is an OSError
         raise ValueError(f"image {path} could not be decoded ({exc}); use PNG or JPEG") from None
     return (h, w) if orientation in (5, 6, 7, 8) else (w, h)  # EXIF rotations by 90 degrees
@@ -290,8 +327,10 @@ def read_image(path, camera: Camera | None = None) -> np.ndarray:
     if camera is not None:
         camera.check_size(w, h, f"image {path}")
     if w * h > MAX_IMAGE_PIXELS:
-        raise ValueError(f"image {path} is {w} x {h} px ({w * h / 1e6:.0f} megapixels), more than the "
-                         f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels read_image decodes; downscale it (and its calibration)")
+        raise ValueError(
+            f"image {path} is {w} x {h} px ({w * h / 1e6:.0f} megapixels), more than the "
+            f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels read_image decodes; downscale it (and its calibration)"
+        )
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError(f"image {path} could not be decoded; use PNG or JPEG")
@@ -311,10 +350,17 @@ def load_frames(folder, camera_file: str = "camera.yml") -> list[Frame]:
             continue
         truth_path = path.with_suffix(".json")
         truth = json.loads(truth_path.read_text()) if truth_path.is_file() else None
-        bg_path = next((path.with_name(f"{path.stem}_background{s}") for s in IMAGE_SUFFIXES
-                        if path.with_name(f"{path.stem}_background{s}").is_file()), None)
-        frames.append(Frame(path, read_image(path, camera), camera, truth,
-                            read_image(bg_path, camera) if bg_path else None))
+        bg_path = next(
+            (
+                path.with_name(f"{path.stem}_background{s}")
+                for s in IMAGE_SUFFIXES
+                if path.with_name(f"{path.stem}_background{s}").is_file()
+            ),
+            None,
+        )
+        frames.append(
+            Frame(path, read_image(path, camera), camera, truth, read_image(bg_path, camera) if bg_path else None)
+        )
     if not frames:
         raise FileNotFoundError(f"frame folder {folder} has no images ({', '.join(IMAGE_SUFFIXES)})")
     return frames

@@ -158,7 +158,7 @@ def _ring_hits(o, d, ring: Ring):
     b = 2 * (o[0] * d[:, 0] + o[1] * d[:, 1])
     with np.errstate(invalid="ignore", divide="ignore"):
         for radius, sign in ((ring.outer_radius_m, 1.0), (ring.inner_radius_m, -1.0)):
-            c = o[0] ** 2 + o[1] ** 2 - radius ** 2
+            c = o[0] ** 2 + o[1] ** 2 - radius**2
             disc = b * b - 4 * a * c
             for root in (-1.0, 1.0):
                 t = (-b + root * np.sqrt(disc)) / (2 * a)
@@ -225,8 +225,12 @@ class Renderer:
         stains = cv2.resize(rng.normal(0, 1, (th // 50, tw // 50)), (tw, th), interpolation=cv2.INTER_CUBIC)
         tex = base[None, None, :] * (1 + 0.05 * stains[..., None])
         for _ in range(rng.integers(6, 14)):  # neutral clutter: boxes, discs, stripes
-            colour = tuple(float(c) for c in np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0, 0.2),
-                                                                       rng.uniform(0.15, 0.95)))[::-1])
+            colour = tuple(
+                float(c)
+                for c in np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0, 0.2), rng.uniform(0.15, 0.95)))[
+                    ::-1
+                ]
+            )
             cx, cy = int(rng.uniform(0, tw)), int(rng.uniform(0, th))
             kind = rng.integers(3)
             if kind == 0:
@@ -295,8 +299,12 @@ class Renderer:
         G = np.stack([g.x_axis, np.asarray(g.normal), np.array([0.0, 0.0, 1.0])], axis=1)
         go = np.asarray(g.origin_m)
         r = scene.rope_radius_m
-        boxes = [((-0.012, -r - 0.012, -0.014), (0.012, -r, 0.014)), ((-0.012, r, -0.014), (0.012, r + 0.012, 0.014)),
-                 ((-0.03, -r - 0.02, 0.014), (0.03, r + 0.02, 0.06)), ((-0.022, -0.022, 0.06), (0.022, 0.022, 0.5))]
+        boxes = [
+            ((-0.012, -r - 0.012, -0.014), (0.012, -r, 0.014)),
+            ((-0.012, r, -0.014), (0.012, r + 0.012, 0.014)),
+            ((-0.03, -r - 0.02, 0.014), (0.03, r + 0.02, 0.06)),
+            ((-0.022, -0.022, 0.06), (0.022, 0.022, 0.5)),
+        ]
         for k, (lo, hi) in enumerate(boxes):
             lo, hi = np.asarray(lo), np.asarray(hi)
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -336,7 +344,7 @@ class Renderer:
         h, w = cam.height, cam.width
         img = colour.reshape(h, w, 3)
         uu, vv = np.meshgrid(np.linspace(-0.5, 0.5, w), np.linspace(-0.5, 0.5, h))
-        gain = (1 + scene.gradient[0] * uu + scene.gradient[1] * vv) * (1 - 0.25 * (uu ** 2 + vv ** 2))
+        gain = (1 + scene.gradient[0] * uu + scene.gradient[1] * vv) * (1 - 0.25 * (uu**2 + vv**2))
         img = img * gain[..., None] * np.asarray(scene.white_balance)[None, None]
         img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), scene.blur_px)
         img = img * 255.0 + rng.normal(0.0, scene.noise, img.shape)
@@ -347,10 +355,16 @@ class Renderer:
 def sample_camera(rng: np.random.Generator) -> Camera:
     """The nominal camera with calibration-like jitter: intrinsics, small distortion, pose."""
     f = FOCAL_PX * rng.uniform(0.99, 1.01)
-    K = np.array([[f, 0, WIDTH_PX / 2 + rng.uniform(-6, 6)], [0, f * rng.uniform(0.998, 1.002),
-                  HEIGHT_PX / 2 + rng.uniform(-6, 6)], [0, 0, 1]])
-    dist = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.03, 0.03), rng.uniform(-5e-4, 5e-4),
-                     rng.uniform(-5e-4, 5e-4), 0.0])
+    K = np.array(
+        [
+            [f, 0, WIDTH_PX / 2 + rng.uniform(-6, 6)],
+            [0, f * rng.uniform(0.998, 1.002), HEIGHT_PX / 2 + rng.uniform(-6, 6)],
+            [0, 0, 1],
+        ]
+    )
+    dist = np.array(
+        [rng.uniform(-0.06, 0.06), rng.uniform(-0.03, 0.03), rng.uniform(-5e-4, 5e-4), rng.uniform(-5e-4, 5e-4), 0.0]
+    )
     eye = np.asarray(CAMERA_EYE_M) + rng.uniform(-0.02, 0.02, 3)
     target = np.asarray(CAMERA_TARGET_M) + rng.uniform(-0.015, 0.015, 3)
     roll = rng.uniform(-0.03, 0.03)
@@ -367,27 +381,41 @@ def settle_ropes(materials: list[RopeMaterial], grasp: GripperPlane = GripperPla
     """World particles (E, 40, 3) of each material held at particle 9 by the clamp at ``grasp``."""
     specs = [HangSpec(m, INPUT_PARTICLES, INPUT_GRASP, 0.0, SEGMENT_LENGTH_M) for m in materials]
     local = settle_hanging(specs)
-    rel = local - local[:, INPUT_GRASP:INPUT_GRASP + 1]
+    rel = local - local[:, INPUT_GRASP : INPUT_GRASP + 1]
     # sim.statics hangs the rope in the world x-z plane; place that plane on the grasp's
-    return (np.asarray(grasp.origin_m) + rel[..., :1] * grasp.x_axis + rel[..., 1:2] * np.asarray(grasp.normal)
-            + rel[..., 2:3] * np.array([0.0, 0.0, 1.0]))
+    return (
+        np.asarray(grasp.origin_m)
+        + rel[..., :1] * grasp.x_axis
+        + rel[..., 1:2] * np.asarray(grasp.normal)
+        + rel[..., 2:3] * np.array([0.0, 0.0, 1.0])
+    )
 
 
-def sample_scene(rng: np.random.Generator, rope_positions_m: np.ndarray | None,
-                 grasp: GripperPlane = GripperPlane()) -> Scene:
+def sample_scene(
+    rng: np.random.Generator, rope_positions_m: np.ndarray | None, grasp: GripperPlane = GripperPlane()
+) -> Scene:
     """Random look around a given rope: colour, thickness, ring pose, light, blur, noise, clutter."""
     hue = rng.uniform(0, 1)
     rgb = colorsys.hsv_to_rgb(hue, rng.uniform(0.6, 0.95), rng.uniform(0.55, 0.95))
     centre = tuple(float(rng.uniform(*r)) for r in RING_CENTRE_RANGE_M)
     ring = Ring(centre_m=centre, angle_rad=float(rng.uniform(-np.pi, np.pi)))
     light = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-1.0, -0.5), rng.uniform(0.2, 0.9)])
-    return Scene(rope_positions_m, float(rng.uniform(*ROPE_RADIUS_RANGE_M)), tuple(float(c) for c in rgb), ring,
-                 grasp=grasp, light_dir=tuple(light), ambient=float(rng.uniform(0.35, 0.55)),
-                 diffuse=float(rng.uniform(0.45, 0.7)), specular=float(rng.uniform(0.05, 0.25)),
-                 gradient=tuple(float(x) for x in rng.uniform(-0.3, 0.3, 2)),
-                 white_balance=tuple(float(x) for x in rng.uniform(0.92, 1.08, 3)),
-                 blur_px=float(rng.uniform(0.5, 1.4)), noise=float(rng.uniform(1.5, 5.0)),
-                 clutter_seed=int(rng.integers(2 ** 31)))
+    return Scene(
+        rope_positions_m,
+        float(rng.uniform(*ROPE_RADIUS_RANGE_M)),
+        tuple(float(c) for c in rgb),
+        ring,
+        grasp=grasp,
+        light_dir=tuple(light),
+        ambient=float(rng.uniform(0.35, 0.55)),
+        diffuse=float(rng.uniform(0.45, 0.7)),
+        specular=float(rng.uniform(0.05, 0.25)),
+        gradient=tuple(float(x) for x in rng.uniform(-0.3, 0.3, 2)),
+        white_balance=tuple(float(x) for x in rng.uniform(0.92, 1.08, 3)),
+        blur_px=float(rng.uniform(0.5, 1.4)),
+        noise=float(rng.uniform(1.5, 5.0)),
+        clutter_seed=int(rng.integers(2**31)),
+    )
 
 
 def ground_truth(scene: Scene, material: RopeMaterial, label_per_m: float) -> dict:
@@ -400,17 +428,31 @@ def ground_truth(scene: Scene, material: RopeMaterial, label_per_m: float) -> di
         "observed_points_m": plane[INPUT_FIRST:].round(6).tolist(),
         "observed_points_0based": [INPUT_FIRST, INPUT_PARTICLES - 1],
         "flexibility_label_per_m": float(label_per_m),
-        "material": {"bend_stiffness_nm2": material.bend_stiffness_nm2,
-                     "linear_density_kg_per_m": material.linear_density_kg_per_m},
-        "ring": {"centre_m": list(scene.ring.centre_m), "angle_rad": scene.ring.angle_rad,
-                 "inner_radius_m": scene.ring.inner_radius_m, "outer_radius_m": scene.ring.outer_radius_m,
-                 "depth_m": scene.ring.depth_m},
+        "material": {
+            "bend_stiffness_nm2": material.bend_stiffness_nm2,
+            "linear_density_kg_per_m": material.linear_density_kg_per_m,
+        },
+        "ring": {
+            "centre_m": list(scene.ring.centre_m),
+            "angle_rad": scene.ring.angle_rad,
+            "inner_radius_m": scene.ring.inner_radius_m,
+            "outer_radius_m": scene.ring.outer_radius_m,
+            "depth_m": scene.ring.depth_m,
+        },
         "gripper": {"origin_m": list(scene.grasp.origin_m), "normal": list(scene.grasp.normal)},
-        "appearance": {"rope_radius_m": scene.rope_radius_m, "rope_rgb": list(scene.rope_rgb),
-                       "light_dir": list(scene.light_dir), "ambient": scene.ambient, "diffuse": scene.diffuse,
-                       "specular": scene.specular, "gradient": list(scene.gradient),
-                       "white_balance": list(scene.white_balance), "blur_px": scene.blur_px, "noise": scene.noise,
-                       "clutter_seed": scene.clutter_seed},
+        "appearance": {
+            "rope_radius_m": scene.rope_radius_m,
+            "rope_rgb": list(scene.rope_rgb),
+            "light_dir": list(scene.light_dir),
+            "ambient": scene.ambient,
+            "diffuse": scene.diffuse,
+            "specular": scene.specular,
+            "gradient": list(scene.gradient),
+            "white_balance": list(scene.white_balance),
+            "blur_px": scene.blur_px,
+            "noise": scene.noise,
+            "clutter_seed": scene.clutter_seed,
+        },
     }
 
 
@@ -418,17 +460,29 @@ def scene_from_truth(truth: dict) -> Scene:
     """The Scene a ground-truth JSON describes (to re-render a frame, or a variant of it)."""
     a = truth["appearance"]
     ring = truth["ring"]
-    return Scene(np.asarray(truth["particles_world_m"]), a["rope_radius_m"], tuple(a["rope_rgb"]),
-                 Ring(tuple(ring["centre_m"]), ring["angle_rad"], ring["inner_radius_m"], ring["outer_radius_m"],
-                      ring["depth_m"]),
-                 grasp=GripperPlane(tuple(truth["gripper"]["origin_m"]), tuple(truth["gripper"]["normal"])),
-                 light_dir=tuple(a["light_dir"]), ambient=a["ambient"], diffuse=a["diffuse"], specular=a["specular"],
-                 gradient=tuple(a["gradient"]), white_balance=tuple(a["white_balance"]), blur_px=a["blur_px"],
-                 noise=a["noise"], clutter_seed=a["clutter_seed"])
+    return Scene(
+        np.asarray(truth["particles_world_m"]),
+        a["rope_radius_m"],
+        tuple(a["rope_rgb"]),
+        Ring(
+            tuple(ring["centre_m"]), ring["angle_rad"], ring["inner_radius_m"], ring["outer_radius_m"], ring["depth_m"]
+        ),
+        grasp=GripperPlane(tuple(truth["gripper"]["origin_m"]), tuple(truth["gripper"]["normal"])),
+        light_dir=tuple(a["light_dir"]),
+        ambient=a["ambient"],
+        diffuse=a["diffuse"],
+        specular=a["specular"],
+        gradient=tuple(a["gradient"]),
+        white_balance=tuple(a["white_balance"]),
+        blur_px=a["blur_px"],
+        noise=a["noise"],
+        clutter_seed=a["clutter_seed"],
+    )
 
 
-def render_dataset(out_dir, count: int, seed: int, jpeg_quality: int = 85, backgrounds: bool = False,
-                   progress=None) -> list[pathlib.Path]:
+def render_dataset(
+    out_dir, count: int, seed: int, jpeg_quality: int = 85, backgrounds: bool = False, progress=None
+) -> list[pathlib.Path]:
     """Render ``count`` frames with ground truth into ``out_dir``; returns the image paths.
 
     Writes ``camera.yml`` (one camera per folder, drawn from ``seed``), ``frame_NNN.jpg`` and

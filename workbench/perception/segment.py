@@ -55,8 +55,11 @@ class SegmentConfig:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"segmentation method {self.method!r} is unknown; choose one of {METHODS}")
-        for name, (lo, hi), top in (("hue_range", self.hue_range, 180), ("saturation_range", self.saturation_range, 255),
-                                    ("value_range", self.value_range, 255)):
+        for name, (lo, hi), top in (
+            ("hue_range", self.hue_range, 180),
+            ("saturation_range", self.saturation_range, 255),
+            ("value_range", self.value_range, 255),
+        ):
             if not (0 <= lo <= top and 0 <= hi <= top):
                 raise ValueError(f"{name} = {(lo, hi)} must lie in [0, {top}]")
             if name != "hue_range" and lo > hi:
@@ -95,14 +98,19 @@ def color_mask(image_bgr: np.ndarray, config: SegmentConfig) -> np.ndarray:
 def difference_mask(image_bgr: np.ndarray, background_bgr: np.ndarray, config: SegmentConfig) -> np.ndarray:
     """Raw background-difference mask (uint8 0/255) before morphology."""
     if background_bgr is None:
-        raise ValueError("segmentation method 'background' needs a background frame of the empty scene "
-                         "(same camera pose); pass background_bgr or use method 'color'")
+        raise ValueError(
+            "segmentation method 'background' needs a background frame of the empty scene "
+            "(same camera pose); pass background_bgr or use method 'color'"
+        )
     if background_bgr.shape != image_bgr.shape:
-        raise ValueError(f"background frame is {background_bgr.shape[1]} x {background_bgr.shape[0]} px but the image is "
-                         f"{image_bgr.shape[1]} x {image_bgr.shape[0]} px; use a background taken with the same camera")
+        raise ValueError(
+            f"background frame is {background_bgr.shape[1]} x {background_bgr.shape[0]} px but the image is "
+            f"{image_bgr.shape[1]} x {image_bgr.shape[0]} px; use a background taken with the same camera"
+        )
     if config.difference_blur_px > 0.0:
-        signed = cv2.GaussianBlur(image_bgr.astype(np.float32) - background_bgr.astype(np.float32), (0, 0),
-                                  config.difference_blur_px)
+        signed = cv2.GaussianBlur(
+            image_bgr.astype(np.float32) - background_bgr.astype(np.float32), (0, 0), config.difference_blur_px
+        )
         diff = np.abs(signed).max(axis=2)
         return ((diff > config.difference_threshold) * 255).astype(np.uint8)
     b, g, r = cv2.split(cv2.absdiff(image_bgr, background_bgr))
@@ -110,8 +118,9 @@ def difference_mask(image_bgr: np.ndarray, background_bgr: np.ndarray, config: S
     return cv2.threshold(diff, config.difference_threshold, 255, cv2.THRESH_BINARY)[1]
 
 
-def segment_rope(image_bgr: np.ndarray, config: SegmentConfig = SegmentConfig(),
-                 background_bgr: np.ndarray | None = None) -> np.ndarray:
+def segment_rope(
+    image_bgr: np.ndarray, config: SegmentConfig = SegmentConfig(), background_bgr: np.ndarray | None = None
+) -> np.ndarray:
     """Rope mask (H, W) uint8, 255 = rope, of a BGR uint8 frame (H, W, 3)."""
     image = np.asarray(image_bgr)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:

@@ -46,8 +46,9 @@ class GripperPlane:
 
     def to_plane(self, points_world_m) -> np.ndarray:
         """World points (n, 3) [m] -> plane [x, z] (n, 2) [m], origin at the grasp (eq. (1))."""
-        return project_to_gripper_plane(np.asarray(points_world_m, float)[None], self.normal,
-                                        np.asarray(self.origin_m)[None])[0]
+        return project_to_gripper_plane(
+            np.asarray(points_world_m, float)[None], self.normal, np.asarray(self.origin_m)[None]
+        )[0]
 
     def to_world(self, points_plane_m) -> np.ndarray:
         """Plane [x, z] (n, 2) [m] -> world points (n, 3) [m] on the plane."""
@@ -55,7 +56,7 @@ class GripperPlane:
         return np.asarray(self.origin_m) + q[:, :1] * self.x_axis + q[:, 1:2] * UP
 
     @classmethod
-    def from_file(cls, path) -> "GripperPlane":
+    def from_file(cls, path) -> GripperPlane:
         """Read optional ``gripper_origin_m`` / ``gripper_normal`` (1x3) from a FileStorage file;
         missing nodes keep the defaults."""
         fs = open_storage(path)
@@ -80,7 +81,8 @@ def check_plane_in_front(camera: Camera, plane: GripperPlane) -> None:
         raise GripperPlaneBehindCamera(
             f"the gripper plane's grasp point {plane.origin_m} m is {-z:.3f} m behind the camera; check the "
             "extrinsics: T_world_camera is the camera pose (camera -> world), cv2.solvePnP gives the inverse "
-            "T_camera_world")
+            "T_camera_world"
+        )
 
 
 def unproject_to_plane(camera: Camera, uv_px, plane: GripperPlane) -> np.ndarray:
@@ -100,7 +102,8 @@ def unproject_to_plane(camera: Camera, uv_px, plane: GripperPlane) -> np.ndarray
         raise GripperPlaneBehindCamera(
             f"{int(bad.sum())} of {len(t)} rope pixels' rays meet the gripper plane (normal {plane.normal}) behind "
             "the camera or not at all; the camera must look at the plane's front: check the extrinsics and the "
-            "gripper_normal in the calibration file")
+            "gripper_normal in the calibration file"
+        )
     return o + t[:, None] * d
 
 
@@ -118,8 +121,10 @@ def resample_polyline(points_m, spacing_m: float, count: int, tolerance_m: float
         p = np.vstack([p, p[-1] + (need - s[-1]) * last])
         s = np.append(s, need)
     if s[-1] < need - 1e-9:
-        raise RopeTooShort(f"the visible rope is {100 * s[-1]:.1f} cm long from the grasp but the estimator needs "
-                           f"{100 * need:.1f} cm ({count} particles at {100 * spacing_m:.1f} cm); make sure the whole "
-                           "rope is in view and not occluded")
+        raise RopeTooShort(
+            f"the visible rope is {100 * s[-1]:.1f} cm long from the grasp but the estimator needs "
+            f"{100 * need:.1f} cm ({count} particles at {100 * spacing_m:.1f} cm); make sure the whole "
+            "rope is in view and not occluded"
+        )
     targets = spacing_m * np.arange(count)
     return np.stack([np.interp(targets, s, p[:, k]) for k in range(p.shape[1])], axis=1)

@@ -37,9 +37,15 @@ PAPER_RING = dict(inner_radius_m=0.01, outer_radius_m=0.04, depth_m=0.04)
 CAMERA_FROM_TASK_M = np.array([0.34, 0.0, 0.57])
 """Task frame -> camera world frame: puts the task's nominal ring (0.20, 0, 0.30) where the renderer's
 rings are (x 0.49-0.59, z 0.82-0.92), right of the rope held at the estimation grasp (0, 0, 1)."""
-DLO_RGB = {"wire_rope": (0.62, 0.62, 0.66), "rubber_rope": (0.12, 0.12, 0.14), "thick_nylon": (0.92, 0.88, 0.78),
-           "medium_nylon": (0.10, 0.35, 0.85), "thin_nylon": (0.95, 0.55, 0.10), "soaked_thin_nylon": (0.55, 0.30, 0.10),
-           "silk": (0.85, 0.10, 0.15)}
+DLO_RGB = {
+    "wire_rope": (0.62, 0.62, 0.66),
+    "rubber_rope": (0.12, 0.12, 0.14),
+    "thick_nylon": (0.92, 0.88, 0.78),
+    "medium_nylon": (0.10, 0.35, 0.85),
+    "thin_nylon": (0.95, 0.55, 0.10),
+    "soaked_thin_nylon": (0.55, 0.30, 0.10),
+    "silk": (0.85, 0.10, 0.15),
+}
 """Albedo of each DLO in the rendered frames (so that a contact sheet tells them apart)."""
 TABLE_ROPE_NOISE_M = 0.001
 """Observation noise (sigma per coordinate) of the rope lying on the table as the policy sees it:
@@ -93,9 +99,13 @@ class TrialScene:
 
     def env_scene(self) -> dict:
         """The scene as ``sim.env.DLOInsertionEnv.set_scenes`` takes it (one environment)."""
-        return {"ring_centre_m": np.array([self.ring.centre_m]), "ring_angle_rad": np.array([self.ring.angle_rad]),
-                "ring_radius_m": np.array([self.ring.inner_radius_m]), "materials": [self.material],
-                "head_x_m": np.array([self.head_x_m])}
+        return {
+            "ring_centre_m": np.array([self.ring.centre_m]),
+            "ring_angle_rad": np.array([self.ring.angle_rad]),
+            "ring_radius_m": np.array([self.ring.inner_radius_m]),
+            "materials": [self.material],
+            "head_x_m": np.array([self.head_x_m]),
+        }
 
 
 def sample_scene(dlo: str, angle_deg: float, seed: int, task: TaskConfig = TaskConfig()) -> TrialScene:
@@ -131,10 +141,16 @@ def render_estimation_frame(scene: TrialScene, held_rope_m: np.ndarray):
     rng = np.random.default_rng([scene.seed, 1])
     camera = sample_camera(rng)
     look = sample_look(rng, held_rope_m)
-    look = dataclasses.replace(look, ring=ring_in_camera_world(scene.ring), rope_rgb=DLO_RGB.get(scene.dlo, look.rope_rgb),
-                               rope_radius_m=float(np.clip(scene.material.radius_m, 0.0015, 0.004)))
+    look = dataclasses.replace(
+        look,
+        ring=ring_in_camera_world(scene.ring),
+        rope_rgb=DLO_RGB.get(scene.dlo, look.rope_rgb),
+        rope_radius_m=float(np.clip(scene.material.radius_m, 0.0015, 0.004)),
+    )
     renderer = Renderer(camera)
-    background = renderer.render(dataclasses.replace(look, rope_positions_m=None), np.random.default_rng([scene.seed, 3]))
+    background = renderer.render(
+        dataclasses.replace(look, rope_positions_m=None), np.random.default_rng([scene.seed, 3])
+    )
     return renderer.render(look, rng), background, camera
 
 

@@ -46,8 +46,12 @@ class BridgeCell:
 
 
 def grid_scenes(dlos, angles_deg, trials: int, seed: int) -> list[TrialScene]:
-    return [sample_scene(dlo, angle, int(np.random.SeedSequence([seed, d, a, k]).generate_state(1)[0]))
-            for d, dlo in enumerate(dlos) for a, angle in enumerate(angles_deg) for k in range(trials)]
+    return [
+        sample_scene(dlo, angle, int(np.random.SeedSequence([seed, d, a, k]).generate_state(1)[0]))
+        for d, dlo in enumerate(dlos)
+        for a, angle in enumerate(angles_deg)
+        for k in range(trials)
+    ]
 
 
 _WORKER: dict = {}
@@ -73,8 +77,13 @@ def _start_cell(policy_path: str, bridge: BridgeCell, search: bool = False) -> N
     b = spawn_bridge(bridge.args())
     atexit.register(b.stop)
     model = load_policy(policy_path)
-    _WORKER.update(bridge=b, model=model, env=DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), held={},
-                   searcher=make_searcher(model) if search else None)
+    _WORKER.update(
+        bridge=b,
+        model=model,
+        env=DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)),
+        held={},
+        searcher=make_searcher(model) if search else None,
+    )
 
 
 def _held_rope(dlo: str, cache: dict) -> np.ndarray:
@@ -87,13 +96,29 @@ def _held_rope(dlo: str, cache: dict) -> np.ndarray:
 
 def _cell_trial(scene: TrialScene) -> TrialResult:
     w = _WORKER
-    return run_trial(scene, w["model"], (w["bridge"].endpoint, w["bridge"].state_endpoint), w["env"],
-                     _held_rope(scene.dlo, w["held"]), searcher=w["searcher"])
+    return run_trial(
+        scene,
+        w["model"],
+        (w["bridge"].endpoint, w["bridge"].state_endpoint),
+        w["env"],
+        _held_rope(scene.dlo, w["held"]),
+        searcher=w["searcher"],
+    )
 
 
-def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, trials: int = 10, seed: int = 0,
-             cells: int = 6, bridge: BridgeCell = BridgeCell(), progress=None, judge=None,
-             search: bool = False) -> dict:
+def run_grid(
+    model,
+    policy_path,
+    dlos=PAPER_DLOS,
+    angles_deg=PAPER_ANGLES_DEG,
+    trials: int = 10,
+    seed: int = 0,
+    cells: int = 6,
+    bridge: BridgeCell = BridgeCell(),
+    progress=None,
+    judge=None,
+    search: bool = False,
+) -> dict:
     """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after
     each. Several simulated cells run in processes of their own (``_start_cell``); one cell (a real
     arm, whose ``judge`` is the operator at this keyboard) runs here. ``search``: the twin search
@@ -120,14 +145,26 @@ def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, t
         searcher = make_searcher(model) if search else None
         try:
             for scene in scenes:
-                finished(run_trial(scene, model, (b.endpoint, b.state_endpoint), env, _held_rope(scene.dlo, held),
-                                   judge=judge, searcher=searcher))
+                finished(
+                    run_trial(
+                        scene,
+                        model,
+                        (b.endpoint, b.state_endpoint),
+                        env,
+                        _held_rope(scene.dlo, held),
+                        judge=judge,
+                        searcher=searcher,
+                    )
+                )
         finally:
             b.stop()
     else:
-        with concurrent.futures.ProcessPoolExecutor(cells, mp_context=multiprocessing.get_context("spawn"),
-                                                    initializer=_start_cell,
-                                                    initargs=(str(policy_path), bridge, search)) as pool:
+        with concurrent.futures.ProcessPoolExecutor(
+            cells,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_cell,
+            initargs=(str(policy_path), bridge, search),
+        ) as pool:
             futures = {pool.submit(_cell_trial, scene): k for k, scene in enumerate(scenes)}
             try:
                 for f in concurrent.futures.as_completed(futures):
@@ -138,9 +175,12 @@ def run_grid(model, policy_path, dlos=PAPER_DLOS, angles_deg=PAPER_ANGLES_DEG, t
                 raise
     by_scene = {(r.scene.dlo, r.scene.angle_deg, r.scene.seed): r for r in results}
     paired = [(by_scene[(s.dlo, s.angle_deg, s.seed)], t) for s, t in zip(scenes, truth)]
-    return {"rows": table_rows(paired, dlos, angles_deg),
-            "trials": [r.as_dict() | {"ground_truth_success": bool(t["success"])} for r, t in paired],
-            "results": [r for r, _ in paired], "cells": cells}
+    return {
+        "rows": table_rows(paired, dlos, angles_deg),
+        "trials": [r.as_dict() | {"ground_truth_success": bool(t["success"])} for r, t in paired],
+        "results": [r for r, _ in paired],
+        "cells": cells,
+    }
 
 
 def table_rows(finished, dlos, angles_deg) -> list[dict]:
@@ -153,16 +193,23 @@ def table_rows(finished, dlos, angles_deg) -> list[dict]:
                 continue
             dist = [r.avg_distance_cm for r, _ in cell if r.avg_distance_cm is not None]
             stages = collections.Counter(r.failed_stage for r, _ in cell if r.failed_stage)
-            rows.append({"dlo": dlo, "angle_deg": angle, "trials": len(cell),
-                         "successes": sum(r.success for r, _ in cell),
-                         "avg_distance_cm": float(np.mean(dist)) if dist else None,
-                         "failures_by_stage": {s: stages[s] for s in STAGES if stages[s]},
-                         "ground_truth_successes": sum(bool(t["success"]) for _, t in cell)})
+            rows.append(
+                {
+                    "dlo": dlo,
+                    "angle_deg": angle,
+                    "trials": len(cell),
+                    "successes": sum(r.success for r, _ in cell),
+                    "avg_distance_cm": float(np.mean(dist)) if dist else None,
+                    "failures_by_stage": {s: stages[s] for s in STAGES if stages[s]},
+                    "ground_truth_successes": sum(bool(t["success"]) for _, t in cell),
+                }
+            )
     return rows
 
 
 def summary(rows: list[dict]) -> dict:
     """Success overall and per angle, the ground truth's, the loss between them, the stage that failed most."""
+
     def rate(key, sel):
         n = sum(r["trials"] for r in sel)
         return 100.0 * sum(r[key] for r in sel) / n if n else float("nan")
@@ -174,13 +221,23 @@ def summary(rows: list[dict]) -> dict:
     for angle in sorted({r["angle_deg"] for r in rows}):
         sel = [r for r in rows if r["angle_deg"] == angle]
         dist = [r["avg_distance_cm"] * r["trials"] for r in sel if r["avg_distance_cm"] is not None]
-        by_angle[angle] = {"success_pct": rate("successes", sel), "ground_truth_success_pct": rate("ground_truth_successes", sel),
-                           "avg_distance_cm": sum(dist) / sum(r["trials"] for r in sel if r["avg_distance_cm"] is not None)
-                           if dist else None}
+        by_angle[angle] = {
+            "success_pct": rate("successes", sel),
+            "ground_truth_success_pct": rate("ground_truth_successes", sel),
+            "avg_distance_cm": sum(dist) / sum(r["trials"] for r in sel if r["avg_distance_cm"] is not None)
+            if dist
+            else None,
+        }
     success, truth = rate("successes", rows), rate("ground_truth_successes", rows)
-    return {"success_pct": success, "ground_truth_success_pct": truth, "perception_to_execution_loss_pct": truth - success,
-            "by_angle": by_angle, "most_failed_stage": stages.most_common(1)[0][0] if stages else None,
-            "failures_by_stage": dict(stages), "paper_rand_success_pct": PAPER_RAND_SUCCESS}
+    return {
+        "success_pct": success,
+        "ground_truth_success_pct": truth,
+        "perception_to_execution_loss_pct": truth - success,
+        "by_angle": by_angle,
+        "most_failed_stage": stages.most_common(1)[0][0] if stages else None,
+        "failures_by_stage": dict(stages),
+        "paper_rand_success_pct": PAPER_RAND_SUCCESS,
+    }
 
 
 def table_markdown(rows: list[dict], theta: str = "rand") -> str:
@@ -195,22 +252,36 @@ def table_markdown(rows: list[dict], theta: str = "rand") -> str:
     def cells(values):
         return " | ".join(f"{v[0]} | {v[1]}" for v in values)
 
-    ours = [(f"{s['by_angle'][a]['success_pct']:.0f}",
-             "" if s["by_angle"][a]["avg_distance_cm"] is None else f"{s['by_angle'][a]['avg_distance_cm']:.2f}")
-            for a in angles]
+    ours = [
+        (
+            f"{s['by_angle'][a]['success_pct']:.0f}",
+            "" if s["by_angle"][a]["avg_distance_cm"] is None else f"{s['by_angle'][a]['avg_distance_cm']:.2f}",
+        )
+        for a in angles
+    ]
     truth = [(f"{s['by_angle'][a]['ground_truth_success_pct']:.0f}", "") for a in angles]
     lines.append(f"| this trial grid ({theta} θ policy) | {cells(ours)} | {s['success_pct']:.1f} |")
-    lines.append(f"| same scenes, ground truth, simulated primitive | {cells(truth)} | {s['ground_truth_success_pct']:.1f} |")
+    lines.append(
+        f"| same scenes, ground truth, simulated primitive | {cells(truth)} | {s['ground_truth_success_pct']:.1f} |"
+    )
     pp = [(str(paper[a][0]), str(paper[a][1])) if a in paper else ("", "") for a in angles]
-    lines.append(f"| paper, real robot (Table III, {theta} θ) | {cells(pp)} | "
-                 f"{PAPER_RAND_SUCCESS:.2f} |" if theta == "rand" else f"| paper (Table III, {theta} θ) | {cells(pp)} | |")
-    lines += ["", "| DLO | angle (°) | trials | successes | avg. dis. (cm) | ground truth successes | failures by stage |",
-              "|---|---|---|---|---|---|---|"]
+    lines.append(
+        f"| paper, real robot (Table III, {theta} θ) | {cells(pp)} | {PAPER_RAND_SUCCESS:.2f} |"
+        if theta == "rand"
+        else f"| paper (Table III, {theta} θ) | {cells(pp)} | |"
+    )
+    lines += [
+        "",
+        "| DLO | angle (°) | trials | successes | avg. dis. (cm) | ground truth successes | failures by stage |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         d = "" if r["avg_distance_cm"] is None else f"{r['avg_distance_cm']:.2f}"
         f = ", ".join(f"{k} {v}" for k, v in r["failures_by_stage"].items())
-        lines.append(f"| {r['dlo'].replace('_', ' ')} | {r['angle_deg']:.0f} | {r['trials']} | {r['successes']} | {d} | "
-                     f"{r['ground_truth_successes']} | {f} |")
+        lines.append(
+            f"| {r['dlo'].replace('_', ' ')} | {r['angle_deg']:.0f} | {r['trials']} | {r['successes']} | {d} | "
+            f"{r['ground_truth_successes']} | {f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -229,10 +300,22 @@ def contact_sheet(results: list[TrialResult], path, columns: int | None = None, 
     sheet = np.full((rows * (h + 22), columns * w, 3), 255, np.uint8)
     for i, key in enumerate(keys):
         r = firsts[key]
-        tile = np.full((h, w, 3), 200, np.uint8) if r.frame is None else cv2.resize(r.frame, (w, h), interpolation=cv2.INTER_AREA)
+        tile = (
+            np.full((h, w, 3), 200, np.uint8)
+            if r.frame is None
+            else cv2.resize(r.frame, (w, h), interpolation=cv2.INTER_AREA)
+        )
         y, x = (i // columns) * (h + 22), (i % columns) * w
-        sheet[y:y + h, x:x + w] = tile
+        sheet[y : y + h, x : x + w] = tile
         verdict = "inserted" if r.success else (r.failed_stage or "failed")
-        cv2.putText(sheet, f"{key[0].replace('_', ' ')} {key[1]:.0f} deg: {verdict}", (x + 4, y + h + 16),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            sheet,
+            f"{key[0].replace('_', ' ')} {key[1]:.0f} deg: {verdict}",
+            (x + 4, y + h + 16),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.45,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
     cv2.imwrite(str(path), sheet)

@@ -72,11 +72,20 @@ class TrialResult:
     timings_s: dict = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        return {"dlo": self.scene.dlo, "angle_deg": self.scene.angle_deg, "seed": self.scene.seed,
-                "success": self.success, "avg_distance_cm": self.avg_distance_cm, "failed_stage": self.failed_stage,
-                "reason": self.reason, "perceived": self.perceived, "action": self.action,
-                "executed_s": self.executed_s, "state_rate_hz": self.state_rate_hz,
-                "timings_s": {k: round(v, 3) for k, v in self.timings_s.items()}}
+        return {
+            "dlo": self.scene.dlo,
+            "angle_deg": self.scene.angle_deg,
+            "seed": self.scene.seed,
+            "success": self.success,
+            "avg_distance_cm": self.avg_distance_cm,
+            "failed_stage": self.failed_stage,
+            "reason": self.reason,
+            "perceived": self.perceived,
+            "action": self.action,
+            "executed_s": self.executed_s,
+            "state_rate_hz": self.state_rate_hz,
+            "timings_s": {k: round(v, 3) for k, v in self.timings_s.items()},
+        }
 
 
 # ---- 1. perception -----------------------------------------------------------------------------
@@ -93,8 +102,7 @@ def perceive_scene(scene: TrialScene, held_rope_m: np.ndarray, keep_frame=None) 
     if keep_frame is not None:
         keep_frame(image)
     try:
-        result = perceive(image, camera, PerceptionConfig(segment=segmentation()),
-                          background_bgr=background)
+        result = perceive(image, camera, PerceptionConfig(segment=segmentation()), background_bgr=background)
     except PerceptionError as exc:
         raise TrialRefused("perception", f"{type(exc).__name__}: {exc}") from exc
     overlay = image.copy()
@@ -109,8 +117,15 @@ def perceive_scene(scene: TrialScene, held_rope_m: np.ndarray, keep_frame=None) 
 
 
 # ---- 2. policy ---------------------------------------------------------------------------------
-def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: PrimitiveConfig, frame_dt_s: float,
-           searcher=None, seed: int = 0):
+def decide(
+    model,
+    perceived: dict,
+    table_rope_observed_m: np.ndarray,
+    config: PrimitiveConfig,
+    frame_dt_s: float,
+    searcher=None,
+    seed: int = 0,
+):
     """The primitive chosen from what was perceived: the policy's action, or with ``searcher`` (a
     ``models.twin_search.TwinSearch``) the twin search's, which starts from it."""
     from models.insertion_policy import observes_flexibility
@@ -120,17 +135,31 @@ def decide(model, perceived: dict, table_rope_observed_m: np.ndarray, config: Pr
     if searcher is not None:
         from models.twin_search import Knowledge
 
-        decision = searcher.decide(Knowledge(np.asarray(table_rope_observed_m), np.asarray(ring.centre_m, dtype=float),
-                                             float(ring.angle_rad), float(ring.inner_radius_m), float(f)), seed=seed)
+        decision = searcher.decide(
+            Knowledge(
+                np.asarray(table_rope_observed_m),
+                np.asarray(ring.centre_m, dtype=float),
+                float(ring.angle_rad),
+                float(ring.inner_radius_m),
+                float(f),
+            ),
+            seed=seed,
+        )
         if decision.action is None:
             raise TrialRefused("policy", "the twin search found no candidate the arm can plan")
         action = np.asarray(decision.action, dtype=float).reshape(1, -1)
     else:
-        obs = observation(table_rope_observed_m[None], np.array([ring.centre_m]), np.array([ring.angle_rad]),
-                          np.array([ring.inner_radius_m]), None if f is None else np.array([f]))
+        obs = observation(
+            table_rope_observed_m[None],
+            np.array([ring.centre_m]),
+            np.array([ring.angle_rad]),
+            np.array([ring.inner_radius_m]),
+            None if f is None else np.array([f]),
+        )
         action = np.asarray(model.predict(obs, deterministic=True)[0], dtype=float).reshape(1, -1)
-    grasp, poses, decoded = primitive_trajectory(action, table_rope_observed_m[None], np.array([ring.centre_m]),
-                                                 np.array([ring.angle_rad]), frame_dt_s, config)
+    grasp, poses, decoded = primitive_trajectory(
+        action, table_rope_observed_m[None], np.array([ring.centre_m]), np.array([ring.angle_rad]), frame_dt_s, config
+    )
     return action[0], int(grasp[0]), decoded["start_pose"][0], decoded["end_pose"][0]
 
 
@@ -182,8 +211,16 @@ def home_arm(endpoint: str, timeout_s: float = 30.0) -> None:
         raise TrialRefused("execution", f"homing {final.motion['state']}: {final.motion.get('error')}")
 
 
-def plan_and_execute(endpoint: str, state_endpoint: str, grasp_point_m, start_pose, end_pose, lift_height_m: float,
-                     ring, timeout_s: float = 60.0) -> tuple[Recording, float]:
+def plan_and_execute(
+    endpoint: str,
+    state_endpoint: str,
+    grasp_point_m,
+    start_pose,
+    end_pose,
+    lift_height_m: float,
+    ring,
+    timeout_s: float = 60.0,
+) -> tuple[Recording, float]:
     """Plan (refusal -> ``plan``), execute while recording the state stream, wait for the end
     (anything but success -> ``execution``). Returns the recording of this motion and its duration.
     ``ring``: the obstacle, a ``RingMessage`` (``workbench.bridge_messages.ring_message``) or its JSON."""
@@ -217,15 +254,18 @@ def plan_and_execute(endpoint: str, state_endpoint: str, grasp_point_m, start_po
             stop.set()
             recorder.join()
         if final.motion["state"] != "succeeded":
-            raise TrialRefused("execution", f"motion {final.motion['state']}: {final.motion.get('error') or final.last_error}")
+            raise TrialRefused(
+                "execution", f"motion {final.motion['state']}: {final.motion.get('error') or final.last_error}"
+            )
     keep = [k for k, m in enumerate(recording.motion_id) if m == motion_id]
     rec = Recording(*([getattr(recording, f)[k] for k in keep] for f in ("t_s", "tcp_sim", "step", "motion_id")))
     return rec, preview.duration_s
 
 
 # ---- 5. the rope follows what the arm did ---------------------------------------------------------
-def clamp_trajectory(recording: Recording, grasped_particle_m: np.ndarray, frame_dt_s: float,
-                     hold_s: float = HOLD_S) -> tuple[np.ndarray, float]:
+def clamp_trajectory(
+    recording: Recording, grasped_particle_m: np.ndarray, frame_dt_s: float, hold_s: float = HOLD_S
+) -> tuple[np.ndarray, float]:
     """Task clamp poses (F + 1, 4) at the simulator's frame rate from the executed TCP stream, from
     the first sample of the lift (the hand has closed on the rope) to the end of the motion, then
     ``hold_s`` at the last pose; and the stream's rate [Hz] over that span.
@@ -238,7 +278,9 @@ def clamp_trajectory(recording: Recording, grasped_particle_m: np.ndarray, frame
     steps = np.asarray(recording.step)
     held = np.flatnonzero(np.isin(steps, ROPE_STEPS))
     if held.size < 2:
-        raise TrialRefused("rope", "the state stream has no samples of the hand holding the rope (lift/transfer/insert)")
+        raise TrialRefused(
+            "rope", "the state stream has no samples of the hand holding the rope (lift/transfer/insert)"
+        )
     first = held[0]
     t = np.asarray(recording.t_s)[first:] - recording.t_s[first]
     tcp = np.asarray(recording.tcp_sim, dtype=float)[first:]
@@ -246,7 +288,9 @@ def clamp_trajectory(recording: Recording, grasped_particle_m: np.ndarray, frame
         raise TrialRefused("rope", "the recorded motion has no duration")
     rate = (len(t) - 1) / t[-1]
     if rate < MIN_STATE_RATE_HZ:
-        raise TrialRefused("rope", f"state stream at {rate:.0f} Hz, below the {MIN_STATE_RATE_HZ:.0f} Hz the rope needs")
+        raise TrialRefused(
+            "rope", f"state stream at {rate:.0f} Hz, below the {MIN_STATE_RATE_HZ:.0f} Hz the rope needs"
+        )
     frames = np.arange(0.0, t[-1], frame_dt_s)
     sampled = np.stack([np.interp(frames, t, tcp[:, k]) for k in range(4)], axis=1)
     offset_hand = rot_y(tcp[0, 3]).T @ (np.asarray(grasped_particle_m, dtype=float) - tcp[0, :3])
@@ -266,8 +310,14 @@ def rope_outcome(env: DLOInsertionEnv, scene: TrialScene, grasp_index: int, clam
     if result.diverged[0]:
         raise TrialRefused("rope", "the simulated rope diverged")
     ring = scene.ring
-    return insertion_metrics(result.positions_m[0], ring.centre_m, ring.angle_rad, ring.inner_radius_m, ring.depth_m,
-                             result.max_stretch_ratio[0])
+    return insertion_metrics(
+        result.positions_m[0],
+        ring.centre_m,
+        ring.angle_rad,
+        ring.inner_radius_m,
+        ring.depth_m,
+        result.max_stretch_ratio[0],
+    )
 
 
 def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout: str = "arm") -> list[dict]:
@@ -277,10 +327,20 @@ def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout
     from sim.primitive import layout_config
 
     observes_f = observes_flexibility(model)
-    env = DLOInsertionEnv(len(scenes), TaskConfig(flexibility="given" if observes_f else "none"),
-                          primitive=layout_config(layout), flexibility_fn=flexibility_fn)
-    merged = {k: (sum((s.env_scene()[k] for s in scenes), []) if k == "materials"
-                  else np.concatenate([s.env_scene()[k] for s in scenes])) for k in scenes[0].env_scene()}
+    env = DLOInsertionEnv(
+        len(scenes),
+        TaskConfig(flexibility="given" if observes_f else "none"),
+        primitive=layout_config(layout),
+        flexibility_fn=flexibility_fn,
+    )
+    merged = {
+        k: (
+            sum((s.env_scene()[k] for s in scenes), [])
+            if k == "materials"
+            else np.concatenate([s.env_scene()[k] for s in scenes])
+        )
+        for k in scenes[0].env_scene()
+    }
     if observes_f:
         merged["flexibility"] = np.asarray(flexibility_fn(merged["materials"]), dtype=float)
     obs = env.set_scenes(merged)
@@ -304,8 +364,16 @@ def operator_judge(scene: TrialScene, ask=input) -> tuple[bool, float | None]:
     return inserted, (None if d is None else (d if inserted else -d))
 
 
-def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInsertionEnv, held_rope_m: np.ndarray,
-              config: PrimitiveConfig = PrimitiveConfig(), judge=None, searcher=None) -> TrialResult:
+def run_trial(
+    scene: TrialScene,
+    model,
+    bridge: tuple[str, str],
+    env: DLOInsertionEnv,
+    held_rope_m: np.ndarray,
+    config: PrimitiveConfig = PrimitiveConfig(),
+    judge=None,
+    searcher=None,
+) -> TrialResult:
     """All stages of one trial on the bridge at ``bridge`` = (command endpoint, state endpoint).
 
     ``judge(scene) -> (inserted, distance_cm or None)`` decides the outcome instead of the simulated
@@ -318,22 +386,28 @@ def run_trial(scene: TrialScene, model, bridge: tuple[str, str], env: DLOInserti
     try:
         perceived, result.frame = perceive_scene(scene, held_rope_m, keep_frame=lambda f: setattr(result, "frame", f))
         ring = perceived["ring"]
-        result.perceived = {"flexibility_per_m": perceived["flexibility_per_m"], "ring_centre_m": list(ring.centre_m),
-                            "ring_angle_deg": math.degrees(ring.angle_rad),
-                            "true_ring_centre_m": list(scene.ring.centre_m), "true_ring_angle_deg": scene.angle_deg}
+        result.perceived = {
+            "flexibility_per_m": perceived["flexibility_per_m"],
+            "ring_centre_m": list(ring.centre_m),
+            "ring_angle_deg": math.degrees(ring.angle_rad),
+            "true_ring_centre_m": list(scene.ring.centre_m),
+            "true_ring_angle_deg": scene.angle_deg,
+        }
         times["perception"] = time.perf_counter() - t0
         env.set_scenes(scene.env_scene())
         table = observed_table_rope(env._start[0], scene.seed)
         try:
-            action, grasp, start, end = decide(model, perceived, table, config, env.timing.frame_dt_s,
-                                               searcher, scene.seed)
+            action, grasp, start, end = decide(
+                model, perceived, table, config, env.timing.frame_dt_s, searcher, scene.seed
+            )
         except ValueError as exc:
             raise TrialRefused("policy", str(exc)) from exc
         result.action = [round(float(a), 4) for a in action]
         times["policy"] = time.perf_counter() - t0 - sum(times.values())
         home_arm(bridge[0])
-        recording, result.executed_s = plan_and_execute(*bridge, table[grasp], start, end, config.lift_height_m,
-                                                        ring_message(ring))
+        recording, result.executed_s = plan_and_execute(
+            *bridge, table[grasp], start, end, config.lift_height_m, ring_message(ring)
+        )
         times["execution"] = time.perf_counter() - t0 - sum(times.values())
         clamp, result.state_rate_hz = clamp_trajectory(recording, env._start[0][grasp], env.timing.frame_dt_s)
         metrics = rope_outcome(env, scene, grasp, clamp)

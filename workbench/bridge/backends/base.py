@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import threading
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -101,7 +101,7 @@ class Backend(ABC):
     def _halt(self) -> None:
         """Begin bringing the arm and gripper to rest at once (called from any thread)."""
 
-    def _recover(self) -> None:
+    def _recover(self) -> None:  # noqa: B027 - optional: most backends have no error state to clear
         """Clear the arm's own error state, if it has one."""
 
     def close(self) -> None:
@@ -140,9 +140,7 @@ class Backend(ABC):
                 n_steps=len(steps),
             )
             status = self._status
-            self._thread = threading.Thread(
-                target=self._run, args=(steps, status), name="bridge-motion", daemon=True
-            )
+            self._thread = threading.Thread(target=self._run, args=(steps, status), name="bridge-motion", daemon=True)
             self._thread.start()
             return status.id
 
@@ -179,9 +177,7 @@ class Backend(ABC):
                     raise MotionStopped()
                 with self._lock:
                     status.step_index = i
-                    status.step_name = step.name if isinstance(step, TimedSegment) else (
-                        f"gripper {step.action}"
-                    )
+                    status.step_name = step.name if isinstance(step, TimedSegment) else (f"gripper {step.action}")
                 if isinstance(step, TimedSegment):
 
                     def report(fraction: float, _base=done, _d=step.duration_s) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -49,8 +49,7 @@ DEFAULT_TORQUE_THRESHOLDS_NM = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
 DEFAULT_FORCE_THRESHOLDS_N = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
 
 
-def braking_distance(v: np.ndarray, a: np.ndarray, a_max: np.ndarray,
-                     j_max: np.ndarray) -> np.ndarray:
+def braking_distance(v: np.ndarray, a: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) -> np.ndarray:
     """Per joint, the signed distance covered braking from velocity ``v`` and acceleration
     ``a`` to rest (zero velocity and acceleration) in the shortest time with |acceleration| <=
     ``a_max`` and |jerk| <= ``j_max``: jerk towards the peak deceleration, hold it, jerk back
@@ -82,9 +81,7 @@ def _import_franky():
     try:
         import franky
     except ImportError:
-        raise RuntimeError(
-            "the franka backend needs franky: pip install franky-control"
-        ) from None
+        raise RuntimeError("the franka backend needs franky: pip install franky-control") from None
     return franky
 
 
@@ -172,8 +169,7 @@ class FrankaBackend(Backend):
         state = self.robot.state
         q, dq, ddq = (np.array(v, dtype=float) for v in (state.q_d, state.dq_d, state.ddq_d))
         factor = self.robot.relative_dynamics_factor
-        distance = braking_distance(dq, ddq, self._a_max * factor.acceleration,
-                                    self._j_max * factor.jerk)
+        distance = braking_distance(dq, ddq, self._a_max * factor.acceleration, self._j_max * factor.jerk)
         # The motion takes over a control cycle or two after this state was read; a target
         # that little further keeps braking from overshooting (and reversing) for it.
         target = q + distance + BRAKE_LATENCY_S * dq
@@ -194,8 +190,11 @@ class FrankaBackend(Backend):
         waypoints, prev = [], first
         for i in idx:
             velocity = None if (at_rest or i == last) else segment.dq[i].tolist()
-            state = (franky.JointState(segment.q[i].tolist()) if velocity is None
-                     else franky.JointState(segment.q[i].tolist(), velocity))
+            state = (
+                franky.JointState(segment.q[i].tolist())
+                if velocity is None
+                else franky.JointState(segment.q[i].tolist(), velocity)
+            )
             ms = int(round((i - prev) * segment.dt * 1000))
             waypoints.append(franky.JointWaypoint(state, minimum_time=franky.Duration(ms)))
             prev = i
@@ -210,21 +209,21 @@ class FrankaBackend(Backend):
             try:
                 self.robot.move(motion, asynchronous=True)
             except Exception as exc:
-                raise BackendFault(
-                    f"franky refused the motion: {type(exc).__name__}: {exc}"
-                ) from None
+                raise BackendFault(f"franky refused the motion: {type(exc).__name__}: {exc}") from None
             try:
                 self._follow(segment, report, t0)
                 break
             except _PlannerFailure as failure:
                 if attempt == PLANNER_RETRIES:
                     raise BackendFault(
-                        f"franky's motion planner failed {attempt + 1} times in segment "
-                        f"{segment.name!r}: {failure}"
+                        f"franky's motion planner failed {attempt + 1} times in segment {segment.name!r}: {failure}"
                     ) from None
                 self.planner_retries += 1
-                log.warning("franky's planner failed in %r (%s); re-sending the rest of the "
-                            "segment from where the arm stopped", segment.name, failure)
+                log.warning(
+                    "franky's planner failed in %r (%s); re-sending the rest of the segment from where the arm stopped",
+                    segment.name,
+                    failure,
+                )
                 first = self._resume_index(segment, first)
         self._settle(segment.q[-1])
         report(1.0)
@@ -290,7 +289,10 @@ class FrankaBackend(Backend):
         try:
             if action.action == "grasp":
                 future = self.gripper.grasp_async(
-                    width, action.speed_mps, action.force_n, epsilon_inner=0.005,
+                    width,
+                    action.speed_mps,
+                    action.force_n,
+                    epsilon_inner=0.005,
                     epsilon_outer=0.08,
                 )
             else:
@@ -306,8 +308,7 @@ class FrankaBackend(Backend):
             raise BackendFault(f"gripper {action.action}: {type(exc).__name__}: {exc}") from None
         if not ok:
             raise BackendFault(
-                f"gripper {action.action} to {width:.4f} m did not succeed "
-                f"(width now {self._width:.4f} m)"
+                f"gripper {action.action} to {width:.4f} m did not succeed (width now {self._width:.4f} m)"
             )
 
     def _recover(self) -> None:

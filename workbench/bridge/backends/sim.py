@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -125,9 +125,7 @@ class SimBackend(Backend):
             with self._state_lock:
                 step = action.speed_mps * (now - last)
                 reached = abs(target - self._width) <= step
-                self._width = target if reached else self._width + step * np.sign(
-                    target - self._width
-                )
+                self._width = target if reached else self._width + step * np.sign(target - self._width)
             last = now
             if reached:
                 return
