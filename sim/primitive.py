@@ -35,19 +35,19 @@ import math
 
 import numpy as np
 
-from sim.ring import insertion_direction
+from sim.ring import Ring, insertion_direction
 
 ACTION_DIM = 7
 
 GRASP_PITCH_RAD = np.pi
 """Clamp pitch of the grasp from above: tangent (cos p, 0, -sin p) = -x, along the rope lying on
-the table from its head (towards +x, the ring) to its tail. The bridge's pitch is the hand's
-rotation from this pose (``workbench.app.robot.bridge_pose``)."""
+the table from its head (towards +x, the ring) to its tail. What the bridge is sent is the hand's
+rotation from this pose (``hand_rotation_rad``; the protocol's ``hand_rotation_rad``)."""
 
 
 def hand_rotation_rad(pitch_rad: float) -> float:
     """The hand's rotation about +y from the grasp from above for a clamp pitch, in [-pi, pi]: the
-    actions q0 and qT, the workbench's pitch slider and the bridge's pitch."""
+    actions q0 and qT, the workbench's pitch slider and the bridge message's hand rotation."""
     return math.remainder(float(pitch_rad) - GRASP_PITCH_RAD, 2 * math.pi)
 
 
@@ -246,8 +246,8 @@ def primitive_trajectory(
     ring_angle_rad: np.ndarray,
     frame_dt_s: float,
     config: PrimitiveConfig = PrimitiveConfig(),
-    ring_depth_m: float = 0.04,
-    ring_outer_radius_m: float = 0.04,
+    ring_depth_m: float = Ring.depth_m,
+    ring_outer_radius_m: float = Ring.outer_radius_m,
 ):
     """Grasp indices (E,) and gripper poses (E, F + 1, 4) for actions on ropes lying on the table."""
     rope = np.asarray(rope_positions_m, dtype=float)
