@@ -106,7 +106,9 @@ def test_cancel_leaves_the_suggestion_and_the_policy_alone_is_unchanged(page, vi
     np.testing.assert_allclose(s.action, viewer.policy.suggest(state.ring, state.material, f).action)
     choose(page, viewer, SEARCH_METHOD)
     page.get_by_role("button", name="Suggest").click()
-    page.get_by_role("button", name="Cancel search").click()
+    # on a loaded machine the search's thread can take a while to start: wait for it, and say why not
+    assert wait_until(lambda: panel.searching, timeout_s=60), (viewer.state.notice, panel.search_info.content)
+    page.get_by_role("button", name="Cancel search").click(timeout=60_000)
     assert panel.wait_search(timeout_s=60)
     assert "cancelled" in panel.search_info.content
     assert panel.suggestion is s and panel.decision is None

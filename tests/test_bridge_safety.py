@@ -20,6 +20,7 @@ from workbench.bridge.bench import (
     HEAVIEST_SPEED_SCALE,
     REFERENCE_PRIMITIVE,
     STOP_MOTION_Q,
+    heaviest_sample_dt,
     stop_latencies,
 )
 from workbench.bridge.client import BridgeClient, BridgeError, StateSubscriber
@@ -179,12 +180,14 @@ def test_a_grasp_on_the_table_descends_to_where_the_pads_clear_it(bridge, client
 
 @pytest.mark.slow
 def test_a_slow_plan_during_a_motion_does_not_lose_the_heartbeat(bridge, client):
+    duration_s = client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
     motion = client.plan_joints(STOP_MOTION_Q, speed_scale=0.1)
     motion_id = client.execute(motion.plan_id)
     t0 = time.monotonic()
-    # No other request while this one (about 0.5 s with its 3,000-sample preview, five
-    # heartbeat timeouts) is being planned.
-    client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE)
+    # No other request while this one is being planned: its preview at just under the sample
+    # bound (about 10,000 samples) takes about 0.4 s on an idle 2-core machine, four heartbeat
+    # timeouts (with the default 3,000-sample preview it took 0.19 s, under two).
+    client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE, sample_dt=heaviest_sample_dt(duration_s))
     assert time.monotonic() - t0 > 2 * bridge.server.config.heartbeat_timeout_s
     state = client.status()
     assert state.motion["id"] == motion_id and state.motion["state"] == "running"
