@@ -20,10 +20,12 @@ Machine load (``os.getloadavg``) is reported with the figures: on a shared 2-cor
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -219,7 +221,10 @@ def _rate(frames: _Frames, viewer, seconds: float, rate_hz: float) -> dict:
 
 
 def run(args) -> int:
-    out = measure(args)
+    # viser prints its address banner to stdout whatever its verbose flag says: keep stdout for
+    # the one JSON object (the banner goes to stderr)
+    with contextlib.redirect_stdout(sys.stderr):
+        out = measure(args)
     if args.json:
         print(json.dumps(out))
     else:
