@@ -6,6 +6,7 @@ words, because the paper layout's picker is not an arm."""
 from __future__ import annotations
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -34,17 +35,25 @@ def test_the_cli_takes_a_layout_and_defaults_to_the_arm():
     assert parser.parse_args(["--layout", "paper"]).layout == "paper"
 
 
-def test_paper_layout_without_its_policy_says_so_and_refuses_the_arm_in_words():
+def test_paper_layout_without_its_policy_says_how_to_make_one(monkeypatch, tmp_path):
+    import workbench.app.policy as page_policy
+
+    monkeypatch.setattr(page_policy, "default_policy_path", lambda layout="arm": tmp_path / f"{layout}_missing.pt")
+    advisor = page_policy.PolicyAdvisor(layout="paper")
+    assert not advisor.available
+    assert "no paper-layout policy is shipped yet" in advisor.error and "--layout paper" in advisor.error
+
+
+def test_paper_layout_loads_its_shipped_policy_and_refuses_the_arm_in_words():
     viewer = WorkbenchViewer(port=free_port(), robot=BridgeOptions(speed_scale=1.0), layout="paper").start()
     try:
         with headless_page() as page:
             page.goto(viewer.url)
             page.get_by_text("Robot", exact=True).wait_for(timeout=30_000)
             wait_for_scene(page)
-            status = viewer.policy_panel.status.content
-            assert "no paper-layout policy is shipped yet" in status and "--layout paper" in status, status
-            page.get_by_text("no paper-layout policy is shipped yet", exact=False).first.wait_for(timeout=10_000)
-            assert viewer.policy_panel.suggest_button.disabled
+            assert viewer.policy.available, viewer.policy.error
+            assert pathlib.Path(viewer.policy.path).name.startswith("paper_theta-")
+            assert not viewer.policy_panel.suggest_button.disabled
             page.get_by_role("button", name="Plan").click()
             assert wait_until(lambda: PAPER_LAYOUT_REFUSAL in viewer.robot.notice, timeout_s=10), viewer.robot.notice
             assert viewer.robot.plan is None
