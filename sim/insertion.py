@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.ring import insertion_direction
+from sim.ring import Ring, insertion_direction
 
 STRETCH_PENALTY_RATIO = 1.2
 STRETCH_PENALTY = -2.0
@@ -81,3 +81,10 @@ def insertion_metrics(
         "reward_terms": terms,
         "reward": float(sum(terms.values())),
     }
+
+
+def ring_metrics(positions_m: np.ndarray, ring: Ring, max_stretch_ratio: float) -> dict:
+    """``insertion_metrics`` of one rope (n, 3) against a ``sim.ring.Ring``."""
+    return insertion_metrics(
+        positions_m, np.asarray(ring.centre_m), ring.angle_rad, ring.inner_radius_m, ring.depth_m, max_stretch_ratio
+    )

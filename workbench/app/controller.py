@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim.insertion import insertion_metrics
+from sim.insertion import ring_metrics
 from sim.materials import PRESETS, RopeMaterial
 from sim.primitive import GRASP_PITCH_RAD, hand_rotation_rad
 from sim.ring import Ring
@@ -136,14 +136,7 @@ class RopeController:
             if self._run_max_stretch is None:
                 return None
             s = self.state
-            metrics = insertion_metrics(
-                s.positions_m,
-                np.array(s.ring.centre_m),
-                s.ring.angle_rad,
-                s.ring.inner_radius_m,
-                s.ring.depth_m,
-                self._run_max_stretch,
-            )
+            metrics = ring_metrics(s.positions_m, s.ring, self._run_max_stretch)
             self._run_max_stretch = None
             return metrics
 
@@ -422,14 +415,7 @@ class RopeController:
 
     def _preview_outcome(self, preview: _Preview) -> str:
         s = self.state
-        m = insertion_metrics(
-            preview.end_positions_m,
-            np.array(s.ring.centre_m),
-            s.ring.angle_rad,
-            s.ring.inner_radius_m,
-            s.ring.depth_m,
-            preview.max_stretch,
-        )
+        m = ring_metrics(preview.end_positions_m, s.ring, preview.max_stretch)
         return (
             f"preview: {'inserted' if m['success'] else 'not inserted'}, average distance {m['avg_distance_cm']:.1f} cm"
         )

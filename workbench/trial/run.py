@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from sim.env import DLOInsertionEnv, TaskConfig, observation
-from sim.insertion import insertion_metrics
+from sim.insertion import ring_metrics
 from sim.primitive import PrimitiveConfig, primitive_trajectory
 from workbench.trial.cell import TrialScene, observed_table_rope, render_estimation_frame, ring_in_task
 
@@ -309,15 +309,7 @@ def rope_outcome(env: DLOInsertionEnv, scene: TrialScene, grasp_index: int, clam
     result = env.sim.simulate(np.asarray(clamp_poses)[None], on_divergence="report")
     if result.diverged[0]:
         raise TrialRefused("rope", "the simulated rope diverged")
-    ring = scene.ring
-    return insertion_metrics(
-        result.positions_m[0],
-        ring.centre_m,
-        ring.angle_rad,
-        ring.inner_radius_m,
-        ring.depth_m,
-        result.max_stretch_ratio[0],
-    )
+    return ring_metrics(result.positions_m[0], scene.ring, result.max_stretch_ratio[0])
 
 
 def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout: str = "arm") -> list[dict]:
