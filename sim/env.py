@@ -354,7 +354,7 @@ class DLOInsertionEnv(gym.Env):
                     s["ring_centre_m"][e],
                     s["ring_angle_rad"][e],
                     s["ring_radius_m"][e],
-                    0.04,
+                    Ring.depth_m,  # the task's rings have the default depth
                     result.max_stretch_ratio[e],
                 )
                 info["diverged"] = False
