@@ -118,16 +118,20 @@ def run_search(args) -> int:
     import warp as wp
 
     from models.twin_search import bench
-    from workbench.policy_reach import arm_plannable
 
     wp.config.quiet = True
+    plannable = None
+    if not args.no_plan_check:  # Pinocchio only when the arm's planner is asked for
+        from workbench.policy_reach import arm_plannable
+
+        plannable = arm_plannable("arm")
     result = bench(
         args.scenes,
         args.seed,
         args.theta,
         args.model,
         device=args.device,
-        plannable=None if args.no_plan_check else arm_plannable("arm"),
+        plannable=plannable,
         time_budget_s=args.budget_s,
     )
     lines = [
