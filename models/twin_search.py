@@ -63,7 +63,7 @@ import numpy as np
 
 from sim.env import NUM_PARTICLES, SEGMENT_LENGTH_M, DLOInsertionEnv, Flexibility, TaskConfig, observation
 from sim.materials import SAMPLED_DENSITY_RANGE_KG_PER_M, RopeMaterial
-from sim.primitive import ACTION_DIM, layout_config
+from sim.primitive import ACTION_DIM, PrimitiveConfig, layout_config
 
 ROPE_RADIUS_M = 0.002
 
@@ -323,8 +323,8 @@ def wilson(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
 class _Rollouts:
     """Runs (twin scene, action) pairs in batched simulations of a few cached sizes."""
 
-    def __init__(self, layout: str, device: str | None, batch_envs: int):
-        self.primitive = layout_config(layout)
+    def __init__(self, primitive: PrimitiveConfig, device: str | None, batch_envs: int):
+        self.primitive = primitive
         self.device, self.batch_envs = device, int(batch_envs)
         self._envs: dict[int, DLOInsertionEnv] = {}
 
@@ -413,14 +413,21 @@ class TwinSearch:
         layout: str = "arm",
         plannable: Callable[[Knowledge, np.ndarray], bool] | None = None,
         device: str | None = None,
+        execution: PrimitiveConfig | None = None,
     ):
+        """``execution``: the primitive the twins roll out, by default the layout's (Table II's
+        task, the PD primitive); ``sim.primitive.executed_on_arm(...)`` where the arm will execute
+        the choice (``dlo trial --search``): a twin predicts only the motion it simulates."""
         from models.insertion_policy import observes_flexibility
 
         if not observes_flexibility(policy):
             raise ValueError("twin search starts from a policy trained with f (Ours w/ f); this one takes no f")
         self.policy, self.cfg, self.uncertainty, self.layout = policy, config, uncertainty, layout
         self.plannable = plannable
-        self._rollouts = _Rollouts(layout, device, config.batch_envs)
+        execution = layout_config(layout) if execution is None else execution
+        if execution.layout != layout:
+            raise ValueError(f"execution is a {execution.layout!r}-layout primitive, the search's layout is {layout!r}")
+        self._rollouts = _Rollouts(execution, device, config.batch_envs)
 
     # ---- the policy's view ----------------------------------------------------------------------
     def policy_gaussian(self, knows: list[Knowledge]) -> tuple[np.ndarray, np.ndarray]:

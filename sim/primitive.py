@@ -25,7 +25,10 @@ was chosen where it is silent.
 
 The trajectory (grasp the rope on the table, lift, go to (p0, q0), then to (pT, qT), hold) comes
 from a critically damped PD controller with velocity limits tracking the waypoints, sampled at the
-simulator's frame rate; every episode has the same length so episodes batch.
+simulator's frame rate; every episode has the same length so episodes batch. That is what the task
+is trained on. A Franka moves otherwise: its bridge executes each phase as a straight line that
+starts and ends at rest, at most a quarter of its joint limits fast (``profile="rest_to_rest"``,
+``executed_on_arm``); a twin that must predict what the arm will do uses that profile.
 """
 
 from __future__ import annotations
@@ -81,6 +84,11 @@ class PrimitiveConfig:
     max_pitch_rate_rad_per_s: float = 2.0
     natural_frequency_rad_per_s: float = 12.0
     """PD gains kp = w^2, kd = 2 w (critically damped)."""
+    profile: str = "pd"
+    """How the phases are timed: "pd" (the tracker above, which blends the phases and moves as fast
+    as its speed cap lets it; the task's) or "rest_to_rest" (each phase a straight line from its
+    waypoint to the next traversed with the quintic time scaling 10 t^3 - 15 t^4 + 6 t^5 over the
+    phase's whole duration, starting and ending at rest: the bridge's, workbench/bridge/timing.py)."""
     stop_at_entry_face: bool = False
     """Project every pose of the trajectory onto u <= -depth / 2 (the ring's entry face): the paper
     layout's picker may reach the face, never enter the hole. The arm layout's rectangles end 2 cm
@@ -110,6 +118,22 @@ the paper gives no range; both layouts turn a quarter turn either way from the g
 every pitch the task needs (``head_down_pitch`` for every ring angle). A half turn gives SAC four
 times the rotation area to search for the same poses (measured at the reproduction's budget: one
 of two seeds never inserted once in 12,288 episodes)."""
+
+
+ARM_EXECUTED_PHASE_DURATIONS_S = (2.45, 1.55, 1.0, 0.8)
+"""lift, transfer, insert as the bridge times them at its default speed scale 0.25: the medians of
+the 30 thin-nylon plans of the Table III grid (seed 1; lift 2.42-2.47 s, transfer 0.52-3.11 s,
+insert 0.87-1.66 s), and the task's hold. The outcome hardly depends on them within that range:
+on those 30 scenes and 30 of rubber rope, these fixed durations and each plan's own gave the same
+verdict as the planned joint trajectory in 30 / 30 and 27 / 30 (29 / 30 with each plan's own),
+where the PD primitive's verdict agreed in 18 / 30 and 25 / 30 (README, Table III section)."""
+
+
+def executed_on_arm(config: PrimitiveConfig) -> PrimitiveConfig:
+    """``config``'s primitive as the Franka's bridge executes it: the same waypoints, rest to rest
+    at the bridge's durations. For twins that must predict the arm's outcome (``dlo trial
+    --search``), not for Table II, whose task is the PD primitive."""
+    return dataclasses.replace(config, profile="rest_to_rest", phase_durations_s=ARM_EXECUTED_PHASE_DURATIONS_S)
 
 
 def layout_config(layout: str) -> PrimitiveConfig:
@@ -219,6 +243,29 @@ def pd_trajectory(waypoints: np.ndarray, frame_dt_s: float, config: PrimitiveCon
     return poses
 
 
+def rest_to_rest_trajectory(
+    waypoints: np.ndarray, frame_dt_s: float, config: PrimitiveConfig = PrimitiveConfig()
+) -> np.ndarray:
+    """(E, K, 4) waypoints joined by straight segments, one phase each, every one traversed with
+    the quintic time scaling over its whole duration (zero velocity and acceleration at both ends).
+    Returns poses (E, F + 1, 4) at frame boundaries, the frames of ``pd_trajectory``."""
+    wps = np.asarray(waypoints, dtype=float)
+    durations = config.phase_durations_s
+    if wps.shape[1] != len(durations) + 1:
+        raise ValueError(f"need {len(durations) + 1} waypoints (initial + one per phase), got {wps.shape[1]}")
+    parts = [wps[:, :1]]
+    for phase, d in enumerate(durations):
+        count = int(round(d / frame_dt_s))
+        tau = np.arange(1, count + 1) / max(count, 1)
+        s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+        a, b = wps[:, phase], wps[:, phase + 1]
+        parts.append(a[:, None] + s[None, :, None] * (b - a)[:, None])
+    return np.concatenate(parts, axis=1)
+
+
+PROFILES = {"pd": pd_trajectory, "rest_to_rest": rest_to_rest_trajectory}
+
+
 def stop_at_entry_face(
     poses: np.ndarray,
     ring_centre_m: np.ndarray,
@@ -259,7 +306,9 @@ def primitive_trajectory(
     lifted[:, 2] = grasp_point[:, 2] + config.lift_height_m
     start, end = decoded["start_pose"], decoded["end_pose"]
     waypoints = np.stack([grasp_pose, lifted, start, end, end], axis=1)
-    poses = pd_trajectory(waypoints, frame_dt_s, config)
+    if config.profile not in PROFILES:
+        raise ValueError(f"profile {config.profile!r}: choose one of {sorted(PROFILES)}")
+    poses = PROFILES[config.profile](waypoints, frame_dt_s, config)
     if config.stop_at_entry_face:
         poses = stop_at_entry_face(poses, ring_centre_m, ring_angle_rad, ring_depth_m, ring_outer_radius_m)
     return g, poses, decoded

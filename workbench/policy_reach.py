@@ -26,15 +26,17 @@ import numpy as np
 
 from workbench.bridge.frames import default_T_base_sim
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
-from workbench.bridge.planner import Planner, Primitive, ring_from_message
+from workbench.bridge.planner import Planner, PlannerConfig, Primitive, ring_from_message
 from workbench.bridge.protocol import ProtocolError
 
 
-def arm_plannable(layout: str = "arm"):
+def arm_plannable(layout: str = "arm", planner_config: PlannerConfig = PlannerConfig()):
     """``plannable(knowledge, action) -> bool`` for ``models.twin_search``: the bridge's planner
     (Panda, default ``T_base_sim``, from the ready pose, the measured ring as an obstacle) on the
     primitive exactly as the workbench sends it (``workbench.app.robot.suggestion_primitive``); None
-    for the paper layout, which is not an arm."""
+    for the paper layout, which is not an arm. The bridge's bound on planning time (2 s of wall
+    clock) is kept by default, so a loaded machine refuses as the bridge would; a larger
+    ``planner_config.max_planning_time_s`` asks about the geometry alone."""
     if layout != "arm":
         return None
     from sim.env import NUM_PARTICLES
@@ -42,7 +44,7 @@ def arm_plannable(layout: str = "arm"):
     from sim.ring import Ring
     from workbench.app.robot import ring_obstacle, suggestion_primitive
 
-    planner, T = Planner(Kinematics(robot_spec("panda"))), default_T_base_sim().tolist()
+    planner, T = Planner(Kinematics(robot_spec("panda")), planner_config), default_T_base_sim().tolist()
     config = layout_config(layout)
 
     def plannable(know, action) -> bool:

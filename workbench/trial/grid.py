@@ -58,11 +58,14 @@ _WORKER: dict = {}
 
 
 def make_searcher(model):
-    """The twin searcher of a policy, checking every candidate with the arm's planner."""
+    """The twin searcher of a policy, checking every candidate with the arm's planner, its twins
+    moving as the bridge will move the arm (rest to rest, ``sim.primitive.executed_on_arm``): the
+    rope follows the executed motion, so that is the motion to predict."""
     from models.twin_search import TwinSearch
+    from sim.primitive import executed_on_arm, layout_config
     from workbench.policy_reach import arm_plannable
 
-    return TwinSearch(model, plannable=arm_plannable("arm"))
+    return TwinSearch(model, plannable=arm_plannable("arm"), execution=executed_on_arm(layout_config("arm")))
 
 
 def _start_cell(policy_path: str, bridge: BridgeCell, search: bool = False) -> None:
@@ -126,10 +129,14 @@ def run_grid(
     import multiprocessing
 
     from models.insertion_policy import true_flexibility
+    from sim.primitive import executed_on_arm, layout_config
     from workbench.bridge.local import spawn_bridge
 
     scenes = grid_scenes(dlos, angles_deg, trials, seed)
     truth = ground_truth_outcome(model, scenes, true_flexibility)
+    truth_arm = ground_truth_outcome(model, scenes, true_flexibility, primitive=executed_on_arm(layout_config("arm")))
+    for t, a in zip(truth, truth_arm):
+        t["arm_motion_success"] = bool(a["success"])
     cells = 1 if bridge.backend != "sim" else max(1, min(int(cells), len(scenes)))
     results: list[TrialResult] = []
 
@@ -177,7 +184,11 @@ def run_grid(
     paired = [(by_scene[(s.dlo, s.angle_deg, s.seed)], t) for s, t in zip(scenes, truth)]
     return {
         "rows": table_rows(paired, dlos, angles_deg),
-        "trials": [r.as_dict() | {"ground_truth_success": bool(t["success"])} for r, t in paired],
+        "trials": [
+            r.as_dict()
+            | {"ground_truth_success": bool(t["success"]), "ground_truth_arm_motion_success": t["arm_motion_success"]}
+            for r, t in paired
+        ],
         "results": [r for r, _ in paired],
         "cells": cells,
     }
@@ -202,6 +213,7 @@ def table_rows(finished, dlos, angles_deg) -> list[dict]:
                     "avg_distance_cm": float(np.mean(dist)) if dist else None,
                     "failures_by_stage": {s: stages[s] for s in STAGES if stages[s]},
                     "ground_truth_successes": sum(bool(t["success"]) for _, t in cell),
+                    "ground_truth_arm_motion_successes": sum(bool(t.get("arm_motion_success")) for _, t in cell),
                 }
             )
     return rows
@@ -224,15 +236,22 @@ def summary(rows: list[dict]) -> dict:
         by_angle[angle] = {
             "success_pct": rate("successes", sel),
             "ground_truth_success_pct": rate("ground_truth_successes", sel),
+            "ground_truth_arm_motion_success_pct": rate("ground_truth_arm_motion_successes", sel),
             "avg_distance_cm": sum(dist) / sum(r["trials"] for r in sel if r["avg_distance_cm"] is not None)
             if dist
             else None,
         }
     success, truth = rate("successes", rows), rate("ground_truth_successes", rows)
+    truth_arm = rate("ground_truth_arm_motion_successes", rows)
     return {
         "success_pct": success,
         "ground_truth_success_pct": truth,
         "perception_to_execution_loss_pct": truth - success,
+        "ground_truth_arm_motion_success_pct": truth_arm,
+        # the part of the loss the arm's motion alone explains: perfect perception, the same
+        # actions moved rest to rest as the bridge moves them (sim.primitive.executed_on_arm)
+        "arm_motion_loss_pct": truth - truth_arm,
+        "perception_and_rest_loss_pct": truth_arm - success,
         "by_angle": by_angle,
         "most_failed_stage": stages.most_common(1)[0][0] if stages else None,
         "failures_by_stage": dict(stages),
@@ -264,6 +283,11 @@ def table_markdown(rows: list[dict], theta: str = "rand") -> str:
     lines.append(
         f"| same scenes, ground truth, simulated primitive | {cells(truth)} | {s['ground_truth_success_pct']:.1f} |"
     )
+    arm = [(f"{s['by_angle'][a]['ground_truth_arm_motion_success_pct']:.0f}", "") for a in angles]
+    lines.append(
+        f"| same scenes, ground truth, the arm's rest-to-rest motion | {cells(arm)} | "
+        f"{s['ground_truth_arm_motion_success_pct']:.1f} |"
+    )
     pp = [(str(paper[a][0]), str(paper[a][1])) if a in paper else ("", "") for a in angles]
     lines.append(
         f"| paper, real robot (Table III, {theta} θ) | {cells(pp)} | {PAPER_RAND_SUCCESS:.2f} |"
@@ -272,15 +296,16 @@ def table_markdown(rows: list[dict], theta: str = "rand") -> str:
     )
     lines += [
         "",
-        "| DLO | angle (°) | trials | successes | avg. dis. (cm) | ground truth successes | failures by stage |",
-        "|---|---|---|---|---|---|---|",
+        "| DLO | angle (°) | trials | successes | avg. dis. (cm) | ground truth successes | "
+        "ground truth, arm's motion | failures by stage |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         d = "" if r["avg_distance_cm"] is None else f"{r['avg_distance_cm']:.2f}"
         f = ", ".join(f"{k} {v}" for k, v in r["failures_by_stage"].items())
         lines.append(
             f"| {r['dlo'].replace('_', ' ')} | {r['angle_deg']:.0f} | {r['trials']} | {r['successes']} | {d} | "
-            f"{r['ground_truth_successes']} | {f} |"
+            f"{r['ground_truth_successes']} | {r['ground_truth_arm_motion_successes']} | {f} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -312,9 +312,13 @@ def rope_outcome(env: DLOInsertionEnv, scene: TrialScene, grasp_index: int, clam
     return ring_metrics(result.positions_m[0], scene.ring, result.max_stretch_ratio[0])
 
 
-def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout: str = "arm") -> list[dict]:
+def ground_truth_outcome(
+    model, scenes: list[TrialScene], flexibility_fn, layout: str = "arm", primitive: PrimitiveConfig | None = None
+) -> list[dict]:
     """The same scenes seen perfectly (true table rope, ring and f label) through the simulated
-    primitive, batched: the policy's Table II figure for exactly these DLOs and angles."""
+    primitive, batched: the policy's Table II figure for exactly these DLOs and angles. With
+    ``primitive = sim.primitive.executed_on_arm(...)``: the same actions moved as the arm moves
+    them (rest to rest), which separates what the arm's motion costs from what perception costs."""
     from models.insertion_policy import observes_flexibility
     from sim.primitive import layout_config
 
@@ -322,7 +326,7 @@ def ground_truth_outcome(model, scenes: list[TrialScene], flexibility_fn, layout
     env = DLOInsertionEnv(
         len(scenes),
         TaskConfig(flexibility="given" if observes_f else "none"),
-        primitive=layout_config(layout),
+        primitive=layout_config(layout) if primitive is None else primitive,
         flexibility_fn=flexibility_fn,
     )
     merged = {
