@@ -12,6 +12,7 @@ import pathlib
 import sys
 
 from workbench.cli._shared import command, group
+from workbench.cluster import add_ray_arguments, connect_from_args
 
 
 def register(sub) -> None:
@@ -308,6 +309,7 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
         "instead of running: success so far, per bin of --by-flex (default 5) of the full "
         "--episodes scenes' f",
     )
+    add_ray_arguments(p, "the full table's cells (a method at a theta, its seeds in one task)")
 
 
 def load_shipped(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
@@ -445,6 +447,13 @@ def run_eval(args) -> int:
     from sim.env import Flexibility
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
+    if args.ray is not None and (args.search or args.method or args.model or args.baseline or args.by_flex):
+        print(
+            "dlo policy eval: error: --ray runs the full table of the paper's columns only; the twin search "
+            "(its logs are written as the batches come), --model, --baseline and --by-flex run without it",
+            file=sys.stderr,
+        )
+        return 2
     if args.method == "twin-search" and args.from_log:
         from models.twin_search import log_by_flexibility
 
@@ -492,6 +501,7 @@ def run_eval(args) -> int:
         return 0
     from tqdm import tqdm
 
+    cluster = connect_from_args(args, "policy eval")
     seeds = [int(s) for s in args.seeds.split(",")]
     try:
         policies = load_shipped(args.policies, seeds, layout=args.layout)
@@ -512,9 +522,10 @@ def run_eval(args) -> int:
         from workbench.policy_reach import arm_plannable
 
         plannable = arm_plannable(args.layout)
-    rows = []
-    for method, theta in tqdm(jobs, desc="Table II", disable=args.json):
-        rows.append(
+    if cluster is not None:
+        rows = _eval_on_cluster(cluster, jobs, seeds, args)
+    else:
+        rows = [
             evaluate_method(
                 method,
                 policies,
@@ -526,7 +537,8 @@ def run_eval(args) -> int:
                 plannable=plannable,
                 log_dir=args.search_log,
             )
-        )
+            for method, theta in tqdm(jobs, desc="Table II", disable=args.json)
+        ]
     table = pathlib.Path(
         args.table or ("runs/table_ii.md" if args.layout == "arm" else f"runs/table_ii_{args.layout}.md")
     )
@@ -536,6 +548,42 @@ def run_eval(args) -> int:
     if not args.json:
         print(f"Table II written to {table}")
     return 0
+
+
+def _eval_on_cluster(cluster, jobs: list[tuple[str, str]], seeds: list[int], args) -> list[dict]:
+    """Table II's (method, theta) cells as Ray tasks, rows in ``jobs``' order; each task gets the
+    bytes of the policy files it evaluates (a node has none of the driver's files)."""
+    from models.insertion_policy import SHIPPED_POLICY_DIR, shipped_policy_path
+    from models.policy_eval import trained_with
+    from workbench.cluster import Task
+
+    folder = args.policies or SHIPPED_POLICY_DIR
+
+    def files(method: str, theta: str) -> dict:
+        flex = trained_with(method)
+        paths = [] if flex is None else [shipped_policy_path(theta, flex, s, folder, layout=args.layout) for s in seeds]
+        return {p.name: p.read_bytes() for p in paths if p.is_file()}
+
+    options = (seeds, args.episodes, args.seed, args.ring_radius, args.layout)
+    tasks = [Task(f"{m} theta-{t}", evaluate_cell, (m, t, files(m, t), *options)) for m, t in jobs]
+    return cluster.run(tasks, "Table II", quiet=args.json)
+
+
+def evaluate_cell(
+    method: str, theta: str, files: dict, seeds, episodes: int, seed: int, ring_radius_m: float, layout: str
+) -> dict:
+    """One Table II cell on a Ray worker, from its policies' bytes: the row the local loop computes
+    (``load_shipped`` reads them in the same seed order)."""
+    import tempfile
+
+    from models.policy_eval import evaluate_method, trained_with
+
+    with tempfile.TemporaryDirectory(prefix="dlo-eval-") as tmp:
+        for name, data in files.items():
+            (pathlib.Path(tmp) / name).write_bytes(data)
+        flex = trained_with(method)
+        policies = {} if flex is None else load_shipped(tmp, seeds, [(theta, flex)], layout=layout)
+    return evaluate_method(method, policies, theta, episodes, seed, ring_radius_m, layout=layout)
 
 
 def add_arguments_angles(p: argparse.ArgumentParser) -> None:

@@ -11,6 +11,8 @@ Stages (each one `dlo` command, so the report shows exactly what a person would 
 `--ship` copies the estimators and exported policies to static/models/ (what the workbench loads).
 `--layout paper` trains, evaluates and ships the paper layout's policies (``sim.primitive.LAYOUTS``;
 names carry the layout, so they sit beside the arm's); `--layout arm` is the default.
+`--ray [ADDRESS]` trains the SAC runs as Ray tasks (``workbench.cluster``; their files come back into
+the same folder) and passes the cluster to Table II's `dlo policy eval --ray`; the other stages run here.
 
 A budget's SAC part names ``models.policy_train.TrainConfig`` fields; the training commands are
 written from that TrainConfig with `dlo policy train`'s own flags (``workbench.cli.policy.TRAIN_FLAGS``).
@@ -29,6 +31,7 @@ import sys
 import time
 
 from workbench.cli._shared import command
+from workbench.cluster import add_ray_arguments, connect_from_args
 
 HELP = (
     "the paper's whole pipeline (Table I, SAC x 4 settings x 3 seeds, Table II, figures) into one folder "
@@ -80,7 +83,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
     p.add_argument("--episodes", type=int, default=None, help="override the SAC training episodes per run")
-    p.add_argument("--parallel", type=int, default=2, help="SAC runs trained at the same time (default 2)")
+    p.add_argument(
+        "--parallel",
+        type=int,
+        default=2,
+        help="SAC runs trained at the same time (default 2; with --ray the cluster's free cores decide)",
+    )
     p.add_argument(
         "--resume",
         action="store_true",
@@ -93,13 +101,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "`dlo policy eval` load); the shipped estimators stay (`dlo flex train --ship`)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    add_ray_arguments(p, "the SAC runs and Table II's cells")
 
 
 class Stage:
     """Runs `dlo` subcommands, records their wall time and JSON output, fails loudly."""
 
-    def __init__(self, out: pathlib.Path, quiet: bool):
-        self.out, self.quiet, self.times = out, quiet, {}
+    def __init__(self, out: pathlib.Path, quiet: bool, cluster=None):
+        self.out, self.quiet, self.times, self.cluster = out, quiet, {}, cluster
         self.log = (out / "commands.log").open("a")
 
     def _command(self, args: list[str]) -> list[str]:
@@ -144,6 +153,26 @@ class Stage:
             print(f"[{name}] {self.times[name]} s", file=sys.stderr, flush=True)
         return results
 
+    def run_units(self, name: str, units: list[tuple[str, list[str]]], parallel: int) -> list[dict]:
+        """Independent (task name, args) commands that read nothing under ``out``: Ray tasks on the
+        cluster (their files written back under ``out``), else ``run_many``."""
+        if self.cluster is None:
+            return self.run_many(name, [args for _, args in units], parallel)
+        t0 = time.perf_counter()
+        for _, args in units:
+            self._command(args)
+        results = self.cluster.run_commands(units, self.out, name, self.quiet)
+        self.times[name] = round(time.perf_counter() - t0, 1)
+        if not self.quiet:
+            print(f"[{name}] {self.times[name]} s on Ray", file=sys.stderr, flush=True)
+        return results
+
+    def ray_flags(self) -> list[str]:
+        """What a child `dlo policy eval` needs to join this stage's cluster (none without one)."""
+        if self.cluster is None:
+            return []
+        return ["--ray", self.cluster.address, "--ray-gpus", str(self.cluster.resources.num_gpus)]
+
 
 def _reported(budget: dict, sac) -> dict:
     """The budget as REPORT.md prints it: the SAC part under its report names (``REPORTED_SAC``)."""
@@ -184,8 +213,9 @@ def run(args) -> int:
     sac = TrainConfig(**sac_budget)
     default_out = "runs/reproduce-quick" if args.quick else "runs/reproduce"
     out = pathlib.Path(args.out or (default_out if args.layout == "arm" else f"{default_out}-{args.layout}"))
+    cluster = connect_from_args(args, "reproduce")  # before any stage: a missing Ray fails at once
     out.mkdir(parents=True, exist_ok=True)
-    stage = Stage(out, args.json)
+    stage = Stage(out, args.json, cluster)
     t0 = time.perf_counter()
     table1 = _flexibility_stages(stage, budget, out / "flex", args.resume)
     _training_stage(stage, budget, sac, sac_budget, out, args)
@@ -276,10 +306,13 @@ def _training_stage(stage, budget: dict, sac, sac_budget: dict, out: pathlib.Pat
         if not (args.resume and shipped_policy_path(r.theta, r.flex, r.seed, policies, layout=r.layout).exists())
     ]
     sets = {"seed", "out_dir", *sac_budget}
-    stage.run_many(
+    stage.run_units(
         "SAC training",
         [
-            _train_command(r, sets, shipped_policy_path(r.theta, r.flex, r.seed, policies, layout=r.layout))
+            (
+                f"train theta-{r.theta} flex-{r.flex.value} seed {r.seed}",
+                _train_command(r, sets, shipped_policy_path(r.theta, r.flex, r.seed, policies, layout=r.layout)),
+            )
             for r in runs
         ],
         max(1, args.parallel),
@@ -305,6 +338,7 @@ def _evaluation_stages(stage, budget: dict, out: pathlib.Path, layout_name: str)
             str(budget["table_episodes"]),
             "--table",
             str(out / "table_ii.md"),
+            *stage.ray_flags(),
             "--json",
         ],
     )
