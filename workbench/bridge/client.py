@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from .protocol import PROTOCOL_VERSION, PrimitiveMessage, RingMessage
+from .protocol import MAX_PLANNING_TIME_S, PROTOCOL_VERSION, PrimitiveMessage, RingMessage
 from .security import connect_curve
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5755"
@@ -119,6 +119,15 @@ class BridgeState:
         )
 
 
+PLANNING_COMMANDS = ("plan", "plan_joints", "home")
+"""Requests the bridge answers only after planning a motion."""
+PLAN_REPLY_TIMEOUT_S = MAX_PLANNING_TIME_S + 3.0
+"""How long a planning request's reply is waited for [s]: the planner may use its whole computing
+bound (``protocol.MAX_PLANNING_TIME_S``), then the preview is built and sent. With the client's
+usual 2 s, a plan the bridge was about to answer on a loaded machine was reported as an unavailable
+bridge (a trial of the Table III grid)."""
+
+
 class BridgeClient:
     def __init__(
         self,
@@ -160,17 +169,20 @@ class BridgeClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def send_raw(self, payload: bytes) -> dict[str, Any]:
-        """Send bytes as they are and return the decoded reply (for tests of the protocol)."""
+    def send_raw(self, payload: bytes, reply_timeout_s: float | None = None) -> dict[str, Any]:
+        """Send bytes as they are and return the decoded reply (for tests of the protocol).
+        ``reply_timeout_s``: wait this long for this reply (at least the client's ``timeout_s``)."""
+        wait_s = max(self.timeout_s, reply_timeout_s or 0.0)
         with self._lock:
             sock = self._socket()
+            sock.setsockopt(zmq.RCVTIMEO, int(wait_s * 1000))
             try:
                 sock.send(payload)
                 reply = sock.recv()
             except zmq.Again:
                 self._drop_socket()
                 raise BridgeUnavailable(
-                    f"no reply from the bridge at {self.endpoint} within {self.timeout_s} s; "
+                    f"no reply from the bridge at {self.endpoint} within {wait_s} s; "
                     "is `dlo bridge` running? The request was not delivered or not answered."
                 ) from None
         return json.loads(reply)
@@ -181,7 +193,8 @@ class BridgeClient:
         if self.token is not None:
             message["token"] = self.token
         message.update({k: v for k, v in fields.items() if v is not None})
-        reply = self.send_raw(json.dumps(message, allow_nan=True).encode())
+        wait_s = PLAN_REPLY_TIMEOUT_S if cmd in PLANNING_COMMANDS else None
+        reply = self.send_raw(json.dumps(message, allow_nan=True).encode(), wait_s)
         if not reply.get("ok"):
             err = reply.get("error", {})
             raise BridgeError(err.get("code", "unknown"), err.get("message", ""), reply)
