@@ -157,6 +157,7 @@ def test_dlo_trial_refuses_bad_arguments_in_one_line(capsys):
         (["--angles", "200"], "outside"),
         (["--backend", "franka"], "--robot-ip"),
         (["--trials", "0"], "at least 1"),
+        (["--search", "--policy", "static/models/policies/arm_theta-rand_flex-false_seed-0.pt"], "takes no f"),
     ):
         assert main(["trial", *argv]) == 2
         err = capsys.readouterr().err.strip()

@@ -56,12 +56,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--search",
-        action="store_true",
-        help="choose each primitive by the twin search (models.twin_search) from what was perceived, "
-        "not by the policy alone",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="choose each primitive by the twin search (models.twin_search) from what was perceived, its "
+        "twins moving as the arm moves; --no-search: the policy alone (default: search when the policy "
+        "takes f, which the search needs)",
     )
     p.add_argument(
-        "--cells", type=int, default=6, help="simulated cells (bridges) running trials at once; a real arm is one cell"
+        "--cells", type=int, default=8, help="simulated cells (bridges) running trials at once; a real arm is one cell"
     )
     p.add_argument(
         "--backend",
@@ -89,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from models.insertion_policy import DEFAULT_POLICY_PATH, PolicyLoadError, load_policy
+    from models.insertion_policy import DEFAULT_POLICY_PATH, PolicyLoadError, load_policy, observes_flexibility
     from sim.materials import PRESETS
     from workbench.trial.cell import PAPER_DLOS
     from workbench.trial.grid import BridgeCell, contact_sheet, run_grid, summary, table_markdown
@@ -122,6 +124,9 @@ def run(args) -> int:
         model = load_policy(args.policy or DEFAULT_POLICY_PATH, expect_layout="arm")
     except PolicyLoadError as exc:
         return fail(str(exc))
+    search = observes_flexibility(model) if args.search is None else args.search
+    if search and not observes_flexibility(model):
+        return fail("--search starts from a policy trained with f (Ours w/ f); this one takes no f: use --no-search")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     total = len(dlos) * len(angles) * args.trials
@@ -148,7 +153,7 @@ def run(args) -> int:
             BridgeCell(args.backend, args.robot_ip, args.franky_sim),
             progress=progress,
             judge=operator_judge if outcome == "operator" else None,
-            search=args.search,
+            search=search,
         )
     wall = time.perf_counter() - t0
     theta = getattr(model, "meta", {}).get("theta", "rand")
@@ -163,7 +168,7 @@ def run(args) -> int:
         "policy": str(args.policy or DEFAULT_POLICY_PATH),
         "backend": args.backend,
         "outcome": outcome,
-        "chooser": "policy + twin search" if args.search else "policy",
+        "chooser": "policy + twin search" if search else "policy",
         "table_markdown": str(out / "table_iii.md"),
         "contact_sheet": str(out / "contact_sheet.png"),
     }
