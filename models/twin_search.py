@@ -29,6 +29,9 @@ The twins (``make_twins``) draw what is unknown around what is known:
   fifth) spread up to 23 % floppier, tapering (log-linear) to no gap at f = 10 1/m, where the check
   found the GNN within a few per cent (which sigma covers).
 - the rope's start: the head's position fitted to the noisy particles (error about 0.3 mm).
+The twins move as the chosen primitive will be executed (``TwinSearch(execution=...)``): the
+layout's PD primitive for Table II, the arm's rest-to-rest motion (``sim.primitive.executed_on_arm``)
+for a trial on the arm, where the PD's verdict was wrong for 12 of 30 thin-nylon scenes.
 
 The search (``TwinSearch.decide`` / ``decide_batch``, ``SearchConfig``):
 1. screen: the policy's action (on the noisy observation) on ``screen_twins`` twins; if it inserts
