@@ -46,6 +46,8 @@ class BenchResult:
     workload: str = "standard"
     us_per_solve: float = 0.0
     """Wall time per exact solve and thread [us]: seconds * threads / solves (load-sensitive)."""
+    diverged_env_ids: list[int] = dataclasses.field(default_factory=list)
+    """The first 16 diverged environments: with the workload's seed they reproduce on any device."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -129,4 +131,5 @@ def bench_rollouts(
         splits_per_substep=float(sim.splits.numpy().sum() / substeps),
         workload=workload,
         us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
+        diverged_env_ids=np.flatnonzero(result.diverged)[:16].tolist(),
     )

@@ -18,7 +18,8 @@ Three things make one linearisation per substep enough:
 - two nonlinear Gauss-Seidel sweeps over the stretch rows, continuing from the Newton multipliers
   (same fixed point), remove what the linearisation leaves when segments rotate quickly;
 - error control: a substep whose stretch residual stays above RESIDUAL_TOLERANCE (fast folds of
-  a soft rope) is undone and retaken as two halves, recursively up to MAX_SPLIT. At MAX_SPLIT, a
+  a soft rope), or whose iterate is not finite (a float32 breakdown of a near-singular system), is
+  undone and retaken as two halves, recursively up to MAX_SPLIT. At MAX_SPLIT, a
   step that the trust region shortened (a stiff rope released far from equilibrium) is put back
   on its segment lengths by Newton iterations on the stretch rows alone before it is accepted,
   so that the stretch it would keep cannot turn into spurious velocity.
@@ -71,6 +72,17 @@ TRUST_REGION = wp.constant(0.5)
 """Largest displacement one Newton step may give a particle, in segment lengths."""
 MAX_SPEED = wp.constant(3.0)
 """Per-particle speed cap [m/s] (with the ring's wall thickness it bounds a substep's travel)."""
+SCHUR_PIVOT_FLOOR = wp.constant(1.0e-5)
+"""Smallest Cholesky pivot, as a fraction of its row's own diagonal. The block Cholesky subtracts
+from each diagonal entry what the rows before it explain; when contacts leave a row (nearly)
+dependent on those rows, the difference is float32 rounding and can come out zero or negative.
+Floored at 1e-30, such a pivot gave multipliers of 1e15, then inf - inf = NaN: the insertion
+workload diverged in 2 of 8,192 environments on the CPU and 5 on an H100 (10 of 32,768). Below
+this fraction the row is treated as dependent (its multiplier stays finite, as with a compliance of
+that size), which changes nothing where a pivot is well above rounding (8,164 of those 8,192
+rollouts are bit for bit the same). Where it is not enough (a row whose diagonal the contacts
+almost removed, so that the rounding of its neighbours dominates), the step's iterate is not
+finite and ``take_step`` reports it as a failed step, which the error control splits."""
 NEWTON_ITERATIONS = wp.constant(3)
 """Newton iterations per substep with contacts at most: another is taken only while the stretch
 residual is above tolerance and halves per iteration; what remains is split. Contact-free steps
@@ -493,16 +505,16 @@ def weighted_rows(m: wp.mat33, w: float, n1: wp.vec3, n2: wp.vec3) -> wp.mat33:
 
 
 @wp.func
-def lower_cholesky_inverse(s: wp.mat33, floor: float) -> wp.mat33:
-    """L^-1 for the lower Cholesky factor L of the symmetric 3x3 block s (pivots at least floor)."""
-    l00 = wp.sqrt(wp.max(s[0, 0], floor))
+def lower_cholesky_inverse(s: wp.mat33, floor: wp.vec3) -> wp.mat33:
+    """L^-1 for the lower Cholesky factor L of the symmetric 3x3 block s (pivot k at least floor[k])."""
+    l00 = wp.sqrt(wp.max(s[0, 0], floor[0]))
     i00 = 1.0 / l00
     l10 = s[1, 0] * i00
     l20 = s[2, 0] * i00
-    l11 = wp.sqrt(wp.max(s[1, 1] - l10 * l10, floor))
+    l11 = wp.sqrt(wp.max(s[1, 1] - l10 * l10, floor[1]))
     i11 = 1.0 / l11
     l21 = (s[2, 1] - l20 * l10) * i11
-    l22 = wp.sqrt(wp.max(s[2, 2] - l20 * l20 - l21 * l21, floor))
+    l22 = wp.sqrt(wp.max(s[2, 2] - l20 * l20 - l21 * l21, floor[2]))
     i22 = 1.0 / l22
     i10 = -l10 * i00 * i11
     i21 = -l21 * i11 * i22
@@ -574,7 +586,9 @@ def solve_constraints(scratch: StepScratch, sub: Substep):
         l2 = a2 @ wp.transpose(inv_2)  # L_{i, i-2}
         l1 = (a1 - l2 @ wp.transpose(lower_prev)) @ wp.transpose(inv_1)  # L_{i, i-1}
         schur = a0 - l2 @ wp.transpose(l2) - l1 @ wp.transpose(l1)
-        inv_0 = lower_cholesky_inverse(schur, 1.0e-30)
+        # a pivot below float32's rounding of its own diagonal is a dependent row, not a value
+        floor = wp.vec3(a0[0, 0], a0[1, 1], a0[2, 2]) * SCHUR_PIVOT_FLOOR
+        inv_0 = lower_cholesky_inverse(schur, floor)
         b = scratch.minus_c[e, i] - wp.cw_mul(scratch.compliance[e, i], scratch.mu[e, i]) * dt2  # -C - alpha~ lambda_0
         y = inv_0 @ (b - l1 @ y_1 - l2 @ y_2)
         scratch.lower_1[e, i] = l1
@@ -966,8 +980,8 @@ def take_step(
     of (exact solve with an active set, trust region, correction and friction, new contacts,
     stretch sweeps, stretch repair), and the velocity update.
 
-    Returns the largest remaining stretch-constraint residual |C + alpha lambda| [m] so that the
-    caller can reject the step and retry with a shorter one. ``sub.last_resort`` is 1 when the
+    Returns the largest remaining stretch-constraint residual |C + alpha lambda| [m] (1e30 when
+    the iterate is not finite) so that the caller can reject the step and retry with a shorter one. ``sub.last_resort`` is 1 when the
     caller cannot split any further: a step the trust region shortened then gets the stretch repair.
     """
     e = sub.e
@@ -1005,6 +1019,8 @@ def take_step(
         if newton > 0 and residual > 0.5 * previous_residual:
             break  # not converging fast enough: splitting does better
         previous_residual = residual
+    if positions_finite(x, e, sub.n) == 0:
+        return 1.0e30  # a non-finite first iterate (float32 breakdown) is a failed step: split it
     for p in range(sub.n):
         v[e, p] = (x[e, p] - scratch.x_start[e, p]) * sub.inv_dt
     # keep the multipliers as forces for the next step's warm start

@@ -237,6 +237,7 @@ def test_insertion_workload_benchmark_reports_solver_work():
 
     result = bench_rollouts(2, threads=1, repeats=1, workload="insertion").as_dict()
     assert result["workload"] == "insertion" and result["envs"] == 2 and result["diverged"] == 0
+    assert result["diverged_env_ids"] == []
     for key in ("rollouts_per_s", "sim_seconds_per_s", "solves_per_substep", "splits_per_substep", "us_per_solve"):
         assert result[key] > 0 or key == "splits_per_substep", key
     assert 1.0 <= result["solves_per_substep"] < 10.0

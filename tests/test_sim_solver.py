@@ -134,3 +134,46 @@ def test_only_the_warm_start_multipliers_carry_from_one_substep_to_the_next():
     assert np.all(np.isfinite(after[1]))
     np.testing.assert_array_equal(after[1], after[0])
     assert np.abs(after[2] - after[0]).max() > 1e-6, "the warm start should matter"
+
+
+# Two scenes of the insertion benchmark (seed 0, environments 891 and 4708 of 8,192) in which a
+# Cholesky pivot came out as float32 rounding (zero or negative) while the rope pressed into the
+# ring: multipliers of 1e15, then NaN, and the environment diverged (on the CPU and on an H100).
+_BROKE_FLOAT32 = {
+    "ring_centre_m": [[0.1585338950769327, 0.0, 0.2765639473457342], [0.22238165890730807, 0.0, 0.3384266497338907]],
+    "ring_angle_rad": [0.6056212266334449, 2.0935406541074975],
+    "ring_radius_m": [0.01718719120078468, 0.02425213796880912],
+    "head_x_m": [-0.03694502102163875, 0.0314897241823658],
+    "bend_stiffness_nm2": [0.0032601854027222584, 0.005329036247310096],
+    "linear_density_kg_per_m": [0.002043231942173016, 0.007283999188232526],
+    "actions": [
+        [0.46002303289697544, -0.9713341242125155, 0.11301559552988749, 0.9319989047802744]
+        + [0.2983273647611502, -0.4412528495118826, 0.9963969423765855],
+        [-0.15451323019488372, 0.8804301811565141, 0.1341514171809528, 0.5216274893584183]
+        + [-0.9586711761122932, -0.05734510534650061, 0.6454746606120942],
+    ],
+}
+
+
+def test_a_pivot_at_float32_rounding_does_not_diverge_the_rope():
+    """A pivot below its row's own diagonal times ``SCHUR_PIVOT_FLOOR`` is a dependent row, and a
+    step whose iterate is still non-finite is split like any other failed step: both scenes end
+    finite, with every segment within the solver's stretch tolerance."""
+    from sim.env import ROPE_RADIUS_M, DLOInsertionEnv
+    from sim.materials import RopeMaterial
+
+    s = _BROKE_FLOAT32
+    env = DLOInsertionEnv(2, device="cpu")
+    materials = [
+        RopeMaterial(ei, rho, radius_m=ROPE_RADIUS_M)
+        for ei, rho in zip(s["bend_stiffness_nm2"], s["linear_density_kg_per_m"])
+    ]
+    env.set_scenes(
+        {**{k: s[k] for k in ("ring_centre_m", "ring_angle_rad", "ring_radius_m", "head_x_m")}, "materials": materials}
+    )
+    _, infos = env.step_batch(np.asarray(s["actions"]))
+    assert [i["diverged"] for i in infos] == [False, False]
+    x = env.sim.positions()
+    assert np.all(np.isfinite(x))
+    segments = np.linalg.norm(np.diff(x, axis=1), axis=2)
+    assert segments.max() < 1.02 * SEGMENT_LENGTH_M

@@ -71,12 +71,12 @@ def run_sim(args) -> int:
         )
     lines = [
         f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s} "
-        f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s}"
+        f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s} {'diverged':>8s}"
     ]
     lines += [
         f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
         f"{r['max_stretch_ratio']:11.4f} {r['solves_per_substep']:10.2f} {r['splits_per_substep']:10.3f} "
-        f"{r['us_per_solve']:8.1f}"
+        f"{r['us_per_solve']:8.1f} {r['diverged']:8d}"
         for r in results
     ]
     rollout = {"standard": "standard_insertion 3 s", "insertion": "DLOInsertionEnv random actions 4 s"}
