@@ -46,6 +46,8 @@ class BenchResult:
     workload: str = "standard"
     us_per_solve: float = 0.0
     """Wall time per exact solve and thread [us]: seconds * threads / solves (load-sensitive)."""
+    block_dim: int | None = None
+    """CUDA threads per block (None on the CPU)."""
     diverged_env_ids: list[int] = dataclasses.field(default_factory=list)
     """The first 16 diverged environments: with the workload's seed they reproduce on any device."""
 
@@ -54,10 +56,14 @@ class BenchResult:
 
 
 def make_standard_batch(
-    envs: int, device: str | None = None, threads: int | None = None, timing: Timing = Timing()
+    envs: int,
+    device: str | None = None,
+    threads: int | None = None,
+    timing: Timing = Timing(),
+    block_dim: int | None = None,
 ) -> tuple[BatchedRopeSim, np.ndarray]:
     """A simulator holding the standard scene in every environment, and its gripper trajectory."""
-    sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing)
+    sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing, block_dim=block_dim)
     names = list(PRESETS)
     for e in range(envs):
         sim.set_material(PRESETS[names[e % len(names)]], env_ids=e)
@@ -93,13 +99,21 @@ def make_insertion_batch(
 
 
 def bench_rollouts(
-    envs: int, device: str | None = None, threads: int | None = None, repeats: int = 3, workload: str = "standard"
+    envs: int,
+    device: str | None = None,
+    threads: int | None = None,
+    repeats: int = 3,
+    workload: str = "standard",
+    block_dim: int | None = None,
 ) -> BenchResult:
+    """``block_dim``: CUDA threads per block (None: Warp's default)."""
     if workload == "standard":
-        sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
+        sim, trajectory = make_standard_batch(envs, device=device, threads=threads, block_dim=block_dim)
         start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
     elif workload == "insertion":
         sim, start, trajectory = make_insertion_batch(envs, device=device, threads=threads)
+        if block_dim is not None and sim.device.is_cuda:
+            sim.block_dim = int(block_dim)
     else:
         raise ValueError(f"workload = {workload!r}: choose one of {WORKLOADS}")
     frames = trajectory.shape[-2] - 1
@@ -131,5 +145,6 @@ def bench_rollouts(
         splits_per_substep=float(sim.splits.numpy().sum() / substeps),
         workload=workload,
         us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
+        block_dim=sim.block_dim,
         diverged_env_ids=np.flatnonzero(result.diverged)[:16].tolist(),
     )

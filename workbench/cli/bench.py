@@ -49,6 +49,12 @@ def add_arguments_sim(b) -> None:
         help="standard: the 3 s reference primitive; insertion: DLOInsertionEnv scenes with "
         "seeded random actions (the contact-rich learning task)",
     )
+    b.add_argument(
+        "--block-dim",
+        type=int,
+        default=None,
+        help="CUDA threads per block (default: Warp's 256); no effect on the CPU",
+    )
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -66,7 +72,12 @@ def run_sim(args) -> int:
     for device in tqdm([(d, e) for d in devices for e in envs], desc="bench sim", disable=args.json):
         results.append(
             bench_rollouts(
-                device[1], device=device[0], threads=args.threads, repeats=args.repeats, workload=args.workload
+                device[1],
+                device=device[0],
+                threads=args.threads,
+                repeats=args.repeats,
+                workload=args.workload,
+                block_dim=args.block_dim,
             ).as_dict()
         )
     lines = [
