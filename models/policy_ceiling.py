@@ -9,7 +9,12 @@ seed), how often at least one tried primitive succeeds, per ring angle. Two sets
   rope slides down the hole's wall), 2 or 4 cm before the face. That point lies inside the action
   rectangle only while the face looks up enough (theta below about 1.2 rad, 0.38 pi); beyond, the
   members are clipped to the rectangle, collapse onto fewer distinct actions and say nothing;
-- uniformly random actions in [-1, 1]^7, which cover every angle without a recipe.
+- uniformly random actions in [-1, 1]^7, which cover every angle without a recipe;
+- optionally an oracle search (``oracle_iterations``): a cross-entropy search per scene on the
+  true scene itself (perfect knowledge, no twin, no noise, a success need not be robust), started
+  from the best of everything tried before on that scene (by reward). It is the most any open-loop primitive
+  of the action box was found to reach, which no robot's search (seeing noisy particles and an
+  estimated f) can beat except by luck.
 A scene that nothing inserts is evidence, not proof, that no open-loop primitive will; the
 fraction that something inserts shows what a policy could reach there.
 """
@@ -29,6 +34,10 @@ STOPS_M = (-0.04, -0.06)
 """End pose along the insertion direction from the ring centre: 2 and 4 cm before the entry face."""
 HANG_ROTATION_RAD = np.pi / 2
 """The hand's rotation from the grasp from above that points the clamp up and the head down."""
+ORACLE_START_SIGMA = 0.35
+"""Std of the oracle search's first population around its start [action units]."""
+ORACLE_ELITE_FRACTION = 0.25
+ORACLE_MIN_SIGMA = 0.05
 
 
 def hang_and_lower_actions(
@@ -101,10 +110,13 @@ def ceiling(
     random_actions: int = 64,
     angle_range_rad=None,
     progress=None,
+    oracle_iterations: int = 0,
+    oracle_population: int = 32,
 ) -> dict:
     """Per angle range: scenes of the band, the fraction a family member inserts, the fraction one
-    of ``random_actions`` uniform actions inserts, and (with ``model``, a policy trained with f) the
-    fraction the policy inserts."""
+    of ``random_actions`` uniform actions inserts, (with ``model``, a policy trained with f) the
+    fraction the policy inserts, and (with ``oracle_iterations``) the fraction the oracle search
+    inserts and the fraction anything tried inserts."""
     from models.insertion_policy import true_flexibility
     from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
 
@@ -115,16 +127,29 @@ def ceiling(
     members = [hang_and_lower_actions(picked["ring_angle_rad"], *m) for m in family()]
     rng = np.random.default_rng(seed)
     randoms = [rng.uniform(-1.0, 1.0, (E, 7)).astype(np.float32) for _ in range(int(random_actions))]
-    total = len(members) + len(randoms) + (model is not None)
+    oracle_iterations, oracle_population = int(oracle_iterations), int(oracle_population)
+    if oracle_iterations < 0 or (oracle_iterations > 0 and oracle_population < 4):
+        raise ValueError(
+            f"oracle_iterations = {oracle_iterations}, oracle_population = {oracle_population}: "
+            "give iterations >= 0 and a population of at least 4"
+        )
+    total = len(members) + len(randoms) + (model is not None) + oracle_iterations * oracle_population
     done = 0
+    best_reward = np.full(E, -np.inf)
+    best_action = np.zeros((E, 7), dtype=np.float32)
 
-    def run(actions) -> np.ndarray:
+    def run(actions, rewards_out=None) -> np.ndarray:
         nonlocal done
         env.set_scenes(picked)
-        _, infos = env.step_batch(actions)
+        rewards, infos = env.step_batch(actions)
+        if rewards_out is not None:
+            rewards_out[:] = rewards
         done += 1
         if progress is not None:
             progress(done, total)
+        better = rewards > best_reward
+        best_reward[better] = rewards[better]
+        best_action[better] = actions[better]
         return np.array([i["success"] for i in infos])
 
     family_success = np.zeros(E, dtype=bool)
@@ -137,6 +162,9 @@ def ceiling(
     policy_success = None
     if model is not None:
         policy_success = run(model.predict(env.set_scenes(picked), deterministic=True)[0])
+    oracle_success = None
+    if oracle_iterations > 0:
+        oracle_success = _oracle_search(run, best_action.copy(), oracle_iterations, oracle_population, rng)
     angle = picked["ring_angle_rad"]
     rows = []
     for name, (a0, a1) in [*ANGLE_RANGES_RAD.items(), ("all", (-np.inf, np.inf))]:
@@ -154,6 +182,12 @@ def ceiling(
         if policy_success is not None:
             row["policy_success_rate"] = float(policy_success[m].mean())
             row["policy_or_tried_success_rate"] = float((policy_success | family_success | random_success)[m].mean())
+        if oracle_success is not None:
+            anything = oracle_success | family_success | random_success
+            if policy_success is not None:
+                anything = anything | policy_success
+            row["oracle_success_rate"] = float(oracle_success[m].mean())
+            row["anything_success_rate"] = float(anything[m].mean())
         rows.append(row)
     width = cut["band_width"]
     return {
@@ -162,6 +196,31 @@ def ceiling(
         "f_range_per_m": cut["f_range_per_m"],
         "family_size": len(members),
         "random_actions": len(randoms),
+        "oracle_rollouts_per_scene": oracle_iterations * oracle_population,
         "rows": rows,
         "band_rate_needed_for_85_6": float(max(0.0, (0.856 - (1.0 - width)) / width)),
     }
+
+
+def _oracle_search(run, start: np.ndarray, iterations: int, population: int, rng: np.random.Generator) -> np.ndarray:
+    """Cross-entropy search per scene on the true scenes: ``run(actions (E, 7)) -> success (E,)``
+    rolls out one action per scene (and keeps the best reward seen per scene); ``start`` is each
+    scene's best action so far. Each iteration draws ``population`` actions per scene around the
+    scene's mean and refits mean and std to the best quarter by reward; successes found anywhere
+    count. Returns which scenes it inserted."""
+    E = len(start)
+    mean = start.astype(float)
+    sigma = np.full((E, 7), ORACLE_START_SIGMA)
+    success = np.zeros(E, dtype=bool)
+    elite = max(2, int(round(ORACLE_ELITE_FRACTION * population)))
+    for _ in range(iterations):
+        actions = np.clip(mean[None] + sigma[None] * rng.standard_normal((population, E, 7)), -1.0, 1.0)
+        actions[0] = mean  # the mean itself is always tried
+        rewards = np.zeros((population, E))
+        for k in range(population):
+            success |= run(actions[k].astype(np.float32), rewards_out=rewards[k])
+        order = np.argsort(-rewards, axis=0)[:elite]  # (elite, E)
+        best = np.take_along_axis(actions, order[..., None], axis=0)
+        mean = best.mean(axis=0)
+        sigma = np.maximum(best.std(axis=0), ORACLE_MIN_SIGMA)
+    return success

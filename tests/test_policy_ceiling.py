@@ -68,3 +68,35 @@ def test_the_band_is_cut_from_the_same_scenes_as_policy_eval_by_flex():
     cut = band_scenes("rand", 80, 7, (0.8, 1.0), 0.01)
     assert cut["f_range_per_m"] == pytest.approx([bins[-1]["f_min_per_m"], bins[-1]["f_max_per_m"]])
     assert len(cut["scenes"]["materials"]) == bins[-1]["episodes"]
+
+
+def test_the_oracle_search_climbs_from_its_start_to_a_region_that_succeeds():
+    """``_oracle_search`` on a reward landscape with one small successful box per scene, far from
+    the start: the cross-entropy iterations get there; with no iterations nothing is found."""
+    from models.policy_ceiling import _oracle_search
+
+    target = np.array([[0.6, -0.5, 0.4, 0.7, -0.3, 0.2, 0.5], [-0.7, 0.6, -0.2, -0.5, 0.4, -0.6, 0.1]])
+
+    def run(actions, rewards_out=None):
+        gap = np.abs(actions - target).max(axis=1)
+        if rewards_out is not None:
+            rewards_out[:] = -np.linalg.norm(actions - target, axis=1)
+        return gap < 0.08
+
+    start = np.zeros((2, 7), dtype=np.float32)
+    found = _oracle_search(run, start, iterations=16, population=32, rng=np.random.default_rng(0))
+    assert found.tolist() == [True, True]
+    assert _oracle_search(run, start, iterations=0, population=32, rng=np.random.default_rng(0)).tolist() == [
+        False,
+        False,
+    ]
+
+
+def test_the_ceiling_with_an_oracle_reports_it_beside_everything_else():
+    result = ceiling("rand", scenes=20, seed=3, random_actions=1, oracle_iterations=1, oracle_population=4)
+    assert result["oracle_rollouts_per_scene"] == 4
+    for r in result["rows"]:
+        assert 0.0 <= r["oracle_success_rate"] <= r["anything_success_rate"] <= 1.0
+        assert r["any_tried_success_rate"] <= r["anything_success_rate"]
+    with pytest.raises(ValueError, match="population of at least 4"):
+        ceiling(scenes=20, oracle_iterations=2, oracle_population=2)

@@ -631,6 +631,15 @@ def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
         help="uniformly random actions also tried on every scene (0: the hand-built family only)",
     )
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
+    p.add_argument(
+        "--oracle-iterations",
+        type=int,
+        default=0,
+        help="also search each true scene (perfect knowledge) by this many cross-entropy iterations, "
+        "from the policy's action and the best primitive tried (0: off; 4 with --oracle-population 32 "
+        "is 128 rollouts per scene)",
+    )
+    p.add_argument("--oracle-population", type=int, default=32, help="oracle search candidates per iteration")
     p.add_argument("--json", action="store_true")
 
 
@@ -660,9 +669,22 @@ def run_ceiling(args) -> int:
             bar.total = total
             bar.update(done - bar.n)
 
-        result = ceiling(
-            args.theta, args.scenes, args.seed, band, args.ring_radius, model, args.random_actions, progress=progress
-        )
+        try:
+            result = ceiling(
+                args.theta,
+                args.scenes,
+                args.seed,
+                band,
+                args.ring_radius,
+                model,
+                args.random_actions,
+                progress=progress,
+                oracle_iterations=args.oracle_iterations,
+                oracle_population=args.oracle_population,
+            )
+        except ValueError as exc:
+            print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
+            return 2
     if args.json:
         print(json.dumps(result))
         return 0
@@ -680,6 +702,11 @@ def run_ceiling(args) -> int:
             if "policy_success_rate" in r
             else ""
         )
+        if "oracle_success_rate" in r:
+            extra += (
+                f", oracle search {100 * r['oracle_success_rate']:5.1f} %, anything "
+                f"{100 * r['anything_success_rate']:5.1f} %"
+            )
         print(
             f"  {r['angle_range']:4s} ({r['scenes']:3d} scenes): "
             f"hand-built {100 * r['any_family_success_rate']:5.1f} % ({r['distinct_family_members']:.0f} distinct), "
