@@ -12,9 +12,10 @@ seed), how often at least one tried primitive succeeds, per ring angle. Two sets
 - uniformly random actions in [-1, 1]^7, which cover every angle without a recipe;
 - optionally an oracle search (``oracle_iterations``): a cross-entropy search per scene on the
   true scene itself (perfect knowledge, no twin, no noise, a success need not be robust), started
-  from the best of everything tried before on that scene (by reward). It is the most any open-loop primitive
-  of the action box was found to reach, which no robot's search (seeing noisy particles and an
-  estimated f) can beat except by luck.
+  from the best of everything tried before on that scene (by reward). Like the rest, it is a lower
+  bound of what open-loop primitives reach, not an upper one: a search that starts elsewhere can
+  find more (seed 2's twin search inserts 49.5 % of the floppiest fifth, this oracle from seed 0's
+  start 47.6 %).
 A scene that nothing inserts is evidence, not proof, that no open-loop primitive will; the
 fraction that something inserts shows what a policy could reach there.
 """
@@ -203,11 +204,10 @@ def ceiling(
 
 
 def _oracle_search(run, start: np.ndarray, iterations: int, population: int, rng: np.random.Generator) -> np.ndarray:
-    """Cross-entropy search per scene on the true scenes: ``run(actions (E, 7)) -> success (E,)``
-    rolls out one action per scene (and keeps the best reward seen per scene); ``start`` is each
-    scene's best action so far. Each iteration draws ``population`` actions per scene around the
-    scene's mean and refits mean and std to the best quarter by reward; successes found anywhere
-    count. Returns which scenes it inserted."""
+    """Cross-entropy search per scene on the true scenes: ``run(actions (E, 7), rewards_out) ->
+    success (E,)`` rolls out one action per scene; ``start`` is each scene's best action so far.
+    Each iteration draws ``population`` actions per scene around the scene's mean and refits mean
+    and std to the best quarter by reward. Returns which scenes any of its rollouts inserted."""
     E = len(start)
     mean = start.astype(float)
     sigma = np.full((E, 7), ORACLE_START_SIGMA)

@@ -56,14 +56,10 @@ class BenchResult:
 
 
 def make_standard_batch(
-    envs: int,
-    device: str | None = None,
-    threads: int | None = None,
-    timing: Timing = Timing(),
-    block_dim: int | None = None,
+    envs: int, device: str | None = None, threads: int | None = None, timing: Timing = Timing()
 ) -> tuple[BatchedRopeSim, np.ndarray]:
     """A simulator holding the standard scene in every environment, and its gripper trajectory."""
-    sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing, block_dim=block_dim)
+    sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing)
     names = list(PRESETS)
     for e in range(envs):
         sim.set_material(PRESETS[names[e % len(names)]], env_ids=e)
@@ -106,16 +102,16 @@ def bench_rollouts(
     workload: str = "standard",
     block_dim: int | None = None,
 ) -> BenchResult:
-    """``block_dim``: CUDA threads per block (None: Warp's default)."""
+    """``block_dim``: CUDA threads per block (None: Warp's default; ignored on the CPU)."""
     if workload == "standard":
-        sim, trajectory = make_standard_batch(envs, device=device, threads=threads, block_dim=block_dim)
+        sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
         start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
     elif workload == "insertion":
         sim, start, trajectory = make_insertion_batch(envs, device=device, threads=threads)
-        if block_dim is not None and sim.device.is_cuda:
-            sim.block_dim = int(block_dim)
     else:
         raise ValueError(f"workload = {workload!r}: choose one of {WORKLOADS}")
+    if block_dim is not None and sim.device.is_cuda:
+        sim.block_dim = int(block_dim)
     frames = trajectory.shape[-2] - 1
     sim.set_positions(start)
     sim.simulate(trajectory, on_divergence="report")  # compile and warm up

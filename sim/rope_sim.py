@@ -152,12 +152,7 @@ class BatchedRopeSim:
         device: str | None = None,
         timing: Timing = Timing(),
         threads: int | None = None,
-        block_dim: int | None = None,
     ):
-        """``block_dim`` (CUDA only): threads per block, None for Warp's default (256). Measured on
-        an H200 (README "GPU rows"): 32, 64 and 256 give the same rollouts/s within 0.3 %, at
-        8,192 environments too, where 256 fills only 32 of 132 multiprocessors: one thread's
-        serial simulation is the bound, not the multiprocessors. A benchmark knob."""
         if num_envs < 1:
             raise ValueError(f"num_envs = {num_envs} must be at least 1")
         check_range("num_particles", num_particles, *PARTICLE_COUNT_RANGE, "")
@@ -190,7 +185,11 @@ class BatchedRopeSim:
         self._rollout_buffers: dict = {}
         self._threads = max(1, min(threads or os.cpu_count() or 1, E)) if not dev.is_cuda else 1
         self._pool = concurrent.futures.ThreadPoolExecutor(self._threads) if self._threads > 1 else None
-        self.block_dim = int(block_dim) if (block_dim and dev.is_cuda) else None  # no meaning on the CPU
+        self.block_dim: int | None = None
+        """CUDA threads per block of the launch, None for Warp's default (256); a benchmark knob
+        (`dlo bench sim --block-dim`). Measured on an H200 (README, Performance, "Threads per block
+        are not the lever"): 32, 64 and 256 give the same rollouts/s within 0.3 %, at 8,192
+        environments too, where 256 fills only 32 of 132 multiprocessors."""
         self._ring_wall = np.full(E, np.inf)
         self.set_material(RopeMaterial(1e-4, 1e-2))
         self.set_ring(None)

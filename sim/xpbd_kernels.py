@@ -981,8 +981,9 @@ def take_step(
     stretch sweeps, stretch repair), and the velocity update.
 
     Returns the largest remaining stretch-constraint residual |C + alpha lambda| [m] (1e30 when
-    the iterate is not finite) so that the caller can reject the step and retry with a shorter one. ``sub.last_resort`` is 1 when the
-    caller cannot split any further: a step the trust region shortened then gets the stretch repair.
+    the iterate is not finite) so that the caller can reject the step and retry with a shorter one.
+    ``sub.last_resort`` is 1 when the caller cannot split any further: a step the trust region
+    shortened then gets the stretch repair.
     """
     e = sub.e
     tolerance = RESIDUAL_TOLERANCE * sub.rest_length

@@ -636,7 +636,7 @@ def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
         type=int,
         default=0,
         help="also search each true scene (perfect knowledge) by this many cross-entropy iterations, "
-        "from the policy's action and the best primitive tried (0: off; 4 with --oracle-population 32 "
+        "from the best primitive tried on it, the policy's included (0: off; 4 with --oracle-population 32 "
         "is 128 rollouts per scene)",
     )
     p.add_argument("--oracle-population", type=int, default=32, help="oracle search candidates per iteration")
