@@ -144,21 +144,29 @@ def test_a_preview_is_recorded_saved_listed_and_replayed_and_plays_offline(page,
 
 
 def test_a_ring_angle_sweep_runs_off_the_gui_thread_shows_progress_and_keeps_sliders_live(page, viewer):
+    # The longest sweep the panel allows (28 angles x 64 scenes, seconds even on a fast machine): a
+    # short one could end before the slider's round trip, and the test would prove nothing.
     panel = viewer.sweep_panel
     open_folder(page, "Sweep", "scenes per angle")
-    panel.angles.value, panel.scenes.value = 12, 32
+    panel.angles.value, panel.scenes.value = 28, 64
     page.get_by_role("button", name="Sweep ring angle").click()
     assert wait_until(lambda: panel.running, timeout_s=5), viewer.state.notice
     before = round(math.degrees(viewer.state.ring.angle_rad))
     thumb = slider(page, 0, 135)
     thumb.focus()
     thumb.press("ArrowRight" if before < 130 else "ArrowLeft")
-    assert wait_until(lambda: round(math.degrees(viewer.state.ring.angle_rad)) != before, timeout_s=3)
-    assert panel.running, panel.info.content  # the slider answered while the sweep was still running
-    assert wait_until(lambda: not panel.running, timeout_s=120), panel.info.content
+    seen = {}  # the sweep's state at the moment the slider's change reached the simulation
+
+    def answered() -> bool:
+        seen.update(running=panel.running, points=len(panel.points))
+        return round(math.degrees(viewer.state.ring.angle_rad)) != before
+
+    assert wait_until(answered, timeout_s=3)
+    assert seen["running"] and seen["points"] < 28, (seen, panel.info.content)  # answered mid-sweep
+    assert wait_until(lambda: not panel.running, timeout_s=180), panel.info.content
     assert panel.progress.value == 100.0 and "sweep done" in panel.info.content
     x, y = panel.plot.data
-    assert np.allclose(x, np.linspace(0, 135, 12)) and np.all((0 <= y) & (y <= 100))
+    assert np.allclose(x, np.linspace(0, 135, 28)) and np.all((0 <= y) & (y <= 100))
     plot = page.locator(".uplot").filter(has_text="success against ring angle")
     plot.scroll_into_view_if_needed()
     page.wait_for_timeout(800)
