@@ -268,17 +268,29 @@ class SearchConfig:
     """Candidates asked of ``plannable`` per scene (the verify stage asks in ranking order until it
     has verify_candidates - 1 plannable ones; the bridge refuses about a third of uniform actions,
     README "The workbench page"); when none of them plans, nothing is returned."""
+    deepen_rounds: int = 3
+    """Further CEM rounds for a scene whose best verified candidate inserts fewer than
+    ``deepen_below`` of the fresh twins (the floppy ropes: the twins predicted their outcome well,
+    the search had simply found nothing that works); 0 turns deepening off."""
+    deepen_below: float = 0.5
+    deepen_candidates: int = 16
+    """Candidates per deepen round (CEM around the elite of everything tried), on 4 twins each."""
+    deepen_plan_checks: int = 6
+    """More ``plannable`` questions allowed per deepen round (beyond max_plan_checks)."""
     batch_envs: int = 256
     """Most rollouts per batched simulation (cancellation and progress are checked between them)."""
 
     def rollouts_per_decision(self) -> tuple[int, int]:
-        """(screen only, full search) rollouts of one scene."""
+        """(screen only, full search without deepening) rollouts of one scene."""
         rest = (
             self.explore_candidates * self.explore_twins
             + self.refine_candidates * self.refine_twins
             + self.verify_candidates * self.verify_twins
         )
         return self.screen_twins, self.screen_twins + rest
+
+    def rollouts_per_deepen_round(self) -> int:
+        return self.deepen_candidates * self.explore_twins + (self.verify_candidates - 1) * self.verify_twins
 
 
 class SearchCancelled(RuntimeError):
@@ -381,6 +393,8 @@ class _Scene:
         self.verified: list[int] = []
         self.plan_ok: dict[int, bool] = {}
         """Candidate -> whether ``plannable`` accepted it (each is asked once)."""
+        self.plan_cap = cfg.max_plan_checks
+        """Most ``plannable`` questions for this scene (each deepen round adds deepen_plan_checks)."""
 
     def add(self, action) -> int:
         self.actions.append(np.clip(np.asarray(action, dtype=float), -1.0, 1.0))
@@ -547,10 +561,7 @@ class TwinSearch:
             stage[0] = "refine"
             jobs = []
             for sc in active:
-                order = self._ranked(sc)[: cfg.elite]
-                elite = np.stack([sc.actions[c] for c in order])
-                mu, sd = elite.mean(0), np.maximum(elite.std(0), cfg.min_refine_sigma)
-                for a in mu + sd * sc.rng.standard_normal((cfg.refine_candidates, ACTION_DIM)):
+                for a in self._cem(sc, cfg.refine_candidates):
                     c = sc.add(a)
                     jobs += [(sc, c, k) for k in refine_twins]
                 sc.stages.append("refine")
@@ -561,16 +572,32 @@ class TwinSearch:
             stage[0] = "verify"
             jobs = []
             for sc in active:
-                # only what the arm can do is worth verifying: the planner is asked in ranking order
-                others = []
-                for c in self._ranked(sc, smoothed=True):
-                    if len(others) >= cfg.verify_candidates - 1 or len(sc.plan_ok) >= cfg.max_plan_checks:
-                        break
-                    if c != 0 and self._plans(sc, c):
-                        others.append(c)
+                others = self._to_verify(sc)
                 sc.verified = ([0] if self._plans(sc, 0) else []) + others
                 jobs += [(sc, c, k) for c in sc.verified for k in fresh]
                 sc.stages.append("verify")
+            run(jobs)
+        # deepen: where nothing verified inserts deepen_below of the fresh twins, more CEM rounds
+        for r in range(cfg.deepen_rounds if cfg.verify_twins else 0):
+            deep = [sc for sc in active if "verify" in sc.stages and self._best_fresh(sc, fresh) < cfg.deepen_below]
+            if not deep or not fits(len(deep) * cfg.rollouts_per_deepen_round()):
+                break
+            stage[0] = "deepen"
+            total[0] += len(deep) * cfg.rollouts_per_deepen_round()
+            twins = explore_twins if r % 2 else refine_twins  # alternate: the elite is not fitted to one draw
+            jobs = []
+            for sc in deep:
+                for a in self._cem(sc, cfg.deepen_candidates):
+                    c = sc.add(a)
+                    jobs += [(sc, c, k) for k in twins]
+                sc.stages.append("deepen")
+                sc.plan_cap += cfg.deepen_plan_checks
+            run(jobs)
+            jobs = []
+            for sc in deep:
+                new = self._to_verify(sc)
+                sc.verified += new
+                jobs += [(sc, c, k) for c in new for k in fresh]
             run(jobs)
         seconds = time.perf_counter() - t0
         return [self._decide(sc, fresh, seconds) for sc in scenes]
@@ -596,6 +623,27 @@ class TwinSearch:
         parts.append(sc.actions[0] + cfg.local_sigma * sc.rng.standard_normal((rest - uniform, ACTION_DIM)))
         parts.append(sc.rng.uniform(-1.0, 1.0, (uniform, ACTION_DIM)))
         return np.concatenate(parts)[: cfg.explore_candidates]
+
+    def _cem(self, sc: _Scene, count: int) -> np.ndarray:
+        """``count`` draws of a diagonal Gaussian fitted to the elite of everything tried."""
+        cfg = self.cfg
+        elite = np.stack([sc.actions[c] for c in self._ranked(sc)[: cfg.elite]])
+        mu, sd = elite.mean(0), np.maximum(elite.std(0), cfg.min_refine_sigma)
+        return mu + sd * sc.rng.standard_normal((count, ACTION_DIM))
+
+    def _to_verify(self, sc: _Scene) -> list[int]:
+        """Up to verify_candidates - 1 not yet verified candidates other than the policy's, best by
+        the smoothed score first, that the planner accepts: only what the arm can do is worth it."""
+        out = []
+        for c in self._ranked(sc, smoothed=True):
+            if len(out) >= self.cfg.verify_candidates - 1 or len(sc.plan_ok) >= sc.plan_cap:
+                break
+            if c != 0 and c not in sc.verified and self._plans(sc, c):
+                out.append(c)
+        return out
+
+    def _best_fresh(self, sc: _Scene, fresh: list[int]) -> float:
+        return max((sc.rate(c, fresh)[0] for c in sc.verified), default=0.0)
 
     def _ranked(self, sc: _Scene, smoothed: bool = False) -> list[int]:
         """Candidates best first: (success, distance) over their twins, or the smoothed score."""
@@ -624,7 +672,7 @@ class TwinSearch:
             order, twins = self._ranked(sc, smoothed=True), None
         chosen = None
         for c in order:
-            if c not in sc.plan_ok and len(sc.plan_ok) >= cfg.max_plan_checks:
+            if c not in sc.plan_ok and len(sc.plan_ok) >= sc.plan_cap:
                 break
             if self._plans(sc, c):
                 chosen = c

@@ -22,8 +22,9 @@ SMALL = SearchConfig(
     elite=3,
     verify_candidates=2,
     verify_twins=2,
+    deepen_rounds=0,
 )
-"""2 + 12 + 8 + 4 = 26 rollouts for a scene that goes past the screen."""
+"""2 + 12 + 8 + 4 = 26 rollouts for a scene that goes past the screen (no deepening)."""
 
 
 @pytest.fixture(scope="module")
@@ -106,6 +107,25 @@ def test_the_search_respects_its_time_budget_and_can_be_cancelled(policy):
             cancelled=lambda: len(calls) >= 1,
         )
     assert calls and calls[0][2] == "screen"
+
+
+def test_deepening_runs_only_where_nothing_verified_inserts_and_never_predicts_worse(policy):
+    import dataclasses
+
+    deep = dataclasses.replace(SMALL, deepen_rounds=2, deepen_candidates=4, deepen_below=0.99)
+    floppy = knowledge(theta=2.2, ei=1e-7, rho=1e-3)  # floppy, high angle: the policy's action fails
+    stiff = knowledge(theta=0.3, ei=1e-4, rho=1e-2)  # the policy inserts every screen twin
+    plain = TwinSearch(policy, SMALL).decide_batch([floppy, stiff], [4, 4])
+    deeper = TwinSearch(policy, deep).decide_batch([floppy, stiff], [4, 4])
+    assert deeper[1].stages == ["screen"] and deeper[1].rollouts == SMALL.screen_twins
+    assert plain[0].predicted_success < 0.99, "this scene should need more than the first search"
+    rounds = deeper[0].stages.count("deepen")
+    assert deeper[0].stages[:4] == ["screen", "explore", "refine", "verify"] and rounds >= 1
+    per_round = deep.rollouts_per_deepen_round()
+    assert plain[0].rollouts < deeper[0].rollouts <= plain[0].rollouts + rounds * per_round
+    # the same seed draws the same twins and first stages: more verified candidates can only help
+    assert deeper[0].predicted_success >= plain[0].predicted_success
+    np.testing.assert_array_equal(deeper[0].candidates[: len(plain[0].candidates)], plain[0].candidates)
 
 
 class Shifted:
