@@ -81,6 +81,11 @@ def connect(address: str | None = None, resources: Resources = Resources()) -> C
         raise ClusterUnavailable(f"--ray needs Ray, an optional extra: {INSTALL_HINT} ({exc})") from exc
     if not ray.is_initialized():
         _check_reachable(address)
+        # Ray runs its workers at nice 15; a local instance started here runs them as the local path
+        # runs its units (nice 0): a trial's bridge is real time (heartbeats, a planning bound), and
+        # starved by any other load its cell fails for the load's sake. A cluster of `ray start` reads
+        # this from its own environment (README, "Cluster").
+        os.environ.setdefault("RAY_worker_niceness", "0")
         try:  # log_to_driver off: a worker's prints would land in the driver's stdout (--json's object)
             ray.init(address=address or None, include_dashboard=False, log_to_driver=False)
         except ConnectionError as exc:

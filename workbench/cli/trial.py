@@ -34,7 +34,9 @@ def _list(text: str, cast, what: str):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from workbench.cluster import add_ray_arguments
     from workbench.trial.cell import EVALUATION_SEED
+    from workbench.trial.grid import TRIALS_PER_TASK
 
     p.add_argument(
         "--dlos",
@@ -86,6 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default="runs/trial", help="folder for table_iii.md, trials.json and contact_sheet.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_ray_arguments(p, f"every {TRIALS_PER_TASK} trials (a simulated cell each; --cells is then unused)")
 
 
 def run(args) -> int:
@@ -120,6 +123,10 @@ def run(args) -> int:
         )
     real_arm = args.backend == "franka" and not args.franky_sim
     outcome = args.outcome or ("operator" if real_arm else "sim")
+    if args.ray is not None and (args.backend != "sim" or outcome != "sim"):
+        return fail(
+            "--ray runs simulated cells only (the sim backend, the simulator's verdict): a real arm is one cell"
+        )
     try:
         model = load_policy(args.policy or DEFAULT_POLICY_PATH, expect_layout="arm")
     except PolicyLoadError as exc:
@@ -127,6 +134,9 @@ def run(args) -> int:
     search = observes_flexibility(model) if args.search is None else args.search
     if search and not observes_flexibility(model):
         return fail("--search starts from a policy trained with f (Ours w/ f); this one takes no f: use --no-search")
+    from workbench.cluster import TaskFailed, connect_from_args
+
+    cluster = connect_from_args(args, "trial")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     total = len(dlos) * len(angles) * args.trials
@@ -142,19 +152,27 @@ def run(args) -> int:
 
         from workbench.trial.run import operator_judge
 
-        grid = run_grid(
-            model,
-            args.policy or DEFAULT_POLICY_PATH,
-            dlos,
-            angles,
-            args.trials,
-            args.seed,
-            args.cells,
-            BridgeCell(args.backend, args.robot_ip, args.franky_sim),
-            progress=progress,
-            judge=operator_judge if outcome == "operator" else None,
-            search=search,
-        )
+        try:
+            grid = run_grid(
+                model,
+                args.policy or DEFAULT_POLICY_PATH,
+                dlos,
+                angles,
+                args.trials,
+                args.seed,
+                args.cells,
+                BridgeCell(args.backend, args.robot_ip, args.franky_sim),
+                progress=progress,
+                judge=operator_judge if outcome == "operator" else None,
+                search=search,
+                cluster=cluster,
+            )
+        except TaskFailed as exc:
+            print(
+                f"dlo trial: error: {exc} (nothing written: a grid with missing trials is not Table III)",
+                file=sys.stderr,
+            )
+            return 1
     wall = time.perf_counter() - t0
     theta = getattr(model, "meta", {}).get("theta", "rand")
     (out / "table_iii.md").write_text(table_markdown(grid["rows"], theta))
@@ -165,6 +183,7 @@ def run(args) -> int:
         "summary": summary(grid["rows"]),
         "wall_s": round(wall, 1),
         "cells": grid["cells"],
+        "ray_tasks": grid["ray_tasks"],
         "policy": str(args.policy or DEFAULT_POLICY_PATH),
         "backend": args.backend,
         "outcome": outcome,
@@ -177,8 +196,9 @@ def run(args) -> int:
     else:
         print((out / "table_iii.md").read_text())
         s = result["summary"]
+        where = f"{grid['cells']} cell(s)" if cluster is None else f"Ray ({grid['ray_tasks']} tasks)"
         print(
-            f"{total} trials in {wall / 60:.1f} min on {grid['cells']} cell(s): success {s['success_pct']:.1f} % "
+            f"{total} trials in {wall / 60:.1f} min on {where}: success {s['success_pct']:.1f} % "
             f"(ground truth {s['ground_truth_success_pct']:.1f} %, paper's real robot {s['paper_rand_success_pct']:.2f} %); "
             f"most failures at: {s['most_failed_stage']}; written to {out}/"
         )

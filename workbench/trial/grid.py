@@ -2,8 +2,10 @@
 
 Trials run on ``cells`` simulated cells at once (a process and a bridge each, like ``cells``
 robots side by side): the arm moves in real time, about 10 s per trial, and each cell's trials are
-independent. A real arm (``backend="franka"``) is one cell. Every trial's scene comes from the
-grid's seed, its DLO and angle and its number, so a grid is the same whatever runs it in parallel.
+independent. A real arm (``backend="franka"``) is one cell. With a Ray cluster (``dlo trial --ray``,
+``workbench.cluster``) every TRIALS_PER_TASK trials are one task, a cell of its own wherever Ray
+starts it. Every trial's scene comes from the grid's seed, its DLO and angle and its number, so a
+grid is the same whatever runs it in parallel.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import collections
 import concurrent.futures
 import dataclasses
 import math
+import pathlib
 
 import numpy as np
 
@@ -53,6 +56,10 @@ def grid_scenes(dlos, angles_deg, trials: int, seed: int) -> list[TrialScene]:
         for k in range(trials)
     ]
 
+
+TRIALS_PER_TASK = 5
+"""Trials per Ray task: each task starts its own bridge (about a second) and runs its trials in grid
+order; a 210-trial grid is 42 tasks, enough to spread over a cluster's cores."""
 
 _WORKER: dict = {}
 
@@ -109,6 +116,48 @@ def _cell_trial(scene: TrialScene) -> TrialResult:
     )
 
 
+def trials_task(policy: bytes, policy_suffix: str, bridge: BridgeCell, search: bool, scenes) -> list[TrialResult]:
+    """A Ray task's body: one cell of its own (bridge, policy, simulator) for ``scenes``, in order.
+    The policy comes as bytes (a node has none of the driver's files); the bridge stops however the
+    task ends (a cancelled task is interrupted here, its bridge stops its arm)."""
+    import os
+    import tempfile
+
+    from models.insertion_policy import load_policy
+    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
+    from workbench.bridge.local import spawn_bridge
+
+    try:  # a cell is real time: undo the worker's niceness where allowed (README, "Cluster")
+        os.nice(-os.nice(0))
+    except PermissionError:
+        pass
+    with tempfile.TemporaryDirectory(prefix="dlo-trial-") as tmp:
+        path = pathlib.Path(tmp) / f"policy{policy_suffix}"
+        path.write_bytes(policy)
+        model = load_policy(path)
+    b = spawn_bridge(bridge.args())
+    try:
+        env, held = DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), {}
+        searcher = make_searcher(model) if search else None
+        endpoints = (b.endpoint, b.state_endpoint)
+        return [run_trial(s, model, endpoints, env, _held_rope(s.dlo, held), searcher=searcher) for s in scenes]
+    finally:
+        b.stop()
+
+
+def _ray_tasks(policy_path, bridge: BridgeCell, search: bool, scenes) -> list:
+    from workbench.cluster import Task
+
+    path = pathlib.Path(policy_path)
+    data = path.read_bytes()
+    tasks = []
+    for i in range(0, len(scenes), TRIALS_PER_TASK):
+        chunk = scenes[i : i + TRIALS_PER_TASK]
+        name = f"trials {i + 1}-{i + len(chunk)} ({chunk[0].dlo} {chunk[0].angle_deg:g} deg)"
+        tasks.append(Task(name, trials_task, (data, path.suffix, bridge, search, chunk)))
+    return tasks
+
+
 def run_grid(
     model,
     policy_path,
@@ -121,11 +170,13 @@ def run_grid(
     progress=None,
     judge=None,
     search: bool = False,
+    cluster=None,
 ) -> dict:
     """Every trial of the grid and its ground-truth twin; ``progress(done, total, result)`` after
     each. Several simulated cells run in processes of their own (``_start_cell``); one cell (a real
-    arm, whose ``judge`` is the operator at this keyboard) runs here. ``search``: the twin search
-    chooses each primitive (``make_searcher``)."""
+    arm, whose ``judge`` is the operator at this keyboard) runs here; with ``cluster``
+    (``workbench.cluster.Cluster``, simulated cells only) the trials are Ray tasks (``trials_task``)
+    and ``cells`` is unused. ``search``: the twin search chooses each primitive (``make_searcher``)."""
     import multiprocessing
 
     from models.insertion_policy import true_flexibility
@@ -137,6 +188,10 @@ def run_grid(
     truth_arm = ground_truth_outcome(model, scenes, true_flexibility, primitive=executed_on_arm(layout_config("arm")))
     for t, a in zip(truth, truth_arm):
         t["arm_motion_success"] = bool(a["success"])
+    if cluster is not None and (bridge.backend != "sim" or judge is not None):
+        raise ValueError(
+            "trials on Ray run on simulated cells only: a real arm is one cell, at its operator's keyboard"
+        )
     cells = 1 if bridge.backend != "sim" else max(1, min(int(cells), len(scenes)))
     results: list[TrialResult] = []
 
@@ -145,7 +200,11 @@ def run_grid(
         if progress is not None:
             progress(len(results), len(scenes), result)
 
-    if cells == 1:
+    if cluster is not None:
+        tasks = _ray_tasks(policy_path, bridge, search, scenes)
+        cluster.run(tasks, "trial tasks", quiet=True, on_result=lambda _k, chunk: [finished(r) for r in chunk])
+        cells = None
+    elif cells == 1:
         from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
 
         b, env, held = spawn_bridge(bridge.args()), DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), {}
@@ -191,6 +250,7 @@ def run_grid(
         ],
         "results": [r for r, _ in paired],
         "cells": cells,
+        "ray_tasks": len(tasks) if cluster is not None else None,
     }
 
 
