@@ -68,11 +68,14 @@ def make_searcher(model):
     """The twin searcher of a policy, checking every candidate with the arm's planner, its twins
     moving as the bridge will move the arm (rest to rest, ``sim.primitive.executed_on_arm``): the
     rope follows the executed motion, so that is the motion to predict."""
-    from models.twin_search import TwinSearch
+    from models.twin_search import SearchConfig, TwinSearch
     from sim.primitive import executed_on_arm, layout_config
     from workbench.policy_reach import arm_plannable
 
-    return TwinSearch(model, plannable=arm_plannable("arm"), execution=executed_on_arm(layout_config("arm")))
+    # Without deepening: Table III's grid (66.7 % in 14.5 min, bar 15) was measured so; deepening's
+    # extra rounds for the floppy DLOs are not yet measured against that time bar.
+    config = SearchConfig(deepen_rounds=0)
+    return TwinSearch(model, config, plannable=arm_plannable("arm"), execution=executed_on_arm(layout_config("arm")))
 
 
 def _start_cell(policy_path: str, bridge: BridgeCell, search: bool = False) -> None:
