@@ -29,6 +29,9 @@ TINY_SAC = {"episodes": 16, "num_envs": 8, "eval_every_episodes": 16, "eval_epis
 
 @pytest.fixture(scope="module")
 def cluster():
+    import os
+
+    os.environ.setdefault("RAY_worker_niceness", "0")  # what `connect` gives a local instance it starts
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         yield connect(resources=Resources(num_cpus=1))  # joins the instance above
