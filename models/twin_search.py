@@ -559,13 +559,7 @@ class TwinSearch:
         refine_twins = list(range(cfg.explore_twins, cfg.screen_twins)) or explore_twins
         if active and len(active[0].actions) > 1 and fits(len(active) * cfg.refine_candidates * len(refine_twins)):
             stage[0] = "refine"
-            jobs = []
-            for sc in active:
-                for a in self._cem(sc, cfg.refine_candidates):
-                    c = sc.add(a)
-                    jobs += [(sc, c, k) for k in refine_twins]
-                sc.stages.append("refine")
-            run(jobs)
+            run(self._cem_jobs(active, cfg.refine_candidates, refine_twins, "refine"))
         # verify: the policy's action and the best by the smoothed score, on fresh twins
         fresh = list(range(cfg.screen_twins, cfg.screen_twins + cfg.verify_twins))
         if active and cfg.verify_twins and fits(len(active) * cfg.verify_candidates * len(fresh)):
@@ -585,16 +579,10 @@ class TwinSearch:
             stage[0] = "deepen"
             total[0] += len(deep) * cfg.rollouts_per_deepen_round()
             twins = explore_twins if r % 2 else refine_twins  # alternate: the elite is not fitted to one draw
+            run(self._cem_jobs(deep, cfg.deepen_candidates, twins, "deepen"))
             jobs = []
             for sc in deep:
-                for a in self._cem(sc, cfg.deepen_candidates):
-                    c = sc.add(a)
-                    jobs += [(sc, c, k) for k in twins]
-                sc.stages.append("deepen")
                 sc.plan_cap += cfg.deepen_plan_checks
-            run(jobs)
-            jobs = []
-            for sc in deep:
                 new = self._to_verify(sc)
                 sc.verified += new
                 jobs += [(sc, c, k) for c in new for k in fresh]
@@ -630,6 +618,16 @@ class TwinSearch:
         elite = np.stack([sc.actions[c] for c in self._ranked(sc)[: cfg.elite]])
         mu, sd = elite.mean(0), np.maximum(elite.std(0), cfg.min_refine_sigma)
         return mu + sd * sc.rng.standard_normal((count, ACTION_DIM))
+
+    def _cem_jobs(self, scenes: list[_Scene], count: int, twins: list[int], stage: str) -> list:
+        """``count`` CEM candidates for each scene (added to it), each on ``twins``: the jobs to run."""
+        jobs = []
+        for sc in scenes:
+            for a in self._cem(sc, count):
+                c = sc.add(a)
+                jobs += [(sc, c, k) for k in twins]
+            sc.stages.append(stage)
+        return jobs
 
     def _to_verify(self, sc: _Scene) -> list[int]:
         """Up to verify_candidates - 1 not yet verified candidates other than the policy's, best by
