@@ -127,8 +127,6 @@ def trials_task(policy: bytes, policy_suffix: str, bridge: BridgeCell, search: b
     import tempfile
 
     from models.insertion_policy import load_policy
-    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
-    from workbench.bridge.local import spawn_bridge
 
     try:  # a cell is real time: undo the worker's niceness where allowed (README, "Cluster")
         os.nice(-os.nice(0))
@@ -138,12 +136,27 @@ def trials_task(policy: bytes, policy_suffix: str, bridge: BridgeCell, search: b
         path = pathlib.Path(tmp) / f"policy{policy_suffix}"
         path.write_bytes(policy)
         model = load_policy(path)
+    return run_cell(model, bridge, scenes, search)
+
+
+def run_cell(model, bridge: BridgeCell, scenes, search: bool, judge=None, finished=None) -> list[TrialResult]:
+    """``scenes`` in order on one cell of this process: its own bridge (stopped however this ends),
+    simulator and searcher; ``finished(result)`` after each trial."""
+    from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
+    from workbench.bridge.local import spawn_bridge
+
     b = spawn_bridge(bridge.args())
     try:
         env, held = DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), {}
         searcher = make_searcher(model) if search else None
-        endpoints = (b.endpoint, b.state_endpoint)
-        return [run_trial(s, model, endpoints, env, _held_rope(s.dlo, held), searcher=searcher) for s in scenes]
+        endpoints, results = (b.endpoint, b.state_endpoint), []
+        for scene in scenes:
+            results.append(
+                run_trial(scene, model, endpoints, env, _held_rope(scene.dlo, held), judge=judge, searcher=searcher)
+            )
+            if finished is not None:
+                finished(results[-1])
+        return results
     finally:
         b.stop()
 
@@ -184,17 +197,16 @@ def run_grid(
 
     from models.insertion_policy import true_flexibility
     from sim.primitive import executed_on_arm, layout_config
-    from workbench.bridge.local import spawn_bridge
 
+    if cluster is not None and (bridge.backend != "sim" or judge is not None):
+        raise ValueError(
+            "trials on Ray run on simulated cells only: a real arm is one cell, at its operator's keyboard"
+        )
     scenes = grid_scenes(dlos, angles_deg, trials, seed)
     truth = ground_truth_outcome(model, scenes, true_flexibility)
     truth_arm = ground_truth_outcome(model, scenes, true_flexibility, primitive=executed_on_arm(layout_config("arm")))
     for t, a in zip(truth, truth_arm):
         t["arm_motion_success"] = bool(a["success"])
-    if cluster is not None and (bridge.backend != "sim" or judge is not None):
-        raise ValueError(
-            "trials on Ray run on simulated cells only: a real arm is one cell, at its operator's keyboard"
-        )
     cells = 1 if bridge.backend != "sim" else max(1, min(int(cells), len(scenes)))
     results: list[TrialResult] = []
 
@@ -208,25 +220,7 @@ def run_grid(
         cluster.run(tasks, "trial tasks", quiet=True, on_result=lambda _k, chunk: [finished(r) for r in chunk])
         cells = None
     elif cells == 1:
-        from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
-
-        b, env, held = spawn_bridge(bridge.args()), DLOInsertionEnv(1, TaskConfig(flexibility=Flexibility.NONE)), {}
-        searcher = make_searcher(model) if search else None
-        try:
-            for scene in scenes:
-                finished(
-                    run_trial(
-                        scene,
-                        model,
-                        (b.endpoint, b.state_endpoint),
-                        env,
-                        _held_rope(scene.dlo, held),
-                        judge=judge,
-                        searcher=searcher,
-                    )
-                )
-        finally:
-            b.stop()
+        run_cell(model, bridge, scenes, search, judge=judge, finished=finished)
     else:
         with concurrent.futures.ProcessPoolExecutor(
             cells,
