@@ -268,12 +268,14 @@ class SearchConfig:
     """Candidates asked of ``plannable`` per scene (the verify stage asks in ranking order until it
     has verify_candidates - 1 plannable ones; the bridge refuses about a third of uniform actions,
     README "The workbench page"); when none of them plans, nothing is returned."""
-    deepen_rounds: int = 3
+    deepen_rounds: int = 8
     """Further CEM rounds for a scene whose best verified candidate inserts fewer than
     ``deepen_below`` of the fresh twins (the floppy ropes: the twins predicted their outcome well,
-    the search had simply found nothing that works); 0 turns deepening off."""
+    the search had simply found nothing that works); 0 turns deepening off. 8 rounds of 24 (1,304
+    rollouts for a scene that runs them all) against 3 of 16 (548): on 48 scenes of the floppiest
+    three tenths of f at rand theta (seed 2027, not Table II's) 30 against 27 inserted, none lost."""
     deepen_below: float = 0.5
-    deepen_candidates: int = 16
+    deepen_candidates: int = 24
     """Candidates per deepen round (CEM around the elite of everything tried), on 4 twins each."""
     deepen_plan_checks: int = 6
     """More ``plannable`` questions allowed per deepen round (beyond max_plan_checks)."""

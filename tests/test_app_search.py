@@ -30,8 +30,9 @@ def viewer(tmp_path_factory):
     v.controller.set_preset("thin_nylon")  # a floppy rope at a high angle: where the search matters
     v.controller.set_ring_angle_deg(90.0)
     # four times the default exploration (about 20 s here instead of 6): long enough to move a
-    # slider in the browser while it runs
-    v.policy.search_config = SearchConfig(explore_candidates=128)
+    # slider in the browser while it runs; session 11's deepening (3 rounds of 16), so that the
+    # test's length does not follow the default's
+    v.policy.search_config = SearchConfig(explore_candidates=128, deepen_rounds=3, deepen_candidates=16)
     yield v
     v.stop()
 
