@@ -214,6 +214,13 @@ class InsertionVecEnv(VecEnv):
         self._seed = None  # later resets continue the same random stream
         return self._obs
 
+    def skip(self, batches: int):
+        """Draw ``batches`` batches of scenes without running them (the stream is the one ``step``
+        continues: a rollout draws nothing from it); the observation of the batch now held."""
+        for _ in range(int(batches)):
+            self._obs = self.env.reset_batch(options=self._reset_options)
+        return self._obs
+
     def step_async(self, actions):
         self._actions = np.asarray(actions)
 

@@ -81,14 +81,7 @@ def _run_episodes(
     model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout, on_step=None
 ):
     """Success, distance [cm] and material of each of ``episodes`` fresh scenes."""
-    options = {}
-    if ring_radius_m is not None:
-        options["ring_radius_m"] = ring_radius_m
-    if angle_range_rad is not None:
-        options["ring_angle_range_rad"] = tuple(angle_range_rad)
-    venv = InsertionVecEnv(
-        min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None, layout=layout
-    )
+    venv = _eval_venv(theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range_rad, layout)
     obs = venv.reset()
     successes, distances, materials = [], [], []
     while len(successes) < episodes:
@@ -121,7 +114,12 @@ def success_by_flexibility(
     successes, _, materials = _run_episodes(
         model, theta, flex, episodes, seed, ring_radius_m, EVAL_BATCH_SCENES, policy, None, layout, on_step
     )
-    f, successes = true_flexibility(materials), np.asarray(successes)
+    return flexibility_bins(true_flexibility(materials), successes, bins)
+
+
+def flexibility_bins(f_per_m, successes, bins: int = 5) -> list[dict]:
+    """Success rate per quantile bin of the scenes' true f [1/m] (empty bins left out)."""
+    f, successes = np.asarray(f_per_m, dtype=float), np.asarray(successes)
     edges = np.quantile(f, np.linspace(0.0, 1.0, bins + 1))
     which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
     return [
@@ -145,6 +143,72 @@ def twin_search_evaluator(model, seed: int, layout: str = "arm", plannable=None,
     search = TwinSearch(model, config or SearchConfig(), layout=layout, plannable=plannable)
     searcher = EvalSearcher(search, seed, log_path=log_path)
     return searcher, searcher.on_step
+
+
+def _eval_venv(theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range_rad, layout) -> InsertionVecEnv:
+    """The venv whose seeded stream draws an evaluation's scenes, a batch at a time."""
+    options = {}
+    if ring_radius_m is not None:
+        options["ring_radius_m"] = ring_radius_m
+    if angle_range_rad is not None:
+        options["ring_angle_range_rad"] = tuple(angle_range_rad)
+    return InsertionVecEnv(
+        min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None, layout=layout
+    )
+
+
+def twin_search_batch(
+    model,
+    theta: str,
+    episodes: int,
+    seed: int,
+    batch: int,
+    layout: str = "arm",
+    plannable=None,
+    config=None,
+    ring_radius_m: float | None = 0.01,
+    num_envs: int = EVAL_BATCH_SCENES,
+) -> dict:
+    """Batch ``batch`` of the twin-search row's evaluation on its own, as ``evaluate`` with
+    ``twin_search_evaluator`` runs it within the whole (the same scenes, observations, decisions and
+    outcomes): each scene's success, avg. distance [cm], true f [1/m] and log line (dicts)."""
+    import json
+
+    from models.insertion_policy import true_flexibility
+
+    venv = _eval_venv(theta, Flexibility.GIVEN, episodes, seed, ring_radius_m, num_envs, None, layout)
+    venv.reset()
+    obs = venv.skip(batch)
+    searcher, on_step = twin_search_evaluator(model, seed, layout, plannable, config)
+    searcher.batch = int(batch)
+    f = true_flexibility(venv.env.scenes["materials"])
+    _, _, _, infos = venv.step(searcher(obs, venv.env))
+    infos = on_step(infos)
+    keep = max(0, min(venv.num_envs, episodes - int(batch) * venv.num_envs))
+    return {
+        "success": [bool(i["success"]) for i in infos[:keep]],
+        "avg_distance_cm": [float(i["avg_distance_cm"]) for i in infos[:keep]],
+        "f_true_per_m": [float(x) for x in f[:keep]],
+        "log": [json.loads(line) for line in searcher.last_lines[:keep]],
+    }
+
+
+def cell_row(method: str, theta: str, runs: list[dict], episodes: int, ring_radius_m, layout: str) -> dict:
+    """A Table II cell from one ``evaluate`` result per training seed: their mean and std."""
+    sr = np.array([r["success_rate"] for r in runs])
+    dist = np.array([r["avg_distance_cm"] for r in runs])
+    return {
+        "method": method,
+        "theta": theta,
+        "success_rate": float(sr.mean()),
+        "success_rate_std": float(sr.std()),
+        "avg_distance_cm": float(dist.mean()),
+        "avg_distance_cm_std": float(dist.std()),
+        "seeds": len(runs),
+        "episodes": episodes,
+        "ring_radius_m": ring_radius_m,
+        "layout": layout,
+    }
 
 
 def evaluate_method(
@@ -202,20 +266,7 @@ def evaluate_method(
                 f"{method} at theta {theta}: no policy trained with flex {shown.trained.record_word!r} was given"
             )
         runs = [evaluate(m, theta, shown, episodes, seed, **kw) for m in models]
-    sr = np.array([r["success_rate"] for r in runs])
-    dist = np.array([r["avg_distance_cm"] for r in runs])
-    return {
-        "method": method,
-        "theta": theta,
-        "success_rate": float(sr.mean()),
-        "success_rate_std": float(sr.std()),
-        "avg_distance_cm": float(dist.mean()),
-        "avg_distance_cm_std": float(dist.std()),
-        "seeds": len(runs),
-        "episodes": episodes,
-        "ring_radius_m": ring_radius_m,
-        "layout": layout,
-    }
+    return cell_row(method, theta, runs, episodes, ring_radius_m, layout)
 
 
 def table_markdown(rows: list[dict]) -> str:

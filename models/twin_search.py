@@ -716,7 +716,10 @@ class EvalSearcher:
         self.estimator = load_estimator("gnn")
         self.log_path = log_path
         self.batch = 0
+        """The evaluation batch the next call decides (it seeds the batch's looks and searches)."""
         self._pending: list = []
+        self.last_lines: list[str] = []
+        """The log lines (JSON) of the last batch's scenes, as written to ``log_path``."""
         if log_path is not None:
             import pathlib
 
@@ -766,6 +769,7 @@ class EvalSearcher:
                     }
                 )
             )
+        self.last_lines = lines
         if self.log_path is not None:
             with open(self.log_path, "a") as fh:
                 fh.write("\n".join(lines) + "\n")

@@ -1,4 +1,6 @@
-"""`dlo trial --ray` on a local Ray instance of its own (issue 19): the same trials as one local cell.
+"""`dlo trial --ray` and the twin-search row's `dlo policy eval --method twin-search --ray` on a local
+Ray instance of its own (issue 19): the same trials as one local cell, the same evaluation as the
+local one.
 
 Apart from tests/test_cluster_ray.py's instance: there, in two of three full-suite runs, the Ctrl-C
 test's child outlived its cancelled task by more than 30 s after trial tasks had run on the same
@@ -6,6 +8,7 @@ workers (cause not found; alone, after this module's test, it passed)."""
 
 from __future__ import annotations
 
+import json
 import os
 
 import pytest
@@ -55,3 +58,48 @@ def test_trials_on_ray_refuse_a_real_arm(capsys, tmp_path):
     code = main(["trial", "--backend", "franka", "--robot-ip", "10.0.0.2", "--ray", "--out", str(tmp_path / "t")])
     assert code == 2 and "a real arm is one cell" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
+
+
+@pytest.mark.slow
+def test_the_twin_search_row_on_ray_is_the_local_evaluation_batch_by_batch(cluster, tmp_path):
+    """One task per evaluation batch, each from the policy's bytes with its own searcher and planner:
+    the same outcomes, true f and log lines (all but each batch's wall time) as the local run."""
+    from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, true_flexibility
+    from models.policy_eval import _run_episodes, twin_search_evaluator
+    from models.twin_search import SearchConfig
+    from sim.env import Flexibility
+    from workbench.policy_reach import arm_plannable
+    from workbench.search_eval import run_search_eval
+
+    config = SearchConfig(  # every stage, deepening too, at a few rollouts each
+        screen_twins=2,
+        explore_candidates=6,
+        explore_twins=1,
+        policy_samples=2,
+        family_members=2,
+        refine_candidates=4,
+        refine_twins=1,
+        verify_candidates=2,
+        verify_twins=2,
+        deepen_rounds=1,
+        deepen_candidates=2,
+    )
+    model = load_policy(DEFAULT_POLICY_PATH)
+    searcher, on_step = twin_search_evaluator(model, 7, "arm", arm_plannable("arm"), config, tmp_path / "local.jsonl")
+    success, distance, materials = _run_episodes(
+        model, "rand", Flexibility.GIVEN, 24, 7, 0.01, 12, searcher, None, "arm", on_step
+    )
+    (remote,) = run_search_eval(
+        cluster, [DEFAULT_POLICY_PATH], "rand", 24, 7, log_paths=[tmp_path / "ray.jsonl"], config=config, num_envs=12
+    )
+    assert remote["success"] == success and remote["avg_distance_cm"] == distance
+    assert remote["f_true_per_m"] == [float(f) for f in true_flexibility(materials)]
+
+    def lines(name):
+        rows = [json.loads(line) for line in (tmp_path / name).read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k != "batch_seconds"} for r in rows]
+
+    local, ray_log = lines("local.jsonl"), lines("ray.jsonl")
+    assert len(local) == 24 and ray_log == local
+    assert [r["batch"] for r in ray_log] == [0] * 12 + [1] * 12
+    assert any("verify" in r["stages"] for r in local), "no scene went past the screen: nothing was compared"

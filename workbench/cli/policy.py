@@ -309,7 +309,11 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
         "instead of running: success so far, per bin of --by-flex (default 5) of the full "
         "--episodes scenes' f",
     )
-    add_ray_arguments(p, "the full table's cells (a method at a theta, its seeds in one task)")
+    add_ray_arguments(
+        p,
+        "the full table's cells (a method at a theta, its seeds in one task), or with --method twin-search "
+        "one task per policy and batch of 64 scenes",
+    )
 
 
 def load_shipped(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
@@ -340,22 +344,28 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
         )
 
 
-def _print_by_flex(models, thetas, flex, args, search: bool = False) -> int:
-    from models.policy_eval import success_by_flexibility, twin_search_evaluator
+def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=None) -> int:
+    from models.policy_eval import flexibility_bins, success_by_flexibility, twin_search_evaluator
 
     rows = []
     for t in thetas:
         policy = on_step = None
-        if search:
-            from workbench.policy_reach import arm_plannable
+        log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl"
+        if cluster is not None:  # the twin search, one Ray task per batch
+            from workbench.search_eval import run_search_eval
 
-            log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl"
-            policy, on_step = twin_search_evaluator(
-                models[0], args.seed, args.layout, arm_plannable(args.layout), log_path=log
+            (run,) = run_search_eval(
+                cluster, args.model, t, args.episodes, args.seed, args.layout, args.ring_radius, [log]
             )
-        rows += [
-            {"theta": t, "layout": args.layout, **({"method": "Ours w/ f + twin search"} if search else {}), **r}
-            for r in success_by_flexibility(
+            bins = flexibility_bins(run["f_true_per_m"], run["success"], args.by_flex)
+        else:
+            if search:
+                from workbench.policy_reach import arm_plannable
+
+                policy, on_step = twin_search_evaluator(
+                    models[0], args.seed, args.layout, arm_plannable(args.layout), log_path=log
+                )
+            bins = success_by_flexibility(
                 models[0],
                 t,
                 flex,
@@ -367,6 +377,9 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False) -> int:
                 policy=policy,
                 on_step=on_step,
             )
+        rows += [
+            {"theta": t, "layout": args.layout, **({"method": "Ours w/ f + twin search"} if search else {}), **r}
+            for r in bins
         ]
     # the bins partition the evaluation's scenes: their weighted mean is the row's success rate
     overall = {
@@ -388,7 +401,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False) -> int:
 
 
 def _run_search_row(args, thetas) -> int:
-    from models.insertion_policy import PolicyLoadError, load_policy
+    from models.insertion_policy import SHIPPED_POLICY_DIR, PolicyLoadError, load_policy, shipped_policy_path
     from models.policy_eval import SEARCH_METHOD, evaluate_method
     from sim.env import Flexibility
     from workbench.policy_reach import arm_plannable
@@ -398,13 +411,24 @@ def _run_search_row(args, thetas) -> int:
         if args.model:
             models = [load_policy(p, expect_flexibility=True, expect_layout=args.layout) for p in args.model]
             policies = {(t, given): models for t in thetas}
+            paths = {t: list(args.model) for t in thetas}
         else:
-            policies = load_shipped(
-                args.policies, [int(s) for s in args.seeds.split(",")], [(t, given) for t in thetas], layout=args.layout
-            )
+            seeds = [int(s) for s in args.seeds.split(",")]
+            policies = load_shipped(args.policies, seeds, [(t, given) for t in thetas], layout=args.layout)
+            paths = {
+                t: [
+                    p
+                    for s in seeds
+                    if (
+                        p := shipped_policy_path(t, given, s, args.policies or SHIPPED_POLICY_DIR, args.layout)
+                    ).is_file()
+                ]
+                for t in thetas
+            }
     except PolicyLoadError as exc:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
+    cluster = connect_from_args(args, "policy eval")
     if args.by_flex:
         if args.by_flex < 1 or not args.model or len(args.model) != 1:
             print(
@@ -413,25 +437,42 @@ def _run_search_row(args, thetas) -> int:
                 file=sys.stderr,
             )
             return 2
-        return _print_by_flex(policies[(thetas[0], given)], thetas, given, args, search=True)
-    plannable = arm_plannable(args.layout)
-    rows = [
-        evaluate_method(
-            SEARCH_METHOD,
-            policies,
-            t,
-            args.episodes,
-            args.seed,
-            args.ring_radius,
-            layout=args.layout,
-            plannable=plannable,
-            log_dir=args.search_log,
-        )
-        for t in thetas
-        if (t, given) in policies
-    ]
+        return _print_by_flex(policies[(thetas[0], given)], thetas, given, args, search=True, cluster=cluster)
+    if cluster is not None:
+        rows = [_search_row_on(cluster, paths[t], t, args) for t in thetas if paths[t]]
+    else:
+        plannable = arm_plannable(args.layout)
+        rows = [
+            evaluate_method(
+                SEARCH_METHOD,
+                policies,
+                t,
+                args.episodes,
+                args.seed,
+                args.ring_radius,
+                layout=args.layout,
+                plannable=plannable,
+                log_dir=args.search_log,
+            )
+            for t in thetas
+            if (t, given) in policies
+        ]
     _print_rows(rows, args.json)
     return 0
+
+
+def _search_row_on(cluster, paths, theta: str, args) -> dict:
+    """The twin-search row at one theta from one Ray task per (policy, batch), logged where the local
+    run logs (``models.policy_eval.evaluate_method``)."""
+    import numpy as np
+
+    from models.policy_eval import SEARCH_METHOD, cell_row
+    from workbench.search_eval import run_search_eval
+
+    logs = [pathlib.Path(args.search_log) / f"{args.layout}_theta-{theta}_policy-{k}.jsonl" for k in range(len(paths))]
+    runs = run_search_eval(cluster, paths, theta, args.episodes, args.seed, args.layout, args.ring_radius, logs)
+    runs = [{"success_rate": np.mean(r["success"]), "avg_distance_cm": np.mean(r["avg_distance_cm"])} for r in runs]
+    return cell_row(SEARCH_METHOD, theta, runs, args.episodes, args.ring_radius, args.layout)
 
 
 def run_eval(args) -> int:
@@ -447,10 +488,15 @@ def run_eval(args) -> int:
     from sim.env import Flexibility
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
-    if args.ray is not None and (args.search or args.method or args.model or args.baseline or args.by_flex):
+    if (
+        args.ray is not None
+        and args.method != "twin-search"
+        and (args.search or args.model or args.baseline or args.by_flex)
+    ):
         print(
-            "dlo policy eval: error: --ray runs the full table of the paper's columns only; the twin search "
-            "(its logs are written as the batches come), --model, --baseline and --by-flex run without it",
+            "dlo policy eval: error: --ray runs the full table of the paper's columns, or with --method "
+            "twin-search the twin-search row (one task per batch); --search, --model, --baseline and "
+            "--by-flex without --method twin-search run without it",
             file=sys.stderr,
         )
         return 2
