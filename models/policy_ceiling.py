@@ -10,6 +10,9 @@ seed), how often at least one tried primitive succeeds, per ring angle. Two sets
   rectangle only while the face looks up enough (theta below about 1.2 rad, 0.38 pi); beyond, the
   members are clipped to the rectangle, collapse onto fewer distinct actions and say nothing;
 - uniformly random actions in [-1, 1]^7, which cover every angle without a recipe;
+- optionally the twin search (``search``, a ``models.twin_search.TwinSearch``) as Table II runs it:
+  each scene seen as a robot would (``observe``), one decision, the chosen primitive judged on the
+  true scene; a search configuration can so be compared with another on the scenes where it matters;
 - optionally an oracle search (``oracle_iterations``): a cross-entropy search per scene on the
   true scene itself (perfect knowledge, no twin, no noise, a success need not be robust), started
   from the best of everything tried before on that scene (by reward). Like the rest, it is a lower
@@ -113,16 +116,24 @@ def ceiling(
     progress=None,
     oracle_iterations: int = 0,
     oracle_population: int = 32,
+    search=None,
+    limit: int | None = None,
+    search_progress=None,
 ) -> dict:
     """Per angle range: scenes of the band, the fraction a family member inserts, the fraction one
     of ``random_actions`` uniform actions inserts, (with ``model``, a policy trained with f) the
-    fraction the policy inserts, and (with ``oracle_iterations``) the fraction the oracle search
-    inserts and the fraction anything tried inserts."""
+    fraction the policy inserts, (with ``search``) the fraction the twin search's choice inserts and
+    its mean predicted success, and (with ``oracle_iterations``) the fraction the oracle search
+    inserts and the fraction anything tried inserts. ``limit``: only the band's first scenes."""
     from models.insertion_policy import true_flexibility
     from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
 
     cut = band_scenes(theta, scenes, seed, band, ring_radius_m, angle_range_rad)
     picked = cut["scenes"]
+    if limit is not None:
+        if limit < 1:
+            raise ValueError(f"limit = {limit}: keep at least one scene of the band")
+        picked = {k: v[: int(limit)] for k, v in picked.items()}
     E = len(picked["materials"])
     env = DLOInsertionEnv(E, TaskConfig(theta=theta, flexibility=Flexibility.GIVEN), flexibility_fn=true_flexibility)
     members = [hang_and_lower_actions(picked["ring_angle_rad"], *m) for m in family()]
@@ -163,6 +174,9 @@ def ceiling(
     policy_success = None
     if model is not None:
         policy_success = run(model.predict(env.set_scenes(picked), deterministic=True)[0])
+    searched = None
+    if search is not None:
+        searched = _twin_search_outcomes(search, picked, seed, env, search_progress)
     oracle_success = None
     if oracle_iterations > 0:
         oracle_success = _oracle_search(run, best_action.copy(), oracle_iterations, oracle_population, rng)
@@ -183,6 +197,10 @@ def ceiling(
         if policy_success is not None:
             row["policy_success_rate"] = float(policy_success[m].mean())
             row["policy_or_tried_success_rate"] = float((policy_success | family_success | random_success)[m].mean())
+        if searched is not None:
+            row["twin_search_success_rate"] = float(searched["success"][m].mean())
+            row["twin_search_predicted_success"] = float(searched["predicted"][m].mean())
+            row["twin_search_rollouts_mean"] = float(searched["rollouts"][m].mean())
         if oracle_success is not None:
             anything = oracle_success | family_success | random_success
             if policy_success is not None:
@@ -200,6 +218,25 @@ def ceiling(
         "oracle_rollouts_per_scene": oracle_iterations * oracle_population,
         "rows": rows,
         "band_rate_needed_for_85_6": float(max(0.0, (0.856 - (1.0 - width)) / width)),
+    }
+
+
+def _twin_search_outcomes(search, picked: dict, seed: int, env, progress=None) -> dict:
+    """The twin search's decision on each scene as a robot would see it (observations seeded by
+    ``seed``, scene i's search by 10,000 + i), judged on the true scene; a scene where nothing was
+    plannable fails (the robot would not move)."""
+    from models.flex_estimators import load_estimator
+    from models.twin_search import observe
+
+    knows = observe(picked, np.random.default_rng([int(seed), 1616]), search.uncertainty, load_estimator("gnn"))
+    decisions = search.decide_batch(knows, [10_000 + i for i in range(len(knows))], progress=progress)
+    actions = np.stack([d.action if d.action is not None else d.policy_action for d in decisions])
+    env.set_scenes(picked)
+    _, infos = env.step_batch(actions.astype(np.float32))
+    return {
+        "success": np.array([bool(i["success"]) and d.action is not None for i, d in zip(infos, decisions)]),
+        "predicted": np.array([d.predicted_success for d in decisions]),
+        "rollouts": np.array([d.rollouts for d in decisions], dtype=float),
     }
 
 

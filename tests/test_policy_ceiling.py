@@ -100,3 +100,41 @@ def test_the_ceiling_with_an_oracle_reports_it_beside_everything_else():
         assert r["any_tried_success_rate"] <= r["anything_success_rate"]
     with pytest.raises(ValueError, match="population of at least 4"):
         ceiling(scenes=20, oracle_iterations=2, oracle_population=2)
+
+
+def test_the_ceiling_runs_the_twin_search_with_a_config_of_the_command_line(capsys):
+    import json
+
+    from models.insertion_policy import DEFAULT_POLICY_PATH
+    from workbench.cli import main as dlo
+
+    small = ["screen_twins=2", "explore_candidates=4", "explore_twins=1", "policy_samples=1", "family_members=1"]
+    small += ["refine_candidates=2", "refine_twins=1", "verify_candidates=2", "verify_twins=2", "deepen_rounds=1"]
+    args = ["policy", "ceiling", "--scenes", "20", "--limit", "2", "--random-actions", "0", "--json"]
+    args += ["--model", str(DEFAULT_POLICY_PATH), "--twin-search"]
+    assert dlo(args + [a for s in small for a in ("--search-set", s)]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["search_config"]["screen_twins"] == 2 and result["search_config"]["deepen_rounds"] == 1
+    row = {r["angle_range"]: r for r in result["rows"]}["all"]
+    assert row["scenes"] == 2
+    from workbench.cli.policy import search_config_from
+
+    config = search_config_from(small)
+    most = config.rollouts_per_decision()[1] + config.rollouts_per_deepen_round()  # 12 + 26
+    assert config.screen_twins <= row["twin_search_rollouts_mean"] <= most
+    assert 0.0 <= row["twin_search_success_rate"] <= 1.0 and 0.0 <= row["twin_search_predicted_success"] <= 1.0
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--twin-search"], "give --model PATH"),
+        (["--model", "x.pt", "--search-set", "deepen=3"], "FIELD one of screen_twins"),
+        (["--model", "x.pt", "--search-set", "deepen_rounds=three"], "deepen_rounds takes a int"),
+    ],
+)
+def test_the_ceiling_command_names_a_bad_twin_search_option(extra, message, capsys):
+    from workbench.cli import main as dlo
+
+    assert dlo(["policy", "ceiling", "--json", *extra]) == 2
+    assert message in capsys.readouterr().err

@@ -686,7 +686,43 @@ def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
         "is 128 rollouts per scene)",
     )
     p.add_argument("--oracle-population", type=int, default=32, help="oracle search candidates per iteration")
+    p.add_argument(
+        "--twin-search",
+        action="store_true",
+        help="also run the twin search (with --model) as Table II does: noisy looks, the arm's planner, "
+        "the choice judged on the true scene (about 5-20 s per floppy scene here)",
+    )
+    p.add_argument(
+        "--search-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="with --twin-search: a models.twin_search.SearchConfig field other than its default, e.g. "
+        "deepen_rounds=3 (repeat for several)",
+    )
+    p.add_argument("--limit", type=int, default=None, help="only the band's first LIMIT scenes")
     p.add_argument("--json", action="store_true")
+
+
+def search_config_from(settings: list[str]):
+    """A SearchConfig with FIELD=VALUE overrides (each parsed as its field's type); ValueError names
+    a bad one and the fields there are."""
+    import dataclasses
+
+    from models.twin_search import SearchConfig
+
+    fields = {f.name: f for f in dataclasses.fields(SearchConfig)}
+    changes = {}
+    for item in settings:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"--search-set {item!r}: give FIELD=VALUE with FIELD one of {', '.join(fields)}")
+        kind = type(getattr(SearchConfig(), name))
+        try:
+            changes[name] = kind(value)
+        except ValueError as exc:
+            raise ValueError(f"--search-set {item!r}: {name} takes a {kind.__name__}") from exc
+    return dataclasses.replace(SearchConfig(), **changes)
 
 
 def run_ceiling(args) -> int:
@@ -702,18 +738,35 @@ def run_ceiling(args) -> int:
     except ValueError:
         print(f"dlo policy ceiling: error: --band {args.band!r}: give two quantiles, e.g. 0.8,1.0", file=sys.stderr)
         return 2
-    model = None
-    if args.model:
-        try:
+    model = search = None
+    if args.twin_search and not args.model:
+        print("dlo policy ceiling: error: --twin-search starts from a policy: give --model PATH", file=sys.stderr)
+        return 2
+    try:
+        config = search_config_from(args.search_set)
+        if args.model:
             model = load_policy(args.model, expect_flexibility=True)
-        except PolicyLoadError as exc:
-            print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
-            return 2
-    with tqdm(total=1, desc="primitives", disable=args.json) as bar:
+    except (ValueError, PolicyLoadError) as exc:
+        print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
+        return 2
+    if args.twin_search:
+        from models.twin_search import TwinSearch
+        from workbench.policy_reach import arm_plannable
+
+        search = TwinSearch(model, config, plannable=arm_plannable("arm"))
+    with (
+        tqdm(total=1, desc="primitives", disable=args.json) as bar,
+        tqdm(total=1, desc="twin search rollouts", disable=args.json or search is None) as search_bar,
+    ):
 
         def progress(done, total):
             bar.total = total
             bar.update(done - bar.n)
+
+        def search_progress(done, total, stage):
+            search_bar.total = total
+            search_bar.set_postfix_str(stage)
+            search_bar.update(done - search_bar.n)
 
         try:
             result = ceiling(
@@ -727,10 +780,17 @@ def run_ceiling(args) -> int:
                 progress=progress,
                 oracle_iterations=args.oracle_iterations,
                 oracle_population=args.oracle_population,
+                search=search,
+                limit=args.limit,
+                search_progress=search_progress,
             )
         except ValueError as exc:
             print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
             return 2
+    if search is not None:
+        import dataclasses
+
+        result["search_config"] = dataclasses.asdict(search.cfg)
     if args.json:
         print(json.dumps(result))
         return 0
@@ -748,6 +808,11 @@ def run_ceiling(args) -> int:
             if "policy_success_rate" in r
             else ""
         )
+        if "twin_search_success_rate" in r:
+            extra += (
+                f", twin search {100 * r['twin_search_success_rate']:5.1f} % "
+                f"(predicted {100 * r['twin_search_predicted_success']:4.1f} %)"
+            )
         if "oracle_success_rate" in r:
             extra += (
                 f", oracle search {100 * r['oracle_success_rate']:5.1f} %, anything "
