@@ -272,8 +272,10 @@ class SearchConfig:
     """Further CEM rounds for a scene whose best verified candidate inserts fewer than
     ``deepen_below`` of the fresh twins (the floppy ropes: the twins predicted their outcome well,
     the search had simply found nothing that works); 0 turns deepening off. 8 rounds of 24 (1,304
-    rollouts for a scene that runs them all) against 3 of 16 (548): on 48 scenes of the floppiest
-    three tenths of f at rand theta (seed 2027, not Table II's) 30 against 27 inserted, none lost."""
+    rollouts for a scene that runs them all) against session 11's 3 of 16 (548): on 48 scenes of
+    the floppiest three tenths of f at rand theta (seed 2027, not Table II's; `dlo policy ceiling
+    --twin-search --limit 48`, README) 30 against 27 inserted, none lost; on Table II's scenes
+    85.5 against 83.2 % (rand theta, seed 0) and 86.5 against 84.0 % (fix theta, seed 1)."""
     deepen_below: float = 0.5
     deepen_candidates: int = 24
     """Candidates per deepen round (CEM around the elite of everything tried), on 4 twins each."""
