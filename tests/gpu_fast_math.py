@@ -16,19 +16,21 @@ import time
 import numpy as np
 import warp as wp
 
-wp.config.quiet = True
-FM = os.environ.get("FM") == "1"
 import sim.xpbd_kernels as K
-
-if FM:
-    wp.set_module_options({"fast_math": True}, module=K)
 from sim.benchmark import ROPE_START_M, make_insertion_batch, make_standard_batch
 from sim.materials import SEGMENT_LENGTH_M
 from sim.rope_sim import straight_rope
 
+wp.config.quiet = True
+FM = os.environ.get("FM") == "1"
+if FM:  # before the first launch compiles the module
+    wp.set_module_options({"fast_math": True}, module=K)
+
 OUT = os.environ.get("OUT", "/tmp/out")
 if "--compare" in sys.argv:
     for w in ["standard_8192", "standard_32768", "insertion_8192"]:
+        if not all(os.path.exists(f"{OUT}/pos_{w}_fm{k}.npy") for k in (0, 1)):
+            continue
         a, b = (np.load(f"{OUT}/pos_{w}_fm{k}.npy") for k in (0, 1))
         d = np.linalg.norm(a - b, axis=-1).max(axis=-1) * 1e3
         print(
