@@ -171,9 +171,7 @@ def twin_search_batch(
 ) -> dict:
     """Batch ``batch`` of the twin-search row's evaluation on its own, as ``evaluate`` with
     ``twin_search_evaluator`` runs it within the whole (the same scenes, observations, decisions and
-    outcomes): each scene's success, avg. distance [cm], true f [1/m] and log line (dicts)."""
-    import json
-
+    outcomes): each scene's success, avg. distance [cm], true f [1/m] and log record."""
     from models.insertion_policy import true_flexibility
 
     venv = _eval_venv(theta, Flexibility.GIVEN, episodes, seed, ring_radius_m, num_envs, None, layout)
@@ -189,8 +187,13 @@ def twin_search_batch(
         "success": [bool(i["success"]) for i in infos[:keep]],
         "avg_distance_cm": [float(i["avg_distance_cm"]) for i in infos[:keep]],
         "f_true_per_m": [float(x) for x in f[:keep]],
-        "log": [json.loads(line) for line in searcher.last_lines[:keep]],
+        "log": searcher.last_records[:keep],
     }
+
+
+def search_log_name(layout: str, theta: str, policy_index: int) -> str:
+    """The file name of the twin-search row's log of one policy (``evaluate_method``'s ``log_dir``)."""
+    return f"{layout}_theta-{theta}_policy-{policy_index}.jsonl"
 
 
 def cell_row(method: str, theta: str, runs: list[dict], episodes: int, ring_radius_m, layout: str) -> dict:
@@ -242,7 +245,7 @@ def evaluate_method(
             raise ValueError(f"{method} at theta {theta}: no policy trained with flex 'true' was given")
         runs = []
         for k, m in enumerate(models):
-            log = None if log_dir is None else pathlib.Path(log_dir) / f"{layout}_theta-{theta}_policy-{k}.jsonl"
+            log = None if log_dir is None else pathlib.Path(log_dir) / search_log_name(layout, theta, k)
             searcher, on_step = twin_search_evaluator(m, seed, layout, plannable, search_config, log)
             runs.append(evaluate(m, theta, Flexibility.GIVEN, episodes, seed, policy=searcher, on_step=on_step, **kw))
     elif method.startswith("VB"):

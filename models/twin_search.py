@@ -720,8 +720,8 @@ class EvalSearcher:
         self.batch = 0
         """The evaluation batch the next call decides (it seeds the batch's looks and searches)."""
         self._pending: list = []
-        self.last_lines: list[str] = []
-        """The log lines (JSON) of the last batch's scenes, as written to ``log_path``."""
+        self.last_records: list[dict] = []
+        """The log records of the last batch's scenes, as written to ``log_path`` (a JSON line each)."""
         if log_path is not None:
             import pathlib
 
@@ -745,36 +745,34 @@ class EvalSearcher:
     def on_step(self, infos: list[dict]) -> list[dict]:
         import json
 
-        out, lines = [], []
+        out, records = [], []
         for info, (d, k, f, theta) in zip(infos, self._pending):
             if d.action is None:
                 info = {**info, "success": False, "unplannable": True}
             out.append(info)
-            lines.append(
-                json.dumps(
-                    {
-                        "batch": self.batch - 1,
-                        "f_true_per_m": f,
-                        "f_estimate_per_m": k.flexibility_per_m,
-                        "ring_angle_rad": theta,
-                        "source": d.source,
-                        "success": bool(info["success"]),
-                        "avg_distance_cm": float(info["avg_distance_cm"]),
-                        "predicted_success": d.predicted_success,
-                        "twins": d.twins,
-                        "rollouts": d.rollouts,
-                        "candidates": len(d.candidates),
-                        "stages": d.stages,
-                        "plan_checks": d.plan_checks,
-                        "plan_refusals": d.plan_refusals,
-                        "batch_seconds": d.seconds,
-                    }
-                )
+            records.append(
+                {
+                    "batch": self.batch - 1,
+                    "f_true_per_m": f,
+                    "f_estimate_per_m": k.flexibility_per_m,
+                    "ring_angle_rad": theta,
+                    "source": d.source,
+                    "success": bool(info["success"]),
+                    "avg_distance_cm": float(info["avg_distance_cm"]),
+                    "predicted_success": d.predicted_success,
+                    "twins": d.twins,
+                    "rollouts": d.rollouts,
+                    "candidates": len(d.candidates),
+                    "stages": d.stages,
+                    "plan_checks": d.plan_checks,
+                    "plan_refusals": d.plan_refusals,
+                    "batch_seconds": d.seconds,
+                }
             )
-        self.last_lines = lines
+        self.last_records = records
         if self.log_path is not None:
             with open(self.log_path, "a") as fh:
-                fh.write("\n".join(lines) + "\n")
+                fh.write("\n".join(json.dumps(r) for r in records) + "\n")
         return out
 
 

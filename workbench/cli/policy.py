@@ -316,19 +316,31 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     )
 
 
-def load_shipped(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
-    """{(theta, flexibility trained with): [policy per seed]} of one task layout from a folder of
-    exported policies, for ``settings`` (default: all four, ``models.insertion_policy.SETTINGS``);
-    missing ones are skipped."""
-    from models.insertion_policy import SETTINGS, SHIPPED_POLICY_DIR, load_policy, shipped_policy_path
+def shipped_paths(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
+    """{(theta, flexibility trained with): [file per seed]} of one task layout's exported policies in
+    ``folder`` (default: the shipped one), for ``settings`` (default: all four,
+    ``models.insertion_policy.SETTINGS``); missing ones are skipped."""
+    from models.insertion_policy import SETTINGS, SHIPPED_POLICY_DIR, shipped_policy_path
 
-    policies = {}
+    paths = {}
     for theta, flex in settings or SETTINGS:
         for seed in seeds:
             path = shipped_policy_path(theta, flex, seed, folder or SHIPPED_POLICY_DIR, layout=layout)
             if path.is_file():
-                policies.setdefault((theta, flex), []).append(load_policy(path, expect_layout=layout))
-    return policies
+                paths.setdefault((theta, flex), []).append(path)
+    return paths
+
+
+def load_shipped(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
+    """``shipped_paths``'s policies, loaded: {(theta, flexibility trained with): [policy per seed]}."""
+    return load_paths(shipped_paths(folder, seeds, settings, layout), layout)
+
+
+def load_paths(paths: dict, layout: str) -> dict:
+    """{key: [file, ...]} -> {key: [policy, ...]}, each checked to be of ``layout``."""
+    from models.insertion_policy import load_policy
+
+    return {key: [load_policy(path, expect_layout=layout) for path in files] for key, files in paths.items()}
 
 
 def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> None:
@@ -350,7 +362,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=Non
     rows = []
     for t in thetas:
         policy = on_step = None
-        log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl"
+        log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl" if search else None
         if cluster is not None:  # the twin search, one Ray task per batch
             from workbench.search_eval import run_search_eval
 
@@ -401,7 +413,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=Non
 
 
 def _run_search_row(args, thetas) -> int:
-    from models.insertion_policy import SHIPPED_POLICY_DIR, PolicyLoadError, load_policy, shipped_policy_path
+    from models.insertion_policy import PolicyLoadError, load_policy
     from models.policy_eval import SEARCH_METHOD, evaluate_method
     from sim.env import Flexibility
     from workbench.policy_reach import arm_plannable
@@ -414,17 +426,9 @@ def _run_search_row(args, thetas) -> int:
             paths = {t: list(args.model) for t in thetas}
         else:
             seeds = [int(s) for s in args.seeds.split(",")]
-            policies = load_shipped(args.policies, seeds, [(t, given) for t in thetas], layout=args.layout)
-            paths = {
-                t: [
-                    p
-                    for s in seeds
-                    if (
-                        p := shipped_policy_path(t, given, s, args.policies or SHIPPED_POLICY_DIR, args.layout)
-                    ).is_file()
-                ]
-                for t in thetas
-            }
+            found = shipped_paths(args.policies, seeds, [(t, given) for t in thetas], layout=args.layout)
+            policies = load_paths(found, args.layout)
+            paths = {t: found.get((t, given), []) for t in thetas}
     except PolicyLoadError as exc:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
@@ -466,10 +470,10 @@ def _search_row_on(cluster, paths, theta: str, args) -> dict:
     run logs (``models.policy_eval.evaluate_method``)."""
     import numpy as np
 
-    from models.policy_eval import SEARCH_METHOD, cell_row
+    from models.policy_eval import SEARCH_METHOD, cell_row, search_log_name
     from workbench.search_eval import run_search_eval
 
-    logs = [pathlib.Path(args.search_log) / f"{args.layout}_theta-{theta}_policy-{k}.jsonl" for k in range(len(paths))]
+    logs = [pathlib.Path(args.search_log) / search_log_name(args.layout, theta, k) for k in range(len(paths))]
     runs = run_search_eval(cluster, paths, theta, args.episodes, args.seed, args.layout, args.ring_radius, logs)
     runs = [{"success_rate": np.mean(r["success"]), "avg_distance_cm": np.mean(r["avg_distance_cm"])} for r in runs]
     return cell_row(SEARCH_METHOD, theta, runs, args.episodes, args.ring_radius, args.layout)
