@@ -28,7 +28,13 @@ from workbench.bridge.frames import default_T_base_sim, tcp_in_sim
 from workbench.bridge.kinematics import READY_Q, Kinematics, robot_spec
 from workbench.bridge.local import LocalBridge, spawn_bridge
 from workbench.bridge.planner import Planner, PlannerConfig
-from workbench.bridge.protocol import MAX_PLAN_DURATION_S, MAX_PREVIEW_SAMPLES, GripperPose, ProtocolError
+from workbench.bridge.protocol import (
+    MAX_PLAN_DURATION_S,
+    MAX_PREVIEW_SAMPLES,
+    PROTOCOL_VERSION,
+    GripperPose,
+    ProtocolError,
+)
 from workbench.bridge.server import ServerConfig
 from workbench.bridge.timing import TimedSegment
 
@@ -180,18 +186,41 @@ def test_a_grasp_on_the_table_descends_to_where_the_pads_clear_it(bridge, client
 
 @pytest.mark.slow
 def test_a_slow_plan_during_a_motion_does_not_lose_the_heartbeat(bridge, client):
+    """The bridge's rule: a client waiting for a plan is not silent; its silence starts when the
+    reply is sent. The plan goes over a raw socket and status follows the reply's bytes at once,
+    so the client's own decoding of the large reply (tens of ms, more than the 100 ms timeout
+    on a loaded 2-core CI machine) is not counted as the bridge's doing."""
     duration_s = client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
     motion = client.plan_joints(STOP_MOTION_Q, speed_scale=0.1)
     motion_id = client.execute(motion.plan_id)
-    t0 = time.monotonic()
-    # No other request while this one is being planned: its preview at just under the sample
-    # bound (about 10,000 samples) takes about 0.4 s on an idle 2-core machine, four heartbeat
-    # timeouts (with the default 3,000-sample preview it took 0.19 s, under two).
-    client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE, sample_dt=heaviest_sample_dt(duration_s))
-    assert time.monotonic() - t0 > 2 * bridge.server.config.heartbeat_timeout_s
-    state = client.status()
-    assert state.motion["id"] == motion_id and state.motion["state"] == "running"
-    assert state.last_error is None
+    raw = zmq.Context.instance().socket(zmq.REQ)
+    raw.setsockopt(zmq.LINGER, 0)
+    raw.setsockopt(zmq.RCVTIMEO, 20_000)
+    raw.connect(bridge.endpoint)
+    try:
+        # Its preview at just under the sample bound (about 10,000 samples) takes about 0.4 s on
+        # an idle 2-core machine, four heartbeat timeouts; nothing else is sent meanwhile.
+        plan_request = {
+            "cmd": "plan",
+            "v": PROTOCOL_VERSION,
+            "id": "slow",
+            "primitive": HEAVIEST_PRIMITIVE.to_message(),
+            "speed_scale": HEAVIEST_SPEED_SCALE,
+            "sample_dt": heaviest_sample_dt(duration_s),
+        }
+        t0 = time.monotonic()
+        raw.send(json.dumps(plan_request).encode())
+        plan_reply = raw.recv()
+        waited_s = time.monotonic() - t0
+        raw.send(json.dumps({"cmd": "status", "v": PROTOCOL_VERSION, "id": "after"}).encode())
+        status_reply = json.loads(raw.recv())
+    finally:
+        raw.close()
+    assert json.loads(plan_reply)["ok"]
+    assert waited_s > 2 * bridge.server.config.heartbeat_timeout_s
+    state = status_reply["state"]
+    assert state["motion"]["id"] == motion_id and state["motion"]["state"] == "running"
+    assert state["last_error"] is None
     client.stop()
 
 
