@@ -63,11 +63,13 @@ def test_trials_on_ray_refuse_a_real_arm(capsys, tmp_path):
 @pytest.mark.slow
 def test_the_twin_search_row_on_ray_is_the_local_evaluation_batch_by_batch(cluster, tmp_path):
     """One task per evaluation batch, each from the policy's bytes with its own searcher and planner:
-    the same outcomes, true f and log lines (all but each batch's wall time) as the local run."""
+    the same outcomes, true f and log lines (all but each batch's wall time) as the local run; and
+    the same from `--workers 2`'s local processes."""
     from models.insertion_policy import DEFAULT_POLICY_PATH, load_policy, true_flexibility
     from models.policy_eval import _run_episodes, twin_search_evaluator
     from models.twin_search import SearchConfig
     from sim.env import Flexibility
+    from workbench.local_pool import LocalPool
     from workbench.policy_reach import arm_plannable
     from workbench.search_eval import run_search_eval
 
@@ -103,3 +105,16 @@ def test_the_twin_search_row_on_ray_is_the_local_evaluation_batch_by_batch(clust
     assert len(local) == 24 and ray_log == local
     assert [r["batch"] for r in ray_log] == [0] * 12 + [1] * 12
     assert any("verify" in r["stages"] for r in local), "no scene went past the screen: nothing was compared"
+
+    # `--workers 2`: the same tasks as spawned processes of this machine, no Ray
+    (pooled,) = run_search_eval(
+        LocalPool(2),
+        [DEFAULT_POLICY_PATH],
+        "rand",
+        24,
+        7,
+        log_paths=[tmp_path / "pool.jsonl"],
+        config=config,
+        num_envs=12,
+    )
+    assert pooled == remote and lines("pool.jsonl") == local

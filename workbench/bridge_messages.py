@@ -17,7 +17,7 @@ Imports ``sim.primitive``, ``sim.ring`` and the bridge's ``protocol`` (pure data
 The bridge imports nothing of the simulator (tests/test_layers.py), so the conversion lives on the
 caller's side, here, and every caller uses it: the Robot panel (``workbench.app.robot``), the
 trial (``workbench.trial.run``) and the planner checks of policy primitives
-(``workbench.policy_reach``, through ``workbench.app.robot``).
+(``workbench.policy_reach``).
 """
 
 from __future__ import annotations

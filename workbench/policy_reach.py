@@ -6,13 +6,14 @@ accepts (``scene_primitives`` and ``plan_all``, the analysis behind ``dlo policy
 TaskConfig(theta, flexibility))``, ``reset_batch(seed)``), takes the policy's deterministic actions
 (or, with ``--uniform``, actions drawn uniformly in [-1, 1]^7), decodes them
 (``sim.primitive.decode_action``), builds the bridge's primitive and ring exactly as the workbench
-does (``workbench.app.robot.suggestion_primitive`` and ``ring_obstacle``) and plans each in-process
+does (``workbench.bridge_messages.suggestion_message`` and ``ring_message``, which the Robot panel's
+``workbench.app.robot.suggestion_primitive`` and ``ring_obstacle`` wrap) and plans each in-process
 from the ready pose with the default ``T_base_sim``; it prints the number planned and the refusals
 grouped by code, segment and colliding pair.
 
 A policy decodes correctly only with the sim/ conventions it was trained with (the ring angle,
 the arm layout). An analysis of the policies, not part of the bridge: it imports sim/, models/, the
-app's primitive conversion and the bridge's planner, and counts refusals by their structured
+primitive conversion (``workbench.bridge_messages``, not the viewer) and the bridge's planner, and counts refusals by their structured
 details (``ProtocolError.details``), never by parsing their words. The command line is
 ``workbench.cli.policy``'s.
 """
@@ -33,7 +34,7 @@ from workbench.bridge.protocol import ProtocolError
 def arm_plannable(layout: str = "arm", planner_config: PlannerConfig = PlannerConfig()):
     """``plannable(knowledge, action) -> bool`` for ``models.twin_search``: the bridge's planner
     (Panda, default ``T_base_sim``, from the ready pose, the measured ring as an obstacle) on the
-    primitive exactly as the workbench sends it (``workbench.app.robot.suggestion_primitive``); None
+    primitive exactly as the workbench sends it (``workbench.bridge_messages.suggestion_message``); None
     for the paper layout, which is not an arm. The bridge's bound on planning time (2 s of wall
     clock) is kept by default, so a loaded machine refuses as the bridge would; a larger
     ``planner_config.max_planning_time_s`` asks about the geometry alone."""
@@ -42,7 +43,7 @@ def arm_plannable(layout: str = "arm", planner_config: PlannerConfig = PlannerCo
     from sim.env import NUM_PARTICLES
     from sim.primitive import decode_action, layout_config
     from sim.ring import Ring
-    from workbench.app.robot import ring_obstacle, suggestion_primitive
+    from workbench.bridge_messages import ring_message, suggestion_message
 
     planner, T = Planner(Kinematics(robot_spec("panda")), planner_config), default_T_base_sim().tolist()
     config = layout_config(layout)
@@ -62,9 +63,9 @@ def arm_plannable(layout: str = "arm", planner_config: PlannerConfig = PlannerCo
         )
         try:
             planner.plan_primitive(
-                Primitive.from_message({**suggestion_primitive(suggestion), "T_base_sim": T}),
+                Primitive.from_message({**suggestion_message(suggestion, config).to_message(), "T_base_sim": T}),
                 READY_Q,
-                ring=ring_from_message(ring_obstacle(ring)),
+                ring=ring_from_message(ring_message(ring).to_message()),
             )
         except ProtocolError:
             return False
@@ -89,9 +90,9 @@ def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int
 
     from models.insertion_policy import load_policy, observes_flexibility, true_flexibility
     from sim.env import DLOInsertionEnv, Flexibility, TaskConfig
-    from sim.primitive import ACTION_DIM, decode_action
+    from sim.primitive import ACTION_DIM, decode_action, layout_config
     from sim.ring import Ring
-    from workbench.app.robot import ring_obstacle, suggestion_primitive
+    from workbench.bridge_messages import ring_message, suggestion_message
 
     torch.set_num_threads(1)
     policy = None if uniform else load_policy(policy_path)
@@ -123,7 +124,7 @@ def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int
             angle_rad=float(s["ring_angle_rad"][e]),
             inner_radius_m=float(s["ring_radius_m"][e]),
         )
-        out.append((suggestion_primitive(suggestion), ring_obstacle(ring)))
+        out.append((suggestion_message(suggestion, layout_config("arm")).to_message(), ring_message(ring).to_message()))
     return out
 
 

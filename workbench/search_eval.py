@@ -5,7 +5,8 @@ of it in the search, and its batches are independent: a batch's scenes are the e
 stream's draw for that batch, and the search seeds a batch's looks and decisions by its index
 (``models.policy_eval.twin_search_batch``). So `dlo policy eval --method twin-search --ray` runs each
 (policy, batch) as a task (``batch_task``) and gathers the same outcomes, by-flex bins and log
-lines as the local run, for the same seeds. Each task asks the bridge's planner
+lines as the local run, for the same seeds; `--workers N` runs the same tasks as N processes of this
+machine (``workbench.local_pool``). Each task asks the bridge's planner
 (``workbench.policy_reach.arm_plannable``), as the local CLI does.
 """
 
@@ -61,7 +62,8 @@ def run_search_eval(
     quiet: bool = False,
 ) -> list[dict]:
     """Per policy, its ``episodes`` scenes' "success", "avg_distance_cm" and "f_true_per_m" in the
-    local run's order, from one task per batch on ``cluster`` (``workbench.cluster.Cluster``).
+    local run's order, from one task per batch on ``cluster`` (``workbench.cluster.Cluster``, or
+    ``workbench.local_pool.LocalPool`` for `--workers`).
     ``log_paths[k]``: policy k's twin-search log, appended as its batches arrive (a later failure or
     Ctrl-C keeps them) and rewritten in batch order at the end, as the local run writes it."""
     from workbench.cluster import Task

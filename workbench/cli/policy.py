@@ -314,6 +314,14 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
         "the full table's cells (a method at a theta, its seeds in one task), or with --method twin-search "
         "one task per policy and batch of 64 scenes",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with --method twin-search: run its tasks (one per policy and batch of 64 scenes) as N "
+        "processes of this machine, no Ray needed (one core each); the same outcomes and log as one process",
+    )
 
 
 def shipped_paths(folder, seeds: list[int], settings=None, layout: str = "arm") -> dict:
@@ -363,7 +371,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=Non
     for t in thetas:
         policy = on_step = None
         log = pathlib.Path(args.search_log) / f"{args.layout}_theta-{t}_by-flex.jsonl" if search else None
-        if cluster is not None:  # the twin search, one Ray task per batch
+        if cluster is not None:  # the twin search, one task per batch (Ray or local processes)
             from workbench.search_eval import run_search_eval
 
             (run,) = run_search_eval(
@@ -432,7 +440,7 @@ def _run_search_row(args, thetas) -> int:
     except PolicyLoadError as exc:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
-    cluster = connect_from_args(args, "policy eval")
+    cluster = _search_pool(args)
     if args.by_flex:
         if args.by_flex < 1 or not args.model or len(args.model) != 1:
             print(
@@ -465,6 +473,16 @@ def _run_search_row(args, thetas) -> int:
     return 0
 
 
+def _search_pool(args):
+    """Where the twin-search row's tasks run: Ray (--ray), N local processes (--workers) or, with
+    neither, None (this process, batch after batch)."""
+    if args.workers:
+        from workbench.local_pool import LocalPool
+
+        return LocalPool(args.workers)
+    return connect_from_args(args, "policy eval")
+
+
 def _search_row_on(cluster, paths, theta: str, args) -> dict:
     """The twin-search row at one theta from one Ray task per (policy, batch), logged where the local
     run logs (``models.policy_eval.evaluate_method``)."""
@@ -477,6 +495,26 @@ def _search_row_on(cluster, paths, theta: str, args) -> dict:
     runs = run_search_eval(cluster, paths, theta, args.episodes, args.seed, args.layout, args.ring_radius, logs)
     runs = [{"success_rate": np.mean(r["success"]), "avg_distance_cm": np.mean(r["avg_distance_cm"])} for r in runs]
     return cell_row(SEARCH_METHOD, theta, runs, args.episodes, args.ring_radius, args.layout)
+
+
+def _eval_option_refusal(args) -> str:
+    """What is wrong with the combination of --ray / --workers and the rest ("" when nothing)."""
+    if (
+        args.ray is not None
+        and args.method != "twin-search"
+        and (args.search or args.model or args.baseline or args.by_flex)
+    ):
+        return (
+            "--ray runs the full table of the paper's columns, or with --method twin-search the twin-search "
+            "row (one task per batch); --search, --model, --baseline and --by-flex without --method "
+            "twin-search run without it"
+        )
+    if args.workers and (args.method != "twin-search" or args.ray is not None or args.workers < 1):
+        return (
+            "--workers N (N >= 1) runs the twin-search row's tasks as local processes: give it with "
+            "--method twin-search and without --ray"
+        )
+    return ""
 
 
 def run_eval(args) -> int:
@@ -492,17 +530,9 @@ def run_eval(args) -> int:
     from sim.env import Flexibility
 
     thetas = [args.theta] if args.theta else ["rand", "fix"]
-    if (
-        args.ray is not None
-        and args.method != "twin-search"
-        and (args.search or args.model or args.baseline or args.by_flex)
-    ):
-        print(
-            "dlo policy eval: error: --ray runs the full table of the paper's columns, or with --method "
-            "twin-search the twin-search row (one task per batch); --search, --model, --baseline and "
-            "--by-flex without --method twin-search run without it",
-            file=sys.stderr,
-        )
+    refusal = _eval_option_refusal(args)
+    if refusal:
+        print(f"dlo policy eval: error: {refusal}", file=sys.stderr)
         return 2
     if args.method == "twin-search" and args.from_log:
         from models.twin_search import log_by_flexibility

@@ -1,0 +1,51 @@
+"""`--workers N` (workbench.local_pool): tasks as spawned processes of this machine, with Ray's
+contract (results in order, each seen as it arrives, one retry, a task failing twice named)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import pytest
+
+from workbench.cluster import Task, TaskFailed
+from workbench.local_pool import LocalPool
+
+
+def square_in_a_worker(x: int) -> tuple[int, int, str]:
+    return x * x, os.getpid(), os.environ.get("OMP_NUM_THREADS", "")
+
+
+def fails_the_first_time(marker: str) -> str:
+    path = pathlib.Path(marker)
+    if not path.exists():
+        path.write_text("tried")
+        raise RuntimeError("first try")
+    return "second try"
+
+
+def always_fails(x: int) -> None:
+    raise ValueError(f"bad unit {x}")
+
+
+def test_results_come_back_in_task_order_from_other_processes():
+    seen = []
+    results = LocalPool(2).run(
+        [Task(f"sq {x}", square_in_a_worker, (x,)) for x in range(5)], quiet=True, on_result=lambda k, r: seen.append(k)
+    )
+    assert [r[0] for r in results] == [0, 1, 4, 9, 16]
+    assert sorted(seen) == [0, 1, 2, 3, 4]
+    assert os.getpid() not in {r[1] for r in results}  # nothing ran in this process
+    assert {r[2] for r in results} == {"1"}  # one BLAS thread per worker
+
+
+def test_a_task_that_fails_once_is_retried_and_one_that_fails_twice_is_named(tmp_path):
+    assert LocalPool(1).run([Task("flaky", fails_the_first_time, (str(tmp_path / "m"),))], quiet=True) == ["second try"]
+    with pytest.raises(TaskFailed, match=r"task 'unit 3' failed twice: ValueError: bad unit 3") as info:
+        LocalPool(2).run([Task("fine", square_in_a_worker, (2,)), Task("unit 3", always_fails, (3,))], quiet=True)
+    assert "fine" not in str(info.value)
+
+
+def test_no_workers_is_refused():
+    with pytest.raises(ValueError, match="at least 1 worker"):
+        LocalPool(0)
