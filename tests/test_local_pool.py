@@ -49,3 +49,20 @@ def test_a_task_that_fails_once_is_retried_and_one_that_fails_twice_is_named(tmp
 def test_no_workers_is_refused():
     with pytest.raises(ValueError, match="at least 1 worker"):
         LocalPool(0)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--workers", "2"],  # the full table: not the twin-search row's tasks
+        ["--method", "twin-search", "--workers", "-1"],
+        ["--method", "twin-search", "--workers", "2", "--ray"],
+    ],
+)
+def test_policy_eval_refuses_workers_where_they_do_not_apply(args, capsys):
+    from workbench.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        raise SystemExit(main(["policy", "eval", "--episodes", "1", *args]))
+    assert info.value.code == 2
+    assert "--workers N (N >= 1) runs the twin-search row's tasks" in capsys.readouterr().err
