@@ -841,11 +841,9 @@ def log_by_flexibility(
     """Success per fifth (``bins``) of f of the scenes an ``EvalSearcher`` log holds so far, the bins
     being the quantiles of the full evaluation's ``episodes`` scenes (what `dlo policy eval --by-flex`
     cuts), so that a run still going reports the same bins it will end with."""
-    import json
-
     from models.policy_ceiling import band_scenes
 
-    rows = [json.loads(line) for line in open(log_path) if line.strip()]
+    rows = _log_rows(log_path)
     f_all = band_scenes(theta, episodes, seed, (0.0, 1.0), ring_radius_m)["scenes"]["flexibility"]
     edges = np.quantile(f_all, np.linspace(0.0, 1.0, bins + 1))
     f = np.array([r["f_true_per_m"] for r in rows])
@@ -864,6 +862,68 @@ def log_by_flexibility(
                 "f_max_per_m": float(edges[b + 1]),
                 "success_rate": float(s[which == b].mean()) if np.any(which == b) else None,
                 "episodes": int((which == b).sum()),
+            }
+            for b in range(bins)
+        ],
+    }
+
+
+def _log_rows(log_path) -> list[dict]:
+    """A twin-search log's lines in batch order: a run of batch tasks (Ray, `--workers`) appends
+    whole batches as they finish; within a batch, lines are in scene order."""
+    import json
+
+    rows = [json.loads(line) for line in open(log_path) if line.strip()]
+    return sorted(rows, key=lambda r: r.get("batch", 0))  # stable: scene order within a batch
+
+
+def union_of_logs(
+    log_paths, theta: str = "rand", episodes: int = 512, seed: int = 12345, bins: int = 5, ring_radius_m: float = 0.01
+) -> dict:
+    """Several policies' twin-search logs of one evaluation (the same scenes): per log and per bin of
+    f, how many of the scenes that every log holds it inserted, and how many *any* of them inserted.
+    The union says what a search from some policy found for a scene, from the same look: where it is
+    far above one policy's row, that policy's search is the limit, not the scenes."""
+    from models.policy_ceiling import band_scenes
+
+    if len(log_paths) < 2:
+        raise ValueError("a union needs two or more twin-search logs of the same evaluation")
+    logs = [_log_rows(p) for p in log_paths]
+    keyed = []
+    for rows in logs:
+        seen, keys = {}, {}
+        for r in rows:
+            b = r.get("batch", 0)
+            keys[(b, seen.get(b, 0))] = r
+            seen[b] = seen.get(b, 0) + 1
+        keyed.append(keys)
+    common = sorted(set.intersection(*(set(k) for k in keyed)))
+    for key in common:
+        fs = [k[key]["f_true_per_m"] for k in keyed]
+        if max(fs) - min(fs) > 1e-9 * max(1.0, abs(fs[0])):
+            raise ValueError(
+                f"scene {key[1]} of batch {key[0]} has true f {fs} in the logs: they are not of the same evaluation "
+                "(give the logs of one --theta, --episodes and --seed)"
+            )
+    f_all = band_scenes(theta, episodes, seed, (0.0, 1.0), ring_radius_m)["scenes"]["flexibility"]
+    edges = np.quantile(f_all, np.linspace(0.0, 1.0, bins + 1))
+    f = np.array([keyed[0][k]["f_true_per_m"] for k in common])
+    s = np.array([[k[key]["success"] for key in common] for k in keyed], dtype=bool).reshape(len(keyed), len(common))
+    which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
+    union = s.any(axis=0)
+    return {
+        "logs": [str(p) for p in log_paths],
+        "scenes_common": len(common),
+        "of": episodes,
+        "inserted": [int(x) for x in s.sum(axis=1)],
+        "inserted_by_any": int(union.sum()),
+        "by_flexibility": [
+            {
+                "f_min_per_m": float(edges[b]),
+                "f_max_per_m": float(edges[b + 1]),
+                "episodes": int((which == b).sum()),
+                "inserted": [int(x) for x in s[:, which == b].sum(axis=1)],
+                "inserted_by_any": int(union[which == b].sum()),
             }
             for b in range(bins)
         ],

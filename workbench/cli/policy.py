@@ -304,10 +304,12 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--from-log",
         metavar="JSONL",
+        action="append",
         default=None,
         help="with --method twin-search: summarise a twin-search log (of a run still going or done) "
         "instead of running: success so far, per bin of --by-flex (default 5) of the full "
-        "--episodes scenes' f",
+        "--episodes scenes' f; given twice or more (logs of one evaluation, e.g. the three seeds' "
+        "policies): each one's and the union's inserted scenes (what a search from any of them found)",
     )
     add_ray_arguments(
         p,
@@ -535,15 +537,11 @@ def run_eval(args) -> int:
         print(f"dlo policy eval: error: {refusal}", file=sys.stderr)
         return 2
     if args.method == "twin-search" and args.from_log:
-        from models.twin_search import log_by_flexibility
+        from models.twin_search import log_by_flexibility, union_of_logs
 
-        print(
-            json.dumps(
-                log_by_flexibility(
-                    args.from_log, thetas[0], args.episodes, args.seed, args.by_flex or 5, args.ring_radius
-                )
-            )
-        )
+        summary = log_by_flexibility if len(args.from_log) == 1 else union_of_logs
+        logs = args.from_log[0] if len(args.from_log) == 1 else args.from_log
+        print(json.dumps(summary(logs, thetas[0], args.episodes, args.seed, args.by_flex or 5, args.ring_radius)))
         return 0
     if args.method == "twin-search":
         return _run_search_row(args, thetas)
