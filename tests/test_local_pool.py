@@ -66,3 +66,48 @@ def test_policy_eval_refuses_workers_where_they_do_not_apply(args, capsys):
         raise SystemExit(main(["policy", "eval", "--episodes", "1", *args]))
     assert info.value.code == 2
     assert "--workers N (N >= 1) runs the twin-search row's tasks" in capsys.readouterr().err
+
+
+def sleep_and_tell(folder: str, k: int) -> None:
+    import time
+
+    (pathlib.Path(folder) / f"{k}.pid").write_text(str(os.getpid()))
+    time.sleep(120)
+
+
+DRIVER = """
+import sys
+from workbench.cluster import Task
+from workbench.local_pool import LocalPool
+from tests.test_local_pool import sleep_and_tell
+try:
+    LocalPool(2).run([Task(f"sleep {k}", sleep_and_tell, (sys.argv[1], k)) for k in range(3)], quiet=True)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+"""
+
+
+def test_ctrl_c_stops_the_running_workers_and_starts_no_more(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    driver = subprocess.Popen(
+        [sys.executable, "-c", DRIVER, str(tmp_path)], cwd=root, stdout=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    workers = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
+    assert len(workers) == 2, "the two workers never started their tasks"
+    driver.send_signal(signal.SIGINT)  # the driver alone, as a signal from another terminal would be
+    out, _ = driver.communicate(timeout=30)
+    assert "interrupted" in out
+    for pid in workers:
+        with pytest.raises(ProcessLookupError):
+            for _ in range(100):  # terminated workers are reaped by the driver; allow them a moment
+                os.kill(pid, 0)
+                time.sleep(0.05)
+    assert len(list(tmp_path.glob("*.pid"))) == 2  # the third task never started
