@@ -194,3 +194,39 @@ def test_an_address_nobody_listens_at_fails_at_once():
     assert time.monotonic() - t0 < 10  # Ray itself would retry it for minutes
     _check_reachable("auto")  # Ray resolves these itself
     _check_reachable(None)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_units_child_dies_with_the_worker_that_started_it(tmp_path):
+    """A worker killed by a forced cancel (or lost) leaves no `dlo` child running on its node."""
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import os, subprocess, sys, time\n"
+            "from workbench.cluster import LAUNCH_WITH_PARENT\n"
+            "args = ['policy', 'train', '--episodes', '10000000', '--out', sys.argv[1]]\n"
+            "child = subprocess.Popen([sys.executable, '-c', LAUNCH_WITH_PARENT, 'workbench.cli', str(os.getpid()), *args])\n"
+            "print(child.pid, flush=True); time.sleep(600)",
+            str(tmp_path / "policy"),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    child = int(parent.stdout.readline())
+    time.sleep(2.0)  # the child is past its start (importing the CLI)
+    assert _alive(child), "the unit's child did not start"
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _alive(child), "the unit's child outlived the process that started it"
+
+
+def _alive(pid: int) -> bool:
+    """Running (not a zombie waiting for a reaper)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False

@@ -26,6 +26,22 @@ RETRIES = 1
 """Ray re-runs a failed task this many times (an exception or a lost worker) before it is named."""
 WAIT_S = 0.5
 """How long one ``ray.wait`` blocks: short, so that Ctrl-C reaches the driver's loop at once."""
+CANCEL_GRACE_S = 10.0
+"""After Ctrl-C, how long the cancelled tasks get to end themselves (a `dlo` unit kills its child and
+removes its folder) before their workers are killed (``ray.cancel(force=True)``)."""
+LAUNCH_WITH_PARENT = (
+    "import os, runpy, signal, sys\n"
+    "if sys.platform.startswith('linux'):\n"
+    "    import ctypes\n"
+    "    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the worker\n"
+    "    if os.getppid() != int(sys.argv[2]):\n"
+    "        sys.exit('dlo unit: its Ray worker ended before it started')\n"
+    "sys.argv = ['dlo', *sys.argv[3:]]\n"
+    "runpy.run_module('workbench.cli', run_name='__main__')\n"
+)
+"""How a `dlo` unit's child starts: ``python -c LAUNCH workbench.cli WORKER_PID ARGS...``. It asks the
+kernel to kill it when the worker that started it dies, so a worker killed on cancel (or lost)
+leaves no training running on its node."""
 TEXT_SUFFIXES = (".json", ".jsonl", ".md", ".txt", ".csv", ".log")
 """Files whose text may name the task's temporary folder (history.json's out_dir): that folder is
 written back as the driver's. Binary files (SB3's .zip, TensorBoard events) keep the node's path."""
@@ -178,6 +194,11 @@ class Cluster:
             except KeyboardInterrupt:
                 for ref in pending:
                     ray.cancel(ref)
+                # a cancel that reaches a task while its worker is between states can be lost: what
+                # has not ended within the grace is ended by killing its worker (its child with it)
+                _, still = ray.wait(pending, num_returns=len(pending), timeout=CANCEL_GRACE_S) if pending else ([], [])
+                for ref in still:
+                    ray.cancel(ref, force=True)
                 bar.write(f"{desc}: interrupted, {len(pending)} task(s) cancelled")
                 raise
         if failures:
@@ -215,7 +236,7 @@ def run_command(args: list[str], root: str) -> CommandOutput:
         moved = [tmp + a[len(root) :] if a == root or a.startswith(root + os.sep) else a for a in args]
         t0 = time.perf_counter()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "workbench.cli", *moved],
+            [sys.executable, "-c", LAUNCH_WITH_PARENT, "workbench.cli", str(os.getpid()), *moved],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
