@@ -2,29 +2,31 @@
 
 A machine with many cores and no Ray cluster (a workstation, the GPU machine's 16 cores) runs the
 same tasks that ``workbench.cluster.Cluster`` hands to Ray, through the same interface
-(``run(tasks, desc, quiet, on_result)``), so a command takes either. Each worker is a fresh
-*spawned* interpreter (never a fork of a process that has started Warp, torch or threads) with one
-BLAS / torch thread: N workers use N cores. As on Ray, a task that raises is run once more and one
-that fails twice is named after the others finish; Ctrl-C cancels what has not started and stops
-the workers.
+(``run(tasks, desc, quiet, on_result)``), so a command takes either. Each task runs in a fresh
+*spawned* interpreter of its own (never a fork of a process that has started Warp, torch or
+threads) with one BLAS / torch thread, at most N at a time: N workers use N cores. A task's
+process starts in a few seconds, against minutes for a unit of work here. Its result comes back
+through a pipe of its own, so stopping one process can corrupt no queue that others share. As on
+Ray, a task that raises (or whose process dies) is run once more and one that fails twice is named
+after the others finish; Ctrl-C stops the running processes and starts no more.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import multiprocessing
+import multiprocessing.connection
 import os
 import sys
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 
-from workbench.cluster import RETRIES, Task, TaskFailed, _call
+from workbench.cluster import RETRIES, WAIT_S, Task, TaskFailed
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 def _one_thread() -> None:
-    """Worker initializer: one thread of BLAS and torch, as the local path's units run."""
+    """One thread of BLAS and torch, as the local path's units run."""
     for name in THREAD_VARIABLES:
         os.environ[name] = "1"
     try:
@@ -34,9 +36,20 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
+def _worker(conn, fn, args) -> None:
+    """A task's process: ``fn(*args)``, its result or its error sent back once."""
+    try:
+        _one_thread()
+        reply = ("ok", fn(*args))
+    except BaseException as exc:  # noqa: BLE001 - whatever ends the task is the driver's to name
+        reply = ("error", f"{type(exc).__name__}: {exc}")
+    conn.send(reply)
+    conn.close()
+
+
 @dataclasses.dataclass(frozen=True)
 class LocalPool:
-    """``workers`` processes of this machine in place of a Ray cluster."""
+    """``workers`` processes of this machine at a time, in place of a Ray cluster."""
 
     workers: int
 
@@ -49,61 +62,61 @@ class LocalPool:
         fails twice does not stop the others; after they finish, TaskFailed names every such task."""
         from tqdm import tqdm
 
-        results, failures, tries = [None] * len(tasks), [], [0] * len(tasks)
         context = multiprocessing.get_context("spawn")
+        waiting = collections.deque(range(len(tasks)))
+        results, failures, tries = [None] * len(tasks), [], [0] * len(tasks)
+        running: dict = {}  # the reading end of a task's pipe -> (task index, its process)
 
-        def new_pool() -> ProcessPoolExecutor:
-            return ProcessPoolExecutor(min(self.workers, max(len(tasks), 1)), context, initializer=_one_thread)
-
-        pool, pending = new_pool(), {}
-
-        def submit(k: int) -> None:
-            nonlocal pool
+        def start(k: int) -> None:
             tries[k] += 1
-            try:
-                future = pool.submit(_call, tasks[k].fn, *tasks[k].args)
-            except BrokenProcessPool:  # a worker died (killed, out of memory): its pool takes no more
-                pool.shutdown(wait=False, cancel_futures=True)
-                pool = new_pool()
-                future = pool.submit(_call, tasks[k].fn, *tasks[k].args)
-            pending[future] = k
+            receive, send = context.Pipe(duplex=False)
+            process = context.Process(target=_worker, args=(send, tasks[k].fn, tasks[k].args), daemon=True)
+            process.start()
+            send.close()  # the child holds the only writing end: its death reads as the pipe's end
+            running[receive] = (k, process)
 
         with tqdm(total=len(tasks), desc=desc, unit="task", disable=quiet, file=sys.stderr) as bar:
             try:
-                for k in range(len(tasks)):
-                    submit(k)
-                while pending:
-                    done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                    for future in done:
-                        k = pending.pop(future)
-                        exc = future.exception()
-                        if exc is not None and tries[k] <= RETRIES:
-                            submit(k)
+                while waiting or running:
+                    while waiting and len(running) < self.workers:
+                        start(waiting.popleft())
+                    for conn in multiprocessing.connection.wait(list(running), timeout=WAIT_S):
+                        k, process = running.pop(conn)
+                        try:
+                            status, payload = conn.recv()
+                        except EOFError:
+                            status, payload = "error", "its process died without a result"
+                        conn.close()
+                        process.join()
+                        if status == "error" and process.exitcode not in (0, None):
+                            payload += f" (exit code {process.exitcode})"
+                        if status == "error" and tries[k] <= RETRIES:
+                            waiting.append(k)
                             continue
-                        if exc is not None:
-                            failures.append(f"task {tasks[k].name!r} failed twice: {type(exc).__name__}: {exc}")
+                        if status == "error":
+                            failures.append(f"task {tasks[k].name!r} failed twice: {payload}")
                         else:
-                            results[k] = future.result()
+                            results[k] = payload
                             if on_result is not None:
-                                on_result(k, results[k])
+                                on_result(k, payload)
                         bar.set_postfix_str(tasks[k].name)
                         bar.update(1)
             except KeyboardInterrupt:
-                bar.write(f"{desc}: interrupted, {len(pending)} task(s) cancelled")
-                _stop(pool)
+                bar.write(f"{desc}: interrupted, {len(running)} running task(s) stopped, {len(waiting)} not started")
+                _stop([process for _, process in running.values()])
                 raise
-        pool.shutdown(wait=True)
         if failures:
             raise TaskFailed("; ".join(failures))
         return results
 
 
-def _stop(pool: ProcessPoolExecutor) -> None:
-    """Cancel what has not started and end the workers (a running task is killed, not awaited)."""
-    processes = list(getattr(pool, "_processes", {}).values())  # the executor keeps no public handle
-    pool.shutdown(wait=False, cancel_futures=True)
+def _stop(processes) -> None:
+    """End the running tasks' processes (a running task is killed, not awaited)."""
     for p in processes:
         if p.is_alive():
             p.terminate()
     for p in processes:
         p.join(timeout=5.0)
+        if p.is_alive():
+            p.kill()
+            p.join()
