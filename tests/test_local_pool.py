@@ -77,6 +77,7 @@ def sleep_and_tell(folder: str, k: int) -> None:
 
 DRIVER = """
 import sys
+import time
 from workbench.cluster import Task
 from workbench.local_pool import LocalPool
 from tests.test_local_pool import sleep_and_tell
@@ -84,6 +85,7 @@ try:
     LocalPool(2).run([Task(f"sleep {k}", sleep_and_tell, (sys.argv[1], k)) for k in range(3)], quiet=True)
 except KeyboardInterrupt:
     print("interrupted", flush=True)
+    time.sleep(60)  # a driver that goes on: its workers must be gone already, not at its exit
 """
 
 
@@ -103,11 +105,12 @@ def test_ctrl_c_stops_the_running_workers_and_starts_no_more(tmp_path):
     workers = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
     assert len(workers) == 2, "the two workers never started their tasks"
     driver.send_signal(signal.SIGINT)  # the driver alone, as a signal from another terminal would be
-    out, _ = driver.communicate(timeout=30)
-    assert "interrupted" in out
+    assert driver.stdout.readline().strip() == "interrupted"
     for pid in workers:
         with pytest.raises(ProcessLookupError):
             for _ in range(100):  # terminated workers are reaped by the driver; allow them a moment
                 os.kill(pid, 0)
                 time.sleep(0.05)
     assert len(list(tmp_path.glob("*.pid"))) == 2  # the third task never started
+    driver.kill()
+    driver.wait()

@@ -199,7 +199,7 @@ class Cluster:
                 _, still = ray.wait(pending, num_returns=len(pending), timeout=CANCEL_GRACE_S) if pending else ([], [])
                 for ref in still:
                     ray.cancel(ref, force=True)
-                bar.write(f"{desc}: interrupted, {len(pending)} task(s) cancelled")
+                bar.write(f"{desc}: interrupted, {len(pending)} task(s) cancelled", file=sys.stderr)
                 raise
         if failures:
             raise TaskFailed("; ".join(failures))

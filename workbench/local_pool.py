@@ -102,7 +102,10 @@ class LocalPool:
                         bar.set_postfix_str(tasks[k].name)
                         bar.update(1)
             except KeyboardInterrupt:
-                bar.write(f"{desc}: interrupted, {len(running)} running task(s) stopped, {len(waiting)} not started")
+                bar.write(
+                    f"{desc}: interrupted, {len(running)} running task(s) stopped, {len(waiting)} not started",
+                    file=sys.stderr,
+                )
                 _stop([process for _, process in running.values()])
                 raise
         if failures:
