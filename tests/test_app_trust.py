@@ -207,7 +207,7 @@ def test_reset_save_and_load_scene_get_out_of_a_scene_and_keep_it(pages, viewer,
     controller, panels = viewer.controller, viewer.panels
     panels._apply(lambda: controller.set_preset("silk"))
     panels._apply(lambda: controller.set_ring_angle_deg(60.0))
-    with first.expect_download(timeout=15_000) as download:
+    with first.expect_download(timeout=45_000) as download:  # 15 s ran out on a loaded 2-core machine
         first.get_by_role("button", name="Save scene").click()
     saved = tmp_path / "scene.json"
     download.value.save_as(saved)
