@@ -88,9 +88,22 @@ def test_a_preview_beyond_the_sample_bound_is_refused_and_nothing_is_kept(bridge
 
 
 def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
+    """One plan computing, one waiting, one too many. The computing plan is held at a gate (the
+    server's own queue decides the rest), so the outcome does not depend on how fast this machine
+    plans: before, the three requests were sent 50 ms apart and raced the planner."""
     config = ServerConfig(port=0, state_port=0, max_pending_plans=1)
     with LocalBridge(server_config=config) as bridge:
-        clients = [bridge.client(timeout_s=10.0) for _ in range(3)]
+        server = bridge.server
+        gate = threading.Event()
+        answer = server._answer
+
+        def gated(request):
+            if request.cmd == "plan":
+                gate.wait(30.0)
+            return answer(request)
+
+        server._answer = gated  # the planner thread's call: the plan it took waits at the gate
+        clients = [bridge.client(timeout_s=30.0) for _ in range(3)]
         heavy = {"primitive": HEAVIEST_PRIMITIVE.to_message(), "speed_scale": HEAVIEST_SPEED_SCALE, "sample_dt": 0.1}
         replies = [None] * 3
 
@@ -100,14 +113,24 @@ def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
             except BridgeError as exc:
                 replies[i] = exc.code
 
-        threads = []
-        for i in range(3):  # one computing, one waiting, one too many
-            threads.append(threading.Thread(target=send, args=(i,)))
-            threads[-1].start()
-            time.sleep(0.05)
-        for t in threads:
+        def until(condition):
+            deadline = time.monotonic() + 20.0
+            while not condition():
+                assert time.monotonic() < deadline, "the bridge never reached the expected queue state"
+                time.sleep(0.005)
+
+        threads = [threading.Thread(target=send, args=(i,)) for i in range(3)]
+        threads[0].start()
+        until(lambda: server._in_flight == 1 and server._planning.qsize() == 0)  # taken by the planner
+        threads[1].start()
+        until(lambda: server._planning.qsize() == 1)  # waiting
+        threads[2].start()
+        threads[2].join(timeout=20.0)
+        assert replies[2] == "planner_busy"  # refused at once, while the others still wait
+        gate.set()
+        for t in threads[:2]:
             t.join()
-        assert sorted(map(str, replies)) == ["True", "True", "planner_busy"]
+        assert replies[:2] == [True, True]
         for c in clients:
             c.close()
 
