@@ -76,8 +76,11 @@ def sleep_and_tell(folder: str, k: int) -> None:
 
 
 DRIVER = """
+import signal
 import sys
 import time
+# a suite started in the background inherits SIGINT ignored; a terminal's Ctrl-C raises KeyboardInterrupt
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from workbench.cluster import Task
 from workbench.local_pool import LocalPool
 from tests.test_local_pool import sleep_and_tell
