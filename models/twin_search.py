@@ -841,14 +841,10 @@ def log_by_flexibility(
     """Success per fifth (``bins``) of f of the scenes an ``EvalSearcher`` log holds so far, the bins
     being the quantiles of the full evaluation's ``episodes`` scenes (what `dlo policy eval --by-flex`
     cuts), so that a run still going reports the same bins it will end with."""
-    from models.policy_ceiling import band_scenes
-
     rows = _log_rows(log_path)
-    f_all = band_scenes(theta, episodes, seed, (0.0, 1.0), ring_radius_m)["scenes"]["flexibility"]
-    edges = np.quantile(f_all, np.linspace(0.0, 1.0, bins + 1))
     f = np.array([r["f_true_per_m"] for r in rows])
     s = np.array([r["success"] for r in rows], dtype=bool)
-    which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
+    edges, which = _flexibility_bins(f, theta, episodes, seed, bins, ring_radius_m)
     return {
         "log": str(log_path),
         "scenes_done": len(rows),
@@ -868,6 +864,16 @@ def log_by_flexibility(
     }
 
 
+def _flexibility_bins(f, theta: str, episodes: int, seed: int, bins: int, ring_radius_m: float):
+    """(edges, bin of each of ``f``): the quantile bins of the full evaluation's ``episodes`` scenes'
+    true f (what `dlo policy eval --by-flex` cuts), so that a log still growing keeps its bins."""
+    from models.policy_ceiling import band_scenes
+
+    f_all = band_scenes(theta, episodes, seed, (0.0, 1.0), ring_radius_m)["scenes"]["flexibility"]
+    edges = np.quantile(f_all, np.linspace(0.0, 1.0, bins + 1))
+    return edges, np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
+
+
 def _log_rows(log_path) -> list[dict]:
     """A twin-search log's lines in batch order: a run of batch tasks (Ray, `--workers`) appends
     whole batches as they finish; within a batch, lines are in scene order."""
@@ -884,8 +890,6 @@ def union_of_logs(
     f, how many of the scenes that every log holds it inserted, and how many *any* of them inserted.
     The union says what a search from some policy found for a scene, from the same look: where it is
     far above one policy's row, that policy's search is the limit, not the scenes."""
-    from models.policy_ceiling import band_scenes
-
     if len(log_paths) < 2:
         raise ValueError("a union needs two or more twin-search logs of the same evaluation")
     logs = [_log_rows(p) for p in log_paths]
@@ -905,11 +909,9 @@ def union_of_logs(
                 f"scene {key[1]} of batch {key[0]} has true f {fs} in the logs: they are not of the same evaluation "
                 "(give the logs of one --theta, --episodes and --seed)"
             )
-    f_all = band_scenes(theta, episodes, seed, (0.0, 1.0), ring_radius_m)["scenes"]["flexibility"]
-    edges = np.quantile(f_all, np.linspace(0.0, 1.0, bins + 1))
     f = np.array([keyed[0][k]["f_true_per_m"] for k in common])
-    s = np.array([[k[key]["success"] for key in common] for k in keyed], dtype=bool).reshape(len(keyed), len(common))
-    which = np.clip(np.searchsorted(edges, f, side="right") - 1, 0, bins - 1)
+    s = np.array([[k[key]["success"] for key in common] for k in keyed], dtype=bool)  # (logs, scenes)
+    edges, which = _flexibility_bins(f, theta, episodes, seed, bins, ring_radius_m)
     union = s.any(axis=0)
     return {
         "logs": [str(p) for p in log_paths],
