@@ -14,6 +14,7 @@ after the others finish; Ctrl-C stops the running processes and starts no more.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import multiprocessing
 import multiprocessing.connection
@@ -25,10 +26,24 @@ from workbench.cluster import RETRIES, WAIT_S, Task, TaskFailed
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-def _one_thread() -> None:
-    """One thread of BLAS and torch, as the local path's units run."""
-    for name in THREAD_VARIABLES:
-        os.environ[name] = "1"
+@contextlib.contextmanager
+def _one_thread_environment():
+    """The thread variables at 1 while a task's process is spawned: it starts with them, before its
+    task's modules (numpy's BLAS reads them once, at its import) are unpickled there."""
+    saved = {name: os.environ.get(name) for name in THREAD_VARIABLES}
+    os.environ.update({name: "1" for name in THREAD_VARIABLES})
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def _one_torch_thread() -> None:
+    """One torch thread, as the local path's units run (torch reads no variable after its import)."""
     try:
         import torch
     except ImportError:  # a task that needs no torch
@@ -39,7 +54,7 @@ def _one_thread() -> None:
 def _worker(conn, fn, args) -> None:
     """A task's process: ``fn(*args)``, its result or its error sent back once."""
     try:
-        _one_thread()
+        _one_torch_thread()
         reply = ("ok", fn(*args))
     except BaseException as exc:  # noqa: BLE001 - whatever ends the task is the driver's to name
         reply = ("error", f"{type(exc).__name__}: {exc}")
@@ -71,7 +86,8 @@ class LocalPool:
             tries[k] += 1
             receive, send = context.Pipe(duplex=False)
             process = context.Process(target=_worker, args=(send, tasks[k].fn, tasks[k].args), daemon=True)
-            process.start()
+            with _one_thread_environment():
+                process.start()
             send.close()  # the child holds the only writing end: its death reads as the pipe's end
             running[receive] = (k, process)
 
