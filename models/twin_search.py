@@ -281,17 +281,26 @@ class SearchConfig:
     """Candidates per deepen round (CEM around the elite of everything tried), on 4 twins each."""
     deepen_plan_checks: int = 6
     """More ``plannable`` questions allowed per deepen round (beyond max_plan_checks)."""
+    library: str = "shipped"
+    """Proposals from primitives that inserted development scenes (``models.search_library``):
+    "shipped" (the layout's shipped library, none if it ships none), "none", or a library file."""
+    library_members: int = 8
+    """Explore candidates from the library: the primitives of its nearest scenes (0 turns it off)."""
     batch_envs: int = 256
     """Most rollouts per batched simulation (cancellation and progress are checked between them)."""
 
     def rollouts_per_decision(self) -> tuple[int, int]:
         """(screen only, full search without deepening) rollouts of one scene."""
         rest = (
-            self.explore_candidates * self.explore_twins
+            self.explore_per_scene() * self.explore_twins
             + self.refine_candidates * self.refine_twins
             + self.verify_candidates * self.verify_twins
         )
         return self.screen_twins, self.screen_twins + rest
+
+    def explore_per_scene(self) -> int:
+        """Explore candidates of a scene, the library's included (where it ships one)."""
+        return self.explore_candidates + (self.library_members if self.library != "none" else 0)
 
     def rollouts_per_deepen_round(self) -> int:
         return self.deepen_candidates * self.explore_twins + (self.verify_candidates - 1) * self.verify_twins
@@ -325,6 +334,8 @@ class Decision:
     rollouts: int
     seconds: float
     stages: list = dataclasses.field(default_factory=list)
+    origin: str = "policy"
+    """The stage that proposed the chosen primitive (policy, explore, library, refine, deepen)."""
     plan_checks: int = 0
     plan_refusals: int = 0
 
@@ -391,6 +402,8 @@ class _Scene:
         pool = cfg.screen_twins + cfg.verify_twins
         self.twins = make_twins(know, pool, self.rng, uncertainty)
         self.actions: list[np.ndarray] = []
+        self.origins: list[str] = []
+        """Per candidate, the stage that proposed it (policy, explore, library, refine, deepen)."""
         self.results: list[dict[int, tuple[bool, float]]] = []  # per candidate: twin -> (success, distance)
         self.done = False
         self.stages: list[str] = []
@@ -400,8 +413,9 @@ class _Scene:
         self.plan_cap = cfg.max_plan_checks
         """Most ``plannable`` questions for this scene (each deepen round adds deepen_plan_checks)."""
 
-    def add(self, action) -> int:
+    def add(self, action, origin: str) -> int:
         self.actions.append(np.clip(np.asarray(action, dtype=float), -1.0, 1.0))
+        self.origins.append(origin)
         self.results.append({})
         return len(self.actions) - 1
 
@@ -449,6 +463,9 @@ class TwinSearch:
         if execution.layout != layout:
             raise ValueError(f"execution is a {execution.layout!r}-layout primitive, the search's layout is {layout!r}")
         self._rollouts = _Rollouts(execution, device, config.batch_envs)
+        from models import search_library
+
+        self.library = search_library.resolve(config.library, layout) if config.library_members > 0 else None
 
     # ---- the policy's view ----------------------------------------------------------------------
     def policy_gaussian(self, knows: list[Knowledge]) -> tuple[np.ndarray, np.ndarray]:
@@ -504,7 +521,7 @@ class TwinSearch:
         scenes = [_Scene(k, s, cfg, self.uncertainty) for k, s in zip(knows, seeds)]
         mean, std = self.policy_gaussian(knows)
         for sc, m in zip(scenes, mean):
-            sc.add(np.tanh(m))
+            sc.add(np.tanh(m), "policy")
         screen_n, full_n = cfg.rollouts_per_decision()
         total = [len(scenes) * screen_n]
         done = [0]
@@ -548,16 +565,17 @@ class TwinSearch:
 
         # explore: the policy's own Gaussian, steps around its action, the hang-and-lower family
         explore_twins = list(range(min(cfg.explore_twins, cfg.screen_twins)))
-        if active and fits(len(active) * cfg.explore_candidates * len(explore_twins)):
+        if active and fits(len(active) * cfg.explore_per_scene() * len(explore_twins)):
             stage[0] = "explore"
             jobs = []
             for sc, m, sd in zip(scenes, mean, std):
                 if sc.done:
                     continue
-                for a in self._explore(sc, m, sd):
-                    c = sc.add(a)
+                for a, origin in self._explore(sc, m, sd):
+                    c = sc.add(a, origin)
                     jobs += [(sc, c, k) for k in explore_twins]
                 sc.stages.append("explore")
+            total[0] += len(jobs) - len(active) * cfg.explore_per_scene() * len(explore_twins)  # a library's size
             run(jobs)
         # refine: one CEM step from the elite of everything tried
         refine_twins = list(range(cfg.explore_twins, cfg.screen_twins)) or explore_twins
@@ -594,7 +612,9 @@ class TwinSearch:
         seconds = time.perf_counter() - t0
         return [self._decide(sc, fresh, seconds) for sc in scenes]
 
-    def _explore(self, sc: _Scene, mean_pre: np.ndarray, std_pre: np.ndarray) -> np.ndarray:
+    def _explore(self, sc: _Scene, mean_pre: np.ndarray, std_pre: np.ndarray) -> list[tuple[np.ndarray, str]]:
+        """(action, origin) of the explore candidates: explore_candidates drawn with the scene's
+        generator, then (no draws) the library's members for this scene."""
         cfg = self.cfg
         from_policy = np.tanh(mean_pre + std_pre * sc.rng.standard_normal((cfg.policy_samples, ACTION_DIM)))
         parts = [from_policy]
@@ -614,7 +634,14 @@ class TwinSearch:
         uniform = int(round(cfg.uniform_fraction * rest))
         parts.append(sc.actions[0] + cfg.local_sigma * sc.rng.standard_normal((rest - uniform, ACTION_DIM)))
         parts.append(sc.rng.uniform(-1.0, 1.0, (uniform, ACTION_DIM)))
-        return np.concatenate(parts)[: cfg.explore_candidates]
+        out = [(a, "explore") for a in np.concatenate(parts)[: cfg.explore_candidates]]
+        if self.library is not None:
+            from models.search_library import features
+
+            k = sc.know
+            here = features(k.ring_angle_rad, k.flexibility_per_m, k.ring_centre_m, head_x_estimate(k.rope_m))
+            out += [(a, "library") for a in self.library.nearest(here, cfg.library_members)]
+        return out
 
     def _cem(self, sc: _Scene, count: int) -> np.ndarray:
         """``count`` draws of a diagonal Gaussian fitted to the elite of everything tried."""
@@ -628,7 +655,7 @@ class TwinSearch:
         jobs = []
         for sc in scenes:
             for a in self._cem(sc, count):
-                c = sc.add(a)
+                c = sc.add(a, stage)
                 jobs += [(sc, c, k) for k in twins]
             sc.stages.append(stage)
         return jobs
@@ -692,7 +719,7 @@ class TwinSearch:
             plan_refusals=sum(not ok for ok in sc.plan_ok.values()),
         )
         if chosen is None:
-            return Decision(None, 0.0, (0.0, 1.0), 0, "none", **common)
+            return Decision(None, 0.0, (0.0, 1.0), 0, "none", origin="none", **common)
         s, _, n = sc.rate(chosen, twins if chosen in sc.verified or sc.done else None)
         return Decision(
             sc.actions[chosen].astype(np.float32),
@@ -700,6 +727,7 @@ class TwinSearch:
             wilson(s * n, n),
             n,
             "policy" if chosen == 0 else "search",
+            origin=sc.origins[chosen],
             **common,
         )
 
@@ -757,6 +785,7 @@ class EvalSearcher:
                     "f_estimate_per_m": k.flexibility_per_m,
                     "ring_angle_rad": theta,
                     "source": d.source,
+                    "origin": d.origin,
                     "success": bool(info["success"]),
                     "avg_distance_cm": float(info["avg_distance_cm"]),
                     "predicted_success": d.predicted_success,
@@ -767,6 +796,12 @@ class EvalSearcher:
                     "plan_checks": d.plan_checks,
                     "plan_refusals": d.plan_refusals,
                     "batch_seconds": d.seconds,
+                    "action": None if d.action is None else [float(x) for x in d.action],
+                    "knowledge": {
+                        "ring_angle_rad": float(k.ring_angle_rad),
+                        "ring_centre_m": [float(x) for x in k.ring_centre_m],
+                        "head_x_m": head_x_estimate(k.rope_m),
+                    },
                 }
             )
         self.last_records = records

@@ -1,4 +1,4 @@
-"""`dlo policy train|export|eval|angles|ceiling|reach`: SAC on the insertion task and Table II.
+"""`dlo policy train|export|eval|angles|ceiling|library|reach`: SAC on the insertion task and Table II.
 
 Implementations live in models.policy_train / models.policy_eval / models.insertion_policy /
 models.policy_ceiling and workbench.policy_reach.
@@ -51,6 +51,13 @@ def register(sub) -> None:
         add_arguments_ceiling,
         run_ceiling,
         "how many scenes of a flexibility band any hand-built primitive inserts, per ring angle",
+    )
+    command(
+        policy_sub,
+        "library",
+        add_arguments_library,
+        run_library,
+        "the twin search's library: primitives that inserted development scenes, from twin-search logs",
     )
     command(
         policy_sub,
@@ -317,6 +324,14 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
         "one task per policy and batch of 64 scenes",
     )
     p.add_argument(
+        "--library",
+        default="shipped",
+        metavar="PATH",
+        help="with the twin search: primitives that inserted development scenes, proposed beside the "
+        "policy's (models.search_library): shipped (default: static/models/search_library/<layout>.npz "
+        "where it ships), none, or a file from `dlo policy library`",
+    )
+    p.add_argument(
         "--workers",
         type=int,
         default=0,
@@ -366,7 +381,7 @@ def _print_rows(rows: list[dict], as_json: bool, extra: dict | None = None) -> N
         )
 
 
-def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=None) -> int:
+def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=None, config=None) -> int:
     from models.policy_eval import flexibility_bins, success_by_flexibility, twin_search_evaluator
 
     rows = []
@@ -377,7 +392,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=Non
             from workbench.search_eval import run_search_eval
 
             (run,) = run_search_eval(
-                cluster, args.model, t, args.episodes, args.seed, args.layout, args.ring_radius, [log]
+                cluster, args.model, t, args.episodes, args.seed, args.layout, args.ring_radius, [log], config
             )
             bins = flexibility_bins(run["f_true_per_m"], run["success"], args.by_flex)
         else:
@@ -385,7 +400,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=Non
                 from workbench.policy_reach import arm_plannable
 
                 policy, on_step = twin_search_evaluator(
-                    models[0], args.seed, args.layout, arm_plannable(args.layout), log_path=log
+                    models[0], args.seed, args.layout, arm_plannable(args.layout), config, log_path=log
                 )
             bins = success_by_flexibility(
                 models[0],
@@ -425,6 +440,7 @@ def _print_by_flex(models, thetas, flex, args, search: bool = False, cluster=Non
 def _run_search_row(args, thetas) -> int:
     from models.insertion_policy import PolicyLoadError, load_policy
     from models.policy_eval import SEARCH_METHOD, evaluate_method
+    from models.search_library import LibraryError
     from sim.env import Flexibility
     from workbench.policy_reach import arm_plannable
 
@@ -439,7 +455,8 @@ def _run_search_row(args, thetas) -> int:
             found = shipped_paths(args.policies, seeds, [(t, given) for t in thetas], layout=args.layout)
             policies = load_paths(found, args.layout)
             paths = {t: found.get((t, given), []) for t in thetas}
-    except PolicyLoadError as exc:
+        config = _search_config(args)
+    except (PolicyLoadError, LibraryError) as exc:
         print(f"dlo policy eval: error: {exc}", file=sys.stderr)
         return 2
     cluster = _search_pool(args)
@@ -451,9 +468,11 @@ def _run_search_row(args, thetas) -> int:
                 file=sys.stderr,
             )
             return 2
-        return _print_by_flex(policies[(thetas[0], given)], thetas, given, args, search=True, cluster=cluster)
+        return _print_by_flex(
+            policies[(thetas[0], given)], thetas, given, args, search=True, cluster=cluster, config=config
+        )
     if cluster is not None:
-        rows = [_search_row_on(cluster, paths[t], t, args) for t in thetas if paths[t]]
+        rows = [_search_row_on(cluster, paths[t], t, args, config) for t in thetas if paths[t]]
     else:
         plannable = arm_plannable(args.layout)
         rows = [
@@ -466,6 +485,7 @@ def _run_search_row(args, thetas) -> int:
                 args.ring_radius,
                 layout=args.layout,
                 plannable=plannable,
+                search_config=config,
                 log_dir=args.search_log,
             )
             for t in thetas
@@ -485,7 +505,20 @@ def _search_pool(args):
     return connect_from_args(args, "policy eval")
 
 
-def _search_row_on(cluster, paths, theta: str, args) -> dict:
+def _search_config(args):
+    """The twin search's SearchConfig of the CLI's options; LibraryError if --library is unusable
+    (checked here, before any task starts)."""
+    import dataclasses
+
+    from models import search_library
+    from models.twin_search import SearchConfig
+
+    spec = args.library if args.library in ("shipped", "none") else str(pathlib.Path(args.library).resolve())
+    search_library.resolve(spec, args.layout)
+    return dataclasses.replace(SearchConfig(), library=spec)
+
+
+def _search_row_on(cluster, paths, theta: str, args, config=None) -> dict:
     """The twin-search row at one theta from one Ray task per (policy, batch), logged where the local
     run logs (``models.policy_eval.evaluate_method``)."""
     import numpy as np
@@ -494,7 +527,7 @@ def _search_row_on(cluster, paths, theta: str, args) -> dict:
     from workbench.search_eval import run_search_eval
 
     logs = [pathlib.Path(args.search_log) / search_log_name(args.layout, theta, k) for k in range(len(paths))]
-    runs = run_search_eval(cluster, paths, theta, args.episodes, args.seed, args.layout, args.ring_radius, logs)
+    runs = run_search_eval(cluster, paths, theta, args.episodes, args.seed, args.layout, args.ring_radius, logs, config)
     runs = [{"success_rate": np.mean(r["success"]), "avg_distance_cm": np.mean(r["avg_distance_cm"])} for r in runs]
     return cell_row(SEARCH_METHOD, theta, runs, args.episodes, args.ring_radius, args.layout)
 
@@ -595,10 +628,16 @@ def run_eval(args) -> int:
         return 2
     methods = METHODS + ((SEARCH_METHOD,) if args.search else ())
     jobs = [(m, t) for t in thetas for m in methods if trained_with(m) is None or (t, trained_with(m)) in policies]
-    plannable = None
+    plannable = config = None
     if args.search:
+        from models.search_library import LibraryError
         from workbench.policy_reach import arm_plannable
 
+        try:
+            config = _search_config(args)
+        except LibraryError as exc:
+            print(f"dlo policy eval: error: {exc}", file=sys.stderr)
+            return 2
         plannable = arm_plannable(args.layout)
     if cluster is not None:
         rows = _eval_on_cluster(cluster, jobs, seeds, args)
@@ -613,6 +652,7 @@ def run_eval(args) -> int:
                 args.ring_radius,
                 layout=args.layout,
                 plannable=plannable,
+                search_config=config,
                 log_dir=args.search_log,
             )
             for method, theta in tqdm(jobs, desc="Table II", disable=args.json)
@@ -890,4 +930,43 @@ def run_reach(args) -> int:
         print(f"{ok}/{len(cases)} planned")
         for reason, n in result["refusals"].items():
             print(f"  {n:4d}  {reason}")
+    return 0
+
+
+def add_arguments_library(p: argparse.ArgumentParser) -> None:
+    _layout_argument(p)
+    p.add_argument(
+        "--from-log",
+        metavar="JSONL",
+        action="append",
+        required=True,
+        help="a twin-search log of development scenes (`dlo policy eval --method twin-search --seed 2027 "
+        "--library none --search-log DIR`, never Table II's seed); repeat to pool several",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="PATH",
+        help="where the library goes (default: the shipped static/models/search_library/<layout>.npz)",
+    )
+    p.add_argument("--json", action="store_true")
+
+
+def run_library(args) -> int:
+    from models.search_library import LibraryError, from_logs, shipped_library_path
+
+    try:
+        library, counts = from_logs(args.from_log, args.layout)
+    except (LibraryError, OSError, ValueError) as exc:
+        print(f"dlo policy library: error: {exc}", file=sys.stderr)
+        return 2
+    out = library.save(args.out or shipped_library_path(args.layout))
+    result = {"library": str(out), "entries": len(library), "layout": args.layout, **counts}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"{len(library)} primitives that inserted ({counts['lines']} scenes in {len(args.from_log)} logs) "
+            f"written to {out}"
+        )
     return 0

@@ -72,9 +72,9 @@ def make_searcher(model):
     from sim.primitive import executed_on_arm, layout_config
     from workbench.policy_reach import arm_plannable
 
-    # Without deepening: Table III's grid (66.7 % in 14.5 min, bar 15) was measured so; deepening's
-    # extra rounds for the floppy DLOs are not yet measured against that time bar.
-    config = SearchConfig(deepen_rounds=0)
+    # Without deepening or the library: Table III's grid (66.7 % in 14.5 min, bar 15) was measured
+    # so; their extra candidates for the floppy DLOs are not yet measured against that time bar.
+    config = SearchConfig(deepen_rounds=0, library="none")
     return TwinSearch(model, config, plannable=arm_plannable("arm"), execution=executed_on_arm(layout_config("arm")))
 
 
