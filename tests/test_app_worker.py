@@ -109,6 +109,7 @@ class Advisor:
             predicted_interval=(0.6, 0.9),
             predicted_success=0.8,
             source="search",
+            origin="library",
             twins=16,
             candidates=[1, 2],
             rollouts=32,
@@ -274,7 +275,7 @@ def test_a_twin_search_runs_off_the_callers_thread_refuses_a_second_start_and_ad
     assert panel.wait_search(10)
     assert advisor.threads["search"] == ["workbench-twin-search"]
     assert panel.decision is not None and panel.suggestion is not None
-    assert "twin search chose **a searched candidate**" in panel.search_info.content
+    assert "twin search chose **a searched candidate (from the library)**" in panel.search_info.content
     assert panel.search_plot.visible
     assert not panel.searching and not panel.suggest_button.disabled and not panel.preflight_button.disabled
     assert not panel.search_progress.visible and not panel.cancel_button.visible

@@ -284,7 +284,11 @@ class PolicyPanel:
         self._adopt(suggestion, inputs.source, inputs.f_per_m)
         self.decision = decision
         lo, hi = decision.predicted_interval
-        chosen = "the policy's own action" if decision.source == "policy" else "a searched candidate"
+        chosen = (
+            "the policy's own action"
+            if decision.source == "policy"
+            else "a searched candidate" + (" (from the library)" if decision.origin == "library" else "")
+        )
         self.search_info.content = (
             f"twin search chose **{chosen}**: predicted success **{100 * decision.predicted_success:.0f} %** "
             f"(95 % interval {100 * lo:.0f}-{100 * hi:.0f} %, {decision.twins} twins) · "
