@@ -10,8 +10,8 @@ knew there. For a new scene the search adds the primitives of the ``k`` nearest 
 like every other candidate: a library primitive is only a proposal.
 
 Nearness is in what the robot knows (``features``): the measured ring angle, the estimated f (in
-log: a rope twice as floppy is as far as one half as floppy) and where the ring stands relative to
-the rope's head on the table, each divided by a scale (``FEATURE_SCALES``) at which the
+log: a rope twice as floppy is as far as one half as floppy), the ring's x from the rope's head on
+the table and the ring's height, each divided by a scale (``FEATURE_SCALES``) at which the
 successful primitives of neighbouring scenes were judged alike. The action is in the ring's own
 frame (``sim.primitive.decode_action``), so it transfers between scenes whose ring moved.
 
@@ -128,8 +128,17 @@ def load(path, layout: str | None = None) -> Library:
 
 
 @functools.lru_cache(maxsize=8)
-def _cached(path: str, layout: str) -> Library:
+def _cached(path: str, layout: str, stamp: tuple) -> Library:
     return load(path, layout)
+
+
+def _load_cached(path: pathlib.Path, layout: str) -> Library:
+    """``load``, once per file version (its modification time and size: a rebuilt file is read anew)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return load(path, layout)  # missing: load says so, with the fix
+    return _cached(str(path), layout, (st.st_mtime_ns, st.st_size))
 
 
 def resolve(spec: str, layout: str) -> Library | None:
@@ -139,8 +148,19 @@ def resolve(spec: str, layout: str) -> Library | None:
         return None
     if spec == "shipped":
         path = shipped_library_path(layout)
-        return _cached(str(path), layout) if path.is_file() else None
-    return _cached(str(pathlib.Path(spec).resolve()), layout)
+        return _load_cached(path, layout) if path.is_file() else None
+    return _load_cached(pathlib.Path(spec).resolve(), layout)
+
+
+def travelling(spec: str, layout: str) -> bytes | None:
+    """The bytes of the library file ``spec`` names (the shipped one included), for a task on another
+    machine, which has none of this one's files; None for no library. Checked here: an unusable file
+    is refused before any task starts."""
+    library = resolve(spec, layout)
+    if library is None:
+        return None
+    path = shipped_library_path(layout) if spec == "shipped" else pathlib.Path(spec)
+    return path.read_bytes()
 
 
 def from_logs(paths, layout: str = "arm") -> tuple[Library, dict]:
@@ -154,7 +174,7 @@ def from_logs(paths, layout: str = "arm") -> tuple[Library, dict]:
                 continue
             r = json.loads(line)
             counts["lines"] += 1
-            if "action" not in r or "knowledge" not in r:
+            if not {"action", "knowledge", "success", "f_estimate_per_m"} <= set(r):
                 raise LibraryError(
                     f"{p}: a log line without the executed action and the robot's knowledge "
                     "(written before they were logged): re-run the evaluation with --search-log"
@@ -165,6 +185,8 @@ def from_logs(paths, layout: str = "arm") -> tuple[Library, dict]:
                 counts["without_action"] += 1
                 continue
             k = r["knowledge"]
+            if not {"ring_angle_rad", "ring_centre_m", "head_x_m"} <= set(k):
+                raise LibraryError(f"{p}: a log line's knowledge lacks the ring pose or the rope's head: {k}")
             feats.append(features(k["ring_angle_rad"], r["f_estimate_per_m"], k["ring_centre_m"], k["head_x_m"]))
             acts.append(r["action"])
             counts["inserted"] += 1

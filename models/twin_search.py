@@ -289,18 +289,19 @@ class SearchConfig:
     batch_envs: int = 256
     """Most rollouts per batched simulation (cancellation and progress are checked between them)."""
 
-    def rollouts_per_decision(self) -> tuple[int, int]:
-        """(screen only, full search without deepening) rollouts of one scene."""
+    def rollouts_per_decision(self, library_size: int = 0) -> tuple[int, int]:
+        """(screen only, full search without deepening) rollouts of one scene, with a library of
+        ``library_size`` entries (``TwinSearch.library_size``)."""
         rest = (
-            self.explore_per_scene() * self.explore_twins
+            self.explore_per_scene(library_size) * self.explore_twins
             + self.refine_candidates * self.refine_twins
             + self.verify_candidates * self.verify_twins
         )
         return self.screen_twins, self.screen_twins + rest
 
-    def explore_per_scene(self) -> int:
-        """Explore candidates of a scene, the library's included (where it ships one)."""
-        return self.explore_candidates + (self.library_members if self.library != "none" else 0)
+    def explore_per_scene(self, library_size: int = 0) -> int:
+        """Explore candidates of a scene, a library's of ``library_size`` entries included."""
+        return self.explore_candidates + min(max(self.library_members, 0), library_size)
 
     def rollouts_per_deepen_round(self) -> int:
         return self.deepen_candidates * self.explore_twins + (self.verify_candidates - 1) * self.verify_twins
@@ -467,6 +468,11 @@ class TwinSearch:
 
         self.library = search_library.resolve(config.library, layout) if config.library_members > 0 else None
 
+    @property
+    def library_size(self) -> int:
+        """Entries of the library the search proposes from (0: none)."""
+        return 0 if self.library is None else len(self.library)
+
     # ---- the policy's view ----------------------------------------------------------------------
     def policy_gaussian(self, knows: list[Knowledge]) -> tuple[np.ndarray, np.ndarray]:
         """Pre-squash mean and std (E, 7) of the SAC actor on the noisy observations, each scene on its own
@@ -522,7 +528,7 @@ class TwinSearch:
         mean, std = self.policy_gaussian(knows)
         for sc, m in zip(scenes, mean):
             sc.add(np.tanh(m), "policy")
-        screen_n, full_n = cfg.rollouts_per_decision()
+        screen_n, full_n = cfg.rollouts_per_decision(self.library_size)
         total = [len(scenes) * screen_n]
         done = [0]
         rate = [None]  # measured seconds per rollout
@@ -565,7 +571,7 @@ class TwinSearch:
 
         # explore: the policy's own Gaussian, steps around its action, the hang-and-lower family
         explore_twins = list(range(min(cfg.explore_twins, cfg.screen_twins)))
-        if active and fits(len(active) * cfg.explore_per_scene() * len(explore_twins)):
+        if active and fits(len(active) * cfg.explore_per_scene(self.library_size) * len(explore_twins)):
             stage[0] = "explore"
             jobs = []
             for sc, m, sd in zip(scenes, mean, std):
@@ -575,7 +581,6 @@ class TwinSearch:
                     c = sc.add(a, origin)
                     jobs += [(sc, c, k) for k in explore_twins]
                 sc.stages.append("explore")
-            total[0] += len(jobs) - len(active) * cfg.explore_per_scene() * len(explore_twins)  # a library's size
             run(jobs)
         # refine: one CEM step from the elite of everything tried
         refine_twins = list(range(cfg.explore_twins, cfg.screen_twins)) or explore_twins
@@ -846,7 +851,7 @@ def bench(
     secs = np.array([d.seconds for d in decisions])
     rolls = np.array([d.rollouts for d in decisions])
     searched = np.array([len(d.stages) > 1 for d in decisions])
-    screen_n, full_n = config.rollouts_per_decision()
+    screen_n, full_n = config.rollouts_per_decision(search.library_size)
     return {
         "benchmark": "search",
         "device": device or "cpu",
@@ -863,6 +868,7 @@ def bench(
         "candidates_max": int(max(len(d.candidates) for d in decisions)),
         "twins_screen": config.screen_twins,
         "twins_verify": config.verify_twins,
+        "library_entries": search.library_size,
         "rollouts_per_decision": {"screen_only": screen_n, "full_search": full_n},
         "plan_checks_max": int(max(d.plan_checks for d in decisions)),
         "time_budget_s": time_budget_s,

@@ -110,6 +110,7 @@ def test_the_ceiling_runs_the_twin_search_with_a_config_of_the_command_line(caps
 
     small = ["screen_twins=2", "explore_candidates=4", "explore_twins=1", "policy_samples=1", "family_members=1"]
     small += ["refine_candidates=2", "refine_twins=1", "verify_candidates=2", "verify_twins=2", "deepen_rounds=1"]
+    small += ["library=none"]  # the bound below is the search's own candidates
     args = ["policy", "ceiling", "--scenes", "20", "--limit", "2", "--random-actions", "0", "--json"]
     args += ["--model", str(DEFAULT_POLICY_PATH), "--twin-search"]
     assert dlo(args + [a for s in small for a in ("--search-set", s)]) == 0

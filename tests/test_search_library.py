@@ -118,3 +118,22 @@ def test_the_search_wins_with_a_library_primitive_where_its_own_proposals_miss(t
     _, infos = truth.step_batch(np.stack([d1.policy_action, d0.action, d1.action]))
     assert not infos[0]["success"] and not infos[1]["success"], (d0.origin, d0.predicted_success)
     assert infos[2]["success"] and d1.origin in ("library", "refine") and d1.predicted_success >= 0.5, d1
+
+
+def test_a_task_on_another_machine_proposes_from_the_drivers_library(tmp_path):
+    """`--ray` / `--workers`: the library's bytes travel with each task (a node has none of the
+    driver's files), so a task proposes its member even after the driver's file is gone."""
+    from workbench.search_eval import batch_task
+
+    lib = Library(np.zeros((1, 4)), np.full((1, 7), 0.25), "arm").save(tmp_path / "lib.npz")
+    data = search_library.travelling(str(lib), "arm")
+    lib.unlink()
+    assert search_library.travelling("none", "arm") is None
+    small = SearchConfig(**{**SMALL.__dict__, "screen_twins": 1})
+    policy = DEFAULT_POLICY_PATH.read_bytes()
+    args = (policy, DEFAULT_POLICY_PATH.name, "rand", 4, 7, 0, "arm", 0.01, small, 4)
+    runs = [batch_task(*args, library) for library in (None, data)]
+    searched = [k for k, line in enumerate(runs[0]["log"]) if "explore" in line["stages"]]
+    assert searched, "a scene past the screen"
+    for k in searched:  # the same search, and one candidate more: the library's member
+        assert runs[1]["log"][k]["candidates"] == runs[0]["log"][k]["candidates"] + 1

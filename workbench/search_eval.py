@@ -6,7 +6,8 @@ stream's draw for that batch, and the search seeds a batch's looks and decisions
 (``models.policy_eval.twin_search_batch``). So `dlo policy eval --method twin-search --ray` runs each
 (policy, batch) as a task (``batch_task``) and gathers the same outcomes, by-flex bins and log
 lines as the local run, for the same seeds; `--workers N` runs the same tasks as N processes of this
-machine (``workbench.local_pool``). Each task asks the bridge's planner
+machine (``workbench.local_pool``). The search library travels as bytes with each task, as the
+policy does, so every task proposes from the driver's library. Each task asks the bridge's planner
 (``workbench.policy_reach.arm_plannable``), as the local CLI does.
 """
 
@@ -30,22 +31,30 @@ def batch_task(
     ring_radius_m,
     config,
     num_envs,
+    library: bytes | None = None,
 ) -> dict:
     """A Ray task's body: ``twin_search_batch`` for the policy whose file's bytes (and name) came
-    along (a node has none of the driver's files)."""
+    along, with the search library's bytes if it has one (a node has none of the driver's files)."""
+    import dataclasses
     import tempfile
 
     from models.insertion_policy import load_policy
     from models.policy_eval import twin_search_batch
+    from models.twin_search import SearchConfig
     from workbench.policy_reach import arm_plannable
 
+    config = config or SearchConfig()
     with tempfile.TemporaryDirectory(prefix="dlo-search-") as tmp:
         path = pathlib.Path(tmp) / name
         path.write_bytes(policy)
         model = load_policy(path, expect_flexibility=True)
-    return twin_search_batch(
-        model, theta, episodes, seed, batch, layout, arm_plannable(layout), config, ring_radius_m, num_envs
-    )
+        config = dataclasses.replace(config, library="none")
+        if library is not None:
+            (pathlib.Path(tmp) / "library.npz").write_bytes(library)
+            config = dataclasses.replace(config, library=str(pathlib.Path(tmp) / "library.npz"))
+        return twin_search_batch(
+            model, theta, episodes, seed, batch, layout, arm_plannable(layout), config, ring_radius_m, num_envs
+        )
 
 
 def run_search_eval(
@@ -66,8 +75,11 @@ def run_search_eval(
     ``workbench.local_pool.LocalPool`` for `--workers`).
     ``log_paths[k]``: policy k's twin-search log, appended as its batches arrive (a later failure or
     Ctrl-C keeps them) and rewritten in batch order at the end, as the local run writes it."""
+    from models.search_library import travelling
+    from models.twin_search import SearchConfig
     from workbench.cluster import Task
 
+    library = travelling((config or SearchConfig()).library, layout)  # the driver's, read once
     per_task = min(num_envs, episodes)
     batches = math.ceil(episodes / per_task)
     paths = [pathlib.Path(p) for p in policy_paths]
@@ -80,7 +92,7 @@ def run_search_eval(
     for k, path in enumerate(paths):
         data = path.read_bytes()
         for b in range(batches):
-            args = (data, path.name, theta, episodes, seed, b, layout, ring_radius_m, config, num_envs)
+            args = (data, path.name, theta, episodes, seed, b, layout, ring_radius_m, config, num_envs, library)
             tasks.append(Task(f"policy {k} ({path.name}) batch {b + 1}/{batches}", batch_task, args))
             index.append(k)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from workbench.cli._shared import command, delegated, group, print_json_or_table
 
 SIM_HELP = "rollouts per second of the standard 3 s insertion primitive"
@@ -136,15 +138,21 @@ def run_search(args) -> int:
         from workbench.policy_reach import arm_plannable
 
         plannable = arm_plannable("arm")
-    result = bench(
-        args.scenes,
-        args.seed,
-        args.theta,
-        args.model,
-        device=args.device,
-        plannable=plannable,
-        time_budget_s=args.budget_s,
-    )
+    from models.search_library import LibraryError
+
+    try:
+        result = bench(
+            args.scenes,
+            args.seed,
+            args.theta,
+            args.model,
+            device=args.device,
+            plannable=plannable,
+            time_budget_s=args.budget_s,
+        )
+    except LibraryError as exc:  # the shipped search library is unusable: say so, no traceback
+        print(f"dlo bench search: error: {exc}", file=sys.stderr)
+        return 2
     lines = [
         f"{result['decisions']} decisions on {result['device']}: median {result['seconds_median']:.2f} s, "
         f"max {result['seconds_max']:.2f} s ({100 * result['searched_fraction']:.0f} % went past the screen, "

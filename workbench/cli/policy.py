@@ -818,7 +818,11 @@ def run_ceiling(args) -> int:
         config = search_config_from(args.search_set)
         if args.model:
             model = load_policy(args.model, expect_flexibility=True)
-    except (ValueError, PolicyLoadError) as exc:
+        if args.twin_search:
+            from models import search_library
+
+            search_library.resolve(config.library, "arm")  # an unusable library: refused here, no traceback
+    except (ValueError, PolicyLoadError) as exc:  # LibraryError is a ValueError
         print(f"dlo policy ceiling: error: {exc}", file=sys.stderr)
         return 2
     if args.twin_search:
@@ -957,10 +961,10 @@ def run_library(args) -> int:
 
     try:
         library, counts = from_logs(args.from_log, args.layout)
-    except (LibraryError, OSError, ValueError) as exc:
+        out = library.save(args.out or shipped_library_path(args.layout))
+    except (LibraryError, OSError, ValueError) as exc:  # a missing or foreign log, a bad line, an unwritable --out
         print(f"dlo policy library: error: {exc}", file=sys.stderr)
         return 2
-    out = library.save(args.out or shipped_library_path(args.layout))
     result = {"library": str(out), "entries": len(library), "layout": args.layout, **counts}
     if args.json:
         print(json.dumps(result))
