@@ -156,6 +156,7 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
             model.meta = {"layout": json.loads((path.parent / "history.json").read_text())["config"]["layout"]}
         except (OSError, KeyError, ValueError, TypeError):
             model.meta = {}
+    model.source_name = path.name  # which file: the twin search finds the policy's own library by it
     if expect_layout is not None and policy_layout(model) != expect_layout:
         raise PolicyLoadError(
             f"policy {path} was trained in the {policy_layout(model)!r} task layout, not "

@@ -15,8 +15,10 @@ the table and the ring's height, each divided by a scale (``FEATURE_SCALES``) at
 successful primitives of neighbouring scenes were judged alike. The action is in the ring's own
 frame (``sim.primitive.decode_action``), so it transfers between scenes whose ring moved.
 
-The file is an ``.npz`` of ``features`` (N, 4), ``actions`` (N, 7) and ``layout``; `dlo policy
-library --from-log ...` builds it from twin-search logs (``from_logs``).
+A policy's library is built from *its own* searches (`dlo policy library --from-log LOG --out
+static/models/search_library/<policy file stem>.npz`), so a seed's row in Table II stays that seed's
+policy and its own experience; "shipped" finds it by the policy's file name (``shipped_for``). The
+file is an ``.npz`` of ``features`` (N, 4), ``actions`` (N, 7) and ``layout`` (``from_logs``).
 """
 
 from __future__ import annotations
@@ -42,8 +44,20 @@ class LibraryError(ValueError):
     """A library file that cannot be used (missing, corrupt, wrong layout); the message says why."""
 
 
-def shipped_library_path(layout: str) -> pathlib.Path:
+def shipped_library_path(layout: str, policy_name: str | None = None) -> pathlib.Path:
+    """The shipped library of one policy (named after its file: its own development searches), or
+    with ``policy_name`` None the layout's."""
+    if policy_name is not None:
+        return SHIPPED_DIR / f"{pathlib.Path(policy_name).stem}.npz"
     return SHIPPED_DIR / f"{layout}.npz"
+
+
+def shipped_for(layout: str, policy_name: str | None) -> pathlib.Path | None:
+    """What "shipped" means for a policy: its own library if one ships, else the layout's, else None."""
+    for path in ([shipped_library_path(layout, policy_name)] if policy_name else []) + [shipped_library_path(layout)]:
+        if path.is_file():
+            return path
+    return None
 
 
 def features(ring_angle_rad, flexibility_per_m, ring_centre_m, head_x_m) -> np.ndarray:
@@ -141,26 +155,28 @@ def _load_cached(path: pathlib.Path, layout: str) -> Library:
     return _cached(str(path), layout, (st.st_mtime_ns, st.st_size))
 
 
-def resolve(spec: str, layout: str) -> Library | None:
-    """``SearchConfig.library``: "shipped" (the layout's shipped library, or none if it ships
-    none), "none", or a path (an error if unusable)."""
+def _path(spec: str, layout: str, policy_name: str | None) -> pathlib.Path | None:
     if spec == "none":
         return None
     if spec == "shipped":
-        path = shipped_library_path(layout)
-        return _load_cached(path, layout) if path.is_file() else None
-    return _load_cached(pathlib.Path(spec).resolve(), layout)
+        return shipped_for(layout, policy_name)
+    return pathlib.Path(spec).resolve()
 
 
-def travelling(spec: str, layout: str) -> bytes | None:
-    """The bytes of the library file ``spec`` names (the shipped one included), for a task on another
-    machine, which has none of this one's files; None for no library. Checked here: an unusable file
-    is refused before any task starts."""
-    library = resolve(spec, layout)
-    if library is None:
+def resolve(spec: str, layout: str, policy_name: str | None = None) -> Library | None:
+    """``SearchConfig.library``: "shipped" (``shipped_for``: the policy's own shipped library, else the
+    layout's, else none), "none", or a path (an error if unusable)."""
+    path = _path(spec, layout, policy_name)
+    return None if path is None else _load_cached(path, layout)
+
+
+def travelling(spec: str, layout: str, policy_name: str | None = None) -> bytes | None:
+    """The bytes of the library ``spec`` names for the policy (the shipped one included), for a task
+    on another machine, which has none of this one's files; None for no library. Checked here: an
+    unusable file is refused before any task starts."""
+    if resolve(spec, layout, policy_name) is None:
         return None
-    path = shipped_library_path(layout) if spec == "shipped" else pathlib.Path(spec)
-    return path.read_bytes()
+    return _path(spec, layout, policy_name).read_bytes()
 
 
 def from_logs(paths, layout: str = "arm") -> tuple[Library, dict]:

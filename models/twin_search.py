@@ -283,7 +283,7 @@ class SearchConfig:
     """More ``plannable`` questions allowed per deepen round (beyond max_plan_checks)."""
     library: str = "shipped"
     """Proposals from primitives that inserted development scenes (``models.search_library``):
-    "shipped" (the layout's shipped library, none if it ships none), "none", or a library file."""
+    "shipped" (the policy's own shipped library, else the layout's, else none), "none", or a file."""
     library_members: int = 8
     """Explore candidates from the library: the primitives of its nearest scenes (0 turns it off)."""
     batch_envs: int = 256
@@ -466,7 +466,8 @@ class TwinSearch:
         self._rollouts = _Rollouts(execution, device, config.batch_envs)
         from models import search_library
 
-        self.library = search_library.resolve(config.library, layout) if config.library_members > 0 else None
+        name = getattr(policy, "source_name", None)  # load_policy's file name: "shipped" finds its own library
+        self.library = search_library.resolve(config.library, layout, name) if config.library_members > 0 else None
 
     @property
     def library_size(self) -> int:

@@ -137,3 +137,16 @@ def test_a_task_on_another_machine_proposes_from_the_drivers_library(tmp_path):
     assert searched, "a scene past the screen"
     for k in searched:  # the same search, and one candidate more: the library's member
         assert runs[1]["log"][k]["candidates"] == runs[0]["log"][k]["candidates"] + 1
+
+
+def test_shipped_means_the_policys_own_library_first(tmp_path, monkeypatch):
+    monkeypatch.setattr(search_library, "SHIPPED_DIR", tmp_path)
+    name = "arm_theta-fix_flex-true_seed-0.pt"
+    assert search_library.resolve("shipped", "arm", name) is None  # none ships: no library
+    Library(np.zeros((2, 4)), np.zeros((2, 7)), "arm").save(tmp_path / "arm.npz")
+    assert len(search_library.resolve("shipped", "arm", name)) == 2  # the layout's
+    Library(np.zeros((3, 4)), np.zeros((3, 7)), "arm").save(tmp_path / "arm_theta-fix_flex-true_seed-0.npz")
+    assert len(search_library.resolve("shipped", "arm", name)) == 3  # the policy's own
+    assert len(search_library.resolve("shipped", "arm", "arm_theta-rand_flex-true_seed-0.pt")) == 2
+    assert search_library.resolve("none", "arm", name) is None
+    assert load_policy(DEFAULT_POLICY_PATH).source_name == DEFAULT_POLICY_PATH.name

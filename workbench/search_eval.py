@@ -79,7 +79,6 @@ def run_search_eval(
     from models.twin_search import SearchConfig
     from workbench.cluster import Task
 
-    library = travelling((config or SearchConfig()).library, layout)  # the driver's, read once
     per_task = min(num_envs, episodes)
     batches = math.ceil(episodes / per_task)
     paths = [pathlib.Path(p) for p in policy_paths]
@@ -91,6 +90,7 @@ def run_search_eval(
     tasks, index = [], []
     for k, path in enumerate(paths):
         data = path.read_bytes()
+        library = travelling((config or SearchConfig()).library, layout, path.name)  # the driver's, read once
         for b in range(batches):
             args = (data, path.name, theta, episodes, seed, b, layout, ring_radius_m, config, num_envs, library)
             tasks.append(Task(f"policy {k} ({path.name}) batch {b + 1}/{batches}", batch_task, args))

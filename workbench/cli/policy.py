@@ -328,8 +328,9 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
         default="shipped",
         metavar="PATH",
         help="with the twin search: primitives that inserted development scenes, proposed beside the "
-        "policy's (models.search_library): shipped (default: static/models/search_library/<layout>.npz "
-        "where it ships), none, or a file from `dlo policy library`",
+        "policy's (models.search_library): shipped (default: the policy's own "
+        "static/models/search_library/<policy file stem>.npz, else <layout>.npz, where one ships), none, "
+        "or a file from `dlo policy library`",
     )
     p.add_argument(
         "--workers",
@@ -514,7 +515,8 @@ def _search_config(args):
     from models.twin_search import SearchConfig
 
     spec = args.library if args.library in ("shipped", "none") else str(pathlib.Path(args.library).resolve())
-    search_library.resolve(spec, args.layout)
+    for model in args.model or [None]:  # each policy's own shipped library, or the file given
+        search_library.resolve(spec, args.layout, None if model is None else pathlib.Path(model).name)
     return dataclasses.replace(SearchConfig(), library=spec)
 
 
@@ -951,7 +953,8 @@ def add_arguments_library(p: argparse.ArgumentParser) -> None:
         "--out",
         default=None,
         metavar="PATH",
-        help="where the library goes (default: the shipped static/models/search_library/<layout>.npz)",
+        help="where the library goes (default: static/models/search_library/<layout>.npz; a policy's own "
+        "library is static/models/search_library/<policy file stem>.npz)",
     )
     p.add_argument("--json", action="store_true")
 
