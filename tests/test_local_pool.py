@@ -117,3 +117,41 @@ def test_ctrl_c_stops_the_running_workers_and_starts_no_more(tmp_path):
     assert len(list(tmp_path.glob("*.pid"))) == 2  # the third task never started
     driver.kill()
     driver.wait()
+
+
+KILLED_DRIVER = """
+import sys
+from workbench.cluster import Task
+from workbench.local_pool import LocalPool
+from tests.test_local_pool import sleep_and_tell
+LocalPool(1).run([Task("sleep", sleep_and_tell, (sys.argv[1], 0))], quiet=True)
+"""
+
+
+def test_a_task_dies_with_a_driver_that_is_killed_outright(tmp_path):
+    """SIGKILL (or the OOM killer) gives the driver no chance to stop its tasks: the kernel must."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    driver = subprocess.Popen([sys.executable, "-c", KILLED_DRIVER, str(tmp_path)], cwd=root)
+    pid_file = tmp_path / "0.pid"
+    deadline = time.monotonic() + 60
+    while not pid_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    worker = int(pid_file.read_text())
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+
+    def alive() -> bool:
+        try:
+            return pathlib.Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 10
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not alive(), "the task outlived its killed driver"

@@ -51,9 +51,23 @@ def _one_torch_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _worker(conn, fn, args) -> None:
+def _die_with(parent_pid: int) -> None:
+    """Ask the kernel to kill this process when its driver dies (PR_SET_PDEATHSIG, Linux): a driver
+    killed outright (SIGKILL, OOM) must not leave its tasks burning the machine's cores."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)
+        if os.getppid() != parent_pid:  # the driver died before the request took hold
+            os._exit(1)
+
+
+def _worker(conn, fn, args, parent_pid: int | None = None) -> None:
     """A task's process: ``fn(*args)``, its result or its error sent back once."""
     try:
+        if parent_pid is not None:
+            _die_with(parent_pid)
         _one_torch_thread()
         reply = ("ok", fn(*args))
     except BaseException as exc:  # noqa: BLE001 - whatever ends the task is the driver's to name
@@ -85,7 +99,7 @@ class LocalPool:
         def start(k: int) -> None:
             tries[k] += 1
             receive, send = context.Pipe(duplex=False)
-            process = context.Process(target=_worker, args=(send, tasks[k].fn, tasks[k].args), daemon=True)
+            process = context.Process(target=_worker, args=(send, tasks[k].fn, tasks[k].args, os.getpid()), daemon=True)
             with _one_thread_environment():
                 process.start()
             send.close()  # the child holds the only writing end: its death reads as the pipe's end
