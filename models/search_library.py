@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import pathlib
 
 import numpy as np
@@ -182,13 +181,12 @@ def travelling(spec: str, layout: str, policy_name: str | None = None) -> bytes 
 def from_logs(paths, layout: str = "arm") -> tuple[Library, dict]:
     """The library of the scenes that the executed primitive inserted, from twin-search logs (lines
     with "action", "knowledge" and the true "success"; ``EvalSearcher`` writes them), and counts."""
+    from models.twin_search import _log_rows
+
     feats, acts = [], []
     counts = {"lines": 0, "inserted": 0, "without_action": 0}
     for p in paths:
-        for line in pathlib.Path(p).read_text().splitlines():
-            if not line.strip():
-                continue
-            r = json.loads(line)
+        for r in _log_rows(p):  # batch order, whatever order a pool's batches finished in
             counts["lines"] += 1
             if not {"action", "knowledge", "success", "f_estimate_per_m"} <= set(r):
                 raise LibraryError(
