@@ -31,8 +31,9 @@ def viewer(tmp_path_factory):
     v.controller.set_ring_angle_deg(90.0)
     # four times the default exploration (about 20 s here instead of 6): long enough to move a
     # slider in the browser while it runs; session 11's deepening (3 rounds of 16), so that the
-    # test's length does not follow the default's
-    v.policy.search_config = SearchConfig(explore_candidates=128, deepen_rounds=3, deepen_candidates=16)
+    # test's length does not follow the default's; no library: a library primitive that inserts
+    # ends this scene's search in a few seconds, before a key press has moved the slider
+    v.policy.search_config = SearchConfig(explore_candidates=128, deepen_rounds=3, deepen_candidates=16, library="none")
     yield v
     v.stop()
 
