@@ -498,11 +498,13 @@ class BridgeServer:
             self._failure_reported = status.id
             self._last_error = {"code": ErrorCode.FAULT.value, "message": status.error}
         quat = _quaternion_xyzw(oMtcp.rotation)
+        now = time.time()
         return {
             "v": PROTOCOL_VERSION,
             "type": "state",
             "seq": self._seq,
-            "t": time.time(),
+            "t": now,
+            "t_state": now if arm.t_s is None else min(arm.t_s, now),
             "mode": self._mode(),
             "q": arm.q.tolist(),
             "dq": arm.dq.tolist(),

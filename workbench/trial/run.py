@@ -15,7 +15,8 @@ Stages, in order; each may refuse, and a refusal ends the trial as a failure nam
    recorded; a motion that does not succeed (stopped, fault, heartbeat) is refused with its error;
 5. ``rope``: the simulated rope follows the **executed** TCP trajectory from the moment the hand
    closed on it (held at the grasp's offset in the hand frame, interpolated to the simulator's
-   frame rate), then holds ``HOLD_S`` (a stream too sparse or a diverged rope -> refused); success
+   frame rate, on the arm's own clock: each state's ``t_state``), then holds ``HOLD_S`` (a stream
+   too sparse or a diverged rope -> refused); success
    is judged as Table II judges it (``sim.insertion.insertion_metrics``) against the true ring, and
    a miss is an ``insertion`` failure.
 The same scene with the truth (particles, f label, ring) through the simulated primitive
@@ -189,7 +190,9 @@ class Recording:
     motion_id: list = dataclasses.field(default_factory=list)
 
     def add(self, state) -> None:
-        self.t_s.append(float(state.raw["t"]))
+        # when the arm was there (PROTOCOL.md), not when the bridge published it; `t` from a bridge
+        # that predates `t_state`
+        self.t_s.append(float(state.raw.get("t_state", state.raw["t"])))
         self.tcp_sim.append(tuple(state.tcp_sim))
         self.step.append(str(state.motion.get("step") or ""))
         self.motion_id.append(int(state.motion.get("id", -1)))
@@ -284,6 +287,9 @@ def clamp_trajectory(
     first = held[0]
     t = np.asarray(recording.t_s)[first:] - recording.t_s[first]
     tcp = np.asarray(recording.tcp_sim, dtype=float)[first:]
+    # a sample published twice is one sample; one older than an earlier one (a clock's step) is dropped
+    fresh = np.concatenate([[True], t[1:] > np.maximum.accumulate(t)[:-1]])
+    t, tcp = t[fresh], tcp[fresh]
     if t[-1] <= 0:
         raise TrialRefused("rope", "the recorded motion has no duration")
     rate = (len(t) - 1) / t[-1]

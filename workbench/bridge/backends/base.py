@@ -66,6 +66,11 @@ class ArmState:
     """Joint velocities, shape (7,) [rad/s]."""
     gripper_width_m: float
     fault: str | None = None
+    t_s: float | None = None
+    """When ``q`` was the arm's [s since the epoch, ``time.time()``]; None: now (not known).
+    A motion's samples carry the time of their place on the arm's own timeline (a real arm's: when
+    its state was read), so a consumer that replays the motion (``dlo trial``'s rope) follows the
+    arm, not the publisher's reading of it; an arm at rest is stamped with the time it is read."""
 
 
 class Backend(ABC):

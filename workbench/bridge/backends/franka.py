@@ -107,6 +107,7 @@ class FrankaBackend(Backend):
         self._state_lock = threading.Lock()
         self._q = np.array(self.robot.current_joint_positions, dtype=float)
         self._dq = np.zeros(7)
+        self._t_s: float | None = None
         self._width = float(self.gripper.width) if self.gripper is not None else 0.0
         self._a_max = np.array(self.robot.joint_acceleration_limit.get(), dtype=float)
         self._j_max = np.array(self.robot.joint_jerk_limit.get(), dtype=float)
@@ -122,16 +123,17 @@ class FrankaBackend(Backend):
         while not self._closed.is_set():
             try:
                 js = self.robot.current_joint_state
+                read_s = time.time()  # ArmState.t_s: the robot's state as read, not as published
                 q, dq = np.array(js.position, dtype=float), np.array(js.velocity, dtype=float)
                 with self._state_lock:
-                    self._q, self._dq = q, dq
+                    self._q, self._dq, self._t_s = q, dq, read_s
             except Exception as exc:  # franky raises its own exception types
                 self._fault = f"lost the robot's state: {type(exc).__name__}: {exc}"
             time.sleep(STATE_PERIOD_S)
 
     def arm_state(self) -> ArmState:
         with self._state_lock:
-            return ArmState(self._q.copy(), self._dq.copy(), self._width, self.fault)
+            return ArmState(self._q.copy(), self._dq.copy(), self._width, self.fault, self._t_s)
 
     def close(self) -> None:
         super().close()
