@@ -150,3 +150,18 @@ def test_shipped_means_the_policys_own_library_first(tmp_path, monkeypatch):
     assert len(search_library.resolve("shipped", "arm", "arm_theta-rand_flex-true_seed-0.pt")) == 2
     assert search_library.resolve("none", "arm", name) is None
     assert load_policy(DEFAULT_POLICY_PATH).source_name == DEFAULT_POLICY_PATH.name
+
+
+def test_every_shipped_library_loads_and_belongs_to_a_shipped_policy():
+    """A library ships only beside the policy whose search built it (README, session 15): each file
+    under static/models/search_library loads for its layout, holds primitives, and is named after a
+    shipped policy file."""
+    policies = DEFAULT_POLICY_PATH.parent
+    shipped = sorted(search_library.SHIPPED_DIR.glob("*.npz"))
+    assert shipped, "no library ships"
+    for path in shipped:
+        layout = path.stem.split("_", 1)[0]
+        library = search_library.load(path, layout)
+        assert len(library) >= 100, path
+        assert (policies / f"{path.stem}.pt").is_file(), f"{path.name}: no policy of that name ships"
+        assert search_library.resolve("shipped", layout, f"{path.stem}.pt") is not None
