@@ -48,6 +48,8 @@ class BenchResult:
     """Wall time per exact solve and thread [us]: seconds * threads / solves (load-sensitive)."""
     block_dim: int | None = None
     """CUDA threads per block (None on the CPU)."""
+    resident_envs: int | None = None
+    """Threads per launch when fewer than the environments (None: one per environment)."""
     diverged_env_ids: list[int] = dataclasses.field(default_factory=list)
     """The first 16 diverged environments: with the workload's seed they reproduce on any device."""
 
@@ -101,8 +103,11 @@ def bench_rollouts(
     repeats: int = 3,
     workload: str = "standard",
     block_dim: int | None = None,
+    resident_envs: int | None = None,
 ) -> BenchResult:
-    """``block_dim``: CUDA threads per block (None: Warp's default; ignored on the CPU)."""
+    """``block_dim``: CUDA threads per block (None: Warp's default); ``resident_envs``: CUDA threads
+    per launch, each advancing several environments in turn (None: one per environment);
+    ``block_dim`` is ignored on the CPU."""
     if workload == "standard":
         sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
         start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
@@ -112,6 +117,8 @@ def bench_rollouts(
         raise ValueError(f"workload = {workload!r}: choose one of {WORKLOADS}")
     if block_dim is not None and sim.device.is_cuda:
         sim.block_dim = int(block_dim)
+    if resident_envs is not None:
+        sim.resident_envs = int(resident_envs)
     frames = trajectory.shape[-2] - 1
     sim.set_positions(start)
     sim.simulate(trajectory, on_divergence="report")  # compile and warm up
@@ -142,5 +149,6 @@ def bench_rollouts(
         workload=workload,
         us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
         block_dim=sim.block_dim,
+        resident_envs=sim.resident_envs,
         diverged_env_ids=np.flatnonzero(result.diverged)[:16].tolist(),
     )

@@ -190,6 +190,11 @@ class BatchedRopeSim:
         (`dlo bench sim --block-dim`). Measured on an H200 (README, Performance, "Threads per block
         are not the lever"): 32, 64 and 256 give the same rollouts/s within 0.3 %, at 8,192
         environments too, where 256 fills only 32 of 132 multiprocessors."""
+        self.resident_envs: int | None = None
+        """Threads of a launch, None for one per environment; fewer threads each advance several
+        environments one after another, with the same results (a benchmark knob, `dlo bench sim
+        --resident`): on CUDA, fewer ropes in flight per multiprocessor keep their working arrays
+        in its L1 cache."""
         self._ring_wall = np.full(E, np.inf)
         self.set_material(RopeMaterial(1e-4, 1e-2))
         self.set_ring(None)
@@ -377,9 +382,12 @@ class BatchedRopeSim:
                 fut.result()
 
     def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
+        threads = env_count
+        if self.resident_envs is not None:
+            threads = max(1, min(env_count, int(self.resident_envs)))
         wp.launch(
             K.simulate_frames,
-            dim=env_count,
+            dim=threads,
             inputs=[
                 self.model,
                 self._scratch,
@@ -390,6 +398,8 @@ class BatchedRopeSim:
                 self.timing.substep_dt_s,
                 self.num_particles,
                 env_offset,
+                threads,  # each thread advances env_count / threads environments, one after another
+                env_offset + env_count,
                 self.x,
                 self.v,
                 record,

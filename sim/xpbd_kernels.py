@@ -1062,6 +1062,8 @@ def simulate_frames(
     dt: float,  # nominal substep [s]
     n: int,
     env_offset: int,
+    env_stride: int,  # a thread advances envs tid + env_offset, + env_stride, ... below env_end
+    env_end: int,
     x: wp.array2d(dtype=wp.vec3),  # [env, particle] positions [m], updated in place
     v: wp.array2d(dtype=wp.vec3),  # velocities [m/s], updated in place
     record: wp.array3d(dtype=wp.vec3),  # [env, k, particle] positions after frame (k + 1) * record_every
@@ -1072,37 +1074,41 @@ def simulate_frames(
     solves: wp.array(dtype=int),  # exact solves taken (active-set passes included)
 ):
     e = wp.tid() + env_offset
-    rest_length = model.rest_length[e]
-    ring = load_ring(model, e)
-    tolerance = RESIDUAL_TOLERANCE * rest_length
-    split = int(1)
-    for f in range(frame_count):
-        frame = frame_begin + f
-        for s in range(substeps):
-            # Error-controlled step: a substep whose stretch residual stays above tolerance (fast
-            # folds of a soft rope rotate segments too far for one linearisation) is undone and
-            # retaken as two halves. Statics never split, so the static shape is unaffected.
-            split = wp.max(split // 2, 1)
-            k = int(0)
-            while k < split and diverged[e] == 0:
-                h = dt / float(split)
-                alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
-                sub = substep_constants(model, e, n, gripper_pose(gripper, e, frame, alpha), h, int(split >= MAX_SPLIT))
-                residual = take_step(x, v, scratch, ring, sub, solves)
-                if residual > tolerance and split < MAX_SPLIT:
-                    reject_step(x, v, scratch, sub)
-                    split = split * 2
-                    k = k * 2
-                    splits[e] = splits[e] + 1
-                else:
-                    k = k + 1
-                    max_stretch[e] = wp.max(max_stretch[e], longest_segment(x, e, n) / rest_length)
-                    if positions_finite(x, e, n) == 0:
-                        diverged[e] = 1
-        if record_every > 0:
-            done = frame + 1
-            if done % record_every == 0:
-                kk = done // record_every - 1
-                if kk < record.shape[1]:
-                    for p in range(n):
-                        record[e, kk, p] = x[e, p]
+    while e < env_end:
+        rest_length = model.rest_length[e]
+        ring = load_ring(model, e)
+        tolerance = RESIDUAL_TOLERANCE * rest_length
+        split = int(1)
+        for f in range(frame_count):
+            frame = frame_begin + f
+            for s in range(substeps):
+                # Error-controlled step: a substep whose stretch residual stays above tolerance (fast
+                # folds of a soft rope rotate segments too far for one linearisation) is undone and
+                # retaken as two halves. Statics never split, so the static shape is unaffected.
+                split = wp.max(split // 2, 1)
+                k = int(0)
+                while k < split and diverged[e] == 0:
+                    h = dt / float(split)
+                    alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
+                    sub = substep_constants(
+                        model, e, n, gripper_pose(gripper, e, frame, alpha), h, int(split >= MAX_SPLIT)
+                    )
+                    residual = take_step(x, v, scratch, ring, sub, solves)
+                    if residual > tolerance and split < MAX_SPLIT:
+                        reject_step(x, v, scratch, sub)
+                        split = split * 2
+                        k = k * 2
+                        splits[e] = splits[e] + 1
+                    else:
+                        k = k + 1
+                        max_stretch[e] = wp.max(max_stretch[e], longest_segment(x, e, n) / rest_length)
+                        if positions_finite(x, e, n) == 0:
+                            diverged[e] = 1
+            if record_every > 0:
+                done = frame + 1
+                if done % record_every == 0:
+                    kk = done // record_every - 1
+                    if kk < record.shape[1]:
+                        for p in range(n):
+                            record[e, kk, p] = x[e, p]
+        e = e + env_stride

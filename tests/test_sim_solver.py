@@ -177,3 +177,21 @@ def test_a_pivot_at_float32_rounding_does_not_diverge_the_rope():
     assert np.all(np.isfinite(x))
     segments = np.linalg.norm(np.diff(x, axis=1), axis=2)
     assert segments.max() < 1.02 * SEGMENT_LENGTH_M
+
+
+def test_fewer_threads_than_environments_give_the_same_rollouts_bit_for_bit():
+    """``resident_envs``: a thread that advances several environments one after another (the CUDA
+    cache knob of `dlo bench sim --resident`) starts each from its own state, so every rope ends
+    exactly where it does with one thread per environment, its statistics too."""
+    from sim.benchmark import make_insertion_batch
+
+    outcomes = []
+    for resident in (None, 3):
+        sim, start, poses = make_insertion_batch(7, device="cpu", threads=1)
+        sim.resident_envs = resident
+        sim.set_positions(start)
+        result = sim.simulate(poses[:, :61], on_divergence="report")
+        outcomes.append((result.positions_m, result.max_stretch_ratio, sim.solves.numpy(), sim.splits.numpy()))
+    for a, b in zip(*outcomes):
+        np.testing.assert_array_equal(a, b)
+    assert outcomes[0][2].min() > 0  # every environment was advanced, not only the first per thread

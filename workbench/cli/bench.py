@@ -57,6 +57,13 @@ def add_arguments_sim(b) -> None:
         default=None,
         help="CUDA threads per block (default: Warp's 256); no effect on the CPU",
     )
+    b.add_argument(
+        "--resident",
+        type=int,
+        default=None,
+        help="threads per launch, each advancing several environments in turn (default: one per "
+        "environment; a CUDA knob: fewer ropes in flight keep their arrays in cache)",
+    )
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -80,6 +87,7 @@ def run_sim(args) -> int:
                 repeats=args.repeats,
                 workload=args.workload,
                 block_dim=args.block_dim,
+                resident_envs=args.resident,
             ).as_dict()
         )
     lines = [
