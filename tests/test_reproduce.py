@@ -32,6 +32,7 @@ def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path, la
     )
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout)
+    assert "SAC training: 100%" in done.stderr and "4/4" in done.stderr  # progress shows with --json too
     assert summary["quick"] and summary["wall_s"] > 0 and summary["layout"] == layout
     assert {r["layout"] for r in summary["table_ii"]} == {layout}
     methods = {(r["method"], r["theta"]) for r in summary["table_ii"]}

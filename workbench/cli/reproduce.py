@@ -124,11 +124,15 @@ class Stage:
 
     def run_many(self, name: str, commands: list[list[str]], parallel: int) -> list[dict]:
         """Run commands, ``parallel`` at a time; each child gets one BLAS thread (the networks
-        are small, the cores belong to the simulator)."""
+        are small, the cores belong to the simulator). A progress bar on stderr counts the finished
+        commands, with --json too (stdout keeps only the JSON)."""
+        from tqdm import tqdm
+
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         t0 = time.perf_counter()
         pending = list(enumerate(commands))
         running, results = [], [None] * len(commands)
+        bar = tqdm(total=len(commands), desc=name, unit="run" if len(commands) > 1 else "stage", file=sys.stderr)
         while pending or running:
             while pending and len(running) < parallel:
                 k, args = pending.pop(0)
@@ -148,6 +152,8 @@ class Stage:
                     f"stage {name}: `dlo {' '.join(args)}` failed ({proc.returncode}):\n{stderr[-2000:]}"
                 )
             results[k] = json.loads(stdout.strip().splitlines()[-1])
+            bar.update(1)
+        bar.close()
         self.times[name] = round(time.perf_counter() - t0, 1)
         if not self.quiet:
             print(f"[{name}] {self.times[name]} s", file=sys.stderr, flush=True)
@@ -161,7 +167,7 @@ class Stage:
         t0 = time.perf_counter()
         for _, args in units:
             self._command(args)
-        results = self.cluster.run_commands(units, self.out, name, self.quiet)
+        results = self.cluster.run_commands(units, self.out, name)  # per-task progress on stderr
         self.times[name] = round(time.perf_counter() - t0, 1)
         if not self.quiet:
             print(f"[{name}] {self.times[name]} s on Ray", file=sys.stderr, flush=True)
