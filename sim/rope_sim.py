@@ -90,6 +90,17 @@ def straight_rope(start_m, direction, num_particles: int, segment_length_m: floa
     return np.asarray(start_m, dtype=float) + np.arange(num_particles)[:, None] * segment_length_m * d
 
 
+def spread_block_dim(threads: int, multiprocessors: int) -> int:
+    """CUDA block size that spreads a launch's threads over every multiprocessor: the power of two
+    at least threads / multiprocessors, within 1..256 (Warp's default). Why: a small batch in one
+    block of 256 shares one multiprocessor; spread out, a 4 s insertion rollout batch took 21-31 %
+    less time on an H100 (16 ropes 0.64 -> 0.51 s, 64 ropes 1.31 -> 0.91 s, 1,024 ropes 3.59 ->
+    2.85 s; README, GPU); at 8,192 it is 64 (32, 64 and 256 measured alike there) and from
+    16,897 threads on 132 multiprocessors 256, as before."""
+    per = -(-int(threads) // max(1, int(multiprocessors)))
+    return int(min(256, 1 << max(0, per - 1).bit_length()))
+
+
 def _alloc(shape, dtype, device):
     """Zeroed array whose environment axis (first) is fastest in memory on CUDA (coalesced by thread)."""
     if wp.get_device(device).is_cuda and len(shape) > 1:
@@ -186,15 +197,13 @@ class BatchedRopeSim:
         self._threads = max(1, min(threads or os.cpu_count() or 1, E)) if not dev.is_cuda else 1
         self._pool = concurrent.futures.ThreadPoolExecutor(self._threads) if self._threads > 1 else None
         self.block_dim: int | None = None
-        """CUDA threads per block of the launch, None for Warp's default (256); a benchmark knob
-        (`dlo bench sim --block-dim`). Measured on an H200 (README, Performance, "Threads per block
-        are not the lever"): 32, 64 and 256 give the same rollouts/s within 0.3 %, at 8,192
-        environments too, where 256 fills only 32 of 132 multiprocessors."""
+        """CUDA threads per block of the launch, None for ``spread_block_dim`` (a benchmark knob,
+        `dlo bench sim --block-dim`)."""
         self.resident_envs: int | None = None
         """Threads of a launch, None for one per environment; fewer threads each advance several
         environments one after another, with the same results (a benchmark knob, `dlo bench sim
-        --resident`): on CUDA, fewer ropes in flight per multiprocessor keep their working arrays
-        in its L1 cache."""
+        --resident`). Measured on an H100, it only loses: 4,679-11,510 standard rollouts/s at 8,192
+        environments against 14,599 with every rope in flight (README, GPU)."""
         self._ring_wall = np.full(E, np.inf)
         self.set_material(RopeMaterial(1e-4, 1e-2))
         self.set_ring(None)
@@ -410,5 +419,6 @@ class BatchedRopeSim:
                 self.solves,
             ],
             device=self.device,
-            block_dim=self.block_dim,
+            block_dim=self.block_dim
+            or (spread_block_dim(threads, self.device.sm_count) if self.device.is_cuda else None),
         )

@@ -195,3 +195,22 @@ def test_fewer_threads_than_environments_give_the_same_rollouts_bit_for_bit():
     for a, b in zip(*outcomes):
         np.testing.assert_array_equal(a, b)
     assert outcomes[0][2].min() > 0  # every environment was advanced, not only the first per thread
+
+
+def test_small_cuda_launches_are_spread_over_every_multiprocessor():
+    """``spread_block_dim``: a batch smaller than the multiprocessors gets one rope per block, 1,024
+    ropes on 132 multiprocessors blocks of 8 (the H100 measurement), and a large batch Warp's 256."""
+    from sim.rope_sim import spread_block_dim
+
+    assert [spread_block_dim(t, 132) for t in (1, 16, 132, 133, 1024, 8192, 16896, 16897, 65536)] == [
+        1,
+        1,
+        1,
+        2,
+        8,
+        64,
+        128,
+        256,
+        256,
+    ]
+    assert spread_block_dim(1024, 0) == 256  # a device that reports no multiprocessors keeps the default

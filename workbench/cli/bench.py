@@ -55,7 +55,8 @@ def add_arguments_sim(b) -> None:
         "--block-dim",
         type=int,
         default=None,
-        help="CUDA threads per block (default: Warp's 256); no effect on the CPU",
+        help="CUDA threads per block (default: the launch spread over every multiprocessor, "
+        "sim.rope_sim.spread_block_dim); no effect on the CPU",
     )
     b.add_argument(
         "--resident",
