@@ -47,7 +47,7 @@ class BenchResult:
     us_per_solve: float = 0.0
     """Wall time per exact solve and thread [us]: seconds * threads / solves (load-sensitive)."""
     block_dim: int | None = None
-    """CUDA threads per block (None on the CPU)."""
+    """CUDA threads per block the launch used (None on the CPU)."""
     resident_envs: int | None = None
     """Threads per launch when fewer than the environments (None: one per environment)."""
     diverged_env_ids: list[int] = dataclasses.field(default_factory=list)
@@ -105,9 +105,9 @@ def bench_rollouts(
     block_dim: int | None = None,
     resident_envs: int | None = None,
 ) -> BenchResult:
-    """``block_dim``: CUDA threads per block (None: Warp's default); ``resident_envs``: CUDA threads
-    per launch, each advancing several environments in turn (None: one per environment);
-    ``block_dim`` is ignored on the CPU."""
+    """``block_dim``: CUDA threads per block (None: ``spread_block_dim``; ignored on the CPU);
+    ``resident_envs``: threads per launch, each advancing several environments in turn (None: one
+    per environment)."""
     if workload == "standard":
         sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
         start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
@@ -148,7 +148,7 @@ def bench_rollouts(
         splits_per_substep=float(sim.splits.numpy().sum() / substeps),
         workload=workload,
         us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
-        block_dim=sim.block_dim,
+        block_dim=sim.launch_block_dim(sim.launch_threads(envs)),
         resident_envs=sim.resident_envs,
         diverged_env_ids=np.flatnonzero(result.diverged)[:16].tolist(),
     )

@@ -390,10 +390,20 @@ class BatchedRopeSim:
             for fut in futures:
                 fut.result()
 
+    def launch_threads(self, env_count: int) -> int:
+        """Threads of a launch over ``env_count`` environments (``resident_envs`` caps them)."""
+        if self.resident_envs is None:
+            return env_count
+        return max(1, min(env_count, int(self.resident_envs)))
+
+    def launch_block_dim(self, threads: int) -> int | None:
+        """CUDA block size of a launch of ``threads`` (None on the CPU, where Warp has no blocks)."""
+        if not self.device.is_cuda:
+            return None
+        return self.block_dim or spread_block_dim(threads, self.device.sm_count)
+
     def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
-        threads = env_count
-        if self.resident_envs is not None:
-            threads = max(1, min(env_count, int(self.resident_envs)))
+        threads = self.launch_threads(env_count)
         wp.launch(
             K.simulate_frames,
             dim=threads,
@@ -419,6 +429,5 @@ class BatchedRopeSim:
                 self.solves,
             ],
             device=self.device,
-            block_dim=self.block_dim
-            or (spread_block_dim(threads, self.device.sm_count) if self.device.is_cuda else None),
+            block_dim=self.launch_block_dim(threads),
         )

@@ -180,8 +180,8 @@ def test_a_pivot_at_float32_rounding_does_not_diverge_the_rope():
 
 
 def test_fewer_threads_than_environments_give_the_same_rollouts_bit_for_bit():
-    """``resident_envs``: a thread that advances several environments one after another (the CUDA
-    cache knob of `dlo bench sim --resident`) starts each from its own state, so every rope ends
+    """``resident_envs``: a thread that advances several environments one after another (`dlo
+    bench sim --resident`) starts each from its own state, so every rope ends
     exactly where it does with one thread per environment, its statistics too."""
     from sim.benchmark import make_insertion_batch
 

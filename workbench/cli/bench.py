@@ -63,7 +63,7 @@ def add_arguments_sim(b) -> None:
         type=int,
         default=None,
         help="threads per launch, each advancing several environments in turn (default: one per "
-        "environment; a CUDA knob: fewer ropes in flight keep their arrays in cache)",
+        "environment; for measurement: on an H100 fewer ropes in flight gave fewer rollouts/s)",
     )
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
