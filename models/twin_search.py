@@ -354,9 +354,9 @@ def wilson(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
 class _Rollouts:
     """Runs (twin scene, action) pairs in batched simulations of a few cached sizes."""
 
-    def __init__(self, primitive: PrimitiveConfig, device: str | None, batch_envs: int):
+    def __init__(self, primitive: PrimitiveConfig, device: str | None, batch_envs: int, lanes: int | None = None):
         self.primitive = primitive
-        self.device, self.batch_envs = device, int(batch_envs)
+        self.device, self.batch_envs, self.lanes = device, int(batch_envs), lanes
         self._envs: dict[int, DLOInsertionEnv] = {}
 
     def _env(self, size: int) -> DLOInsertionEnv:
@@ -364,7 +364,11 @@ class _Rollouts:
             if len(self._envs) >= 6:
                 self._envs.pop(next(iter(self._envs)))
             self._envs[size] = DLOInsertionEnv(
-                size, TaskConfig(flexibility=Flexibility.NONE), primitive=self.primitive, device=self.device
+                size,
+                TaskConfig(flexibility=Flexibility.NONE),
+                primitive=self.primitive,
+                device=self.device,
+                lanes=self.lanes,
             )
         return self._envs[size]
 
@@ -450,10 +454,12 @@ class TwinSearch:
         plannable: Callable[[Knowledge, np.ndarray], bool] | None = None,
         device: str | None = None,
         execution: PrimitiveConfig | None = None,
+        lanes: int | None = None,
     ):
         """``execution``: the primitive the twins roll out, by default the layout's (Table II's
         task, the PD primitive); ``sim.primitive.executed_on_arm(...)`` where the arm will execute
-        the choice (``dlo trial --search``): a twin predicts only the motion it simulates."""
+        the choice (``dlo trial --search``): a twin predicts only the motion it simulates.
+        ``lanes``: CUDA threads per twin rope (``sim.rope_sim.BatchedRopeSim``; None: its default)."""
         from models.insertion_policy import observes_flexibility
 
         if not observes_flexibility(policy):
@@ -463,7 +469,7 @@ class TwinSearch:
         execution = layout_config(layout) if execution is None else execution
         if execution.layout != layout:
             raise ValueError(f"execution is a {execution.layout!r}-layout primitive, the search's layout is {layout!r}")
-        self._rollouts = _Rollouts(execution, device, config.batch_envs)
+        self._rollouts = _Rollouts(execution, device, config.batch_envs, lanes)
         from models import search_library
 
         name = getattr(policy, "source_name", None)  # load_policy's file name: "shipped" finds its own library
@@ -827,6 +833,7 @@ def bench(
     plannable=None,
     config: SearchConfig = SearchConfig(),
     time_budget_s: float | None = None,
+    lanes: int | None = None,
 ) -> dict:
     """Seconds per decision (observation to chosen primitive) over ``scenes`` scenes drawn as the
     evaluation draws them (1 cm ring; a seed that is not Table II's), one ``decide`` at a time after
@@ -845,7 +852,7 @@ def bench(
     )
     env.reset_batch(seed=seed, options={"ring_radius_m": 0.01})
     knows = observe(env.scenes, np.random.default_rng([seed, 1616]), estimator=load_estimator("gnn"))
-    search = TwinSearch(policy, config, layout=layout, plannable=plannable, device=device)
+    search = TwinSearch(policy, config, layout=layout, plannable=plannable, device=device, lanes=lanes)
     search.decide(knows[0], seed=scenes)  # warm-up (another seed): kernels loaded, environments of every size allocated
     load_before = os.getloadavg()
     decisions = [search.decide(k, seed=e, time_budget_s=time_budget_s) for e, k in enumerate(knows)]
@@ -856,6 +863,7 @@ def bench(
     return {
         "benchmark": "search",
         "device": device or "cpu",
+        "lanes": "auto" if lanes is None else lanes,
         "layout": layout,
         "theta": theta,
         "decisions": scenes,

@@ -49,7 +49,14 @@ class BenchResult:
     block_dim: int | None = None
     """CUDA threads per block the launch used (None on the CPU)."""
     resident_envs: int | None = None
-    """Threads per launch when fewer than the environments (None: one per environment)."""
+    """Ropes in flight per launch when fewer than the environments (None: every environment)."""
+    lanes: int = 1
+    """CUDA threads per rope."""
+    one_lane_deviation_m: float | None = None
+    """With several lanes: the largest distance of a final particle from the same rollout run
+    with one lane per rope on the same device [m] (None with one lane)."""
+    one_lane_identical_envs: int | None = None
+    """With several lanes: environments whose final positions are bit for bit those of one lane."""
     diverged_env_ids: list[int] = dataclasses.field(default_factory=list)
     """The first 16 diverged environments: with the workload's seed they reproduce on any device."""
 
@@ -58,10 +65,14 @@ class BenchResult:
 
 
 def make_standard_batch(
-    envs: int, device: str | None = None, threads: int | None = None, timing: Timing = Timing()
+    envs: int,
+    device: str | None = None,
+    threads: int | None = None,
+    timing: Timing = Timing(),
+    lanes: int | None = None,
 ) -> tuple[BatchedRopeSim, np.ndarray]:
     """A simulator holding the standard scene in every environment, and its gripper trajectory."""
-    sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing)
+    sim = BatchedRopeSim(envs, 40, device=device, threads=threads, timing=timing, lanes=lanes)
     names = list(PRESETS)
     for e in range(envs):
         sim.set_material(PRESETS[names[e % len(names)]], env_ids=e)
@@ -75,13 +86,17 @@ INSERTION_SEED = 0
 
 
 def make_insertion_batch(
-    envs: int, device: str | None = None, threads: int | None = None, seed: int = INSERTION_SEED
+    envs: int,
+    device: str | None = None,
+    threads: int | None = None,
+    seed: int = INSERTION_SEED,
+    lanes: int | None = None,
 ) -> tuple[BatchedRopeSim, np.ndarray, np.ndarray]:
     """The task's simulator with seeded random scenes and grasps, its start state and trajectories."""
     from sim.env import DLOInsertionEnv  # the task's scene sampling, imported only for this workload
     from sim.primitive import ACTION_DIM, primitive_trajectory
 
-    env = DLOInsertionEnv(envs, device=device)
+    env = DLOInsertionEnv(envs, device=device, lanes=lanes)
     env.reset_batch(seed=seed)
     sim = env.sim
     if threads is not None and not sim.device.is_cuda:
@@ -96,6 +111,16 @@ def make_insertion_batch(
     return sim, env._start.copy(), poses
 
 
+def make_workload(workload: str, envs: int, device, threads, lanes: int | None):
+    """The benchmark's simulator, start positions and gripper trajectories for ``workload``."""
+    if workload == "standard":
+        sim, trajectory = make_standard_batch(envs, device=device, threads=threads, lanes=lanes)
+        return sim, straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M), trajectory
+    if workload == "insertion":
+        return make_insertion_batch(envs, device=device, threads=threads, lanes=lanes)
+    raise ValueError(f"workload = {workload!r}: choose one of {WORKLOADS}")
+
+
 def bench_rollouts(
     envs: int,
     device: str | None = None,
@@ -104,17 +129,12 @@ def bench_rollouts(
     workload: str = "standard",
     block_dim: int | None = None,
     resident_envs: int | None = None,
+    lanes: int | None = None,
 ) -> BenchResult:
     """``block_dim``: CUDA threads per block (None: ``spread_block_dim``; ignored on the CPU);
-    ``resident_envs``: threads per launch, each advancing several environments in turn (None: one
-    per environment)."""
-    if workload == "standard":
-        sim, trajectory = make_standard_batch(envs, device=device, threads=threads)
-        start = straight_rope(ROPE_START_M, (1.0, 0.0, 0.0), 40, SEGMENT_LENGTH_M)
-    elif workload == "insertion":
-        sim, start, trajectory = make_insertion_batch(envs, device=device, threads=threads)
-    else:
-        raise ValueError(f"workload = {workload!r}: choose one of {WORKLOADS}")
+    ``resident_envs``: ropes in flight per launch, each advancing several environments in turn
+    (None: every environment); ``lanes``: CUDA threads per rope (None: ``auto_lanes`` on CUDA)."""
+    sim, start, trajectory = make_workload(workload, envs, device, threads, lanes)
     if block_dim is not None and sim.device.is_cuda:
         sim.block_dim = int(block_dim)
     if resident_envs is not None:
@@ -132,6 +152,14 @@ def bench_rollouts(
         result = sim.simulate(trajectory, on_divergence="report")
         wp.synchronize_device(sim.device)
         best = min(best, time.perf_counter() - t0)
+    deviation, identical = None, None
+    if sim.lanes > 1:  # the same rollouts with one lane per rope: several lanes must not change them
+        reference, _, _ = make_workload(workload, envs, device, threads, 1)
+        reference.set_positions(start)
+        expected = reference.simulate(trajectory, on_divergence="report").positions_m
+        gap = np.linalg.norm(result.positions_m - expected, axis=-1).max(axis=-1)
+        deviation = float(np.nanmax(gap)) if np.isfinite(gap).any() else float("nan")
+        identical = int(np.all(result.positions_m == expected, axis=(1, 2)).sum())
     sim_seconds = frames * sim.timing.frame_dt_s
     substeps = frames * sim.timing.substeps * envs
     solves = float(sim.solves.numpy().sum())
@@ -150,5 +178,8 @@ def bench_rollouts(
         us_per_solve=best * sim.threads / max(solves, 1.0) * 1e6,
         block_dim=sim.launch_block_dim(sim.launch_threads(envs)),
         resident_envs=sim.resident_envs,
+        lanes=sim.lanes,
+        one_lane_deviation_m=deviation,
+        one_lane_identical_envs=identical,
         diverged_env_ids=np.flatnonzero(result.diverged)[:16].tolist(),
     )

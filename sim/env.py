@@ -207,7 +207,9 @@ class DLOInsertionEnv(gym.Env):
         timing: Timing = Timing(),
         flexibility_fn: Callable[[list[RopeMaterial]], np.ndarray] | None = None,
         device: str | None = None,
+        lanes: int | None = None,
     ):
+        """``lanes``: CUDA threads per rope (``BatchedRopeSim``'s lanes; None: its default)."""
         if task.theta not in ("fix", "rand"):
             raise ValueError(f"theta = {task.theta!r}: choose 'fix' or 'rand'")
         if task.flexibility is Flexibility.GIVEN and flexibility_fn is None:
@@ -217,7 +219,7 @@ class DLOInsertionEnv(gym.Env):
         self.num_envs = int(num_envs)
         self.task, self.primitive, self.timing = task, primitive, timing
         self.flexibility_fn = flexibility_fn
-        self.sim = BatchedRopeSim(self.num_envs, NUM_PARTICLES, device=device, timing=timing)
+        self.sim = BatchedRopeSim(self.num_envs, NUM_PARTICLES, device=device, timing=timing, lanes=lanes)
         self.observation_space = observation_space(task.flexibility.observed)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self._scenes: dict = {}

@@ -26,6 +26,11 @@ from sim.ring import Ring
 
 GRAVITY_M_PER_S2 = (0.0, 0.0, -9.81)
 TABLE_Z_M = 0.0
+LANE_CHOICES = (1, 2, 4, 8, 16, 32)
+"""CUDA threads that may share one rope: powers of two within one 32-thread warp."""
+RESIDENT_THREADS_PER_SM = 256
+"""Threads of the XPBD kernel one multiprocessor holds at once: ptxas gives it 255 registers per
+thread (sm_90), so 8 warps of the 65,536 registers fit."""
 
 
 FLOAT_FIELDS = (
@@ -101,9 +106,26 @@ def spread_block_dim(threads: int, multiprocessors: int) -> int:
     return int(min(256, 1 << max(0, per - 1).bit_length()))
 
 
-def _alloc(shape, dtype, device):
-    """Zeroed array whose environment axis (first) is fastest in memory on CUDA (coalesced by thread)."""
-    if wp.get_device(device).is_cuda and len(shape) > 1:
+def auto_lanes(ropes: int, multiprocessors: int) -> int:
+    """CUDA threads per rope for a batch of ``ropes``: the most (a power of two up to 32) with which
+    the batch still fits the threads the GPU holds at once (``RESIDENT_THREADS_PER_SM`` per
+    multiprocessor). Why: a rope's serial chain (the block Cholesky) is its latency, so idle
+    thread slots are better spent on a rope's parallel stages; once the slots are full, more lanes
+    only queue ropes. Measured on an H200 (README, GPU): a 4 s insertion rollout of 1 / 64 / 1,024
+    ropes 0.31 / 0.97 / 3.05 s with one lane, 0.11 / 0.34 / 1.05 s with 32; 8,192 standard ropes
+    17,505 -> 25,002 rollouts/s with 4; 32,768 keep 1 (43,298; 2 lanes gave 21,923)."""
+    capacity = max(1, int(multiprocessors)) * RESIDENT_THREADS_PER_SM
+    lanes = 1
+    while lanes < LANE_CHOICES[-1] and int(ropes) * lanes * 2 <= capacity:
+        lanes *= 2
+    return lanes
+
+
+def _alloc(shape, dtype, device, env_minor: bool = True):
+    """Zeroed array whose environment axis (first) is fastest in memory on CUDA (coalesced when
+    each thread is one rope), unless ``env_minor`` is False (a rope's lanes then read its
+    particles side by side)."""
+    if env_minor and wp.get_device(device).is_cuda and len(shape) > 1:
         raw = wp.zeros(tuple(shape[1:]) + (shape[0],), dtype=dtype, device=device)
         return raw.transpose((len(shape) - 1,) + tuple(range(len(shape) - 1)))
     return wp.zeros(shape, dtype=dtype, device=device)
@@ -124,14 +146,14 @@ _SLOT_SCRATCH = ("jac",)
 the others have one per segment (constraint block)."""
 
 
-def alloc_scratch(num_envs: int, num_particles: int, device) -> K.StepScratch:
+def alloc_scratch(num_envs: int, num_particles: int, device, env_minor: bool = True) -> K.StepScratch:
     """Zeroed working arrays of the kernel's substep for E environments of n particles (shapes and
-    units in ``xpbd_kernels.StepScratch``)."""
+    units in ``xpbd_kernels.StepScratch``; ``env_minor`` as in ``_alloc``)."""
     scratch = K.StepScratch()
     segments = num_particles - 1
     for name, var in K.StepScratch.vars.items():
         rows = num_particles if name in _PARTICLE_SCRATCH else 3 * segments if name in _SLOT_SCRATCH else segments
-        setattr(scratch, name, _alloc((num_envs, rows), var.type.dtype, device))
+        setattr(scratch, name, _alloc((num_envs, rows), var.type.dtype, device, env_minor))
     return scratch
 
 
@@ -163,7 +185,13 @@ class BatchedRopeSim:
         device: str | None = None,
         timing: Timing = Timing(),
         threads: int | None = None,
+        lanes: int | None = None,
     ):
+        """``lanes``: CUDA threads that share one rope (a power of two up to 32; None: ``auto_lanes``
+        on CUDA, 1 on the CPU): its particles and constraint blocks are split among them, the block
+        Cholesky and the Gauss-Seidel sweeps run on one of them. The results are the same with any
+        number of lanes (bit for bit, measured); more lanes cut a small batch's latency, one lane
+        per rope keeps the most ropes in flight. The CPU runs one lane per rope."""
         if num_envs < 1:
             raise ValueError(f"num_envs = {num_envs} must be at least 1")
         check_range("num_particles", num_particles, *PARTICLE_COUNT_RANGE, "")
@@ -171,6 +199,17 @@ class BatchedRopeSim:
             raise ValueError(f"timing {timing} is invalid: substeps >= 1 and frame_dt_s in [1e-4, 0.1] s")
         wp.init()
         self.device = wp.get_device(device or "cpu")
+        if lanes is None:
+            lanes = auto_lanes(num_envs, self.device.sm_count) if self.device.is_cuda else 1
+        if lanes not in LANE_CHOICES:
+            raise ValueError(f"lanes = {lanes}: choose one of {LANE_CHOICES} (threads per rope, a power of two)")
+        if lanes > 1 and not self.device.is_cuda:
+            raise ValueError(
+                f"lanes = {lanes} needs a CUDA device ({self.device} runs one lane per rope): pass lanes=1 "
+                "or device='cuda:0'"
+            )
+        self.lanes = int(lanes)
+        self._env_minor = self.lanes == 1
         self.num_envs = int(num_envs)
         self.num_particles = int(num_particles)
         self.timing = timing
@@ -185,9 +224,9 @@ class BatchedRopeSim:
         self._host = {  # host mirrors of the model's arrays, uploaded on change
             name: getattr(self.model, name).numpy().copy() for name in FLOAT_FIELDS + INT_FIELDS + VEC3_FIELDS
         }
-        self._scratch = alloc_scratch(E, n, dev)
-        self.x = _alloc((E, n), wp.vec3, dev)
-        self.v = _alloc((E, n), wp.vec3, dev)
+        self._scratch = alloc_scratch(E, n, dev, self._env_minor)
+        self.x = _alloc((E, n), wp.vec3, dev, self._env_minor)
+        self.v = _alloc((E, n), wp.vec3, dev, self._env_minor)
         self.max_stretch = wp.zeros(E, dtype=float, device=dev)
         self.diverged = wp.zeros(E, dtype=int, device=dev)
         self.splits = wp.zeros(E, dtype=int, device=dev)  # health statistics, cumulative
@@ -200,8 +239,8 @@ class BatchedRopeSim:
         """CUDA threads per block of the launch, None for ``spread_block_dim`` (a benchmark knob,
         `dlo bench sim --block-dim`)."""
         self.resident_envs: int | None = None
-        """Threads of a launch, None for one per environment; fewer threads each advance several
-        environments one after another, with the same results (a benchmark knob, `dlo bench sim
+        """Ropes in flight in a launch (each ``lanes`` threads), None for every environment; fewer
+        ropes each advance several environments one after another, with the same results (a benchmark knob, `dlo bench sim
         --resident`). Measured on an H100, it only loses: 4,679-11,510 standard rollouts/s at 8,192
         environments against 14,599 with every rope in flight (README, GPU)."""
         self._ring_wall = np.full(E, np.inf)
@@ -348,9 +387,9 @@ class BatchedRopeSim:
         self.max_stretch.zero_()
         key = (frames, record_every)
         if key not in self._rollout_buffers:
-            gripper = _alloc((self.num_envs, frames + 1), wp.vec4, self.device)
+            gripper = _alloc((self.num_envs, frames + 1), wp.vec4, self.device, self._env_minor)
             record = (
-                _alloc((self.num_envs, record_slots, self.num_particles), wp.vec3, self.device)
+                _alloc((self.num_envs, record_slots, self.num_particles), wp.vec3, self.device, self._env_minor)
                 if record_slots
                 else self._empty_record
             )
@@ -390,20 +429,30 @@ class BatchedRopeSim:
             for fut in futures:
                 fut.result()
 
-    def launch_threads(self, env_count: int) -> int:
-        """Threads of a launch over ``env_count`` environments (``resident_envs`` caps them)."""
+    def launch_ropes(self, env_count: int) -> int:
+        """Ropes in flight in a launch over ``env_count`` environments (``resident_envs`` caps them)."""
         if self.resident_envs is None:
             return env_count
         return max(1, min(env_count, int(self.resident_envs)))
 
+    def launch_threads(self, env_count: int) -> int:
+        """Threads of a launch over ``env_count`` environments: ``lanes`` per rope in flight."""
+        return self.launch_ropes(env_count) * self.lanes
+
     def launch_block_dim(self, threads: int) -> int | None:
-        """CUDA block size of a launch of ``threads`` (None on the CPU, where Warp has no blocks)."""
+        """CUDA block size of a launch of ``threads`` (None on the CPU, where Warp has no blocks): a
+        multiple of ``lanes``, so that a rope's lanes share a block and a warp."""
         if not self.device.is_cuda:
             return None
-        return self.block_dim or spread_block_dim(threads, self.device.sm_count)
+        if self.block_dim is not None:
+            if self.block_dim % self.lanes:
+                raise ValueError(f"block_dim = {self.block_dim} must be a multiple of lanes = {self.lanes}")
+            return self.block_dim
+        return max(self.lanes, spread_block_dim(threads, self.device.sm_count))
 
     def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
-        threads = self.launch_threads(env_count)
+        ropes = self.launch_ropes(env_count)
+        threads = ropes * self.lanes
         wp.launch(
             K.simulate_frames,
             dim=threads,
@@ -416,8 +465,9 @@ class BatchedRopeSim:
                 self.timing.substeps,
                 self.timing.substep_dt_s,
                 self.num_particles,
+                self.lanes,
                 env_offset,
-                threads,  # each thread advances env_count / threads environments, one after another
+                ropes,  # each rope's threads advance env_count / ropes environments, one after another
                 env_offset + env_count,
                 self.x,
                 self.v,

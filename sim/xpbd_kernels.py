@@ -1,4 +1,5 @@
-"""Warp kernel of the batched XPBD rope: one thread advances one environment through many frames.
+"""Warp kernel of the batched XPBD rope: one thread, or a few threads of one CUDA warp (its lanes),
+advance one environment through many frames.
 
 Why a direct solve: small-step Gauss-Seidel XPBD propagates a correction one particle per sweep,
 so a stiff rope on a long lever arm sags with a shape that depends on the step size. Here every
@@ -40,7 +41,17 @@ l / (2 EI)). Each block touches three consecutive particles starting at ``block_
 blocks i and i - 3 share at most the clamped particle (which does not move): the block band has
 half-width 2.
 
-Code layout: ``simulate_frames`` (one thread per environment) runs the error control over the
+Lanes: on CUDA a rope may have up to 32 threads (``lanes``). Lane k owns particles and blocks k,
+k + lanes, ...: the tangents and Jacobian blocks, the assembly of J W J^T's block rows, the J^T
+products, prediction, correction, contacts and the residuals are split among the lanes; the block
+Cholesky with its substitutions, the Gauss-Seidel sweeps and the Thomas solve (chains in which each
+block needs the one before) run on lane 0. ``lane_barrier`` (``__syncwarp``) separates the stages,
+and ``lanes_max`` / ``lanes_sum`` (warp shuffles) give every lane the same reduced value, so the
+lanes take the same branches. The reductions are exact and every sum keeps its order, so any
+number of lanes gives one lane's rollouts bit for bit. Why: one rope on one thread took 0.31 s
+for a 4 s insertion rollout on an H100, 0.105 s on 32 lanes (README, GPU).
+
+Code layout: ``simulate_frames`` (one lane group per environment) runs the error control over the
 substeps of a frame; ``take_step`` is one substep and reads top-down as the physics does:
 ``warm_start``, ``predict``, then per Newton iteration ``build_jacobian``, ``solve_active_set``
 (``solve_constraints``, ``release_pulling_contacts``), ``trust_region``, ``apply_correction``
@@ -87,6 +98,48 @@ NEWTON_ITERATIONS = wp.constant(3)
 """Newton iterations per substep with contacts at most: another is taken only while the stretch
 residual is above tolerance and halves per iteration; what remains is split. Contact-free steps
 take one (their residual comes from fast rotation, which splitting handles)."""
+
+MAX_LANES = wp.constant(32)
+"""Most threads one rope may use: they must share a hardware warp (a CUDA warp is 32 threads)."""
+
+# A rope's lanes are the consecutive threads rope * lanes ... rope * lanes + lanes - 1 of one CUDA
+# warp (block sizes are multiples of lanes, lanes divides 32), so this group's mask is its aligned
+# run of bits. With lanes = 1, and on the CPU (where Warp runs threads one after another and a
+# rope has one lane), the helpers do nothing.
+_LANE_GROUP = """
+    unsigned lane_in_warp = threadIdx.x & 31u;
+    unsigned group = (lanes >= 32) ? 0xffffffffu
+        : (((1u << lanes) - 1u) << (lane_in_warp & ~(unsigned)(lanes - 1)));
+"""
+
+
+@wp.func_native("#if defined(__CUDA_ARCH__)\nif (lanes > 1) {" + _LANE_GROUP + "__syncwarp(group);\n}\n#endif\n")
+def lane_barrier(lanes: int):
+    """Wait until every lane of this rope arrives here; what a lane wrote before is then visible
+    to the others (``__syncwarp`` orders memory among the threads it synchronises)."""
+    ...
+
+
+@wp.func_native(
+    "float out = value;\n#if defined(__CUDA_ARCH__)\nif (lanes > 1) {"
+    + _LANE_GROUP
+    + "for (int offset = lanes / 2; offset > 0; offset /= 2)\n"
+    "    out = fmaxf(out, __shfl_xor_sync(group, out, offset, lanes));\n}\n#endif\nreturn out;\n"
+)
+def lanes_max(value: float, lanes: int) -> float:
+    """The largest of this rope's lanes' values, on every lane (fmaxf, as ``wp.max`` of floats)."""
+    ...
+
+
+@wp.func_native(
+    "int out = value;\n#if defined(__CUDA_ARCH__)\nif (lanes > 1) {"
+    + _LANE_GROUP
+    + "for (int offset = lanes / 2; offset > 0; offset /= 2)\n"
+    "    out += __shfl_xor_sync(group, out, offset, lanes);\n}\n#endif\nreturn out;\n"
+)
+def lanes_sum(value: int, lanes: int) -> int:
+    """The sum of this rope's lanes' values, on every lane."""
+    ...
 
 
 @wp.struct
@@ -183,6 +236,8 @@ class Substep:
     ``substep_constants`` from the model, the step length and the gripper's pose."""
 
     e: int  # environment
+    lane: int  # this thread's place among the rope's threads, 0 .. lanes - 1
+    lanes: int  # threads that share the rope: lane k owns particles and blocks k, k + lanes, ...
     n: int  # particles
     g: int  # the clamped particle
     clamped: int  # 1 while the gripper holds particle g
@@ -207,11 +262,16 @@ class Substep:
 
 
 @wp.func
-def substep_constants(model: RopeModel, e: int, n: int, pose: wp.vec4, dt: float, last_resort: int) -> Substep:
+def substep_constants(
+    model: RopeModel, e: int, lane: int, lanes: int, n: int, pose: wp.vec4, dt: float, last_resort: int
+) -> Substep:
     """Environment e's Substep for a step of length dt [s] that ends with the gripper at ``pose``
-    (x, y, z, pitch); ``last_resort`` is 1 when the step cannot be split further."""
+    (x, y, z, pitch), seen from lane ``lane`` of ``lanes``; ``last_resort`` is 1 when the step
+    cannot be split further."""
     sub = Substep()
     sub.e = e
+    sub.lane = lane
+    sub.lanes = lanes
     sub.n = n
     sub.g = model.grasp_index[e]
     sub.clamped = model.clamped[e]
@@ -468,32 +528,37 @@ def build_block(scratch: StepScratch, sub: Substep, i: int):
 def build_jacobian(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """All blocks' rows at positions x; each segment's tangent and length are computed once."""
     e = sub.e
-    for i in range(sub.n - 1):
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         seg = x[e, i + 1] - x[e, i]
         length = wp.length(seg)
         inv = 1.0 / wp.max(length, 1.0e-12)
         scratch.tangent[e, i] = seg * inv
         scratch.lengths[e, i] = wp.vec2(length, inv)
-    for i in range(sub.n - 1):
+    lane_barrier(sub.lanes)  # a block reads its neighbours' tangents
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         build_block(scratch, sub, i)
+    lane_barrier(sub.lanes)
 
 
 @wp.func
 def jacobian_transpose_times(
     jac: wp.array2d(dtype=wp.mat33), values: wp.array2d(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3), sub: Substep
 ):
-    """out[p] = sum over blocks i of J_i(p)^T values[i]: per-particle J^T v."""
+    """out[p] = sum over blocks i of J_i(p)^T values[i]: per-particle J^T v. A particle is touched
+    by blocks p - 2 .. p + 1 at most (a block's three particles start at i - 1 or i); they are
+    summed in increasing i, whichever lane owns the particle."""
     e = sub.e
     n = sub.n
-    for p in range(n):
-        out[e, p] = wp.vec3(0.0)
-    for i in range(n - 1):
-        base = block_base(sub, i)
-        value = values[e, i]
-        for slot in range(3):
-            p = base + slot
-            if p >= 0 and p < n:
-                out[e, p] = out[e, p] + wp.transpose(jac[e, 3 * i + slot]) @ value
+    for p in range(sub.lane, n, sub.lanes):
+        total = wp.vec3(0.0)
+        for k in range(4):
+            i = p - 2 + k
+            if i >= 0 and i < n - 1:
+                slot = p - block_base(sub, i)
+                if slot >= 0 and slot <= 2:
+                    total = total + wp.transpose(jac[e, 3 * i + slot]) @ values[e, i]
+        out[e, p] = total
+    lane_barrier(sub.lanes)
 
 
 @wp.func
@@ -571,7 +636,35 @@ def solve_constraints(scratch: StepScratch, sub: Substep):
     Cholesky, L_ii kept as its inverse) and runs the forward substitution; the factor blocks of the
     two previous rows ride along in registers, and only what the back substitution needs is
     stored (lower_1 = L_{i,i-1}, lower_2 = L_{i,i-2}, diag_inv = L_ii^-1).
+
+    With several lanes, the block rows are assembled in parallel first (into the factor's own
+    arrays, which the factorisation reads before it overwrites them); the factorisation and the
+    substitutions, a chain of dependent blocks, run on lane 0.
     """
+    e = sub.e
+    nb = sub.n - 1
+    dt2 = sub.dt2
+    if sub.lanes > 1:
+        for i in range(sub.lane, nb, sub.lanes):
+            b0, b1, b2 = assemble_block_row(scratch, sub, i)
+            scratch.diag_inv[e, i] = b0
+            scratch.lower_1[e, i] = b1
+            scratch.lower_2[e, i] = b2
+        lane_barrier(sub.lanes)
+    if sub.lane == 0:
+        factor_and_substitute(scratch, sub)
+    lane_barrier(sub.lanes)
+    # J^T dlambda per particle
+    jacobian_transpose_times(scratch.jac, scratch.dlambda, scratch.correction, sub)
+    for i in range(sub.lane, nb, sub.lanes):
+        scratch.lam[e, i] = scratch.dlambda[e, i] + scratch.mu[e, i] * dt2
+    lane_barrier(sub.lanes)
+
+
+@wp.func
+def factor_and_substitute(scratch: StepScratch, sub: Substep):
+    """The block Cholesky factorisation of J W J^T + alpha / dt^2 with its forward substitution,
+    then the back substitution into dlambda (one thread: each block needs the two before it)."""
     e = sub.e
     nb = sub.n - 1
     dt2 = sub.dt2
@@ -582,7 +675,15 @@ def solve_constraints(scratch: StepScratch, sub: Substep):
     inv_1 = zero3  # L_{i-1, i-1}^-1 and L_{i-2, i-2}^-1
     inv_2 = zero3
     for i in range(nb):
-        a0, a1, a2 = assemble_block_row(scratch, sub, i)
+        a0 = zero3
+        a1 = zero3
+        a2 = zero3
+        if sub.lanes > 1:  # assembled by the lanes
+            a0 = scratch.diag_inv[e, i]
+            a1 = scratch.lower_1[e, i]
+            a2 = scratch.lower_2[e, i]
+        else:
+            a0, a1, a2 = assemble_block_row(scratch, sub, i)
         l2 = a2 @ wp.transpose(inv_2)  # L_{i, i-2}
         l1 = (a1 - l2 @ wp.transpose(lower_prev)) @ wp.transpose(inv_1)  # L_{i, i-1}
         schur = a0 - l2 @ wp.transpose(l2) - l1 @ wp.transpose(l1)
@@ -614,18 +715,18 @@ def solve_constraints(scratch: StepScratch, sub: Substep):
         scratch.dlambda[e, i] = d_0
         d_2 = d_1
         d_1 = d_0
-    # J^T dlambda per particle
-    jacobian_transpose_times(scratch.jac, scratch.dlambda, scratch.correction, sub)
-    for i in range(nb):
-        scratch.lam[e, i] = scratch.dlambda[e, i] + scratch.mu[e, i] * dt2
 
 
 @wp.func
-def positions_finite(x: wp.array2d(dtype=wp.vec3), e: int, n: int) -> int:
+def positions_finite(x: wp.array2d(dtype=wp.vec3), e: int, n: int, lane: int, lanes: int) -> int:
     """1 while every particle is finite and within 100 m of the origin (the world's bound)."""
-    for p in range(n):
+    outside = int(0)
+    for p in range(lane, n, lanes):
         if not (wp.dot(x[e, p], x[e, p]) < 1.0e4):  # also true for NaN
-            return 0
+            outside = 1
+            break
+    if lanes_sum(outside, lanes) > 0:
+        return 0
     return 1
 
 
@@ -634,23 +735,35 @@ def stretch_residual(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
     """Largest |C + alpha lambda| of the stretch rows [m]."""
     e = sub.e
     residual = float(0.0)
-    for i in range(sub.n - 1):
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         gap = sub.rest_length - wp.length(x[e, i + 1] - x[e, i]) - sub.stretch_alpha * scratch.lam[e, i][0]
         residual = wp.max(residual, wp.abs(gap))
-    return residual
+    return lanes_max(residual, sub.lanes)
 
 
 @wp.func
 def stretch_newton(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """One Newton iteration on the stretch rows alone: their J W J^T is tridiagonal (segments
-    share one particle), solved exactly by the Thomas algorithm; the multipliers continue in lam."""
+    share one particle), solved exactly by the Thomas algorithm (on lane 0); the multipliers
+    continue in lam."""
     e = sub.e
     n = sub.n
-    for i in range(n - 1):
+    for i in range(sub.lane, n - 1, sub.lanes):
         seg = x[e, i + 1] - x[e, i]
         length = wp.length(seg)
         scratch.tangent[e, i] = seg / wp.max(length, 1.0e-12)
         scratch.lengths[e, i] = wp.vec2(length, 1.0 / wp.max(length, 1.0e-12))
+    lane_barrier(sub.lanes)
+    if sub.lane == 0:
+        thomas_solve(x, scratch, sub)
+    lane_barrier(sub.lanes)
+
+
+@wp.func
+def thomas_solve(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """The tridiagonal stretch system of ``stretch_newton`` solved and applied (one thread)."""
+    e = sub.e
+    n = sub.n
     # forward elimination of the rows sub_diag dlambda_{i-1} + diag dlambda_i + sup dlambda_{i+1} = gap_i
     prev_c = float(0.0)
     prev_d = float(0.0)
@@ -708,15 +821,17 @@ def warm_start(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep)
     build_jacobian(x, scratch, sub)
     jacobian_transpose_times(scratch.jac, scratch.mu, scratch.warm_force, sub)
     warm_largest = float(0.0)
-    for p in range(n):
+    for p in range(sub.lane, n, sub.lanes):
         w = particle_inv_mass(sub, p)
         warm_largest = wp.max(warm_largest, wp.length(scratch.warm_force[e, p]) * w * sub.dt * sub.dt)
+    warm_largest = lanes_max(warm_largest, sub.lanes)
     if warm_largest > TRUST_REGION * sub.rest_length:
         shrink_warm = TRUST_REGION * sub.rest_length / warm_largest
-        for p in range(n):
+        for p in range(sub.lane, n, sub.lanes):
             scratch.warm_force[e, p] = scratch.warm_force[e, p] * shrink_warm
-        for i in range(n - 1):
+        for i in range(sub.lane, n - 1, sub.lanes):
             scratch.mu[e, i] = scratch.mu[e, i] * shrink_warm
+        lane_barrier(sub.lanes)
 
 
 @wp.func
@@ -731,7 +846,7 @@ def predict(
     e = sub.e
     zero = wp.vec3(0.0)
     touching = int(0)
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         xp = x[e, p]
         scratch.x_start[e, p] = xp
         scratch.v_start[e, p] = v[e, p]
@@ -764,7 +879,8 @@ def predict(
         scratch.normal_1[e, p] = n1
         scratch.normal_2[e, p] = n2
         scratch.contact_depth[e, p] = dep
-    return touching
+    lane_barrier(sub.lanes)
+    return int(lanes_sum(touching, sub.lanes) > 0)
 
 
 @wp.func
@@ -781,7 +897,7 @@ def release_pulling_contacts(scratch: StepScratch, sub: Substep) -> int:
     e = sub.e
     zero = wp.vec3(0.0)
     released = int(0)
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         n1 = scratch.normal_1[e, p]
         n2 = scratch.normal_2[e, p]
         fp = scratch.correction[e, p]
@@ -797,7 +913,8 @@ def release_pulling_contacts(scratch: StepScratch, sub: Substep) -> int:
             released = released + 1
         if wp.length(scratch.normal_1[e, p]) == 0.0:
             scratch.contact_depth[e, p] = 0.0
-    return released
+    lane_barrier(sub.lanes)
+    return lanes_sum(released, sub.lanes)
 
 
 @wp.func
@@ -807,7 +924,8 @@ def solve_active_set(scratch: StepScratch, sub: Substep, first_pass: int, solves
     ``first_pass`` to ACTIVE_SET_PASSES - 1; the last keeps the contacts it has."""
     for attempt in range(first_pass, ACTIVE_SET_PASSES):
         solve_constraints(scratch, sub)
-        solves[sub.e] = solves[sub.e] + 1
+        if sub.lane == 0:
+            solves[sub.e] = solves[sub.e] + 1
         if attempt == ACTIVE_SET_PASSES - 1:
             break
         if release_pulling_contacts(scratch, sub) == 0:
@@ -822,18 +940,20 @@ def trust_region(scratch: StepScratch, sub: Substep) -> int:
     e = sub.e
     n = sub.n
     largest = float(0.0)
-    for p in range(n):
+    for p in range(sub.lane, n, sub.lanes):
         w = particle_inv_mass(sub, p)
         step = apply_inverse_mass(w, scratch.normal_1[e, p], scratch.normal_2[e, p], scratch.correction[e, p])
         largest = wp.max(largest, wp.length(step))
+    largest = lanes_max(largest, sub.lanes)
     limit = TRUST_REGION * sub.rest_length
     if largest > limit:
         shrink = limit / largest
-        for p in range(n):
+        for p in range(sub.lane, n, sub.lanes):
             scratch.correction[e, p] = scratch.correction[e, p] * shrink
-        for i in range(n - 1):
+        for i in range(sub.lane, n - 1, sub.lanes):
             warm_lambda = scratch.mu[e, i] * sub.dt2
             scratch.lam[e, i] = warm_lambda + (scratch.lam[e, i] - warm_lambda) * shrink
+        lane_barrier(sub.lanes)
         return 1
     return 0
 
@@ -858,7 +978,7 @@ def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
     friction at each contact. A contact's normal load [m] is its projection depth plus the normal
     correction with which the solve pressed the particle against the surface, both distances."""
     e = sub.e
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         w = particle_inv_mass(sub, p)
         if w > 0.0:
             n1 = scratch.normal_1[e, p]
@@ -870,6 +990,7 @@ def apply_correction(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Su
                 if load > 0.0 and wp.length(n1) > 0.0:
                     xn = coulomb_friction(xn, scratch.x_start[e, p], n1, n2, load, sub.friction)
             x[e, p] = xn
+    lane_barrier(sub.lanes)
 
 
 @wp.func
@@ -879,7 +1000,7 @@ def project_new_contacts(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, rin
     particle is in contact."""
     e = sub.e
     touching = int(0)
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         if particle_inv_mass(sub, p) > 0.0:
             xn = x[e, p]
             n1 = scratch.normal_1[e, p]
@@ -897,14 +1018,24 @@ def project_new_contacts(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, rin
             scratch.normal_1[e, p] = n1
             scratch.normal_2[e, p] = n2
             x[e, p] = xn
-    return touching
+    lane_barrier(sub.lanes)
+    return int(lanes_sum(touching, sub.lanes) > 0)
 
 
 @wp.func
 def stretch_sweeps(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """Nonlinear Gauss-Seidel sweeps on the stretch rows, continuing from the Newton multipliers
     (alternating direction): they remove what the linearisation left when segments rotate fast,
-    and have the same fixed point, so statics are untouched."""
+    and have the same fixed point, so statics are untouched. Gauss-Seidel is sequential: lane 0
+    sweeps."""
+    if sub.lane == 0:
+        gauss_seidel_stretch(x, scratch, sub)
+    lane_barrier(sub.lanes)
+
+
+@wp.func
+def gauss_seidel_stretch(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
+    """The sweeps of ``stretch_sweeps`` (one thread)."""
     e = sub.e
     n = sub.n
     for sweep in range(STRETCH_SWEEPS):
@@ -950,21 +1081,23 @@ def keep_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Subste
     reached (mu), and the iterate is kept in case the iteration does not improve it. The iterate
     is on its surfaces, so no contact has a projection depth."""
     e = sub.e
-    for i in range(sub.n - 1):
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         scratch.mu[e, i] = scratch.lam[e, i] * sub.inv_dt2
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         scratch.contact_depth[e, p] = 0.0
         scratch.x_kept[e, p] = x[e, p]
+    lane_barrier(sub.lanes)
 
 
 @wp.func
 def restore_iterate(x: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """Undo a correction iteration that did not improve the iterate."""
     e = sub.e
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         x[e, p] = scratch.x_kept[e, p]
-    for i in range(sub.n - 1):
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         scratch.lam[e, i] = scratch.mu[e, i] * sub.dt * sub.dt
+    lane_barrier(sub.lanes)
 
 
 @wp.func
@@ -1010,7 +1143,7 @@ def take_step(
         if shortened != 0 and sub.last_resort != 0:
             residual = stretch_repair(x, scratch, sub, residual)
         if newton > 0:
-            if positions_finite(x, e, sub.n) == 0 or not (residual < previous_residual):
+            if positions_finite(x, e, sub.n, sub.lane, sub.lanes) == 0 or not (residual < previous_residual):
                 # no improvement (or float32 breakdown of a near-singular system): back to the kept iterate
                 restore_iterate(x, scratch, sub)
                 residual = previous_residual
@@ -1020,13 +1153,14 @@ def take_step(
         if newton > 0 and residual > 0.5 * previous_residual:
             break  # not converging fast enough: splitting does better
         previous_residual = residual
-    if positions_finite(x, e, sub.n) == 0:
+    if positions_finite(x, e, sub.n, sub.lane, sub.lanes) == 0:
         return 1.0e30  # a non-finite first iterate (float32 breakdown) is a failed step: split it
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         v[e, p] = (x[e, p] - scratch.x_start[e, p]) * sub.inv_dt
     # keep the multipliers as forces for the next step's warm start
-    for i in range(sub.n - 1):
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         scratch.mu[e, i] = scratch.lam[e, i] * sub.inv_dt2
+    lane_barrier(sub.lanes)
     return residual
 
 
@@ -1034,21 +1168,22 @@ def take_step(
 def reject_step(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), scratch: StepScratch, sub: Substep):
     """Return to the substep's start; the rejected step's multipliers are no warm start."""
     e = sub.e
-    for p in range(sub.n):
+    for p in range(sub.lane, sub.n, sub.lanes):
         x[e, p] = scratch.x_start[e, p]
         v[e, p] = scratch.v_start[e, p]
-    for i in range(sub.n - 1):
+    for i in range(sub.lane, sub.n - 1, sub.lanes):
         scratch.mu[e, i] = wp.vec3(0.0)
+    lane_barrier(sub.lanes)
 
 
 @wp.func
-def longest_segment(x: wp.array2d(dtype=wp.vec3), e: int, n: int) -> float:
+def longest_segment(x: wp.array2d(dtype=wp.vec3), e: int, n: int, lane: int, lanes: int) -> float:
     """Length of the longest segment [m]."""
     worst = float(0.0)  # squared
-    for i in range(n - 1):
+    for i in range(lane, n - 1, lanes):
         seg = x[e, i + 1] - x[e, i]
         worst = wp.max(worst, wp.dot(seg, seg))
-    return wp.sqrt(worst)
+    return wp.sqrt(lanes_max(worst, lanes))
 
 
 @wp.kernel
@@ -1061,8 +1196,9 @@ def simulate_frames(
     substeps: int,
     dt: float,  # nominal substep [s]
     n: int,
+    lanes: int,  # threads per rope: thread tid is lane tid % lanes of rope tid // lanes
     env_offset: int,
-    env_stride: int,  # a thread advances envs tid + env_offset, + env_stride, ... below env_end
+    env_stride: int,  # a rope's threads advance envs tid // lanes + env_offset, + env_stride, ... below env_end
     env_end: int,
     x: wp.array2d(dtype=wp.vec3),  # [env, particle] positions [m], updated in place
     v: wp.array2d(dtype=wp.vec3),  # velocities [m/s], updated in place
@@ -1073,8 +1209,13 @@ def simulate_frames(
     splits: wp.array(dtype=int),  # substeps that had to be split (a health statistic)
     solves: wp.array(dtype=int),  # exact solves taken (active-set passes included)
 ):
-    e = wp.tid() + env_offset
+    tid = wp.tid()
+    lane = tid % lanes
+    e = tid // lanes + env_offset
     while e < env_end:
+        # what steers the control flow is the same on every lane of a rope (reduced values), so
+        # the lanes stay together through every barrier; lane 0 writes the rope's statistics
+        rope_diverged = diverged[e]
         rest_length = model.rest_length[e]
         ring = load_ring(model, e)
         tolerance = RESIDUAL_TOLERANCE * rest_length
@@ -1087,28 +1228,41 @@ def simulate_frames(
                 # retaken as two halves. Statics never split, so the static shape is unaffected.
                 split = wp.max(split // 2, 1)
                 k = int(0)
-                while k < split and diverged[e] == 0:
+                while k < split and rope_diverged == 0:
                     h = dt / float(split)
                     alpha = (float(s) + float(k + 1) / float(split)) / float(substeps)
                     sub = substep_constants(
-                        model, e, n, gripper_pose(gripper, e, frame, alpha), h, int(split >= MAX_SPLIT)
+                        model,
+                        e,
+                        lane,
+                        lanes,
+                        n,
+                        gripper_pose(gripper, e, frame, alpha),
+                        h,
+                        int(split >= MAX_SPLIT),
                     )
                     residual = take_step(x, v, scratch, ring, sub, solves)
                     if residual > tolerance and split < MAX_SPLIT:
                         reject_step(x, v, scratch, sub)
                         split = split * 2
                         k = k * 2
-                        splits[e] = splits[e] + 1
+                        if lane == 0:
+                            splits[e] = splits[e] + 1
                     else:
                         k = k + 1
-                        max_stretch[e] = wp.max(max_stretch[e], longest_segment(x, e, n) / rest_length)
-                        if positions_finite(x, e, n) == 0:
-                            diverged[e] = 1
+                        stretch = longest_segment(x, e, n, lane, lanes) / rest_length
+                        if lane == 0:
+                            max_stretch[e] = wp.max(max_stretch[e], stretch)
+                        if positions_finite(x, e, n, lane, lanes) == 0:
+                            rope_diverged = 1
+                            if lane == 0:
+                                diverged[e] = 1
             if record_every > 0:
                 done = frame + 1
                 if done % record_every == 0:
                     kk = done // record_every - 1
                     if kk < record.shape[1]:
-                        for p in range(n):
+                        for p in range(lane, n, lanes):
                             record[e, kk, p] = x[e, p]
+        lane_barrier(lanes)  # the next environment's lanes start together
         e = e + env_stride

@@ -34,6 +34,8 @@ def _solve_once(
 ):
     sub = K.Substep()  # what build_jacobian and solve_constraints read of it
     sub.e = wp.tid()
+    sub.lane = 0  # one thread per rope
+    sub.lanes = 1
     sub.n = n
     sub.g = g
     sub.clamped = clamped
@@ -214,3 +216,40 @@ def test_small_cuda_launches_are_spread_over_every_multiprocessor():
         256,
     ]
     assert spread_block_dim(1024, 0) == 256  # a device that reports no multiprocessors keeps the default
+
+
+def test_a_rope_gets_more_cuda_lanes_while_the_batch_leaves_threads_idle():
+    """``auto_lanes``: on 132 multiprocessors (33,792 resident threads) a lone rope and 1,024 ropes
+    get a warp each, 8,192 ropes 4 lanes (the H200's best), 32,768 keep one; a lane count that is
+    not a power of two, or several lanes on the CPU, is refused with the fix in the message."""
+    from sim.rope_sim import BatchedRopeSim, auto_lanes
+
+    assert [auto_lanes(e, 132) for e in (1, 64, 1024, 1056, 4096, 8192, 16384, 16897, 32768)] == [
+        32,
+        32,
+        32,
+        32,
+        8,
+        4,
+        2,
+        1,
+        1,
+    ]
+    assert auto_lanes(4, 0) == 32  # a device that reports no multiprocessors still gets a valid count
+    assert BatchedRopeSim(2, 12, device="cpu").lanes == 1
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        BatchedRopeSim(2, 12, device="cpu", lanes=4)
+    with pytest.raises(ValueError, match="choose one of"):
+        BatchedRopeSim(2, 12, device="cpu", lanes=3)
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="lanes > 1 run only on CUDA")
+def test_several_cuda_lanes_give_the_rollouts_of_one_lane():
+    """Where a GPU is present: 32 and 4 lanes per rope reproduce one lane's insertion rollouts bit for
+    bit (the kernel's reductions are exact and its sums keep their order)."""
+    from sim.benchmark import bench_rollouts
+
+    for lanes in (32, 4):
+        result = bench_rollouts(16, device="cuda:0", repeats=1, workload="insertion", lanes=lanes)
+        assert result.lanes == lanes
+        assert result.one_lane_identical_envs == 16, result.one_lane_deviation_m

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from workbench.cli._shared import command, delegated, group, print_json_or_table
@@ -62,8 +63,18 @@ def add_arguments_sim(b) -> None:
         "--resident",
         type=int,
         default=None,
-        help="threads per launch, each advancing several environments in turn (default: one per "
-        "environment; for measurement: on an H100 fewer ropes in flight gave fewer rollouts/s)",
+        help="ropes in flight per launch, each advancing several environments in turn (default: "
+        "every environment; for measurement: on an H100 fewer ropes in flight gave fewer rollouts/s)",
+    )
+    b.add_argument(
+        "--lanes",
+        type=_lanes,
+        default=None,
+        metavar="{auto,1,2,4,8,16,32}",
+        help="CUDA threads per rope (default auto: sim.rope_sim.auto_lanes, as every CUDA simulation "
+        "uses; the CPU always runs 1): a rope's particles and blocks are split among them, its "
+        "Cholesky runs on one; with more than one, the same rollouts are also run with one lane "
+        "and the largest difference is reported",
     )
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -89,16 +100,19 @@ def run_sim(args) -> int:
                 workload=args.workload,
                 block_dim=args.block_dim,
                 resident_envs=args.resident,
+                lanes=args.lanes if wp.get_device(device[0]).is_cuda else 1,
             ).as_dict()
         )
     lines = [
         f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s} "
-        f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s} {'diverged':>8s}"
+        f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s} {'diverged':>8s} {'lanes':>5s} "
+        f"{'vs 1 lane [m]':>13s}"
     ]
     lines += [
         f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
         f"{r['max_stretch_ratio']:11.4f} {r['solves_per_substep']:10.2f} {r['splits_per_substep']:10.3f} "
-        f"{r['us_per_solve']:8.1f} {r['diverged']:8d}"
+        f"{r['us_per_solve']:8.1f} {r['diverged']:8d} {r['lanes']:5d} "
+        f"{'-' if r['one_lane_deviation_m'] is None else format(r['one_lane_deviation_m'], '.2e'):>13s}"
         for r in results
     ]
     rollout = {"standard": "standard_insertion 3 s", "insertion": "DLOInsertionEnv random actions 4 s"}
@@ -124,6 +138,15 @@ def run_bridge(args) -> int:
     return int(bench.main(argv) or 0)
 
 
+def _lanes(text: str) -> int | None:
+    """--lanes: auto (None) or a power of two up to 32."""
+    if text == "auto":
+        return None
+    if text not in ("1", "2", "4", "8", "16", "32"):
+        raise argparse.ArgumentTypeError(f"{text!r}: choose auto or one of 1, 2, 4, 8, 16, 32")
+    return int(text)
+
+
 # ---- dlo bench search -------------------------------------------------------------------------
 def add_arguments_search(bs) -> None:
     bs.add_argument("--scenes", type=int, default=16, help="decisions to time (default 16)")
@@ -131,6 +154,13 @@ def add_arguments_search(bs) -> None:
     bs.add_argument("--theta", choices=["fix", "rand"], default="rand")
     bs.add_argument("--model", default=None, help="policy trained with f (default: the workbench's shipped one)")
     bs.add_argument("--device", default=None, help="Warp device of the twins' rollouts (default cpu; cuda:0)")
+    bs.add_argument(
+        "--lanes",
+        type=_lanes,
+        default=None,
+        metavar="{auto,1,2,4,8,16,32}",
+        help="CUDA threads per twin rope (default auto; more than 1 needs a CUDA --device)",
+    )
     bs.add_argument("--budget-s", type=float, default=None, help="time budget per decision [s] (default none)")
     bs.add_argument("--no-plan-check", action="store_true", help="skip the bridge's planner (times the search only)")
     bs.add_argument("--json", action="store_true", help="print one JSON object")
@@ -142,6 +172,9 @@ def run_search(args) -> int:
     from models.twin_search import bench
 
     wp.config.quiet = True
+    if (args.lanes or 1) > 1 and not wp.get_device(args.device or "cpu").is_cuda:
+        print(f"dlo bench search: error: --lanes {args.lanes} needs a CUDA --device (e.g. cuda:0)", file=sys.stderr)
+        return 2
     plannable = None
     if not args.no_plan_check:  # Pinocchio only when the arm's planner is asked for
         from workbench.policy_reach import arm_plannable
@@ -158,6 +191,7 @@ def run_search(args) -> int:
             device=args.device,
             plannable=plannable,
             time_budget_s=args.budget_s,
+            lanes=args.lanes,
         )
     except LibraryError as exc:  # the shipped search library is unusable: say so, no traceback
         print(f"dlo bench search: error: {exc}", file=sys.stderr)
