@@ -17,6 +17,7 @@ Imports sim and models, never workbench.
 from __future__ import annotations
 
 import pathlib
+import time
 
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
@@ -201,10 +202,16 @@ class InsertionVecEnv(VecEnv):
         seed: int = 0,
         reset_options: dict | None = None,
         layout: str = "arm",
+        device: str | None = None,
     ):
+        """``device``: the Warp device that simulates the scenes (default the CPU)."""
         task, provider = make_task(theta, flex)
-        self.env = DLOInsertionEnv(num_envs, task=task, primitive=layout_config(layout), flexibility_fn=provider)
+        self.env = DLOInsertionEnv(
+            num_envs, task=task, primitive=layout_config(layout), flexibility_fn=provider, device=device
+        )
         super().__init__(num_envs, self.env.observation_space, self.env.action_space)
+        self.step_seconds = 0.0
+        """Wall time spent in ``step_wait`` (the batched rollout and the next batch's scenes) [s]."""
         self._seed = seed
         self._reset_options = reset_options
         self._actions = None
@@ -226,11 +233,13 @@ class InsertionVecEnv(VecEnv):
         self._actions = np.asarray(actions)
 
     def step_wait(self):
+        t0 = time.perf_counter()
         rewards, infos = self.env.step_batch(self._actions)
         for info, obs in zip(infos, self._obs):
             info["terminal_observation"] = obs
             info["TimeLimit.truncated"] = False
         self._obs = self.env.reset_batch(options=self._reset_options)
+        self.step_seconds += time.perf_counter() - t0
         return self._obs, rewards.astype(np.float32), np.ones(self.num_envs, dtype=bool), infos
 
     def close(self):

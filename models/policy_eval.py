@@ -60,15 +60,16 @@ def evaluate(
     angle_range_rad=None,
     layout: str = "arm",
     on_step=None,
+    device: str | None = None,
 ) -> dict:
     """Success rate and the paper's average distance [cm] over ``episodes`` fresh scenes.
 
     ``model`` has SB3's ``predict``; ``policy(obs, env) -> actions`` overrides it (the visual
     baselines read the env's scenes, as a camera would see them); ``on_step(infos) -> infos`` sees
-    (and may amend) each batch's outcomes.
+    (and may amend) each batch's outcomes; ``device``: the Warp device of the rollouts.
     """
     successes, distances, _ = _run_episodes(
-        model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout, on_step
+        model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout, on_step, device
     )
     return {
         "success_rate": float(np.mean(successes)),
@@ -78,10 +79,21 @@ def evaluate(
 
 
 def _run_episodes(
-    model, theta, flex, episodes, seed, ring_radius_m, num_envs, policy, angle_range_rad, layout, on_step=None
+    model,
+    theta,
+    flex,
+    episodes,
+    seed,
+    ring_radius_m,
+    num_envs,
+    policy,
+    angle_range_rad,
+    layout,
+    on_step=None,
+    device=None,
 ):
     """Success, distance [cm] and material of each of ``episodes`` fresh scenes."""
-    venv = _eval_venv(theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range_rad, layout)
+    venv = _eval_venv(theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range_rad, layout, device)
     obs = venv.reset()
     successes, distances, materials = [], [], []
     while len(successes) < episodes:
@@ -145,7 +157,9 @@ def twin_search_evaluator(model, seed: int, layout: str = "arm", plannable=None,
     return searcher, searcher.on_step
 
 
-def _eval_venv(theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range_rad, layout) -> InsertionVecEnv:
+def _eval_venv(
+    theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range_rad, layout, device=None
+) -> InsertionVecEnv:
     """The venv whose seeded stream draws an evaluation's scenes, a batch at a time."""
     options = {}
     if ring_radius_m is not None:
@@ -153,7 +167,7 @@ def _eval_venv(theta, flex, episodes, seed, ring_radius_m, num_envs, angle_range
     if angle_range_rad is not None:
         options["ring_angle_range_rad"] = tuple(angle_range_rad)
     return InsertionVecEnv(
-        min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None, layout=layout
+        min(num_envs, episodes), theta, flex, seed=seed, reset_options=options or None, layout=layout, device=device
     )
 
 

@@ -67,6 +67,12 @@ class TrainConfig:
     gradient steps and 39 % after them. A linear decay to zero (rl-zoo's ``lin_`` schedules) lets
     the last updates settle the policy instead of throwing it."""
 
+    device: str = "cpu"
+    """Where the run computes: the Warp device that simulates its scenes (training and validation)
+    and the torch device of SB3's networks, "cpu" or "cuda:N". The algorithm and budget are the
+    same on either; float rounding differs, so runs are comparable in distribution, not bit for
+    bit."""
+
     def __post_init__(self):
         self.flex = Flexibility.parse(self.flex)
 
@@ -91,9 +97,12 @@ def train(config: TrainConfig, progress=None) -> dict:
         raise ValueError(
             f"flex = {config.flex.record_word!r}: train with 'true' or 'none' (Random f evaluates a 'true' policy)"
         )
+    check_device(config.device)
     out = pathlib.Path(config.out_dir) / config.run_name()
     out.mkdir(parents=True, exist_ok=True)
-    venv = InsertionVecEnv(config.num_envs, config.theta, config.flex, seed=config.seed, layout=config.layout)
+    venv = InsertionVecEnv(
+        config.num_envs, config.theta, config.flex, seed=config.seed, layout=config.layout, device=config.device
+    )
     model = SAC(
         "MlpPolicy",
         venv,
@@ -103,8 +112,10 @@ def train(config: TrainConfig, progress=None) -> dict:
         gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
         ent_coef=f"auto_{config.initial_entropy_coefficient}",
         learning_rate=_learning_rate_schedule(config),
+        device=config.device,
     )
     history = []
+    evaluation_s = [0.0]
 
     class EvalCallback(BaseCallback):
         """Periodic evaluation at the paper's 1 cm ring radius, logged to TensorBoard."""
@@ -127,6 +138,7 @@ def train(config: TrainConfig, progress=None) -> dict:
                 self.logger.record("train/avg_distance_cm", float(np.mean([i["avg_distance_cm"] for i in infos])))
             if episodes >= self.next_eval:
                 self.next_eval += config.eval_every_episodes
+                t_eval = time.time()
                 r = evaluate(
                     self.model,
                     config.theta,
@@ -134,7 +146,9 @@ def train(config: TrainConfig, progress=None) -> dict:
                     config.eval_episodes,
                     seed=VALIDATION_SEED,
                     layout=config.layout,
+                    device=config.device,
                 )
+                evaluation_s[0] += time.time() - t_eval
                 r["episodes_trained"] = episodes
                 history.append(r)
                 self.logger.record("eval/success_rate", r["success_rate"])
@@ -147,20 +161,47 @@ def train(config: TrainConfig, progress=None) -> dict:
     model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
     model.save(out / "final")
     wall_s = time.time() - t0
+    time_s = {  # where the run's wall time went
+        "simulation": venv.step_seconds,
+        "evaluation": evaluation_s[0],
+        "gradient_steps_and_rest": max(0.0, wall_s - venv.step_seconds - evaluation_s[0]),
+    }
     (out / "history.json").write_text(
-        json.dumps({"config": config.record(), "history": history, "wall_s": wall_s}, indent=1)
+        json.dumps({"config": config.record(), "history": history, "wall_s": wall_s, "time_s": time_s}, indent=1)
     )
     plot_curve(
         history,
         out / "training_curve.png",
         f"{config.layout} layout, theta {config.theta}, flex {config.flex.record_word}",
     )
-    result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "model": model}
+    result = {"out_dir": str(out), "history": history, "wall_s": wall_s, "time_s": time_s, "model": model}
     if history:  # the checkpoint best_checkpoint(out) would read back from history.json
         best = best_entry(history)
         shutil.copyfile(out / f"checkpoint_{best['episodes_trained']}.zip", out / "best.zip")
         result["best_episodes"] = best["episodes_trained"]
     return result
+
+
+def check_device(device: str) -> None:
+    """Refuse a device this machine cannot run before any work, with the fix in the message."""
+    if device == "cpu":
+        return
+    if not device.startswith("cuda"):
+        raise ValueError(f"device = {device!r}: choose 'cpu' or 'cuda:N'")
+    import torch
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    if not (torch.cuda.is_available() and wp.is_cuda_available()):
+        raise ValueError(
+            f"device = {device!r}, but this machine has no CUDA GPU that both torch "
+            f"({'sees one' if torch.cuda.is_available() else 'sees none'}) and Warp "
+            f"({'sees one' if wp.is_cuda_available() else 'sees none'}) can use: train with --device cpu"
+        )
+    index = int(device.split(":")[1]) if ":" in device else 0
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"device = {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
 def best_checkpoint(run_dir) -> tuple[pathlib.Path, dict]:

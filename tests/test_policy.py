@@ -54,7 +54,13 @@ def test_tiny_training_run_writes_model_curve_and_history(tmp_path):
     )
     out = pathlib.Path(result["out_dir"])
     assert (out / "final.zip").is_file() and (out / "training_curve.png").is_file()
-    history = json.loads((out / "history.json").read_text())["history"]
+    record = json.loads((out / "history.json").read_text())
+    history = record["history"]
+    # where the time went: the batched rollouts, the validations, and SB3's updates
+    assert record["config"]["device"] == "cpu"
+    spent = record["time_s"]
+    assert spent["simulation"] > 0.0 and spent["evaluation"] > 0.0 and spent["gradient_steps_and_rest"] > 0.0
+    assert sum(spent.values()) == pytest.approx(record["wall_s"], rel=1e-6)
     assert [h["episodes_trained"] for h in history] == [64, 128]
     assert all(0.0 <= h["success_rate"] <= 1.0 for h in history)
     assert any(p.name.startswith("events") for p in (out / "tb").rglob("*"))
@@ -291,3 +297,19 @@ def test_policy_eval_by_flex_needs_one_model_and_positive_bins(extra, capsys):
 
     assert main(["policy", "eval", "--theta", "rand", "--episodes", "4", *extra]) == 2
     assert "--by-flex BINS needs BINS >= 1" in capsys.readouterr().err
+
+
+def test_a_device_the_machine_lacks_is_refused_before_any_work(tmp_path):
+    """`dlo policy train --device` / `dlo reproduce --device`: a GPU that is not there, or a device
+    name that is none, stops the command at once with the fix in the message (nothing written)."""
+    import warp as wp
+
+    from models.policy_train import check_device
+
+    check_device("cpu")
+    with pytest.raises(ValueError, match="choose 'cpu' or 'cuda:N'"):
+        check_device("tpu:0")
+    if not wp.is_cuda_available():
+        with pytest.raises(ValueError, match="train with --device cpu"):
+            train(TrainConfig(episodes=16, num_envs=8, out_dir=str(tmp_path), device="cuda:0"))
+        assert not any(tmp_path.iterdir())

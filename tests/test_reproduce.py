@@ -48,3 +48,24 @@ def test_quick_reproduction_writes_both_tables_figures_and_policies(tmp_path, la
     assert len(list((out / "policy").glob(f"sac_{layout}_*/training_curve.png"))) == 4
     angles = json.loads((out / "policy_angles.json").read_text())["rows"]
     assert {r["angle_range"] for r in angles} == {"low", "mid", "high"}
+
+
+def test_the_device_reaches_every_training_command_and_a_missing_gpu_stops_at_once(tmp_path, capsys):
+    """`dlo reproduce --device cuda:0` trains every SAC run with `dlo policy train --device cuda:0`;
+    without the flag the commands name no device (the CPU default). On a machine without a GPU the
+    command stops before its first stage, with the fix in the message."""
+    import pathlib
+
+    import warp as wp
+
+    from models.policy_train import TrainConfig
+    from workbench.cli import main as dlo
+    from workbench.cli.reproduce import _train_command
+
+    cmd = _train_command(TrainConfig(device="cuda:0"), {"seed", "device"}, pathlib.Path("p.pt"))
+    assert cmd[cmd.index("--device") + 1] == "cuda:0"
+    assert "--device" not in _train_command(TrainConfig(), {"seed"}, pathlib.Path("p.pt"))
+    if not wp.is_cuda_available():
+        assert dlo(["reproduce", "--quick", "--device", "cuda:0", "--out", str(tmp_path / "r")]) == 2
+        assert "train with --device cpu" in capsys.readouterr().err
+        assert not (tmp_path / "r").exists()

@@ -91,6 +91,7 @@ TRAIN_FLAGS = (
     ("--eval-every", "eval_every_episodes", "episodes between evaluations"),
     ("--eval-episodes", "eval_episodes", None),
     ("--out", "out_dir", "output folder (model, TensorBoard logs, curve)"),
+    ("--device", "device", "cpu or cuda:N: simulates the scenes (Warp) and holds SB3's networks (torch) there"),
 )
 """`dlo policy train`'s flags for ``models.policy_train.TrainConfig`` fields: (flag, field, help); each
 default and type is the field's, so the flags carry no numbers of their own."""
@@ -193,6 +194,11 @@ def run_train(args) -> int:
                 f"{h['episodes_trained']:7d} episodes: success {100 * h['success_rate']:5.1f} %, "
                 f"avg. distance {h['avg_distance_cm']:6.2f} cm"
             )
+        t = result["time_s"]
+        print(
+            f"{result['wall_s']:.1f} s on {config.device}: simulation {t['simulation']:.1f} s, validation "
+            f"{t['evaluation']:.1f} s, gradient steps and the rest {t['gradient_steps_and_rest']:.1f} s"
+        )
         print(f"model, logs and training_curve.png in {result['out_dir']}")
     return 0
 

@@ -65,6 +65,7 @@ REPORTED_SAC = {
     "num_envs": "envs",
     "eval_every_episodes": "eval_every",
     "eval_episodes": "train_eval_episodes",
+    "device": "sac_device",
 }
 """The report's names of the SAC budget's TrainConfig fields."""
 
@@ -83,6 +84,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
     p.add_argument("--episodes", type=int, default=None, help="override the SAC training episodes per run")
+    p.add_argument(
+        "--device",
+        default=None,
+        help="cpu or cuda:N for the SAC runs: each simulates its scenes and holds its networks there "
+        "(`dlo policy train --device`; default cpu)",
+    )
     p.add_argument(
         "--parallel",
         type=int,
@@ -212,11 +219,16 @@ def _train_command(config, sets, export: pathlib.Path) -> list[str]:
 
 
 def run(args) -> int:
-    from models.policy_train import TrainConfig
+    from models.policy_train import TrainConfig, check_device
 
     budget = QUICK if args.quick else FULL
-    sac_budget = {**budget["sac"], **({"episodes": args.episodes} if args.episodes else {})}
+    sac_budget = {
+        **budget["sac"],
+        **({"episodes": args.episodes} if args.episodes else {}),
+        **({"device": args.device} if args.device else {}),
+    }
     sac = TrainConfig(**sac_budget)
+    check_device(sac.device)  # a missing GPU fails now, not in every training run
     default_out = "runs/reproduce-quick" if args.quick else "runs/reproduce"
     out = pathlib.Path(args.out or (default_out if args.layout == "arm" else f"{default_out}-{args.layout}"))
     cluster = connect_from_args(args, "reproduce")  # before any stage: a missing Ray fails at once
