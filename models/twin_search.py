@@ -56,6 +56,7 @@ binding time budget makes the result depend on the machine's speed, as it must).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -415,6 +416,9 @@ class _Scene:
         self.verified: list[int] = []
         self.plan_ok: dict[int, bool] = {}
         """Candidate -> whether ``plannable`` accepted it (each is asked once)."""
+        self.plan_ahead: dict[int, bool] = {}
+        """Candidate -> ``plannable``'s answer computed ahead (``TwinSearch._ask_ahead``), not yet
+        asked for: it counts as a question only when ``_plans`` takes it."""
         self.plan_cap = cfg.max_plan_checks
         """Most ``plannable`` questions for this scene (each deepen round adds deepen_plan_checks)."""
 
@@ -466,6 +470,8 @@ class TwinSearch:
             raise ValueError("twin search starts from a policy trained with f (Ours w/ f); this one takes no f")
         self.policy, self.cfg, self.uncertainty, self.layout = policy, config, uncertainty, layout
         self.plannable = plannable
+        self._ahead = None  # (scene, candidate, future) of the plan check running beside the screen
+        self._ahead_pool: concurrent.futures.ThreadPoolExecutor | None = None
         execution = layout_config(layout) if execution is None else execution
         if execution.layout != layout:
             raise ValueError(f"execution is a {execution.layout!r}-layout primitive, the search's layout is {layout!r}")
@@ -529,6 +535,12 @@ class TwinSearch:
     ) -> list[Decision]:
         """``decide`` for many scenes at once (their rollouts share batched simulations); scene k's
         result depends only on its knowledge and seeds[k], not on the others in the batch."""
+        try:
+            return self._decide_batch(knows, seeds, time_budget_s, progress, cancelled)
+        finally:
+            self._settle_ahead()
+
+    def _decide_batch(self, knows, seeds, time_budget_s, progress, cancelled) -> list[Decision]:
         t0 = time.perf_counter()
         cfg = self.cfg
         scenes = [_Scene(k, s, cfg, self.uncertainty) for k, s in zip(knows, seeds)]
@@ -568,6 +580,8 @@ class TwinSearch:
 
         if cancelled is not None and cancelled():
             raise SearchCancelled("twin search cancelled")
+        if len(scenes) == 1:  # one decision waits for its screen: check the policy's action meanwhile
+            self._ask_ahead(scenes[0], 0)
         run([(sc, 0, k) for sc in scenes for k in range(cfg.screen_twins)])
         for sc in scenes:
             sc.stages = ["screen"]
@@ -696,9 +710,36 @@ class TwinSearch:
         return sorted(range(len(sc.actions)), key=key, reverse=True)
 
     def _plans(self, sc: _Scene, c: int) -> bool:
+        self._settle_ahead()  # plannable is never asked twice at once
         if c not in sc.plan_ok:
-            sc.plan_ok[c] = True if self.plannable is None else bool(self.plannable(sc.know, sc.actions[c]))
+            if c in sc.plan_ahead:
+                sc.plan_ok[c] = sc.plan_ahead.pop(c)
+            else:
+                sc.plan_ok[c] = True if self.plannable is None else bool(self.plannable(sc.know, sc.actions[c]))
         return sc.plan_ok[c]
+
+    def _ask_ahead(self, sc: _Scene, c: int) -> None:
+        """Start ``plannable`` on candidate c in a worker thread while the screen's rollouts run.
+        Why: a single decision's median is its screen followed by this one plan check; on a GPU the
+        rollouts leave the CPU idle, so the two overlap (the answer is the same, and it counts as a
+        question only when ``_plans`` takes it, so the search's choices do not change)."""
+        if self.plannable is None or c in sc.plan_ok:
+            return
+        if self._ahead_pool is None:
+            self._ahead_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan-ahead")
+        self._ahead = (sc, c, self._ahead_pool.submit(self.plannable, sc.know, sc.actions[c]))
+
+    def _settle_ahead(self) -> None:
+        """Wait for the plan check running ahead, if any, and keep its answer for its candidate (an
+        error surfaces when that candidate is asked, as it would have without the head start)."""
+        if self._ahead is None:
+            return
+        sc, c, future = self._ahead
+        self._ahead = None
+        try:
+            sc.plan_ahead[c] = bool(future.result())
+        except Exception:  # asked again, synchronously, by _plans: the error surfaces there
+            pass
 
     def _decide(self, sc: _Scene, fresh: list[int], seconds: float) -> Decision:
         cfg = self.cfg

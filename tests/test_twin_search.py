@@ -213,3 +213,32 @@ def test_a_refused_best_candidate_gives_way_to_the_next_plannable(policy):
     assert d.action is not None and key(d.action) not in refused and d.plan_refusals >= 1
     nothing = TwinSearch(policy, SMALL, plannable=lambda k, a: False).decide(know, seed=3)
     assert nothing.action is None and nothing.source == "none"
+
+
+def test_the_policy_actions_plan_check_runs_beside_the_screen_and_changes_no_choice(policy):
+    """A single decision asks ``plannable`` about the policy's action in a worker thread while the
+    screen's rollouts run (on a GPU they leave the CPU idle); the decision, its plan checks and the
+    questions the planner sees are those of asking afterwards, and no two questions overlap."""
+    import threading
+
+    know = knowledge(theta=2.0, ei=2e-7, rho=1e-3)
+    calls, running, overlapped = [], [0], [False]
+
+    def plannable(k, action):
+        running[0] += 1
+        overlapped[0] |= running[0] > 1
+        calls.append((threading.current_thread().name, tuple(np.round(action, 6))))
+        time.sleep(0.05)
+        running[0] -= 1
+        return bool(action[0] < 0.9)
+
+    ahead = TwinSearch(policy, SMALL, plannable=plannable).decide(know, seed=3)
+    threads = [name for name, _ in calls]
+    asked_ahead = list(calls)
+    calls.clear()
+    search = TwinSearch(policy, SMALL, plannable=plannable)
+    search._ask_ahead = lambda sc, c: None  # the same search, every question asked in turn
+    in_turn = search.decide(know, seed=3)
+    assert threads[0].startswith("plan-ahead") and not overlapped[0]
+    assert sorted(a for _, a in asked_ahead) == sorted(a for _, a in calls)
+    assert np.array_equal(ahead.action, in_turn.action) and ahead.plan_checks == in_turn.plan_checks
