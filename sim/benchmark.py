@@ -52,11 +52,15 @@ class BenchResult:
     """Ropes in flight per launch when fewer than the environments (None: every environment)."""
     lanes: int = 1
     """CUDA threads per rope."""
-    one_lane_deviation_m: float | None = None
-    """With several lanes: the largest distance of a final particle from the same rollout run
-    with one lane per rope on the same device [m] (None with one lane)."""
-    one_lane_identical_envs: int | None = None
-    """With several lanes: environments whose final positions are bit for bit those of one lane."""
+    max_registers: int | None = None
+    """Registers per CUDA thread at most (None: the compiler's choice)."""
+    reference_deviation_m: float | None = None
+    """With several lanes or a register cap: the largest distance of a final particle from the
+    same rollout run with one lane per rope and the default kernel on the same device [m] (None
+    when this is that configuration)."""
+    reference_identical_envs: int | None = None
+    """With several lanes or a register cap: environments whose final positions are bit for bit
+    those of the reference."""
     diverged_env_ids: list[int] = dataclasses.field(default_factory=list)
     """The first 16 diverged environments: with the workload's seed they reproduce on any device."""
 
@@ -130,15 +134,19 @@ def bench_rollouts(
     block_dim: int | None = None,
     resident_envs: int | None = None,
     lanes: int | None = None,
+    max_registers: int | None = None,
 ) -> BenchResult:
     """``block_dim``: CUDA threads per block (None: ``spread_block_dim``; ignored on the CPU);
     ``resident_envs``: ropes in flight per launch, each advancing several environments in turn
-    (None: every environment); ``lanes``: CUDA threads per rope (None: ``auto_lanes`` on CUDA)."""
+    (None: every environment); ``lanes``: CUDA threads per rope (None: ``auto_lanes`` on CUDA);
+    ``max_registers``: registers per CUDA thread at most (None: the compiler's choice)."""
     sim, start, trajectory = make_workload(workload, envs, device, threads, lanes)
     if block_dim is not None and sim.device.is_cuda:
         sim.block_dim = int(block_dim)
     if resident_envs is not None:
         sim.resident_envs = int(resident_envs)
+    if max_registers is not None:
+        sim.max_registers = int(max_registers)
     frames = trajectory.shape[-2] - 1
     sim.set_positions(start)
     sim.simulate(trajectory, on_divergence="report")  # compile and warm up
@@ -153,7 +161,7 @@ def bench_rollouts(
         wp.synchronize_device(sim.device)
         best = min(best, time.perf_counter() - t0)
     deviation, identical = None, None
-    if sim.lanes > 1:  # the same rollouts with one lane per rope: several lanes must not change them
+    if sim.lanes > 1 or sim.max_registers is not None:  # neither may change the rollouts
         reference, _, _ = make_workload(workload, envs, device, threads, 1)
         reference.set_positions(start)
         expected = reference.simulate(trajectory, on_divergence="report").positions_m
@@ -179,7 +187,8 @@ def bench_rollouts(
         block_dim=sim.launch_block_dim(sim.launch_threads(envs)),
         resident_envs=sim.resident_envs,
         lanes=sim.lanes,
-        one_lane_deviation_m=deviation,
-        one_lane_identical_envs=identical,
+        max_registers=sim.max_registers,
+        reference_deviation_m=deviation,
+        reference_identical_envs=identical,
         diverged_env_ids=np.flatnonzero(result.diverged)[:16].tolist(),
     )

@@ -238,6 +238,9 @@ class BatchedRopeSim:
         self.block_dim: int | None = None
         """CUDA threads per block of the launch, None for ``spread_block_dim`` (a benchmark knob,
         `dlo bench sim --block-dim`)."""
+        self.max_registers: int | None = None
+        """Registers per CUDA thread at most (``xpbd_kernels.simulate_frames_capped``), None for the
+        compiler's choice (a benchmark knob, `dlo bench sim --max-registers`)."""
         self.resident_envs: int | None = None
         """Ropes in flight in a launch (each ``lanes`` threads), None for every environment; fewer
         ropes each advance several environments one after another, with the same results (a benchmark knob, `dlo bench sim
@@ -453,8 +456,9 @@ class BatchedRopeSim:
     def _launch(self, gripper, record, record_every, frame_begin, frame_count, env_offset, env_count):
         ropes = self.launch_ropes(env_count)
         threads = ropes * self.lanes
+        kernel = K.simulate_frames if self.max_registers is None else K.simulate_frames_capped(self.max_registers)
         wp.launch(
-            K.simulate_frames,
+            kernel,
             dim=threads,
             inputs=[
                 self.model,

@@ -64,6 +64,8 @@ Imports nothing from models/ or workbench/.
 
 from __future__ import annotations
 
+import functools
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})  # forward-only physics
@@ -1266,3 +1268,19 @@ def simulate_frames(
                             record[e, kk, p] = x[e, p]
         lane_barrier(lanes)  # the next environment's lanes start together
         e = e + env_stride
+
+
+@functools.cache
+def simulate_frames_capped(max_registers: int) -> wp.Kernel:
+    """``simulate_frames`` compiled with at most ``max_registers`` registers per CUDA thread, its
+    spills going to shared memory first (a benchmark knob, `dlo bench sim --max-registers`; the CPU
+    ignores both). Why: the kernel takes 255 registers (sm_90), which holds a multiprocessor to
+    8 warps; a cap trades spills (ptxas: 128 registers spill about 0.5-11 KB per thread) for more
+    warps in flight. Its own module, so the default kernel is untouched."""
+    return wp.kernel(
+        simulate_frames.func,
+        name=f"simulate_frames_r{int(max_registers)}",
+        cuda_max_registers=int(max_registers),
+        enable_cuda_smem_spilling=True,
+        module="unique",
+    )

@@ -252,4 +252,4 @@ def test_several_cuda_lanes_give_the_rollouts_of_one_lane():
     for lanes in (32, 4):
         result = bench_rollouts(16, device="cuda:0", repeats=1, workload="insertion", lanes=lanes)
         assert result.lanes == lanes
-        assert result.one_lane_identical_envs == 16, result.one_lane_deviation_m
+        assert result.reference_identical_envs == 16, result.reference_deviation_m

@@ -76,6 +76,14 @@ def add_arguments_sim(b) -> None:
         "Cholesky runs on one; with more than one, the same rollouts are also run with one lane "
         "and the largest difference is reported",
     )
+    b.add_argument(
+        "--max-registers",
+        type=int,
+        default=None,
+        help="registers per CUDA thread at most (default: the compiler's, 255 on sm_90), spills to "
+        "shared memory first; for measurement: the rollouts are also run with the default kernel "
+        "and one lane, and the largest difference is reported",
+    )
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -101,18 +109,19 @@ def run_sim(args) -> int:
                 block_dim=args.block_dim,
                 resident_envs=args.resident,
                 lanes=args.lanes if wp.get_device(device[0]).is_cuda else 1,
+                max_registers=args.max_registers,
             ).as_dict()
         )
     lines = [
         f"{'device':8s} {'envs':>6s} {'rollouts/s':>11s} {'sim s/s':>9s} {'max stretch':>11s} "
         f"{'solves/sub':>10s} {'splits/sub':>10s} {'us/solve':>8s} {'diverged':>8s} {'lanes':>5s} "
-        f"{'vs 1 lane [m]':>13s}"
+        f"{'vs ref. [m]':>13s}"
     ]
     lines += [
         f"{r['device']:8s} {r['envs']:6d} {r['rollouts_per_s']:11.1f} {r['sim_seconds_per_s']:9.1f} "
         f"{r['max_stretch_ratio']:11.4f} {r['solves_per_substep']:10.2f} {r['splits_per_substep']:10.3f} "
         f"{r['us_per_solve']:8.1f} {r['diverged']:8d} {r['lanes']:5d} "
-        f"{'-' if r['one_lane_deviation_m'] is None else format(r['one_lane_deviation_m'], '.2e'):>13s}"
+        f"{'-' if r['reference_deviation_m'] is None else format(r['reference_deviation_m'], '.2e'):>13s}"
         for r in results
     ]
     rollout = {"standard": "standard_insertion 3 s", "insertion": "DLOInsertionEnv random actions 4 s"}
