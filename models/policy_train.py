@@ -115,7 +115,6 @@ def train(config: TrainConfig, progress=None) -> dict:
         device=config.device,
     )
     history = []
-    evaluation_s = [0.0]
 
     class EvalCallback(BaseCallback):
         """Periodic evaluation at the paper's 1 cm ring radius, logged to TensorBoard."""
@@ -123,6 +122,7 @@ def train(config: TrainConfig, progress=None) -> dict:
         def __init__(self):
             super().__init__()
             self.next_eval = config.eval_every_episodes
+            self.evaluation_s = 0.0  # wall time of the validations [s]
 
         def _on_step(self) -> bool:
             episodes = self.num_timesteps
@@ -148,7 +148,7 @@ def train(config: TrainConfig, progress=None) -> dict:
                     layout=config.layout,
                     device=config.device,
                 )
-                evaluation_s[0] += time.time() - t_eval
+                self.evaluation_s += time.time() - t_eval
                 r["episodes_trained"] = episodes
                 history.append(r)
                 self.logger.record("eval/success_rate", r["success_rate"])
@@ -158,13 +158,14 @@ def train(config: TrainConfig, progress=None) -> dict:
 
     (out / "best.zip").unlink(missing_ok=True)  # an earlier run's in a reused folder must not ship
     t0 = time.time()
-    model.learn(total_timesteps=config.episodes, callback=EvalCallback(), tb_log_name="sac")
+    callback = EvalCallback()
+    model.learn(total_timesteps=config.episodes, callback=callback, tb_log_name="sac")
     model.save(out / "final")
     wall_s = time.time() - t0
     time_s = {  # where the run's wall time went
         "simulation": venv.step_seconds,
-        "evaluation": evaluation_s[0],
-        "gradient_steps_and_rest": max(0.0, wall_s - venv.step_seconds - evaluation_s[0]),
+        "evaluation": callback.evaluation_s,
+        "gradient_steps_and_rest": max(0.0, wall_s - venv.step_seconds - callback.evaluation_s),
     }
     (out / "history.json").write_text(
         json.dumps({"config": config.record(), "history": history, "wall_s": wall_s, "time_s": time_s}, indent=1)

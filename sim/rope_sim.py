@@ -209,7 +209,6 @@ class BatchedRopeSim:
                 "or device='cuda:0'"
             )
         self.lanes = int(lanes)
-        self._env_minor = self.lanes == 1
         self.num_envs = int(num_envs)
         self.num_particles = int(num_particles)
         self.timing = timing
@@ -243,12 +242,19 @@ class BatchedRopeSim:
         compiler's choice (a benchmark knob, `dlo bench sim --max-registers`)."""
         self.resident_envs: int | None = None
         """Ropes in flight in a launch (each ``lanes`` threads), None for every environment; fewer
-        ropes each advance several environments one after another, with the same results (a benchmark knob, `dlo bench sim
-        --resident`). Measured on an H100, it only loses: 4,679-11,510 standard rollouts/s at 8,192
-        environments against 14,599 with every rope in flight (README, GPU)."""
+        ropes each advance several environments one after another, with the same results (a
+        benchmark knob, `dlo bench sim --resident`). Measured on an H100, it only loses: 4,679-11,510
+        standard rollouts/s at 8,192 environments against 14,599 with every rope in flight (README,
+        GPU)."""
         self._ring_wall = np.full(E, np.inf)
         self.set_material(RopeMaterial(1e-4, 1e-2))
         self.set_ring(None)
+
+    @property
+    def _env_minor(self) -> bool:
+        """Arrays with the environment axis fastest (``_alloc``): one thread per rope reads them
+        coalesced; a rope's lanes read its particles side by side instead."""
+        return self.lanes == 1
 
     @property
     def threads(self) -> int:

@@ -236,6 +236,10 @@ def test_a_rope_gets_more_cuda_lanes_while_the_batch_leaves_threads_idle():
         1,
     ]
     assert auto_lanes(4, 0) == 32  # a device that reports no multiprocessors still gets a valid count
+    from sim.rope_sim import LANE_CHOICES
+    from workbench.cli.bench import LANE_WORDS
+
+    assert LANE_WORDS[1:] == tuple(str(k) for k in LANE_CHOICES)  # `--lanes` offers what the simulator takes
     assert BatchedRopeSim(2, 12, device="cpu").lanes == 1
     with pytest.raises(ValueError, match="needs a CUDA device"):
         BatchedRopeSim(2, 12, device="cpu", lanes=4)

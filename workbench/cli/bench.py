@@ -7,6 +7,10 @@ import sys
 
 from workbench.cli._shared import command, delegated, group, print_json_or_table
 
+LANE_WORDS = ("auto", "1", "2", "4", "8", "16", "32")
+"""--lanes' values: auto, or ``sim.rope_sim.LANE_CHOICES`` (spelled here so that parsing the
+command line does not import Warp)."""
+
 SIM_HELP = "rollouts per second of the standard 3 s insertion primitive"
 SIM_DESCRIPTION = (
     "Time the standard 3 s insertion rollout (40-particle rope, the seven presets spread over the "
@@ -70,7 +74,7 @@ def add_arguments_sim(b) -> None:
         "--lanes",
         type=_lanes,
         default=None,
-        metavar="{auto,1,2,4,8,16,32}",
+        metavar="{" + ",".join(LANE_WORDS) + "}",
         help="CUDA threads per rope (default auto: sim.rope_sim.auto_lanes, as every CUDA simulation "
         "uses; the CPU always runs 1): a rope's particles and blocks are split among them, its "
         "Cholesky runs on one; with more than one, the same rollouts are also run with one lane "
@@ -149,11 +153,9 @@ def run_bridge(args) -> int:
 
 def _lanes(text: str) -> int | None:
     """--lanes: auto (None) or a power of two up to 32."""
-    if text == "auto":
-        return None
-    if text not in ("1", "2", "4", "8", "16", "32"):
-        raise argparse.ArgumentTypeError(f"{text!r}: choose auto or one of 1, 2, 4, 8, 16, 32")
-    return int(text)
+    if text not in LANE_WORDS:
+        raise argparse.ArgumentTypeError(f"{text!r}: choose one of {', '.join(LANE_WORDS)}")
+    return None if text == "auto" else int(text)
 
 
 # ---- dlo bench search -------------------------------------------------------------------------
@@ -167,7 +169,7 @@ def add_arguments_search(bs) -> None:
         "--lanes",
         type=_lanes,
         default=None,
-        metavar="{auto,1,2,4,8,16,32}",
+        metavar="{" + ",".join(LANE_WORDS) + "}",
         help="CUDA threads per twin rope (default auto; more than 1 needs a CUDA --device)",
     )
     bs.add_argument("--budget-s", type=float, default=None, help="time budget per decision [s] (default none)")
