@@ -8,6 +8,8 @@ The screenshot of a twin-search Suggest is kept in /tmp (the README's comes from
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from browser import free_port, screenshot_pixels, slider, wait_until, workbench_page
@@ -58,20 +60,36 @@ def choose(page, viewer, method: str) -> None:
     assert wait_until(lambda: viewer.policy_panel.method.value == method, timeout_s=5)
 
 
-def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(page, viewer):
+def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(page, viewer, monkeypatch):
     panel = viewer.policy_panel
     choose(page, viewer, SEARCH_METHOD)
     z0 = viewer.state.gripper_target[2]
-    page.get_by_role("button", name="Suggest").click()
-    assert wait_until(lambda: panel.searching, timeout_s=10), viewer.state.notice
-    assert panel.search_progress.visible and panel.cancel_button.visible
-    page.get_by_role("button", name="Cancel search").wait_for(timeout=10_000)
-    thumb = slider(page, 5, 80)  # gripper height [cm]: the sliders stay live while it searches
-    thumb.focus()
-    thumb.press("ArrowLeft")  # one step, 0.5 cm (a key press takes seconds in a loaded software-rendered browser)
-    assert wait_until(lambda: viewer.state.gripper_target[2] < z0 - 0.001, timeout_s=10)
-    assert panel.searching, f"the search ended before the slider moved: {panel.search_info.content}"
+    # the search's first progress report waits until the slider has moved, so that "the sliders stay
+    # live while it searches" does not depend on how fast this machine searches (CI's 2 cores once
+    # finished the search before the key press arrived)
+    slider_moved = threading.Event()
+    report, held = panel._search_progressed, []
+
+    def held_report(done: int, total: int, stage: str) -> None:
+        held.append(done)
+        slider_moved.wait(timeout=120)
+        report(done, total, stage)
+
+    monkeypatch.setattr(panel, "_search_progressed", held_report)
+    try:
+        page.get_by_role("button", name="Suggest").click()
+        assert wait_until(lambda: panel.searching, timeout_s=10), viewer.state.notice
+        assert panel.search_progress.visible and panel.cancel_button.visible
+        page.get_by_role("button", name="Cancel search").wait_for(timeout=10_000)
+        thumb = slider(page, 5, 80)  # gripper height [cm]: the sliders stay live while it searches
+        thumb.focus()
+        thumb.press("ArrowLeft")  # one step, 0.5 cm (a key press takes seconds in a loaded software-rendered browser)
+        assert wait_until(lambda: viewer.state.gripper_target[2] < z0 - 0.001, timeout_s=20)
+        assert panel.searching, f"the search ended before the slider moved: {panel.search_info.content}"
+    finally:
+        slider_moved.set()
     assert wait_until(lambda: panel.search_progress.value > 0, timeout_s=60)
+    assert held, "the search never reported progress through the held report"
     assert panel.wait_search(timeout_s=120)
     d = panel.decision
     assert d is not None and d.action is not None, panel.search_info.content
