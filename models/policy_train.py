@@ -87,7 +87,6 @@ class TrainConfig:
 def train(config: TrainConfig, progress=None) -> dict:
     """Train SAC and return the evaluation history; writes final.zip, checkpoints, TensorBoard
     logs, history.json and training_curve.png under ``out_dir/run_name``."""
-    from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
     from models.insertion_policy import InsertionVecEnv
@@ -103,17 +102,7 @@ def train(config: TrainConfig, progress=None) -> dict:
     venv = InsertionVecEnv(
         config.num_envs, config.theta, config.flex, seed=config.seed, layout=config.layout, device=config.device
     )
-    model = SAC(
-        "MlpPolicy",
-        venv,
-        seed=config.seed,
-        verbose=0,
-        tensorboard_log=str(out / "tb"),
-        gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
-        ent_coef=f"auto_{config.initial_entropy_coefficient}",
-        learning_rate=_learning_rate_schedule(config),
-        device=config.device,
-    )
+    model = make_sac(config, venv, tensorboard_dir=out / "tb")
     history = []
 
     class EvalCallback(BaseCallback):
@@ -181,6 +170,24 @@ def train(config: TrainConfig, progress=None) -> dict:
         shutil.copyfile(out / f"checkpoint_{best['episodes_trained']}.zip", out / "best.zip")
         result["best_episodes"] = best["episodes_trained"]
     return result
+
+
+def make_sac(config: TrainConfig, venv, tensorboard_dir=None, net_device: str | None = None):
+    """The run's SB3 SAC on ``venv``: what ``train`` fits, and what `dlo bench train` times.
+    ``net_device`` puts the networks elsewhere than the scenes (default ``config.device``)."""
+    from stable_baselines3 import SAC
+
+    return SAC(
+        "MlpPolicy",
+        venv,
+        seed=config.seed,
+        verbose=0,
+        tensorboard_log=None if tensorboard_dir is None else str(tensorboard_dir),
+        gradient_steps=max(1, int(round(config.updates_per_episode * config.num_envs))),
+        ent_coef=f"auto_{config.initial_entropy_coefficient}",
+        learning_rate=_learning_rate_schedule(config),
+        device=net_device or config.device,
+    )
 
 
 def check_device(device: str) -> None:

@@ -1,4 +1,4 @@
-"""``dlo bench sim|bridge|search|workbench``: where the speed targets are measured."""
+"""``dlo bench sim|bridge|search|train|workbench``: where the speed targets are measured."""
 
 from __future__ import annotations
 
@@ -24,6 +24,13 @@ SEARCH_DESCRIPTION = (
     "noisy observations, the arm's planner on the chosen primitive) and report candidates, twins, "
     "rollouts and seconds per decision."
 )
+TRAIN_HELP = "SAC training: seconds per simulated batch and per gradient step, for K runs at once"
+TRAIN_DESCRIPTION = (
+    "Run K SAC training runs at once (each `dlo policy train`'s loop in its own process, as "
+    "`dlo reproduce --parallel K` starts them), time a few iterations of each (one batched step of "
+    "the scenes, then a gradient step per episode) and one validation, and project the "
+    "reproduction's SAC stage from those rates (a projection, not a measured stage)."
+)
 WORKBENCH_HELP = (
     "viewer: slider-to-rope and flexibility-readout latency, 64-scene Preflight time and the scene "
     "update rate, measured in a running workbench"
@@ -35,6 +42,7 @@ def register(sub) -> None:
     command(bench_sub, "sim", add_arguments_sim, run_sim, SIM_HELP, SIM_DESCRIPTION)
     command(bench_sub, "bridge", add_arguments_bridge, run_bridge, BRIDGE_HELP, BRIDGE_DESCRIPTION)
     command(bench_sub, "search", add_arguments_search, run_search, SEARCH_HELP, SEARCH_DESCRIPTION)
+    command(bench_sub, "train", add_arguments_train, run_train, TRAIN_HELP, TRAIN_DESCRIPTION)
     delegated(bench_sub, "workbench", "workbench.app.bench", WORKBENCH_HELP)
 
 
@@ -216,3 +224,83 @@ def run_search(args) -> int:
     ]
     print_json_or_table(result, args.json, lines)
     return 0
+
+
+# ---- dlo bench train --------------------------------------------------------------------------
+def add_arguments_train(bt) -> None:
+    bt.add_argument(
+        "--device", default="cpu", help="where the runs compute, as `dlo policy train --device` (cpu, cuda:N)"
+    )
+    bt.add_argument(
+        "--net-device",
+        default=None,
+        help="put SB3's networks here instead (e.g. cpu with --device cuda:0: scenes on the GPU, "
+        "networks on the cores); default: --device",
+    )
+    bt.add_argument("--runs", default="1,2", help="comma-separated numbers of runs at once (default 1,2)")
+    bt.add_argument("--steps", type=int, default=4, help="timed loop iterations per run (default 4)")
+    bt.add_argument("--envs", type=int, default=None, help="scenes per batched step (default: the reproduction's 64)")
+    bt.add_argument("--layout", choices=["arm", "paper"], default="arm")
+    bt.add_argument(
+        "--runs-total", type=int, default=12, help="runs of the projected SAC stage (default 12: one layout)"
+    )
+    bt.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run_train(args) -> int:
+    from models.policy_train import TrainConfig, check_device
+    from workbench.cli.reproduce import FULL
+
+    try:
+        runs = [int(k) for k in args.runs.split(",")]
+        if min(runs) < 1 or args.steps < 1 or (args.envs is not None and args.envs < 1):
+            raise ValueError("--runs, --steps and --envs must be positive")
+        budget = {**FULL["sac"], **({"num_envs": args.envs} if args.envs else {})}
+        config = TrainConfig(**budget, layout=args.layout, device=args.device)
+        check_device(config.device)
+        if args.net_device:
+            check_device(args.net_device)
+    except ValueError as exc:
+        print(f"dlo bench train: error: {exc}", file=sys.stderr)
+        return 2
+    rows = bench_training(config, runs, args.steps, args.net_device, args.runs_total, quiet=args.json)
+    lines = [
+        f"SAC loop, {config.layout} layout, {config.num_envs} scenes a step, scenes on {config.device}, "
+        f"networks on {rows[0]['net_device']}; projection: {args.runs_total} runs of {config.episodes:,} episodes",
+        "runs at once | s per batched step | ms per update | rest s/step | updates/s (all runs) | validation s "
+        "| overlap | projected SAC stage",
+    ]
+    for r in rows:
+        lines.append(
+            f"{r['runs']:>12} | {r['sim_s_per_step']:>17.3f} | {r['ms_per_update']:>13.2f} | {r['rest_s_per_step']:>11.3f} "
+            f"| {r['updates_per_s_total']:>20.1f} | {r['validation_s']:>12.2f} | {r['overlap']:>7.2f} "
+            f"| {r['projected_sac_stage_s'] / 60:.1f} min"
+        )
+    print_json_or_table({"rows": rows, "steps": args.steps}, args.json, lines)
+    return 0
+
+
+def bench_training(config, runs: list[int], steps: int, net_device: str | None, runs_total: int, quiet: bool):
+    """For each K in ``runs``: K runs of ``config``'s loop at once (seeds 0..K-1) in processes of
+    this machine, as `dlo reproduce --parallel K` runs them; one ``summarize`` row each."""
+    import tempfile
+
+    from models.policy_train import TrainConfig
+    from models.train_bench import summarize, time_training_loop
+    from workbench.cluster import Task
+    from workbench.local_pool import LocalPool
+
+    rows = []
+    for k in runs:
+        with tempfile.TemporaryDirectory(prefix="dlo-bench-train-") as barrier:
+            tasks = [
+                Task(
+                    f"run {s}",
+                    time_training_loop,
+                    (TrainConfig(**{**config.record(), "seed": s}).record(), steps, net_device, barrier, k),
+                )
+                for s in range(k)
+            ]
+            per_run = LocalPool(workers=k).run(tasks, desc=f"{k} run(s) at once", quiet=quiet)
+        rows.append(summarize(config, per_run, runs_total))
+    return rows
