@@ -60,6 +60,21 @@ def choose(page, viewer, method: str) -> None:
     assert wait_until(lambda: viewer.policy_panel.method.value == method, timeout_s=5)
 
 
+def hold_progress(panel, monkeypatch) -> tuple[threading.Event, list]:
+    """Make the search's progress reports wait for the returned event (set it to let the search
+    go on); the list records the reports that came, so a test can check that the hold held."""
+    go_on, held = threading.Event(), []
+    report = panel._search_progressed
+
+    def held_report(done: int, total: int, stage: str) -> None:
+        held.append(done)
+        go_on.wait(timeout=120)
+        report(done, total, stage)
+
+    monkeypatch.setattr(panel, "_search_progressed", held_report)
+    return go_on, held
+
+
 def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(page, viewer, monkeypatch):
     panel = viewer.policy_panel
     choose(page, viewer, SEARCH_METHOD)
@@ -67,15 +82,7 @@ def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(p
     # the search's first progress report waits until the slider has moved, so that "the sliders stay
     # live while it searches" does not depend on how fast this machine searches (CI's 2 cores once
     # finished the search before the key press arrived)
-    slider_moved = threading.Event()
-    report, held = panel._search_progressed, []
-
-    def held_report(done: int, total: int, stage: str) -> None:
-        held.append(done)
-        slider_moved.wait(timeout=120)
-        report(done, total, stage)
-
-    monkeypatch.setattr(panel, "_search_progressed", held_report)
+    slider_moved, held = hold_progress(panel, monkeypatch)
     try:
         page.get_by_role("button", name="Suggest").click()
         assert wait_until(lambda: panel.searching, timeout_s=10), viewer.state.notice
@@ -115,7 +122,7 @@ def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(p
     assert link.plan_primitive == suggestion_primitive(s)
 
 
-def test_cancel_leaves_the_suggestion_and_the_policy_alone_is_unchanged(page, viewer):
+def test_cancel_leaves_the_suggestion_and_the_policy_alone_is_unchanged(page, viewer, monkeypatch):
     panel = viewer.policy_panel
     choose(page, viewer, POLICY_METHOD)
     page.get_by_role("button", name="Suggest").click()
@@ -125,10 +132,15 @@ def test_cancel_leaves_the_suggestion_and_the_policy_alone_is_unchanged(page, vi
     f = viewer.flexibility.estimate_for(state.material).gnn_per_m
     np.testing.assert_allclose(s.action, viewer.policy.suggest(state.ring, state.material, f).action)
     choose(page, viewer, SEARCH_METHOD)
-    page.get_by_role("button", name="Suggest").click()
-    # on a loaded machine the search's thread can take a while to start: wait for it, and say why not
-    assert wait_until(lambda: panel.searching, timeout_s=60), (viewer.state.notice, panel.search_info.content)
-    page.get_by_role("button", name="Cancel search").click(timeout=60_000)
+    cancel_clicked, _ = hold_progress(panel, monkeypatch)  # the search cannot end before Cancel
+    try:
+        page.get_by_role("button", name="Suggest").click()
+        # on a loaded machine the search's thread can take a while to start: wait for it, and say why not
+        assert wait_until(lambda: panel.searching, timeout_s=60), (viewer.state.notice, panel.search_info.content)
+        page.get_by_role("button", name="Cancel search").click(timeout=60_000)
+        assert wait_until(lambda: panel._cancel.is_set(), timeout_s=20)
+    finally:
+        cancel_clicked.set()
     assert panel.wait_search(timeout_s=60)
     assert "cancelled" in panel.search_info.content
     assert panel.suggestion is s and panel.decision is None
