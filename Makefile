@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup run test test-fast lint format bench chromium clean
+.PHONY: setup run test test-fast lint format bench chromium gpu-bundle clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,10 @@ test-fast: setup
 
 bench: setup
 	$(BIN)/dlo bench sim
+
+# This package's dependencies for a GPU machine with no package index (README, GPU): parts in .gpu/
+gpu-bundle: setup
+	$(BIN)/python -m workbench.gpu_bundle --out .gpu
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
