@@ -27,9 +27,13 @@ WARM_ITERATIONS = 2
 BARRIER_TIMEOUT_S = 600.0
 
 
-def time_training_loop(record: dict, steps: int, net_device: str | None, barrier: str | None, runs: int) -> dict:
+def time_training_loop(
+    record: dict, steps: int, net_device: str | None, barrier: str | None, runs: int, profile: bool = False
+) -> dict:
     """One run's loop, timed: a worker process's task (module level, so that spawn can import it).
-    ``record`` is a ``TrainConfig.record()``; ``barrier`` a folder where the ``runs`` runs meet."""
+    ``record`` is a ``TrainConfig.record()``; ``barrier`` a folder where the ``runs`` runs meet.
+    ``profile``: also one batch of updates under torch's profiler, its table of operators (where
+    an update's milliseconds go: kernels, copies, synchronisations)."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -69,6 +73,7 @@ def time_training_loop(record: dict, steps: int, net_device: str | None, barrier
     evaluate(model, config.theta, config.flex, config.eval_episodes, seed=1, layout=config.layout, device=config.device)
     validation_s = time.perf_counter() - t
     wall_s, updates = p1 - p0, steps * model.gradient_steps
+    profile_table = _profiled_updates(model, sb3_train, cuda) if profile else None
     return {
         "seed": config.seed,
         "iteration_s": wall_s / steps,
@@ -79,7 +84,21 @@ def time_training_loop(record: dict, steps: int, net_device: str | None, barrier
         "validation_s": validation_s,
         "interval": [w0, w1],
         "net_device": str(model.device),
+        **({"profile": profile_table} if profile else {}),
     }
+
+
+def _profiled_updates(model, sb3_train, cuda: bool) -> str:
+    """One train() call of SB3 (gradient_steps updates) under torch.profiler: the operators' table."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
+        sb3_train(gradient_steps=model.gradient_steps, batch_size=model.batch_size)
+        if cuda:
+            torch.cuda.synchronize(model.device)
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20)
 
 
 def _meet(folder: pathlib.Path, seed: int, runs: int) -> None:
@@ -96,7 +115,7 @@ def summarize(config: TrainConfig, per_run: list[dict], runs_total: int) -> dict
     med = {
         key: statistics.median(r[key] for r in per_run)
         for key in per_run[0]
-        if key not in ("interval", "seed", "net_device")
+        if key not in ("interval", "seed", "net_device", "profile")
     }
     starts, ends = [r["interval"][0] for r in per_run], [r["interval"][1] for r in per_run]
     spans = [e - s for s, e in zip(starts, ends)]

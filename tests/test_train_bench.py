@@ -46,7 +46,8 @@ def test_the_projection_is_the_stage_of_the_measured_rates():
 @pytest.mark.slow
 def test_bench_train_times_runs_that_run_together():
     out = subprocess.run(
-        DLO + ["bench", "train", "--runs", "2", "--steps", "2", "--envs", "4", "--runs-total", "4", "--json"],
+        DLO
+        + ["bench", "train", "--runs", "2", "--steps", "2", "--envs", "4", "--runs-total", "4", "--profile", "--json"],
         capture_output=True,
         text=True,
         timeout=600,
@@ -61,6 +62,7 @@ def test_bench_train_times_runs_that_run_together():
         parts = r["sim_s_per_step"] + 4 * r["ms_per_update"] / 1000 + r["rest_s_per_step"]
         assert parts == pytest.approx(r["iteration_s"], rel=1e-6)
         assert r["rest_s_per_step"] >= 0
+        assert "aten::addmm" in r["profile"]  # the profiled updates' operators: the networks' layers among them
 
 
 @pytest.mark.parametrize(

@@ -244,6 +244,12 @@ def add_arguments_train(bt) -> None:
     bt.add_argument(
         "--runs-total", type=int, default=12, help="runs of the projected SAC stage (default 12: one layout)"
     )
+    bt.add_argument(
+        "--profile",
+        action="store_true",
+        help="also profile one batch of updates per run with torch.profiler (the operators' table; "
+        "printed for the first run, every run's in the JSON)",
+    )
     bt.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -263,7 +269,7 @@ def run_train(args) -> int:
     except ValueError as exc:
         print(f"dlo bench train: error: {exc}", file=sys.stderr)
         return 2
-    rows = bench_training(config, runs, args.steps, args.net_device, args.runs_total, quiet=args.json)
+    rows = bench_training(config, runs, args.steps, args.net_device, args.runs_total, args.profile, quiet=args.json)
     lines = [
         f"SAC loop, {config.layout} layout, {config.num_envs} scenes a step, scenes on {config.device}, "
         f"networks on {rows[0]['net_device']}; projection: {args.runs_total} runs of {config.episodes:,} episodes",
@@ -276,11 +282,18 @@ def run_train(args) -> int:
             f"| {r['updates_per_s_total']:>20.1f} | {r['validation_s']:>12.2f} | {r['overlap']:>7.2f} "
             f"| {r['projected_sac_stage_s'] / 60:.1f} min"
         )
+    if args.profile:
+        lines += [
+            f"\nrun 0 of {r['runs']} at once, one batch of {config.num_envs} updates:\n{r['per_run'][0]['profile']}"
+            for r in rows
+        ]
     print_json_or_table({"rows": rows, "steps": args.steps}, args.json, lines)
     return 0
 
 
-def bench_training(config, runs: list[int], steps: int, net_device: str | None, runs_total: int, quiet: bool):
+def bench_training(
+    config, runs: list[int], steps: int, net_device: str | None, runs_total: int, profile: bool, quiet: bool
+):
     """For each K in ``runs``: K runs of ``config``'s loop at once (seeds 0..K-1) in processes of
     this machine, as `dlo reproduce --parallel K` runs them; one ``summarize`` row each."""
     import tempfile
@@ -297,7 +310,7 @@ def bench_training(config, runs: list[int], steps: int, net_device: str | None, 
                 Task(
                     f"run {s}",
                     time_training_loop,
-                    (TrainConfig(**{**config.record(), "seed": s}).record(), steps, net_device, barrier, k),
+                    (TrainConfig(**{**config.record(), "seed": s}).record(), steps, net_device, barrier, k, profile),
                 )
                 for s in range(k)
             ]
