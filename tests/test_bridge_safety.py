@@ -69,6 +69,138 @@ def test_stop_during_the_heaviest_allowed_plan_is_answered_and_the_arm_rests_wit
     assert max(t["stop_reply_ms"] for t in trials) < 200.0
 
 
+def _away_from_ready(client) -> np.ndarray:
+    """Place the idle arm away from the ready pose, so that a home would move it."""
+    q = READY_Q.copy()
+    q[0] += 0.8
+    q[3] += 0.3
+    client.request("set_joints", q=q.tolist())
+    return q
+
+
+def _still_there(bridge, client, q: np.ndarray) -> None:
+    """The arm did not move (its joints where they were placed, at rest) and nothing runs."""
+    with client.keepalive():
+        time.sleep(0.3)
+    state = client.status()
+    assert state.mode in ("idle", "estopped") and state.motion["state"] != "running", state.motion
+    np.testing.assert_allclose(bridge.backend.arm_state().q, q, atol=1e-9)
+
+
+def _hold_the_planner(server) -> threading.Event:
+    """The planner thread's plan_joints waits at the returned gate (set it to go on): a request
+    queued behind it waits, whatever this machine's planning speed."""
+    gate, answer = threading.Event(), server._answer
+
+    def gated(request, *rest):
+        if request.cmd == "plan_joints":
+            gate.wait(30.0)
+        return answer(request, *rest)
+
+    server._answer = gated
+    return gate
+
+
+def _until(condition) -> None:
+    deadline = time.monotonic() + 20.0
+    while not condition():
+        assert time.monotonic() < deadline, "the bridge never reached the expected queue state"
+        time.sleep(0.005)
+
+
+def _home_behind_a_plan(bridge, client, stop_first: bool) -> str:
+    """A plan held at the planner, a home sent behind it (after a STOP if ``stop_first``, else
+    before one), then a recover while the plan is still held: the home's reply (or error code)."""
+    server = bridge.server
+    gate = _hold_the_planner(server)
+    planner, homer = bridge.client(timeout_s=30.0), bridge.client(timeout_s=30.0)
+    replies = {}
+
+    def send(name, fn):
+        try:
+            replies[name] = fn()
+        except BridgeError as exc:
+            replies[name] = exc.code
+
+    ahead = threading.Thread(target=send, args=("plan", lambda: planner.plan_joints(READY_Q)))
+    home = threading.Thread(target=send, args=("home", homer.home))
+    ahead.start()
+    _until(lambda: server._in_flight >= 1)  # the plan is at the gate
+    if stop_first:
+        client.stop()
+    home.start()
+    _until(lambda: server._planning.qsize() >= 1 or "home" in replies)  # queued behind it, or refused
+    if not stop_first:
+        client.stop()
+    assert client.recover()["mode"] == "idle"  # answered while the planner is still held
+    gate.set()
+    ahead.join()
+    home.join()
+    planner.close()
+    homer.close()
+    return replies["home"]
+
+
+def test_a_home_sent_while_e_stopped_is_refused_and_a_recover_does_not_revive_it(bridge, client):
+    """Review of session 18: a home that arrived during the e-stop waited in the planner's queue
+    and moved the arm after the recover. It is refused on arrival now."""
+    q = _away_from_ready(client)
+    assert _home_behind_a_plan(bridge, client, stop_first=True) == "estopped"
+    _still_there(bridge, client, q)
+
+
+def test_a_home_queued_before_a_stop_does_not_move_the_arm_after_the_recover(bridge, client):
+    """A home waiting behind a plan when STOP comes is refused at its start, even though a recover
+    cleared the e-stop in between."""
+    q = _away_from_ready(client)
+    assert _home_behind_a_plan(bridge, client, stop_first=False) == "estopped"
+    _still_there(bridge, client, q)
+
+
+class _SlowRecovery(SimBackend):
+    """The sim arm with a recovery as slow as franky's ``recover_from_errors`` can be."""
+
+    def _recover(self):
+        time.sleep(1.5)
+        super()._recover()
+
+
+def test_stop_is_answered_during_a_slow_recovery_and_stays_latched():
+    """Review of session 18: recover ran on the request thread, so a STOP during a real arm's
+    recovery waited for it (the page's STOP gives up after 1 s). The recovery has its own thread."""
+    kin = Kinematics(robot_spec("panda"))
+    with LocalBridge(backend=_SlowRecovery(kin.limits)) as bridge:
+        with bridge.client(timeout_s=10.0) as client:
+            client.stop()
+            replies = {}
+            recovery = threading.Thread(
+                target=lambda: replies.setdefault("recover", bridge.client(timeout_s=10.0).recover())
+            )
+            recovery.start()
+            time.sleep(0.2)  # the recovery is under way
+            t0 = time.monotonic()
+            with bridge.client(timeout_s=1.0) as page:  # the page's STOP: a fresh client, 1 s
+                assert page.stop()["estopped"] is True
+            assert time.monotonic() - t0 < 0.2
+            recovery.join()
+            assert replies["recover"]["mode"] == "estopped"  # the STOP during it stays latched
+            assert error_of(client.home).code == "estopped"
+
+
+def test_nothing_starts_a_motion_while_the_arm_recovers():
+    kin = Kinematics(robot_spec("panda"))
+    with LocalBridge(backend=_SlowRecovery(kin.limits)) as bridge:
+        with bridge.client(timeout_s=10.0) as client:
+            q = _away_from_ready(client)
+            recovery = threading.Thread(target=lambda: bridge.client(timeout_s=10.0).recover())
+            recovery.start()
+            time.sleep(0.2)
+            err = error_of(client.home)
+            assert err.code == "busy" and "recovery" in str(err)
+            recovery.join()
+            _still_there(bridge, client, q)
+
+
 def test_a_plan_longer_than_the_duration_bound_is_refused_before_it_is_sampled(client):
     """The issue's request: a 7,259 s plan took 16 s and 0.85 GB to compute."""
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -97,10 +229,10 @@ def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
         gate = threading.Event()
         answer = server._answer
 
-        def gated(request):
+        def gated(request, *rest):
             if request.cmd == "plan":
                 gate.wait(30.0)
-            return answer(request)
+            return answer(request, *rest)
 
         server._answer = gated  # the planner thread's call: the plan it took waits at the gate
         clients = [bridge.client(timeout_s=30.0) for _ in range(3)]

@@ -123,6 +123,9 @@ class BridgeServer:
         self._seq = 0
         self._failure_reported = 0
         self._planning: queue.Queue = queue.Queue(maxsize=config.max_pending_plans)
+        self._recovering: queue.Queue = queue.Queue(maxsize=1)
+        self._recovery_running = False
+        """A recovery is under way: nothing may start a motion until it ends."""
         self.ctx = zmq.Context()
         self.rep = self.ctx.socket(zmq.ROUTER)
         self.pub = self.ctx.socket(zmq.PUB)
@@ -163,6 +166,7 @@ class BridgeServer:
             (self._publish_loop, "bridge-pub"),
             (self._watchdog, "bridge-dog"),
             (self._planner_loop, "bridge-planner"),
+            (self._recovery_loop, "bridge-recovery"),
         ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -206,31 +210,38 @@ class BridgeServer:
             )
             return
         request, refusal = self._admit(body[0])
+        if refusal is None and request.cmd in MOVING_COMMANDS and self._estopped:
+            # refused now, not when its turn comes: by then a recover may have cleared the e-stop
+            refusal = reply_error(
+                ProtocolError(ErrorCode.ESTOPPED, f"the bridge is e-stopped; send recover, then {request.cmd} again"),
+                request.id,
+            )
         if refusal is not None:
             self._send(peer, encode(refusal))
         elif request.cmd in PLANNING_COMMANDS:
-            with self._lock:
-                self._in_flight += 1
-            try:
-                self._planning.put_nowait((peer, request))
-            except queue.Full:
-                with self._lock:
-                    self._in_flight -= 1
-                self._send(
-                    peer,
-                    encode(
-                        reply_error(
-                            ProtocolError(
-                                ErrorCode.PLANNER_BUSY,
-                                f"{self.config.max_pending_plans} planning requests are already waiting; "
-                                "retry when one is answered",
-                            ),
-                            request.id,
-                        )
-                    ),
-                )
+            busy = ProtocolError(
+                ErrorCode.PLANNER_BUSY,
+                f"{self.config.max_pending_plans} planning requests are already waiting; retry when one is answered",
+            )
+            self._enqueue(self._planning, peer, request, busy)
+        elif request.cmd == "recover":
+            busy = ProtocolError(ErrorCode.BUSY, "a recovery is already running; wait for its reply")
+            self._enqueue(self._recovering, peer, request, busy)
         else:
             self._send(peer, encode(self._answer(request)))
+
+    def _enqueue(self, jobs: queue.Queue, peer: bytes, request: Request, full: ProtocolError) -> None:
+        """Hand a slow request to its worker thread with the stops served so far (a motion it
+        would start is refused if a STOP comes after it arrived); ``full`` answers a full queue."""
+        with self._lock:
+            self._in_flight += 1
+            stops = self._stops
+        try:
+            jobs.put_nowait((peer, request, stops))
+        except queue.Full:
+            with self._lock:
+                self._in_flight -= 1
+            self._send(peer, encode(reply_error(full, request.id)))
 
     def _send(self, peer: bytes, reply: bytes) -> None:
         try:
@@ -239,17 +250,26 @@ class BridgeServer:
             pass  # the peer is gone (ROUTER drops unroutable replies)
 
     def _planner_loop(self) -> None:
+        self._serve_queue(self._planning)
+
+    def _recovery_loop(self) -> None:
+        """Recover on a thread of its own: franky's recovery blocks for as long as the arm needs,
+        and STOP, answered on the request thread, must not wait for it."""
+        self._serve_queue(self._recovering)
+
+    def _serve_queue(self, jobs: queue.Queue) -> None:
+        """Answer ``_enqueue``'s requests in turn; the replies go back through the request thread."""
         push = self.ctx.socket(zmq.PUSH)
         push.setsockopt(zmq.LINGER, 0)
         push.connect(self._replies_endpoint)
         try:
             while not self._shutdown.is_set():
                 try:
-                    peer, request = self._planning.get(timeout=0.05)
+                    peer, request, stops = jobs.get(timeout=0.05)
                 except queue.Empty:
                     continue
                 try:
-                    reply = encode(self._answer(request))
+                    reply = encode(self._answer(request, stops))
                 finally:
                     with self._lock:
                         # Its client waited for this reply; its silence starts now (set before
@@ -286,9 +306,12 @@ class BridgeServer:
         self._last_request = time.monotonic()
         return request, None
 
-    def _answer(self, request: Request) -> dict[str, Any]:
+    def _answer(self, request: Request, stops: int | None = None) -> dict[str, Any]:
+        """Answer ``request``; ``stops``: the stops served when it arrived (a queued request's),
+        which a command that moves the arm holds its start against."""
         try:
-            fields = getattr(self, f"_cmd_{request.cmd}")(request.args)
+            handler = getattr(self, f"_cmd_{request.cmd}")
+            fields = handler(request.args, stops) if request.cmd in MOVING_COMMANDS else handler(request.args)
             return reply_ok(request.id, **fields)
         except ProtocolError as exc:
             return reply_error(exc, request.id)
@@ -303,18 +326,27 @@ class BridgeServer:
         if token is None or not hmac.compare_digest(token.encode(), expected.encode()):
             raise ProtocolError(ErrorCode.UNAUTHORIZED, "this bridge requires its token in every request")
 
-    def _require_can_move(self) -> None:
+    def _require_can_move(self, stops: int | None = None) -> None:
+        """Refuse a motion's start (under the lock): e-stopped, faulted, busy, recovering, or a
+        STOP served since the request that would start it arrived (``stops``, its count then)."""
         if self._estopped:
             raise ProtocolError(ErrorCode.ESTOPPED, "the bridge is e-stopped; send recover first")
+        if stops is not None and self._stops != stops:
+            raise ProtocolError(
+                ErrorCode.ESTOPPED,
+                "a STOP came after this request arrived, so it will not move the arm; send it again",
+            )
+        if self._recovery_running:
+            raise ProtocolError(ErrorCode.BUSY, "a recovery is running; wait for its reply")
         if self.backend.fault is not None:
             raise ProtocolError(ErrorCode.FAULT, f"backend fault: {self.backend.fault}; send recover first")
         if self.backend.busy:
             status = self.backend.status()
             raise ProtocolError(ErrorCode.BUSY, f"motion {status.id} is running ({status.step_name}); wait or stop")
 
-    def _start(self, plan: Plan) -> dict[str, Any]:
+    def _start(self, plan: Plan, stops: int | None = None) -> dict[str, Any]:
         with self._lock:  # e-stop, fault and busy are decided with the motion's start
-            self._require_can_move()
+            self._require_can_move(stops)
             q = self.backend.arm_state().q
             deviation = float(np.max(np.abs(q - plan.q_start)))
             if deviation > self.planner.config.stale_tolerance_rad:
@@ -391,12 +423,12 @@ class BridgeServer:
             raise ProtocolError(ErrorCode.NO_SUCH_PLAN, f"no plan {args['plan_id']!r}; plan it (again) first")
         return self._start(plan)
 
-    def _cmd_home(self, args) -> dict[str, Any]:
+    def _cmd_home(self, args, stops: int | None = None) -> dict[str, Any]:
         with self._lock:
-            self._require_can_move()
+            self._require_can_move(stops)
         plan = self.planner.plan_joints(self.kin.spec.ready_q, self.backend.arm_state().q, args.get("speed_scale"))
         self._store(plan)
-        return self._start(plan)  # checks again: a stop may have come while this planned
+        return self._start(plan, stops)  # checks again: a stop may have come while this planned
 
     def _cmd_gripper(self, args) -> dict[str, Any]:
         cfg = self.planner.config
@@ -417,10 +449,10 @@ class BridgeServer:
                 raise ProtocolError(ErrorCode.FAULT, str(exc)) from None
         return {"motion_id": motion_id}
 
-    def _cmd_set_joints(self, args) -> dict[str, Any]:
-        return {"q": self.place_arm(np.array(args["q"], dtype=float), args.get("gripper_width_m"))}
+    def _cmd_set_joints(self, args, stops: int | None = None) -> dict[str, Any]:
+        return {"q": self.place_arm(np.array(args["q"], dtype=float), args.get("gripper_width_m"), stops)}
 
-    def place_arm(self, q: np.ndarray, gripper_width_m: float | None = None) -> list[float]:
+    def place_arm(self, q: np.ndarray, gripper_width_m: float | None = None, stops: int | None = None) -> list[float]:
         """Place the simulated idle arm at ``q`` (``set_joints``; ``dlo bridge --initial-q``): only
         the sim backend, only idle (not moving, e-stopped or faulted), within the joint limits and
         free of self- and table collisions. Nothing moves, so a plan made before starts elsewhere
@@ -452,7 +484,7 @@ class BridgeServer:
                 {"segment": "set_joints", "pairs": pairs},
             )
         with self._lock:
-            self._require_can_move()
+            self._require_can_move(stops)
             self.backend.set_joints(q, gripper_width_m)
         return q.tolist()
 
@@ -467,13 +499,19 @@ class BridgeServer:
         return {"was_moving": was_moving, "estopped": True}
 
     def _cmd_recover(self, args) -> dict[str, Any]:
-        if self.backend.busy:
-            raise ProtocolError(ErrorCode.BUSY, "the arm is still stopping; recover again shortly")
-        stops = self._stops
+        """On the recovery thread (``_recovery_loop``): a STOP is answered meanwhile."""
+        with self._lock:
+            if self.backend.busy:
+                raise ProtocolError(ErrorCode.BUSY, "the arm is still stopping; recover again shortly")
+            stops = self._stops
+            self._recovery_running = True  # no motion starts while the arm recovers
         try:
             self.backend.recover()  # may take a while on a real arm: not under the lock
         except BackendFault as exc:
             raise ProtocolError(ErrorCode.FAULT, f"recovery failed: {exc}") from None
+        finally:
+            with self._lock:
+                self._recovery_running = False
         with self._lock:
             if self._stops == stops:  # a stop during the recovery stays latched
                 self._estopped = False
@@ -546,9 +584,12 @@ class BridgeServer:
 
 
 PLANNING_COMMANDS = frozenset({"plan", "plan_joints", "home", "set_joints"})
-"""Commands served by the planner thread; all others are answered on the request thread.
-``set_joints`` too: its collision check uses the planner's checker (Pinocchio data that one thread
-at a time may use)."""
+"""Commands served by the planner thread; ``recover`` has a thread of its own and all others are
+answered on the request thread. ``set_joints`` too: its collision check uses the planner's checker
+(Pinocchio data that one thread at a time may use)."""
+MOVING_COMMANDS = frozenset({"home", "set_joints"})
+"""Queued commands that move (or place) the arm themselves: refused on arrival while e-stopped,
+and at their start if a STOP came after they arrived (a recover in between does not revive them)."""
 
 
 def _quaternion_xyzw(R: np.ndarray) -> list[float]:
