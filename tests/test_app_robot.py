@@ -234,7 +234,9 @@ def test_plan_sends_the_policy_suggestion_and_says_which_primitive_is_planned(vi
     assert plan is not None and link.plan_source == POLICY_SOURCE, link.notice
     assert "**policy suggestion**" in panel.plan_info.content and plan.plan_id in panel.plan_info.content
     sent = link.plan_primitive
-    assert sent == suggestion_primitive(suggested, viewer.policy.primitive)  # decoded and sent in one layout
+    diameter = 2 * viewer.state.material.radius_m  # by which a real hand checks its grasp
+    assert sent == suggestion_primitive(suggested, viewer.policy.primitive, diameter)  # decoded and sent in one layout
+    assert sent["rope_diameter_m"] == pytest.approx(diameter)
     assert sent["grasp_m"] == pytest.approx(suggested.rope_m[suggested.grasp_index].tolist())
     for key, pose in (("start", REACHABLE_START), ("end", REACHABLE_END)):
         assert sent[key] == {"position_m": pytest.approx(list(pose[:3])), "hand_rotation_rad": pytest.approx(pose[3])}
@@ -391,3 +393,14 @@ def test_an_arm_tick_expires_and_belongs_to_the_browser_that_ticked_it(viewer, m
     time.sleep(0.01)
     assert not link.run(client_id=7, scene_key=panel.scene_key())
     assert "older than" in link.notice and not link.armed and not link.motion_active
+
+
+def test_a_real_arms_run_is_not_judged_on_the_pages_simulated_rope(viewer, monkeypatch):
+    """Review of session 18: the page's rope follows only the sim backend's arm, yet after a real
+    arm's motion the page reported "inserted" or "not inserted" from that untouched rope."""
+    monkeypatch.setattr(viewer.robot, "hello", {**viewer.robot.hello, "backend": "franka"})
+    viewer.controller.lock_scene("a robot motion is running")  # what a motion's start does
+    viewer.controller.unlock_scene()
+    viewer._judge()
+    assert viewer.robot.verdict.startswith("not judged") and "real rope" in viewer.robot.verdict
+    assert viewer.controller.judge_run() is None  # the run's judging ended all the same

@@ -119,7 +119,7 @@ def test_twin_search_suggests_shows_its_evidence_and_preflight_and_plan_use_it(p
     link = viewer.robot
     assert wait_until(lambda: link.plan is not None or "refused" in link.notice, timeout_s=20), link.notice
     assert link.plan is not None, link.notice  # the search only returns what the planner accepts
-    assert link.plan_primitive == suggestion_primitive(s)
+    assert link.plan_primitive == suggestion_primitive(s, rope_diameter_m=2 * viewer.state.material.radius_m)
 
 
 def test_cancel_leaves_the_suggestion_and_the_policy_alone_is_unchanged(page, viewer, monkeypatch):

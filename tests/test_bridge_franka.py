@@ -5,6 +5,7 @@ franky-sim runs in a child process (workbench/bridge/franky_sim_process.py), as 
 a machine of its own: its 1 kHz Python loop then shares no GIL with the bridge, and the bridge
 runs with the default heartbeat timeout."""
 
+import dataclasses
 import time
 
 import numpy as np
@@ -36,7 +37,9 @@ def franky_sim():
 
 @pytest.fixture(scope="module")
 def bridge(franky_sim):
-    backend = FrankaBackend(franky_sim.hostname, robot_model="fr3", realtime=False)
+    # franky-sim's hand has no rope to hold, so the grasp check is off as `dlo bridge --franky-sim`
+    # has it; the tests of the check turn it on (a real arm's default)
+    backend = FrankaBackend(franky_sim.hostname, robot_model="fr3", realtime=False, verify_grasp=False)
     config = ServerConfig(port=0, state_port=0, heartbeat_timeout_s=DEFAULT_HEARTBEAT_TIMEOUT_S)
     with LocalBridge(backend=backend, robot_model="fr3", server_config=config) as b:
         yield b
@@ -82,6 +85,41 @@ def test_a_primitive_is_planned_executed_and_reaches_the_plans_end(client):
     print(f"franky-sim primitive: reached the plan's end within {error:.1e} rad")
     assert error < 1e-2
     np.testing.assert_allclose(final.tcp_sim[:3], plan.tcp_sim[-1][:3], atol=5e-3)  # the TCP at the plan's end
+
+
+@pytest.fixture
+def grasp_checked(bridge):
+    """The real arm's default for one test: every grasp checked against its rope's diameter."""
+    bridge.backend.verify_grasp = True
+    yield bridge
+    bridge.backend.verify_grasp = False
+
+
+def test_a_grasp_that_closes_on_nothing_is_a_fault_and_the_arm_does_not_lift(grasp_checked, client):
+    """Review of session 18: franky's grasp accepted any opening, so a grasp on nothing lifted,
+    inserted and ended "succeeded". franky-sim's hand holds nothing: with a 4 mm rope declared,
+    the grasp must fail, before the lift."""
+    client.wait_motion(client.home(speed_scale=0.3), timeout_s=30)
+    primitive = dataclasses.replace(REFERENCE_PRIMITIVE, rope_diameter_m=0.004)
+    plan = client.plan(primitive, speed_scale=0.5)
+    final = client.wait_motion(client.execute(plan.plan_id), timeout_s=60)
+    assert final.motion["state"] == "failed", final.motion
+    assert "grasp missed the rope" in final.motion["error"]
+    assert final.motion["step"] == "gripper grasp" and final.gripper_width_m < 0.0016, (
+        final.motion
+    )  # closed, not lifted
+    assert final.mode == "fault"
+    client.recover()
+
+
+def test_a_primitive_without_its_ropes_diameter_is_refused_before_the_arm_moves(grasp_checked, client):
+    q0 = client.status().q
+    plan = client.plan(REFERENCE_PRIMITIVE, speed_scale=0.5)
+    with pytest.raises(BridgeError) as info:
+        client.execute(plan.plan_id)
+    assert info.value.code == "fault" and "rope_diameter_m" in str(info.value)
+    np.testing.assert_allclose(client.status().q, q0, atol=1e-3)
+    assert client.status().mode == "idle"  # refused, not a fault of the arm
 
 
 def test_a_franky_fault_is_reported_and_recovered(franky_sim, client):
@@ -291,3 +329,80 @@ def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, cl
     assert status.state == "succeeded", status
     assert backend.planner_retries - retries_before == PLANNER_RETRIES
     assert np.max(np.abs(backend.arm_state().q - target)) < 1e-2
+
+
+class _MoveCounter:
+    """franky's Robot, with the motions ``move`` sent recorded (everything else passes through)."""
+
+    def __init__(self, robot):
+        self._robot, self.sent = robot, []
+
+    def move(self, motion, *args, **kwargs):
+        self.sent.append(motion)
+        return self._robot.move(motion, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._robot, name)
+
+
+def test_a_stop_during_a_planner_failures_recovery_sends_no_further_motion(bridge, client, monkeypatch):
+    """Review of session 18: a STOP that landed while the backend recovered from a planner failure
+    was followed by the re-send of the segment's rest. The same impossible segment as above, with
+    the STOP pressed inside that recovery: nothing more is sent and the motion ends stopped."""
+    from dataclasses import replace
+
+    from workbench.bridge.backends.franka import WAYPOINT_PERIOD_S
+    from workbench.bridge.kinematics import Kinematics, robot_spec
+    from workbench.bridge.timing import time_segment
+
+    backend = bridge.backend
+    q0 = client.status().q
+    target = q0 + np.array([0.3, -0.1, 0.1, 0.2, -0.1, 0.1, 0.3])
+    segment = time_segment("joints", np.vstack([q0, target]), Kinematics(robot_spec("fr3")).limits.scaled(0.3))
+    dq = segment.dq.copy()
+    first_bad, stride = len(dq) // 200 * 100, round(WAYPOINT_PERIOD_S / segment.dt)
+    dq[first_bad : first_bad + stride] = 50.0
+    counter = _MoveCounter(backend.robot)
+    monkeypatch.setattr(backend, "robot", counter)
+    resume = backend._resume_index
+
+    def stopped_while_recovering(*args):
+        index = resume(*args)
+        backend.stop()  # the operator's STOP, inside the recovery's window
+        return index
+
+    monkeypatch.setattr(backend, "_resume_index", stopped_while_recovering)
+    braking, brake = [], backend._braking_motion
+    monkeypatch.setattr(backend, "_braking_motion", lambda: braking.append(brake()) or braking[-1])
+    with client.keepalive():
+        backend.execute([replace(segment, dq=dq)])
+        status = backend.wait(timeout=30)
+    assert status.state == "stopped", status
+    segment_sends = [m for m in counter.sent if not any(m is b for b in braking)]
+    assert len(segment_sends) == 1 and braking  # the first send and the STOP's brake: no re-send
+
+
+def test_an_arm_that_does_not_reach_a_segments_end_is_a_fault_not_a_success(bridge, client):
+    """Review of session 18: the settle wait after a segment returned quietly when the arm never
+    got to the segment's end (an arm held off its path below the reflexes' thresholds), and the
+    motion ended "succeeded". The real backend's wait, on franky-sim's arm at rest."""
+    from workbench.bridge.backends.base import BackendFault, MotionStopped
+    from workbench.bridge.backends.franka import SETTLE_FAULT_RAD
+    from workbench.bridge.kinematics import Kinematics, robot_spec
+    from workbench.bridge.timing import time_segment
+
+    backend = bridge.backend
+    backend._stop_requested.clear()  # a stop of an earlier test's motion (the next execute clears it)
+    q = client.status().q
+    limits = Kinematics(robot_spec("fr3")).limits
+    here = time_segment("joints", np.vstack([q - 0.05, q]), limits)  # ends where the arm rests
+    backend._settle(here)
+    elsewhere = time_segment("joints", np.vstack([q, q + 2 * SETTLE_FAULT_RAD]), limits)  # ends where it is not
+    with pytest.raises(BackendFault, match="did not reach the end of segment"):
+        backend._settle(elsewhere)
+    backend._stop_requested.set()  # a STOP during the wait ends the motion as stopped
+    try:
+        with pytest.raises(MotionStopped):
+            backend._settle(elsewhere)
+    finally:
+        backend._stop_requested.clear()

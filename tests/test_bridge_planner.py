@@ -112,6 +112,24 @@ def test_plan_preview_is_plain_data(kin, planner):
     assert out["duration_s"] == pytest.approx(plan.duration_s + 2 * 0.5)
 
 
+def test_the_grasp_carries_the_opening_below_which_it_missed_the_rope(planner):
+    """Review of session 18: the real arm accepted any finger opening as a held rope (the grasp
+    target 0 m with franky's epsilons spanned the hand's whole range), so a grasp on nothing went on
+    to lift and insert and ended "succeeded". The plan now says how far apart a held rope keeps
+    the fingers, from the primitive's rope diameter."""
+    base = random_primitive(np.random.default_rng(1))
+    grasps = lambda prim: [
+        s for s in planner.plan_primitive(prim, READY_Q).steps if isinstance(s, GripperAction) and s.action == "grasp"
+    ]  # noqa: E731
+    (thick,) = grasps(dataclasses.replace(base, rope_diameter_m=0.008))
+    (thin,) = grasps(dataclasses.replace(base, rope_diameter_m=0.001))
+    (unknown,) = grasps(base)
+    assert thick.holds_at_least_m == pytest.approx(0.4 * 0.008)  # a squeezed rope keeps 40 % of its diameter
+    assert thin.holds_at_least_m == pytest.approx(5e-4)  # never below what closed, empty fingers read
+    assert unknown.holds_at_least_m is None  # nothing to check by: the franka backend refuses it
+    assert thick.to_dict()["holds_at_least_m"] == thick.holds_at_least_m
+
+
 def test_the_rope_held_below_the_tcp_goes_where_the_primitive_says(kin, planner):
     """The pads close above the table, so a rope lying on it hangs below the TCP: the start and end
     poses are the rope's, and the TCP is that far above them on the turned hand's approach axis."""

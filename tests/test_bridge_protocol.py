@@ -75,6 +75,16 @@ def test_typed_messages_round_trip_through_their_json():
         RingMessage.from_message({k: v for k, v in VALID_RING.items() if k != "outer_radius_m"})
 
 
+def test_a_primitive_may_carry_its_ropes_diameter_within_the_simulators_radii():
+    with_diameter = {**VALID_PRIMITIVE, "rope_diameter_m": 0.004}
+    primitive = PrimitiveMessage.from_message(with_diameter)
+    assert primitive.rope_diameter_m == 0.004 and primitive.to_message() == with_diameter
+    assert PrimitiveMessage.from_message(VALID_PRIMITIVE).rope_diameter_m is None  # optional
+    for bad in (0.0, 1e-5, 0.05, float("nan"), "4 mm"):
+        with pytest.raises(ProtocolError, match="rope_diameter_m"):
+            PrimitiveMessage.from_message({**VALID_PRIMITIVE, "rope_diameter_m": bad})
+
+
 @pytest.mark.parametrize(
     "field, old, fix",
     [

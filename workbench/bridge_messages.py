@@ -48,26 +48,40 @@ def clamp_pose(pose: GripperPose | Sequence[float], held_below_tcp_m: float = 0.
     return np.array([x - h * math.sin(rotation), y, z - h * math.cos(rotation), rotation + GRASP_PITCH_RAD])
 
 
-def primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m: float) -> PrimitiveMessage:
+def primitive_message(
+    grasp_point_m, start_pose, end_pose, lift_height_m: float, rope_diameter_m: float | None = None
+) -> PrimitiveMessage:
     """The simulated primitive as the bridge's: grasp the particle at ``grasp_point_m`` (on the
     table), lift it by ``lift_height_m`` (the ``PrimitiveConfig``'s that decoded the action), carry
     it to the clamp pose ``start_pose`` and insert it to ``end_pose``. The clamp holds the particle
     itself, so its poses are where the held rope goes, which is what the message says: the bridge
-    raises the TCP by how far below it the hand holds the rope (PROTOCOL.md ``plan``)."""
+    raises the TCP by how far below it the hand holds the rope (PROTOCOL.md ``plan``).
+    ``rope_diameter_m`` (the material's: twice ``RopeMaterial.radius_m``) lets a real arm check its
+    grasp; the franka backend refuses a primitive without it."""
     return PrimitiveMessage(
         grasp_m=tuple(float(v) for v in grasp_point_m),
         lift_height_m=float(lift_height_m),
         start=gripper_pose(start_pose),
         end=gripper_pose(end_pose),
+        rope_diameter_m=None if rope_diameter_m is None else float(rope_diameter_m),
     )
 
 
-def suggestion_message(suggestion, config: PrimitiveConfig) -> PrimitiveMessage:
+def rope_diameter_m(material) -> float:
+    """The diameter a ``sim.materials.RopeMaterial``'s rope has [m] (its contact radius, doubled)."""
+    return 2.0 * float(material.radius_m)
+
+
+def suggestion_message(suggestion, config: PrimitiveConfig, rope_diameter_m: float | None = None) -> PrimitiveMessage:
     """``primitive_message`` of a policy suggestion (``workbench.app.policy.Suggestion``, or anything
     with its ``rope_m``, ``grasp_index``, ``start_pose`` and ``end_pose``) decoded with ``config``:
     its lift is that config's."""
     return primitive_message(
-        suggestion.rope_m[suggestion.grasp_index], suggestion.start_pose, suggestion.end_pose, config.lift_height_m
+        suggestion.rope_m[suggestion.grasp_index],
+        suggestion.start_pose,
+        suggestion.end_pose,
+        config.lift_height_m,
+        rope_diameter_m,
     )
 
 

@@ -90,7 +90,7 @@ def layout_refusal(layout: str) -> str | None:
     return None if layout == "arm" else PAPER_LAYOUT_REFUSAL
 
 
-def demo_primitive(held_position_m, gripper_pose_now) -> PrimitiveMessage:
+def demo_primitive(held_position_m, gripper_pose_now, rope_diameter_m: float | None = None) -> PrimitiveMessage:
     """The primitive the Robot panel plans while there is no policy suggestion (module constants):
     pick the held particle where it is, start at the gripper's pose (a clamp pose), end lower with
     the hand turned."""
@@ -101,6 +101,7 @@ def demo_primitive(held_position_m, gripper_pose_now) -> PrimitiveMessage:
         lift_height_m=LIFT_HEIGHT_M,
         start=start,
         end=GripperPose((x, y, z - END_DROP_M), END_HAND_ROTATION_RAD),
+        rope_diameter_m=rope_diameter_m,
     )
 
 
@@ -115,10 +116,12 @@ def task_pose(bridge_tcp_pose) -> np.ndarray:
     return clamp_pose(bridge_tcp_pose)
 
 
-def suggestion_primitive(suggestion, config: PrimitiveConfig = layout_config("arm")) -> dict:
+def suggestion_primitive(
+    suggestion, config: PrimitiveConfig = layout_config("arm"), rope_diameter_m: float | None = None
+) -> dict:
     """The ``plan`` message's primitive (JSON) for a policy suggestion decoded with ``config`` (the
     arm layout's unless said; ``workbench.bridge_messages.suggestion_message``)."""
-    return suggestion_message(suggestion, config).to_message()
+    return suggestion_message(suggestion, config, rope_diameter_m).to_message()
 
 
 def ring_obstacle(ring) -> dict:

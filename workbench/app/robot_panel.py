@@ -21,7 +21,7 @@ from collections.abc import Callable
 from sim.primitive import layout_config
 from workbench.app.robot import DEMO_SOURCE, POLICY_SOURCE, RobotLink, demo_primitive, layout_refusal
 from workbench.bridge.protocol import PrimitiveMessage
-from workbench.bridge_messages import ring_message, suggestion_message
+from workbench.bridge_messages import ring_message, rope_diameter_m, suggestion_message
 
 
 class RobotPanel:
@@ -105,10 +105,11 @@ class RobotPanel:
         """The primitive Plan sends and where it comes from: the policy's suggestion when the Policy
         panel has one, else the demo primitive from the viewer's state."""
         suggestion = self._suggestion() if self._suggestion is not None else None
+        diameter = rope_diameter_m(self._controller.state.material)  # the real hand checks its grasp by it
         if suggestion is not None:
-            return suggestion_message(suggestion, self._primitive_config), POLICY_SOURCE
+            return suggestion_message(suggestion, self._primitive_config, diameter), POLICY_SOURCE
         s = self._controller.snapshot()
-        return demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose), DEMO_SOURCE
+        return demo_primitive(s.positions_m[s.grasp_index], s.gripper_pose, diameter), DEMO_SOURCE
 
     def refused(self, action: str) -> bool:
         """In the paper layout: say that ``action`` is refused, and why; True if so."""

@@ -34,6 +34,7 @@ import numpy as np
 
 from workbench.app.robot import RobotLink, ring_obstacle
 from workbench.app.worker import Job, failure_text
+from workbench.bridge_messages import rope_diameter_m
 
 MAX_LISTED = 6
 """Trials the page lists (the latest first)."""
@@ -226,7 +227,14 @@ class PageTrial:
                 )
             self._stage(view, "execution", stops)
             recording, _ = plan_and_execute(
-                endpoint, state_endpoint, table[grasp], start, end, config.lift_height_m, ring_obstacle(seen)
+                endpoint,
+                state_endpoint,
+                table[grasp],
+                start,
+                end,
+                config.lift_height_m,
+                ring_obstacle(seen),
+                rope_diameter_m=rope_diameter_m(scene.material),
             )
         self._stage(view, "rope", stops)
         clamp, _ = clamp_trajectory(recording, env._start[0][grasp], env.timing.frame_dt_s)

@@ -379,6 +379,14 @@ class WorkbenchViewer:
 
     def _judge(self) -> None:
         metrics = self.controller.judge_run()
+        if metrics is not None and self.robot.backend != "sim":
+            # the page's rope follows only the sim backend's arm (RobotLink.follow_pose): after a real
+            # arm's motion it is where it was, and its verdict would say nothing about this run
+            self.robot.verdict = "not judged: the page's simulated rope does not follow a real arm; judge the real rope"
+            self.controller.notify(f"robot run: {self.robot.verdict}")
+            if self._recorder is not None and self._recorder.kind == "robot":
+                self._finish_run(verdict=self.robot.verdict, motion=self.robot.result)
+            return
         if metrics is None:
             if self._recorder is not None and self._recorder.kind == "robot":
                 self._finish_run(verdict="not judged", motion=self.robot.result)

@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
             if args.franky_sim:
                 robot_ip = stack.enter_context(_franky_sim())
                 realtime = False
-            backend = FrankaBackend(robot_ip, robot_model=model, realtime=realtime)
+            # franky-sim's hand has no rope to hold: its grasps close on nothing, so the check is off
+            backend = FrankaBackend(robot_ip, robot_model=model, realtime=realtime, verify_grasp=not args.franky_sim)
         config = ServerConfig(
             bind=args.bind,
             port=args.port,

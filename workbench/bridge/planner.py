@@ -85,7 +85,8 @@ class PlannerConfig:
     dt: float = 0.001
     """Sample period of timed trajectories [s] (the backends' 1 kHz)."""
     grasp_width_m: float = 0.0
-    """Target finger opening when grasping the rope [m]; epsilons accept any rope diameter."""
+    """Target finger opening when grasping the rope [m]: the fingers close until they hold it
+    (the grasp's check is ``GripperAction.holds_at_least_m``, from the primitive's diameter)."""
     grasp_force_n: float = 10.0
     gripper_speed_mps: float = 0.05
     gripper_dwell_s: float = 0.5
@@ -111,14 +112,35 @@ class GripperAction:
     width_m: float
     speed_mps: float
     force_n: float = 0.0
+    holds_at_least_m: float | None = None
+    """A grasp holds the rope only if the fingers stop at least this far apart [m]
+    (``grasp_hold_width``); None: no rope diameter was given, so nothing can be checked."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "action": self.action,
             "width_m": self.width_m,
             "speed_mps": self.speed_mps,
             "force_n": self.force_n,
         }
+        if self.holds_at_least_m is not None:
+            out["holds_at_least_m"] = self.holds_at_least_m
+        return out
+
+
+GRASP_EMPTY_WIDTH_M = 5e-4
+"""Fingers that stop closer than this hold nothing (closed, empty fingers read about 0) [m]."""
+GRASP_HOLD_FRACTION = 0.4
+"""A held rope keeps the fingers at least this fraction of its diameter apart under the grasp's
+force. Chosen low (a soft rope squeezed by 10 N), so that the check errs towards calling a held
+rope a miss (a fault the operator sees) rather than a miss a success."""
+
+
+def grasp_hold_width(rope_diameter_m: float | None) -> float | None:
+    """The finger opening below which a grasp on a rope of ``rope_diameter_m`` missed [m]."""
+    if rope_diameter_m is None:
+        return None
+    return max(GRASP_EMPTY_WIDTH_M, GRASP_HOLD_FRACTION * float(rope_diameter_m))
 
 
 Step = TimedSegment | GripperAction
@@ -222,7 +244,13 @@ class Planner:
 
         q0 = self._check_current(q_current)
         open_gripper = GripperAction("open", 0.08, cfg.gripper_speed_mps)
-        grasp = GripperAction("grasp", cfg.grasp_width_m, cfg.gripper_speed_mps, cfg.grasp_force_n)
+        grasp = GripperAction(
+            "grasp",
+            cfg.grasp_width_m,
+            cfg.gripper_speed_mps,
+            cfg.grasp_force_n,
+            holds_at_least_m=grasp_hold_width(primitive.rope_diameter_m),
+        )
         cartesian = [
             ("approach", targets["above grasp"]),
             ("descend", targets["grasp"]),

@@ -29,6 +29,8 @@ from enum import Enum
 from typing import Any
 
 PROTOCOL_VERSION = 2
+ROPE_DIAMETER_MIN_M, ROPE_DIAMETER_MAX_M = 2e-4, 0.02
+"""A primitive's ``rope_diameter_m`` bounds [m]: the simulator's rope radii (0.1-10 mm), doubled."""
 """Bumped on any incompatible change of a message; ``hello`` reports it (PROTOCOL.md "Changes")."""
 
 VERSION_CHANGES = {
@@ -325,12 +327,18 @@ class PrimitiveMessage:
     """Where the held rope is when it ends."""
     T_base_sim: tuple[tuple[float, ...], ...] | None = None
     """The cell's simulator-to-base transform (4x4, row-major) if the request repeats it."""
+    rope_diameter_m: float | None = None
+    """The rope's diameter [m], if known. The real arm's hand checks its grasp against it (fingers
+    that close further hold nothing: a missed grasp is a fault, not a success); the franka
+    backend refuses to execute a primitive without it."""
 
     def __post_init__(self):
         object.__setattr__(self, "grasp_m", _floats(self.grasp_m, 3))
         object.__setattr__(self, "lift_height_m", float(self.lift_height_m))
         if self.T_base_sim is not None:
             object.__setattr__(self, "T_base_sim", tuple(_floats(row, 4) for row in self.T_base_sim))
+        if self.rope_diameter_m is not None:
+            object.__setattr__(self, "rope_diameter_m", float(self.rope_diameter_m))
 
     def to_message(self) -> dict[str, Any]:
         msg: dict[str, Any] = {
@@ -341,6 +349,8 @@ class PrimitiveMessage:
         }
         if self.T_base_sim is not None:
             msg["T_base_sim"] = [list(row) for row in self.T_base_sim]
+        if self.rope_diameter_m is not None:
+            msg["rope_diameter_m"] = self.rope_diameter_m
         return msg
 
     @classmethod
@@ -402,7 +412,7 @@ PRIMITIVE = Obj(
         "start": POSE,
         "end": POSE,
     },
-    optional={"T_base_sim": Matrix(4, 4)},
+    optional={"T_base_sim": Matrix(4, 4), "rope_diameter_m": Number(ROPE_DIAMETER_MIN_M, ROPE_DIAMETER_MAX_M)},
     make=lambda f: PrimitiveMessage(**f),
     retired={"grasp": "protocol 1's name of grasp_m (the same point) [m]"},
 )

@@ -165,7 +165,7 @@ def decide(
 
 
 # ---- 3-4. plan and execute on the bridge ----------------------------------------------------------
-def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float):
+def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float, rope_diameter_m: float | None = None):
     """The bridge's ``plan`` primitive for the simulated primitive's clamp poses: the one conversion
     (``workbench.bridge_messages.primitive_message``) the workbench's Plan uses too.
 
@@ -177,7 +177,7 @@ def bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m: float):
     primitive inserts ended 8 mm low and missed)."""
     from workbench.bridge_messages import primitive_message
 
-    return primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m)
+    return primitive_message(grasp_point_m, start_pose, end_pose, lift_height_m, rope_diameter_m)
 
 
 @dataclasses.dataclass
@@ -223,15 +223,19 @@ def plan_and_execute(
     lift_height_m: float,
     ring,
     timeout_s: float = 60.0,
+    rope_diameter_m: float | None = None,
 ) -> tuple[Recording, float]:
     """Plan (refusal -> ``plan``), execute while recording the state stream, wait for the end
     (anything but success -> ``execution``). Returns the recording of this motion and its duration.
-    ``ring``: the obstacle, a ``RingMessage`` (``workbench.bridge_messages.ring_message``) or its JSON."""
+    ``ring``: the obstacle, a ``RingMessage`` (``workbench.bridge_messages.ring_message``) or its JSON.
+    ``rope_diameter_m``: the rope's, by which a real arm checks its grasp (the franka backend
+    refuses a primitive without it)."""
     from workbench.bridge.client import BridgeClient, BridgeError, StateSubscriber
 
     with BridgeClient(endpoint) as client, StateSubscriber(state_endpoint) as sub:
         try:
-            preview = client.plan(bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m), ring=ring)
+            primitive = bridge_primitive(grasp_point_m, start_pose, end_pose, lift_height_m, rope_diameter_m)
+            preview = client.plan(primitive, ring=ring)
         except BridgeError as exc:
             raise TrialRefused("plan", f"{exc.code}: {exc}") from exc
         recording, stop = Recording(), threading.Event()
@@ -381,7 +385,7 @@ def run_trial(
     ``judge(scene) -> (inserted, distance_cm or None)`` decides the outcome instead of the simulated
     rope (a real arm: ``operator_judge``); the simulated rope's verdict is then kept as the twin's.
     ``searcher``: choose the primitive by the twin search (``decide``)."""
-    from workbench.bridge_messages import ring_message
+    from workbench.bridge_messages import ring_message, rope_diameter_m
 
     times, t0 = {}, time.perf_counter()
     result = TrialResult(scene, False, None)
@@ -408,7 +412,13 @@ def run_trial(
         times["policy"] = time.perf_counter() - t0 - sum(times.values())
         home_arm(bridge[0])
         recording, result.executed_s = plan_and_execute(
-            *bridge, table[grasp], start, end, config.lift_height_m, ring_message(ring)
+            *bridge,
+            table[grasp],
+            start,
+            end,
+            config.lift_height_m,
+            ring_message(ring),
+            rope_diameter_m=rope_diameter_m(scene.material),
         )
         times["execution"] = time.perf_counter() - t0 - sum(times.values())
         clamp, result.state_rate_hz = clamp_trajectory(recording, env._start[0][grasp], env.timing.frame_dt_s)

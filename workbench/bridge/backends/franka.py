@@ -5,7 +5,9 @@ samples every ``WAYPOINT_PERIOD_S`` with their planned velocities and ``minimum_
 franky's own retiming (within Franka's limits) follows the plan's path and pace; the last
 waypoint is at rest. The gripper is driven with franky's ``Gripper`` (move, grasp). A
 ControlException (a reflex), a lost connection or a failed grasp latches a fault that
-``recover`` clears with franky's automatic error recovery.
+``recover`` clears with franky's automatic error recovery. A plan's grasp has failed also when
+the fingers closed below the opening a held rope keeps them at (``holds_at_least_m``, from the
+primitive's rope diameter): franky's own check accepts any opening there.
 
 franky is imported lazily so that the rest of the bridge works without it.
 
@@ -39,6 +41,11 @@ stopped on the planned path, so following the rest of that path is safe."""
 
 SETTLE_TOLERANCE_RAD = 1e-3
 SETTLE_TIMEOUT_S = 1.0
+SETTLE_FAULT_RAD = 0.01
+"""An arm still this far from a segment's end when the settle wait ends did not do the segment
+(held off its path below the reflexes' thresholds): a fault. Between the two tolerances the
+segment counts as done (franky-sim's PD arm rests 1.7-1.8e-3 rad short; the next plan's start
+is checked against 0.02 rad, ``PlannerConfig.stale_tolerance_rad``)."""
 STATE_PERIOD_S = 0.005
 
 BRAKE_LATENCY_S = 0.005
@@ -96,8 +103,14 @@ class FrankaBackend(Backend):
         torque_thresholds_nm: tuple[float, ...] = DEFAULT_TORQUE_THRESHOLDS_NM,
         force_thresholds_n: tuple[float, ...] = DEFAULT_FORCE_THRESHOLDS_N,
         gripper: bool = True,
+        verify_grasp: bool = True,
     ):
         super().__init__(robot_model)
+        self.verify_grasp = verify_grasp
+        """Check every grasp against its rope's diameter (``GripperAction.holds_at_least_m``) and
+        refuse a grasp that has none. False only for franky-sim, whose hand has no rope to hold."""
+        if not verify_grasp:
+            log.warning("the grasp check is off: a grasp that closes on nothing counts as held (franky-sim only)")
         franky = self._franky = _import_franky()
         config = franky.RealtimeConfig.Enforce if realtime else franky.RealtimeConfig.Ignore
         self.robot = franky.Robot(robot_ip, realtime_config=config)
@@ -207,6 +220,8 @@ class FrankaBackend(Backend):
             return
         first, t0 = 0, time.monotonic()
         for attempt in range(PLANNER_RETRIES + 1):
+            if self._stop_requested.is_set():  # a STOP during a retry's recovery: send nothing more
+                raise MotionStopped()
             motion = self._motion(segment, first, at_rest=attempt == PLANNER_RETRIES and attempt > 0)
             try:
                 self.robot.move(motion, asynchronous=True)
@@ -227,7 +242,7 @@ class FrankaBackend(Backend):
                     failure,
                 )
                 first = self._resume_index(segment, first)
-        self._settle(segment.q[-1])
+        self._settle(segment)
         report(1.0)
 
     def _follow(self, segment: TimedSegment, report: Callable[[float], None], t0: float) -> None:
@@ -274,15 +289,40 @@ class FrankaBackend(Backend):
         except Exception:
             pass  # franky reports the preemption we asked for as a ControlException
 
-    def _settle(self, q_target: np.ndarray) -> None:
-        """Wait until the arm has come to rest at the segment's end (the controller lags)."""
+    def _settle(self, segment: TimedSegment) -> None:
+        """Wait until the arm has come to rest at the segment's end (the controller lags). An arm
+        that does not get there (held off its path below the reflexes' thresholds) has not done
+        the segment: a fault, not a success; a STOP meanwhile stops the motion."""
         deadline = time.monotonic() + SETTLE_TIMEOUT_S
-        while time.monotonic() < deadline and not self._stop_requested.is_set():
+        while True:
+            if self._stop_requested.is_set():
+                raise MotionStopped()
             with self._state_lock:
-                error = np.max(np.abs(self._q - q_target))
+                error = float(np.max(np.abs(self._q - segment.q[-1])))
             if error < SETTLE_TOLERANCE_RAD:
                 return
+            if time.monotonic() >= deadline:
+                if error < SETTLE_FAULT_RAD:
+                    return
+                raise BackendFault(
+                    f"the arm did not reach the end of segment {segment.name!r}: {error:.4f} rad from it "
+                    f"{SETTLE_TIMEOUT_S:.0f} s after its motion ended"
+                )
             time.sleep(STATE_PERIOD_S)
+
+    def execute(self, steps, plan_id: str | None = None) -> int:
+        """As ``Backend.execute``; a plan (``plan_id``: not the ``gripper`` command's own grasp, which
+        names its width) is refused before anything moves when its grasp cannot be checked."""
+        if (
+            self.verify_grasp
+            and plan_id is not None
+            and any(isinstance(s, GripperAction) and s.action == "grasp" and s.holds_at_least_m is None for s in steps)
+        ):
+            raise BackendFault(
+                "this plan's grasp cannot be checked on the real arm: plan the primitive with the "
+                "rope's rope_diameter_m (PROTOCOL.md, plan), so that a grasp that misses is a fault"
+            )
+        return super().execute(steps, plan_id)
 
     def _run_gripper(self, action: GripperAction) -> None:
         if self.gripper is None:
@@ -311,6 +351,11 @@ class FrankaBackend(Backend):
         if not ok:
             raise BackendFault(
                 f"gripper {action.action} to {width:.4f} m did not succeed (width now {self._width:.4f} m)"
+            )
+        if self.verify_grasp and action.action == "grasp" and self._width < action.holds_at_least_m:
+            raise BackendFault(
+                f"the grasp missed the rope: the fingers closed to {1000 * self._width:.1f} mm, and a held "
+                f"rope keeps them at least {1000 * action.holds_at_least_m:.1f} mm apart"
             )
 
     def _recover(self) -> None:
