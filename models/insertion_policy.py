@@ -161,8 +161,8 @@ def load_policy(path=DEFAULT_POLICY_PATH, expect_flexibility: bool | None = None
     if expect_layout is not None and policy_layout(model) != expect_layout:
         raise PolicyLoadError(
             f"policy {path} was trained in the {policy_layout(model)!r} task layout, not "
-            f"{expect_layout!r}: its actions would mean other poses; pass --layout "
-            f"{policy_layout(model)} or a {expect_layout} policy"
+            f"{expect_layout!r}: its actions would mean other poses; give a policy of the "
+            f"{expect_layout} layout (or --layout {policy_layout(model)}, where the command takes it)"
         )
     return model
 

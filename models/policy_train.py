@@ -75,6 +75,17 @@ class TrainConfig:
 
     def __post_init__(self):
         self.flex = Flexibility.parse(self.flex)
+        counts = {
+            "episodes (--episodes)": self.episodes,
+            "num_envs (--envs)": self.num_envs,
+            "eval_every_episodes (--eval-every)": self.eval_every_episodes,
+            "eval_episodes (--eval-episodes)": self.eval_episodes,
+        }
+        for name, value in counts.items():  # before any work: a run of none trains nothing
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name} = {value}: give a whole number of at least 1")
+        if not self.updates_per_episode > 0:
+            raise ValueError(f"updates_per_episode = {self.updates_per_episode}: give a positive number")
 
     def run_name(self) -> str:
         return f"sac_{self.layout}_theta-{self.theta}_flex-{self.flex.record_word}_seed-{self.seed}"
@@ -220,7 +231,9 @@ def best_checkpoint(run_dir) -> tuple[pathlib.Path, dict]:
     run_dir = pathlib.Path(run_dir)
     try:
         history = json.loads((run_dir / "history.json").read_text())["history"]
-    except (OSError, KeyError, ValueError) as exc:
+        if not isinstance(history, list) or not all(isinstance(h, dict) and "success_rate" in h for h in history):
+            raise ValueError("its history is not a list of evaluations")
+    except (OSError, KeyError, ValueError, TypeError) as exc:
         raise ValueError(
             f"{run_dir}/history.json (written by `dlo policy train`) is missing or unreadable: {exc}"
         ) from exc

@@ -134,3 +134,45 @@ def test_every_command_has_a_runner_and_a_help():
     for name, (parser, func) in found.items():
         assert callable(func), name
         assert parser.format_help().startswith(f"usage: dlo {name}"), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "args, message",
+    [  # each once ended in a traceback, or ran on with a meaningless value (QA of session 18)
+        (["bench", "sim", "--envs", "1", "--repeats", "0"], "--repeats: 0 is below 1"),
+        (["bench", "sim", "--envs", ","], "names no number"),
+        (["flex", "train", "--epochs", "0"], "--epochs: 0 is below 1"),
+        (["flex", "train", "--batch-size", "0"], "--batch-size: 0 is below 1"),
+        (["flex", "bench", "--batches", "0"], "--batches: 0 is below 1"),
+        (["policy", "train", "--episodes", "0"], "--episodes) = 0"),
+        (["policy", "train", "--eval-episodes", "0"], "--eval-episodes) = 0"),
+        (["policy", "train", "--updates-per-episode", "-1"], "updates_per_episode = -1"),
+        (["reproduce", "--quick", "--parallel", "0"], "--parallel: 0 is below 1"),
+        (["bench", "search", "--budget-s", "-1"], "--budget-s: -1 is not above zero"),
+        (["policy", "eval", "--from-log", "x.jsonl"], "--from-log summarises a twin-search log"),
+        (["policy", "reach", "--uniform", "--policy", "x.pt"], "one of them"),
+        (
+            ["policy", "export", "static/models/policies/arm_theta-rand_flex-true_seed-1.pt"],
+            "already an exported policy",
+        ),
+        (["policy", "ceiling", "--model", "static/models/policies/paper_theta-rand_flex-true_seed-1.pt"], "layout"),
+        (["bridge", "--port", "-1"], "--port -1 is not a port"),
+        (["bridge", "--state-rate", "0"], "--state-rate 0.0 must be a positive number"),
+        (["bridge", "--workspace", "1", "1", "1", "0", "0", "0"], "each minimum must lie below its maximum"),
+    ],
+)
+def test_bad_numbers_options_and_files_get_one_clear_line_and_no_traceback(args, message):
+    out = _dlo(*args)
+    assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
+    assert message in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("command", ["perceive render --out {file}", "flex collect --samples 4 --out {file}/set.npz"])
+def test_an_output_folder_that_is_a_file_is_a_clear_error(tmp_path, command):
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    out = _dlo(*command.format(file=taken).split())
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "choose another path" in out.stderr and str(taken) in out.stderr
+    assert taken.read_text() == "x"  # and it is left as it was

@@ -68,7 +68,7 @@ def test_bench_train_times_runs_that_run_together():
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--runs", "0"], "must be positive"),
+        (["--runs", "0"], "below 1"),
         (["--device", "cuda:0"], "no CUDA GPU"),
     ],
 )

@@ -95,7 +95,7 @@ def scene_primitives(policy_path: str | None, theta: str, scenes: int, seed: int
     from workbench.bridge_messages import ring_message, suggestion_message
 
     torch.set_num_threads(1)
-    policy = None if uniform else load_policy(policy_path)
+    policy = None if uniform else load_policy(policy_path, expect_layout="arm")  # the arm's poses are planned
     with_f = policy is not None and observes_flexibility(policy)
     flexibility = Flexibility.GIVEN if with_f else Flexibility.NONE
     env = DLOInsertionEnv(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import os
 import signal
 import sys
@@ -89,6 +90,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _refused_settings(args: argparse.Namespace) -> str | None:
+    """Why the numbers of the command line cannot run a bridge (None if they can)."""
+    for flag, port in (("--port", args.port), ("--state-port", args.state_port)):
+        if not 0 <= port <= 65535:
+            return f"{flag} {port} is not a port: give 0 (a free one) to 65535"
+    for flag, value in (("--heartbeat-timeout", args.heartbeat_timeout), ("--state-rate", args.state_rate)):
+        if not (value > 0.0 and math.isfinite(value)):
+            return f"{flag} {value} must be a positive number"
+    if args.workspace is not None:
+        low, high = args.workspace[:3], args.workspace[3:]
+        if not all(math.isfinite(v) for v in args.workspace) or any(lo >= hi for lo, hi in zip(low, high)):
+            return f"--workspace {' '.join(map(str, args.workspace))}: each minimum must lie below its maximum"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     # Heavy imports here, so that `dlo --help` stays fast.
     from .kinematics import Kinematics, robot_spec
@@ -105,6 +121,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.speed_scale is not None and not 0.0 < args.speed_scale <= 1.0:
         print(f"dlo bridge: --speed-scale {args.speed_scale} is outside (0, 1]", file=sys.stderr)
+        return 2
+    refusal = _refused_settings(args)
+    if refusal:
+        print(f"dlo bridge: {refusal}", file=sys.stderr)
         return 2
 
     model = args.robot_model or ("fr3" if args.franky_sim else "panda")
@@ -131,7 +151,18 @@ def run(args: argparse.Namespace) -> int:
                 robot_ip = stack.enter_context(_franky_sim())
                 realtime = False
             # franky-sim's hand has no rope to hold: its grasps close on nothing, so the check is off
-            backend = FrankaBackend(robot_ip, robot_model=model, realtime=realtime, verify_grasp=not args.franky_sim)
+            try:
+                backend = FrankaBackend(
+                    robot_ip, robot_model=model, realtime=realtime, verify_grasp=not args.franky_sim
+                )
+            except Exception as exc:  # franky's own types: no realtime kernel, no FCI at that address
+                print(
+                    f"dlo bridge: cannot connect to the Franka at {robot_ip}: {type(exc).__name__}: {str(exc).rstrip('.')}. "
+                    "Check the address and that FCI is enabled in Desk; on a kernel without realtime "
+                    "capabilities pass --no-realtime (not for a real cell)",
+                    file=sys.stderr,
+                )
+                return 2
         config = ServerConfig(
             bind=args.bind,
             port=args.port,

@@ -40,3 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:  # invalid parameters or paths: the message names them
         print(f"dlo {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # an output path that is a file where a folder goes (or the reverse), unwritable
+        where = f": {exc.filename}" if exc.filename else ""
+        print(
+            f"dlo {args.command}: error: {exc.strerror or exc}{where}; choose another path "
+            "(an output folder must not be a file, an output file not a folder)",
+            file=sys.stderr,
+        )
+        return 2

@@ -51,3 +51,38 @@ def delegated(sub, name: str, module: str, help_text: str) -> None:
 def print_json_or_table(obj: dict, as_json: bool, lines: list[str]) -> None:
     """With --json exactly one strict JSON object (no NaN or Infinity) on stdout, else ``lines``."""
     print(json.dumps(obj, allow_nan=False) if as_json else "\n".join(lines))
+
+
+def at_least(low: int):
+    """An argparse type: a whole number of at least ``low`` (a count: epochs, repeats, workers)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{text} is below {low}: give a whole number of at least {low}")
+        return value
+
+    parse.__name__ = f"whole number >= {low}"
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number above zero (a time budget, a rate)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text} is not above zero: give a positive number")
+    return value
+
+
+def positive_ints(text: str) -> list[int]:
+    """An argparse type: comma-separated whole numbers, each at least 1 (batch sizes)."""
+    parts = [t for t in text.split(",") if t.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError(f"{text!r} names no number: give e.g. 1,64,1024")
+    return [at_least(1)(t.strip()) for t in parts]

@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
-from workbench.cli._shared import command, delegated, group, print_json_or_table
+from workbench.cli._shared import (
+    at_least,
+    command,
+    delegated,
+    group,
+    positive_float,
+    positive_ints,
+    print_json_or_table,
+)
 
 LANE_WORDS = ("auto", "1", "2", "4", "8", "16", "32")
 """--lanes' values: auto, or ``sim.rope_sim.LANE_CHOICES`` (spelled here so that parsing the
@@ -48,15 +56,17 @@ def register(sub) -> None:
 
 # ---- dlo bench sim ----------------------------------------------------------------------------
 def add_arguments_sim(b) -> None:
-    b.add_argument("--envs", default="1,64,1024", help="comma-separated batch sizes (default 1,64,1024)")
+    b.add_argument(
+        "--envs", type=positive_ints, default=[1, 64, 1024], help="comma-separated batch sizes (default 1,64,1024)"
+    )
     b.add_argument(
         "--device",
         action="append",
         default=None,
         help="Warp device, repeatable (default: cpu, plus cuda:0 when present)",
     )
-    b.add_argument("--threads", type=int, default=None, help="CPU worker threads (default: all cores)")
-    b.add_argument("--repeats", type=int, default=3, help="timed rollouts per configuration (best is kept)")
+    b.add_argument("--threads", type=at_least(1), default=None, help="CPU worker threads (default: all cores)")
+    b.add_argument("--repeats", type=at_least(1), default=3, help="timed rollouts per configuration (best is kept)")
     b.add_argument(
         "--workload",
         choices=("standard", "insertion"),
@@ -108,7 +118,7 @@ def run_sim(args) -> int:
     wp.config.quiet = True
     wp.init()
     devices = args.device or (["cpu"] + (["cuda:0"] if wp.is_cuda_available() else []))
-    envs = [int(v) for v in args.envs.split(",") if v.strip()]
+    envs = args.envs
     results = []
     for device in tqdm([(d, e) for d in devices for e in envs], desc="bench sim", disable=args.json):
         results.append(
@@ -147,8 +157,8 @@ def run_sim(args) -> int:
 
 # ---- dlo bench bridge -------------------------------------------------------------------------
 def add_arguments_bridge(br) -> None:
-    br.add_argument("--plans", type=int, default=30, help="plan requests to time (default 30)")
-    br.add_argument("--status", type=int, default=500, help="status round trips to time (default 500)")
+    br.add_argument("--plans", type=at_least(1), default=30, help="plan requests to time (default 30)")
+    br.add_argument("--status", type=at_least(1), default=500, help="status round trips to time (default 500)")
     br.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -168,7 +178,7 @@ def _lanes(text: str) -> int | None:
 
 # ---- dlo bench search -------------------------------------------------------------------------
 def add_arguments_search(bs) -> None:
-    bs.add_argument("--scenes", type=int, default=16, help="decisions to time (default 16)")
+    bs.add_argument("--scenes", type=at_least(1), default=16, help="decisions to time (default 16)")
     bs.add_argument("--seed", type=int, default=4242, help="seed of the scenes (not Table II's)")
     bs.add_argument("--theta", choices=["fix", "rand"], default="rand")
     bs.add_argument("--model", default=None, help="policy trained with f (default: the workbench's shipped one)")
@@ -180,7 +190,7 @@ def add_arguments_search(bs) -> None:
         metavar="{" + ",".join(LANE_WORDS) + "}",
         help="CUDA threads per twin rope (default auto; more than 1 needs a CUDA --device)",
     )
-    bs.add_argument("--budget-s", type=float, default=None, help="time budget per decision [s] (default none)")
+    bs.add_argument("--budget-s", type=positive_float, default=None, help="time budget per decision [s] (default none)")
     bs.add_argument("--no-plan-check", action="store_true", help="skip the bridge's planner (times the search only)")
     bs.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -237,12 +247,16 @@ def add_arguments_train(bt) -> None:
         help="put SB3's networks here instead (e.g. cpu with --device cuda:0: scenes on the GPU, "
         "networks on the cores); default: --device",
     )
-    bt.add_argument("--runs", default="1,2", help="comma-separated numbers of runs at once (default 1,2)")
-    bt.add_argument("--steps", type=int, default=4, help="timed loop iterations per run (default 4)")
-    bt.add_argument("--envs", type=int, default=None, help="scenes per batched step (default: the reproduction's 64)")
+    bt.add_argument(
+        "--runs", type=positive_ints, default=[1, 2], help="comma-separated numbers of runs at once (default 1,2)"
+    )
+    bt.add_argument("--steps", type=at_least(1), default=4, help="timed loop iterations per run (default 4)")
+    bt.add_argument(
+        "--envs", type=at_least(1), default=None, help="scenes per batched step (default: the reproduction's 64)"
+    )
     bt.add_argument("--layout", choices=["arm", "paper"], default="arm")
     bt.add_argument(
-        "--runs-total", type=int, default=12, help="runs of the projected SAC stage (default 12: one layout)"
+        "--runs-total", type=at_least(1), default=12, help="runs of the projected SAC stage (default 12: one layout)"
     )
     bt.add_argument(
         "--profile",
@@ -258,9 +272,7 @@ def run_train(args) -> int:
     from workbench.cli.reproduce import FULL
 
     try:
-        runs = [int(k) for k in args.runs.split(",")]
-        if min(runs) < 1 or args.steps < 1 or (args.envs is not None and args.envs < 1):
-            raise ValueError("--runs, --steps and --envs must be positive")
+        runs = args.runs
         budget = {**FULL["sac"], **({"num_envs": args.envs} if args.envs else {})}
         config = TrainConfig(**budget, layout=args.layout, device=args.device)
         check_device(config.device)

@@ -13,7 +13,7 @@ import pathlib
 import sys
 import time
 
-from workbench.cli._shared import command, group, print_json_or_table
+from workbench.cli._shared import at_least, command, group, positive_ints, print_json_or_table
 
 
 def register(sub) -> None:
@@ -61,9 +61,9 @@ def _fail(message: str) -> int:
 
 # ---- collect ---------------------------------------------------------------------------------
 def add_arguments_collect(p) -> None:
-    p.add_argument("--samples", type=int, default=2000, help="ropes to simulate (default 2000)")
+    p.add_argument("--samples", type=at_least(1), default=2000, help="ropes to simulate (default 2000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the flexibility/density draws (default 0)")
-    p.add_argument("--batch-size", type=int, default=256, help="ropes per batched simulation (default 256)")
+    p.add_argument("--batch-size", type=at_least(1), default=256, help="ropes per batched simulation (default 256)")
     p.add_argument(
         "--out",
         type=pathlib.Path,
@@ -111,8 +111,8 @@ def add_arguments_train(p) -> None:
         help="estimator to train; all = the three trainable ones (default gnn)",
     )
     p.add_argument("--dataset", type=pathlib.Path, default=DEFAULT_DATASET, help=f"default {DEFAULT_DATASET}")
-    p.add_argument("--epochs", type=int, default=150)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--epochs", type=at_least(1), default=150)
+    p.add_argument("--batch-size", type=at_least(1), default=64)
     p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -186,7 +186,8 @@ def add_arguments_eval(p) -> None:
         "--eval-set",
         type=pathlib.Path,
         default=DEFAULT_EVAL_SET,
-        help=f"held-out real-like set (default {DEFAULT_EVAL_SET})",
+        help=f"held-out real-like set (default {DEFAULT_EVAL_SET}); simulated and saved there first when the "
+        "file does not exist (or with --make-set)",
     )
     p.add_argument("--make-set", action="store_true", help="(re)simulate the evaluation set first")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluation set (with --make-set)")
@@ -322,8 +323,10 @@ def run_estimate(args) -> int:
 # ---- bench -----------------------------------------------------------------------------------
 def add_arguments_bench(p) -> None:
     p.add_argument("--model", choices=["gnn", "mlp", "gnn-noaug"], default="gnn")
-    p.add_argument("--batches", default="1,1024", help="comma-separated batch sizes (default 1,1024)")
-    p.add_argument("--repeats", type=int, default=200, help="timed calls per batch size (median kept)")
+    p.add_argument(
+        "--batches", type=positive_ints, default=[1, 1024], help="comma-separated batch sizes (default 1,1024)"
+    )
+    p.add_argument("--repeats", type=at_least(1), default=200, help="timed calls per batch size (median kept)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -338,7 +341,7 @@ def run_bench(args) -> int:
         return _fail(str(exc))
     rng = np.random.default_rng(0)
     rows = []
-    for b in (int(s) for s in args.batches.split(",")):
+    for b in args.batches:
         x = rng.normal(0.0, 0.1, (b, 20, 2))
         est.predict(x)
         times = []

@@ -11,7 +11,7 @@ import json
 import pathlib
 import sys
 
-from workbench.cli._shared import command, group
+from workbench.cli._shared import at_least, command, group
 from workbench.cluster import add_ray_arguments, connect_from_args
 
 
@@ -224,6 +224,11 @@ def run_export(args) -> int:
     from models.policy_train import best_checkpoint
 
     path, selected = pathlib.Path(args.model), {}
+    if path.suffix == ".pt":
+        raise ValueError(
+            f"{path} is already an exported policy (.pt); export takes an SB3 run's final.zip or "
+            "checkpoint_N.zip, or the run's folder with --best"
+        )
     if args.best:
         path, entry = best_checkpoint(path if path.is_dir() else path.parent)
         selected = {"episodes_selected": entry["episodes_trained"]}
@@ -257,7 +262,7 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
         help="folder of exported policies (default: the shipped static/models/policies)",
     )
     p.add_argument("--seeds", default="0,1,2", help="training seeds to average (comma-separated)")
-    p.add_argument("--episodes", type=int, default=512, help="evaluation episodes per policy")
+    p.add_argument("--episodes", type=at_least(1), default=512, help="evaluation episodes per policy")
     p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation scenes")
     p.add_argument("--json", action="store_true")
 
@@ -283,7 +288,7 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ring-radius", type=float, default=0.01, help="ring inner radius [m] (paper: 1 cm)")
     p.add_argument(
         "--by-flex",
-        type=int,
+        type=at_least(1),
         metavar="BINS",
         default=0,
         help="with one --model: success per quantile bin of the scenes' true f (where it fails)",
@@ -340,8 +345,8 @@ def add_arguments_eval(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--workers",
-        type=int,
-        default=0,
+        type=at_least(1),
+        default=None,
         metavar="N",
         help="with --method twin-search: run its tasks (one per policy and batch of 64 scenes) as N "
         "processes of this machine, no Ray needed (one core each); the same outcomes and log as one process",
@@ -552,6 +557,8 @@ def _eval_option_refusal(args) -> str:
             "row (one task per batch); --search, --model, --baseline and --by-flex without --method "
             "twin-search run without it"
         )
+    if args.from_log and args.method != "twin-search":
+        return "--from-log summarises a twin-search log: give it with --method twin-search"
     if args.workers and (args.method != "twin-search" or args.ray is not None or args.workers < 1):
         return (
             "--workers N (N >= 1) runs the twin-search row's tasks as local processes: give it with "
@@ -744,7 +751,7 @@ def run_angles(args) -> int:
 
 def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
     p.add_argument("--theta", choices=["fix", "rand"], default="rand")
-    p.add_argument("--scenes", type=int, default=512, help="scenes sampled before the band is cut out")
+    p.add_argument("--scenes", type=at_least(1), default=512, help="scenes sampled before the band is cut out")
     p.add_argument("--seed", type=int, default=12345, help="seed of the scenes (Table II's by default)")
     p.add_argument(
         "--band", default="0.8,1.0", help="quantiles of the scenes' true f to keep (default: the floppiest fifth)"
@@ -752,7 +759,7 @@ def add_arguments_ceiling(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", metavar="PATH", help="also run this policy (trained with f) on the same scenes")
     p.add_argument(
         "--random-actions",
-        type=int,
+        type=at_least(0),
         default=64,
         help="uniformly random actions also tried on every scene (0: the hand-built family only)",
     )
@@ -825,7 +832,7 @@ def run_ceiling(args) -> int:
     try:
         config = search_config_from(args.search_set)
         if args.model:
-            model = load_policy(args.model, expect_flexibility=True)
+            model = load_policy(args.model, expect_flexibility=True, expect_layout="arm")  # the arm's task
         if args.twin_search:
             from models import search_library
 
@@ -918,7 +925,7 @@ def add_arguments_reach(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", help="exported .pt actor or SB3 .zip (not with --uniform)")
     p.add_argument("--uniform", action="store_true", help="uniform random actions instead of a policy")
     p.add_argument("--theta", choices=("rand", "fix"), default="rand")
-    p.add_argument("--scenes", type=int, default=100)
+    p.add_argument("--scenes", type=at_least(1), default=100)
     p.add_argument("--seed", type=int, default=123)
     p.add_argument("--no-ring", action="store_true", help="plan without the ring obstacle")
     p.add_argument("--json", action="store_true")
@@ -930,8 +937,8 @@ def run_reach(args) -> int:
     from workbench.bridge.planner import Planner
     from workbench.policy_reach import plan_all, scene_primitives
 
-    if not args.uniform and not args.policy:
-        print("dlo policy reach: error: give --policy PATH or --uniform", file=sys.stderr)
+    if bool(args.uniform) == bool(args.policy):
+        print("dlo policy reach: error: give --policy PATH or --uniform (one of them)", file=sys.stderr)
         return 2
     cases = scene_primitives(args.policy, args.theta, args.scenes, args.seed, args.uniform)
     ok, reasons = plan_all(cases, default_T_base_sim(), not args.no_ring, Planner(Kinematics(robot_spec("panda"))))

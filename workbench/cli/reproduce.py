@@ -30,7 +30,7 @@ import subprocess
 import sys
 import time
 
-from workbench.cli._shared import command
+from workbench.cli._shared import at_least, command
 from workbench.cluster import add_ray_arguments, connect_from_args
 
 HELP = (
@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="task layout: arm (what a Franka can do, the default) or paper (SoftGym's picker)",
     )
     p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
-    p.add_argument("--episodes", type=int, default=None, help="override the SAC training episodes per run")
+    p.add_argument("--episodes", type=at_least(1), default=None, help="override the SAC training episodes per run")
     p.add_argument(
         "--device",
         default=None,
@@ -92,7 +92,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--parallel",
-        type=int,
+        type=at_least(1),
         default=2,
         help="SAC runs trained at the same time (default 2; with --ray the cluster's free cores decide)",
     )
