@@ -83,7 +83,8 @@ def test_one_browsers_arm_tick_neither_shows_in_nor_arms_another(pages, viewer):
     assert arm_box(second).is_checked() is False  # the other tab's own tick stays clear
     first_id = link.armed_by
     assert first_id is not None
-    assert first.get_by_text(f"control: browser #{first_id}", exact=False).count() >= 1
+    shown = lambda: first.get_by_text(f"control: browser #{first_id}", exact=False).count() >= 1  # noqa: E731
+    assert wait_until(shown, timeout_s=10)  # a loaded software-rendered page may take its time
     second.get_by_role("button", name="Run on robot").click()
     assert wait_until(lambda: "Run refused" in link.notice, timeout_s=5), link.notice
     assert "per browser" in link.notice

@@ -60,8 +60,27 @@ def error_of(fn, *args, **kwargs) -> BridgeError:
 # --- 1. STOP never waits; plans are bounded -------------------------------------------------
 
 
+def hold_plans_until_a_stop(server) -> None:
+    """Each ``plan`` computes for real, then keeps the planner thread until the next STOP has been
+    served: the plan is in flight throughout the STOP however fast this machine plans (the
+    heaviest allowed plan took 0.1-0.2 s on a fast day, less than the trials' margins)."""
+    answer = server._answer
+
+    def held(request, *rest):
+        stops = server._stops
+        reply = answer(request, *rest)
+        trial_plan = request.cmd == "plan" and request.args.get("sample_dt") is not None  # not the first
+        deadline = time.monotonic() + 10.0
+        while trial_plan and server._stops == stops and time.monotonic() < deadline:
+            time.sleep(0.001)
+        return reply
+
+    server._answer = held
+
+
 @pytest.mark.slow
 def test_stop_during_the_heaviest_allowed_plan_is_answered_and_the_arm_rests_within_200_ms(bridge):
+    hold_plans_until_a_stop(bridge.server)
     trials = stop_latencies(bridge, n=3)
     print(trials)
     assert all(t["overlapped_planning"] for t in trials)  # the plan was computing throughout
@@ -346,6 +365,16 @@ def test_a_slow_plan_during_a_motion_does_not_lose_the_heartbeat(bridge, client)
     so the client's own decoding of the large reply (tens of ms, more than the 100 ms timeout
     on a loaded 2-core CI machine) is not counted as the bridge's doing."""
     duration_s = client.plan(HEAVIEST_PRIMITIVE, speed_scale=HEAVIEST_SPEED_SCALE).duration_s
+    answer = bridge.server._answer
+
+    def slow(request, *rest):  # at least four heartbeat timeouts, however fast this machine plans
+        t0 = time.monotonic()
+        reply = answer(request, *rest)
+        if request.id == "slow":
+            time.sleep(max(0.0, 4 * bridge.server.config.heartbeat_timeout_s - (time.monotonic() - t0)))
+        return reply
+
+    bridge.server._answer = slow
     motion = client.plan_joints(STOP_MOTION_Q, speed_scale=0.1)
     motion_id = client.execute(motion.plan_id)
     raw = zmq.Context.instance().socket(zmq.REQ)

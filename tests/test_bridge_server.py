@@ -18,7 +18,7 @@ from workbench.bridge.frames import held_point
 from workbench.bridge.kinematics import READY_Q
 from workbench.bridge.local import LocalBridge, spawn_bridge
 from workbench.bridge.protocol import PROTOCOL_VERSION, GripperPose, RingMessage
-from workbench.bridge.server import ServerConfig
+from workbench.bridge.server import BridgeServer, ServerConfig
 
 FAR_TARGET = (READY_Q + np.array([0.8, 0.3, 0.0, 0.3, 0.0, -0.3, 0.5])).tolist()
 
@@ -233,10 +233,23 @@ def test_a_crashed_bridge_loses_no_command_silently():
 
 
 @pytest.mark.slow
-def test_bench_json_reports_every_figure_and_judges_its_bars(capsys):
+def test_bench_json_reports_every_figure_and_judges_its_bars(capsys, monkeypatch):
     """The bench measures (its figures are `dlo bench bridge`'s to report, not a unit test's to
     time on a shared CI machine); here: it runs end to end, every e-stop trial overlapped the
     heaviest plan, and each bar's verdict agrees with its figure."""
+    answer = BridgeServer._answer
+
+    def held(self, request, *rest):  # a trial's plan stays in flight until its STOP is served
+        stops = self._stops
+        reply = answer(self, request, *rest)
+        deadline = time.monotonic() + 10.0
+        while request.cmd == "plan" and request.args.get("sample_dt") is not None and self._stops == stops:
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.001)
+        return reply
+
+    monkeypatch.setattr(BridgeServer, "_answer", held)  # however fast this machine plans
     assert bench_main(["--json", "--plans", "5", "--status", "50", "--stops", "3"]) == 0
     result = json.loads(capsys.readouterr().out)
     print(result)

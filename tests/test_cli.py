@@ -176,3 +176,21 @@ def test_an_output_folder_that_is_a_file_is_a_clear_error(tmp_path, command):
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert "choose another path" in out.stderr and str(taken) in out.stderr
     assert taken.read_text() == "x"  # and it is left as it was
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["bench", "search", "--device", "cuda:0"],
+        ["sim", "hang", "--bend-stiffness", "1e-4", "--linear-density", "0.01", "--device", "cuda:0"],
+    ],
+)
+def test_a_gpu_device_on_a_machine_without_one_names_the_fix(args):
+    import warp as wp
+
+    wp.config.quiet = True
+    if wp.is_cuda_available():
+        pytest.skip("this machine has a CUDA GPU")
+    out = _dlo(*args)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "finds no CUDA GPU on this machine: use --device cpu" in out.stderr

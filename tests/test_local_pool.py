@@ -51,21 +51,24 @@ def test_no_workers_is_refused():
         LocalPool(0)
 
 
+WORKERS_REFUSAL = "--workers N (N >= 1) runs the twin-search row's tasks"
+
+
 @pytest.mark.parametrize(
-    "args",
+    "args, message",
     [
-        ["--workers", "2"],  # the full table: not the twin-search row's tasks
-        ["--method", "twin-search", "--workers", "-1"],
-        ["--method", "twin-search", "--workers", "2", "--ray"],
+        (["--workers", "2"], WORKERS_REFUSAL),  # the full table: not the twin-search row's tasks
+        (["--method", "twin-search", "--workers", "-1"], "--workers: -1 is below 1"),  # argparse's type
+        (["--method", "twin-search", "--workers", "2", "--ray"], WORKERS_REFUSAL),
     ],
 )
-def test_policy_eval_refuses_workers_where_they_do_not_apply(args, capsys):
+def test_policy_eval_refuses_workers_where_they_do_not_apply(args, message, capsys):
     from workbench.cli import main
 
     with pytest.raises(SystemExit) as info:
         raise SystemExit(main(["policy", "eval", "--episodes", "1", *args]))
     assert info.value.code == 2
-    assert "--workers N (N >= 1) runs the twin-search row's tasks" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
 
 
 def sleep_and_tell(folder: str, k: int) -> None:

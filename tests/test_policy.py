@@ -285,18 +285,20 @@ def test_success_by_flexibility_bins_the_scenes_by_their_true_f():
 
 
 @pytest.mark.parametrize(
-    "extra",
+    "extra, message",
     [
-        ["--by-flex", "-2", "--model", "x.pt"],
-        ["--by-flex", "3"],
-        ["--by-flex", "3", "--model", "a.pt", "--model", "b.pt"],
+        (["--by-flex", "-2", "--model", "x.pt"], "--by-flex: -2 is below 1"),  # argparse's type
+        (["--by-flex", "3"], "--by-flex BINS needs BINS >= 1"),
+        (["--by-flex", "3", "--model", "a.pt", "--model", "b.pt"], "--by-flex BINS needs BINS >= 1"),
     ],
 )
-def test_policy_eval_by_flex_needs_one_model_and_positive_bins(extra, capsys):
+def test_policy_eval_by_flex_needs_one_model_and_positive_bins(extra, message, capsys):
     from workbench.cli import main
 
-    assert main(["policy", "eval", "--theta", "rand", "--episodes", "4", *extra]) == 2
-    assert "--by-flex BINS needs BINS >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        raise SystemExit(main(["policy", "eval", "--theta", "rand", "--episodes", "4", *extra]))
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
 
 
 def test_a_device_the_machine_lacks_is_refused_before_any_work(tmp_path):

@@ -75,7 +75,10 @@ def stop_latencies(bridge: LocalBridge, n: int = 10) -> list[dict]:
             time.sleep(0.3)  # at speed
             heavy = threading.Thread(target=_plan_quietly, args=(planner_client, sample_dt), daemon=True)
             heavy.start()
-            time.sleep(0.1)
+            deadline = time.monotonic() + 2.0  # the plan is admitted (a fixed wait raced a fast planner)
+            while bridge.server._in_flight == 0 and heavy.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.001)
+            time.sleep(0.01)  # and computing
             planning_at_send = bridge.server._in_flight > 0
             t0 = time.perf_counter()
             control.stop()

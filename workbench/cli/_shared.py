@@ -86,3 +86,21 @@ def positive_ints(text: str) -> list[int]:
     if not parts:
         raise argparse.ArgumentTypeError(f"{text!r} names no number: give e.g. 1,64,1024")
     return [at_least(1)(t.strip()) for t in parts]
+
+
+def warp_device_refusal(device: str | None) -> str | None:
+    """Why Warp cannot simulate on ``device`` on this machine (None if it can), with the fix."""
+    if device in (None, "cpu"):
+        return None
+    if not str(device).startswith("cuda"):
+        return f"--device {device}: choose cpu or cuda:N"
+    import warp as wp
+
+    wp.config.quiet = True
+    if not wp.is_cuda_available():
+        return f"--device {device}, but Warp finds no CUDA GPU on this machine: use --device cpu (the default)"
+    try:
+        wp.get_device(device)
+    except Exception as exc:  # an index beyond the machine's GPUs
+        return f"--device {device}: {exc} (this machine has {wp.get_cuda_device_count()} CUDA device(s))"
+    return None

@@ -13,6 +13,7 @@ from workbench.cli._shared import (
     positive_float,
     positive_ints,
     print_json_or_table,
+    warp_device_refusal,
 )
 
 LANE_WORDS = ("auto", "1", "2", "4", "8", "16", "32")
@@ -201,6 +202,10 @@ def run_search(args) -> int:
     from models.twin_search import bench
 
     wp.config.quiet = True
+    refusal = warp_device_refusal(args.device)
+    if refusal:
+        print(f"dlo bench search: error: {refusal}", file=sys.stderr)
+        return 2
     if (args.lanes or 1) > 1 and not wp.get_device(args.device or "cpu").is_cuda:
         print(f"dlo bench search: error: --lanes {args.lanes} needs a CUDA --device (e.g. cuda:0)", file=sys.stderr)
         return 2

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sim.materials import SEGMENT_LENGTH_M
-from workbench.cli._shared import command, group, print_json_or_table
+from workbench.cli._shared import command, group, print_json_or_table, warp_device_refusal
 
 HANG_PARTICLES = (3, 80)
 """--particles of `dlo sim hang`: up to 80 every material of the valid ranges settles (default
@@ -82,6 +82,9 @@ def run_hang(args) -> int:
     from sim.rope_sim import SimulationDiverged, Timing
     from sim.statics import HangSpec, NotSettled, clamp_plane_points, settle_hanging
 
+    refusal = warp_device_refusal(args.device)
+    if refusal:
+        raise ValueError(refusal)
     check_range("particles", args.particles, *HANG_PARTICLES, "")
     check_range("substeps", args.substeps, *HANG_SUBSTEPS, "")
     spec = HangSpec(

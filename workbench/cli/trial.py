@@ -11,7 +11,7 @@ import pathlib
 import sys
 import time
 
-from workbench.cli._shared import at_least, command
+from workbench.cli._shared import command
 
 HELP = (
     "the paper's real-robot experiment (Table III) end to end on the simulated cell: camera frame -> "
@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "nylon, silk) or a comma-separated list of sim.materials presets",
     )
     p.add_argument("--angles", default="66,90,110", help="ring angles, the paper's theta [deg] (default Table III's)")
-    p.add_argument("--trials", type=at_least(1), default=10, help="trials per DLO and angle")
+    p.add_argument("--trials", type=int, default=10, help="trials per DLO and angle")
     p.add_argument(
         "--seed",
         type=int,
