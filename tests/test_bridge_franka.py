@@ -302,13 +302,12 @@ def test_cli_runs_the_franka_backend_against_an_embedded_franky_sim():
         assert process.stop() == 0
 
 
-def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, client):
-    """franky's ruckig fails on an impossible waypoint velocity (its error -100; CI once saw a
-    -111 synchronisation failure on franky-sim): the backend re-sends the rest of the segment
-    from where the arm stopped, finally rest-to-rest, and the segment still ends at its target."""
+def _impossible_segment(client):
+    """A joint segment from where the arm is, with a waypoint velocity franky's ruckig cannot
+    follow, and its target: franky's planner fails inside it."""
     from dataclasses import replace
 
-    from workbench.bridge.backends.franka import PLANNER_RETRIES, WAYPOINT_PERIOD_S
+    from workbench.bridge.backends.franka import WAYPOINT_PERIOD_S
     from workbench.bridge.kinematics import Kinematics, robot_spec
     from workbench.bridge.timing import time_segment
 
@@ -321,10 +320,20 @@ def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, cl
     # before it (on a loaded machine franky-sim's arm may not have settled on a waypoint).
     first_bad, stride = len(dq) // 200 * 100, round(WAYPOINT_PERIOD_S / segment.dt)
     dq[first_bad : first_bad + stride] = 50.0
+    return replace(segment, dq=dq), target
+
+
+def test_a_planner_failure_inside_a_segment_is_retried_along_the_plan(bridge, client):
+    """franky's ruckig fails on an impossible waypoint velocity (its error -100; CI once saw a
+    -111 synchronisation failure on franky-sim): the backend re-sends the rest of the segment
+    from where the arm stopped, finally rest-to-rest, and the segment still ends at its target."""
+    from workbench.bridge.backends.franka import PLANNER_RETRIES
+
+    segment, target = _impossible_segment(client)
     backend = bridge.backend
     retries_before = backend.planner_retries
     with client.keepalive():
-        backend.execute([replace(segment, dq=dq)])
+        backend.execute([segment])
         status = backend.wait(timeout=30)
     assert status.state == "succeeded", status
     assert backend.planner_retries - retries_before == PLANNER_RETRIES
@@ -349,19 +358,8 @@ def test_a_stop_during_a_planner_failures_recovery_sends_no_further_motion(bridg
     """Review of session 18: a STOP that landed while the backend recovered from a planner failure
     was followed by the re-send of the segment's rest. The same impossible segment as above, with
     the STOP pressed inside that recovery: nothing more is sent and the motion ends stopped."""
-    from dataclasses import replace
-
-    from workbench.bridge.backends.franka import WAYPOINT_PERIOD_S
-    from workbench.bridge.kinematics import Kinematics, robot_spec
-    from workbench.bridge.timing import time_segment
-
     backend = bridge.backend
-    q0 = client.status().q
-    target = q0 + np.array([0.3, -0.1, 0.1, 0.2, -0.1, 0.1, 0.3])
-    segment = time_segment("joints", np.vstack([q0, target]), Kinematics(robot_spec("fr3")).limits.scaled(0.3))
-    dq = segment.dq.copy()
-    first_bad, stride = len(dq) // 200 * 100, round(WAYPOINT_PERIOD_S / segment.dt)
-    dq[first_bad : first_bad + stride] = 50.0
+    segment, _ = _impossible_segment(client)
     counter = _MoveCounter(backend.robot)
     monkeypatch.setattr(backend, "robot", counter)
     resume = backend._resume_index
@@ -375,7 +373,7 @@ def test_a_stop_during_a_planner_failures_recovery_sends_no_further_motion(bridg
     braking, brake = [], backend._braking_motion
     monkeypatch.setattr(backend, "_braking_motion", lambda: braking.append(brake()) or braking[-1])
     with client.keepalive():
-        backend.execute([replace(segment, dq=dq)])
+        backend.execute([segment])
         status = backend.wait(timeout=30)
     assert status.state == "stopped", status
     segment_sends = [m for m in counter.sent if not any(m is b for b in braking)]

@@ -106,13 +106,13 @@ def _still_there(bridge, client, q: np.ndarray) -> None:
     np.testing.assert_allclose(bridge.backend.arm_state().q, q, atol=1e-9)
 
 
-def _hold_the_planner(server) -> threading.Event:
-    """The planner thread's plan_joints waits at the returned gate (set it to go on): a request
+def _hold_the_planner(server, cmd: str = "plan_joints") -> threading.Event:
+    """The planner thread's ``cmd`` waits at the returned gate (set it to go on): a request
     queued behind it waits, whatever this machine's planning speed."""
     gate, answer = threading.Event(), server._answer
 
     def gated(request, *rest):
-        if request.cmd == "plan_joints":
+        if request.cmd == cmd:
             gate.wait(30.0)
         return answer(request, *rest)
 
@@ -245,15 +245,7 @@ def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
     config = ServerConfig(port=0, state_port=0, max_pending_plans=1)
     with LocalBridge(server_config=config) as bridge:
         server = bridge.server
-        gate = threading.Event()
-        answer = server._answer
-
-        def gated(request, *rest):
-            if request.cmd == "plan":
-                gate.wait(30.0)
-            return answer(request, *rest)
-
-        server._answer = gated  # the planner thread's call: the plan it took waits at the gate
+        gate = _hold_the_planner(server, "plan")  # the planner thread's call: the plan it took waits at the gate
         clients = [bridge.client(timeout_s=30.0) for _ in range(3)]
         heavy = {"primitive": HEAVIEST_PRIMITIVE.to_message(), "speed_scale": HEAVIEST_SPEED_SCALE, "sample_dt": 0.1}
         replies = [None] * 3
@@ -264,17 +256,11 @@ def test_planning_requests_beyond_the_queue_are_refused_as_planner_busy():
             except BridgeError as exc:
                 replies[i] = exc.code
 
-        def until(condition):
-            deadline = time.monotonic() + 20.0
-            while not condition():
-                assert time.monotonic() < deadline, "the bridge never reached the expected queue state"
-                time.sleep(0.005)
-
         threads = [threading.Thread(target=send, args=(i,)) for i in range(3)]
         threads[0].start()
-        until(lambda: server._in_flight == 1 and server._planning.qsize() == 0)  # taken by the planner
+        _until(lambda: server._in_flight == 1 and server._planning.qsize() == 0)  # taken by the planner
         threads[1].start()
-        until(lambda: server._planning.qsize() == 1)  # waiting
+        _until(lambda: server._planning.qsize() == 1)  # waiting
         threads[2].start()
         threads[2].join(timeout=20.0)
         assert replies[2] == "planner_busy"  # refused at once, while the others still wait

@@ -63,7 +63,7 @@ def primitive_message(
         lift_height_m=float(lift_height_m),
         start=gripper_pose(start_pose),
         end=gripper_pose(end_pose),
-        rope_diameter_m=None if rope_diameter_m is None else float(rope_diameter_m),
+        rope_diameter_m=rope_diameter_m,
     )
 
 

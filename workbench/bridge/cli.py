@@ -92,6 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _refused_settings(args: argparse.Namespace) -> str | None:
     """Why the numbers of the command line cannot run a bridge (None if they can)."""
+    if args.speed_scale is not None and not 0.0 < args.speed_scale <= 1.0:
+        return f"--speed-scale {args.speed_scale} is outside (0, 1]"
     for flag, port in (("--port", args.port), ("--state-port", args.state_port)):
         if not 0 <= port <= 65535:
             return f"{flag} {port} is not a port: give 0 (a free one) to 65535"
@@ -118,9 +120,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.backend == "franka" and not (args.robot_ip or args.franky_sim):
         print("dlo bridge: the franka backend needs --robot-ip (or --franky-sim)", file=sys.stderr)
-        return 2
-    if args.speed_scale is not None and not 0.0 < args.speed_scale <= 1.0:
-        print(f"dlo bridge: --speed-scale {args.speed_scale} is outside (0, 1]", file=sys.stderr)
         return 2
     refusal = _refused_settings(args)
     if refusal:

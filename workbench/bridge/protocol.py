@@ -29,9 +29,9 @@ from enum import Enum
 from typing import Any
 
 PROTOCOL_VERSION = 2
+"""Bumped on any incompatible change of a message; ``hello`` reports it (PROTOCOL.md "Changes")."""
 ROPE_DIAMETER_MIN_M, ROPE_DIAMETER_MAX_M = 2e-4, 0.02
 """A primitive's ``rope_diameter_m`` bounds [m]: the simulator's rope radii (0.1-10 mm), doubled."""
-"""Bumped on any incompatible change of a message; ``hello`` reports it (PROTOCOL.md "Changes")."""
 
 VERSION_CHANGES = {
     1: "protocol 2 takes the ring's angle as the paper's theta (ring.angle_rad = pi/2 - protocol 1's "

@@ -277,7 +277,6 @@ def run_train(args) -> int:
     from workbench.cli.reproduce import FULL
 
     try:
-        runs = args.runs
         budget = {**FULL["sac"], **({"num_envs": args.envs} if args.envs else {})}
         config = TrainConfig(**budget, layout=args.layout, device=args.device)
         check_device(config.device)
@@ -286,7 +285,9 @@ def run_train(args) -> int:
     except ValueError as exc:
         print(f"dlo bench train: error: {exc}", file=sys.stderr)
         return 2
-    rows = bench_training(config, runs, args.steps, args.net_device, args.runs_total, args.profile, quiet=args.json)
+    rows = bench_training(
+        config, args.runs, args.steps, args.net_device, args.runs_total, args.profile, quiet=args.json
+    )
     lines = [
         f"SAC loop, {config.layout} layout, {config.num_envs} scenes a step, scenes on {config.device}, "
         f"networks on {rows[0]['net_device']}; projection: {args.runs_total} runs of {config.episodes:,} episodes",
